@@ -1,0 +1,129 @@
+"""Forward kinematics and world Jacobians from a MuJoCo model, without stepping physics."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FramePoint:
+    """A point rigidly attached to a body: where to evaluate position and Jacobian."""
+
+    body_id: int
+    offset: np.ndarray  # in the body frame
+    rotation: np.ndarray  # a body-frame orientation to carry along (e.g. an ellipsoid's axes)
+
+
+class FrameSet:
+    """K body-attached frames evaluated together into preallocated buffers (control path)."""
+
+    def __init__(self, frames: Sequence[FramePoint], nv: int, dofs: np.ndarray) -> None:
+        self.body_ids = np.array([f.body_id for f in frames], dtype=int)
+        self.offsets = np.array([f.offset for f in frames], dtype=float)
+        self.rotations = np.array([f.rotation for f in frames], dtype=float)
+        k = len(frames)
+        self._jac_full = np.zeros((k, 6, nv))
+        self._dofs = dofs
+        lo = int(dofs[0])
+        contiguous = np.array_equal(dofs, np.arange(lo, lo + len(dofs)))
+        self._dof_slice = slice(lo, lo + len(dofs)) if contiguous else None
+
+
+class ArmKinematics:
+    """Positions, orientations and 6 x n Jacobians ([linear; angular], world frame).
+
+    Columns follow `joints` (the commanded joints, in order). One MjData is owned by the
+    instance; call `update(q)` once per control step, then query frames.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel | str | os.PathLike,
+        joints: Sequence[str],
+        ee_site: str,
+    ) -> None:
+        if isinstance(model, mujoco.MjModel):
+            self.model = model
+        else:
+            try:
+                self.model = mujoco.MjModel.from_xml_path(str(model))
+            except Exception as exc:  # MuJoCo raises ValueError with the parser's message
+                raise ValueError(f"cannot load MuJoCo model {model}: {exc}") from None
+        self.data = mujoco.MjData(self.model)
+        self.joint_names = tuple(joints)
+        self._qpos_adr = np.empty(len(joints), dtype=int)
+        self._dof_adr = np.empty(len(joints), dtype=int)
+        for i, name in enumerate(joints):
+            jid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
+            if jid < 0:
+                raise ValueError(f"joint {name!r} not found in the MuJoCo model")
+            if int(self.model.jnt_type[jid]) not in (
+                int(mujoco.mjtJoint.mjJNT_HINGE),
+                int(mujoco.mjtJoint.mjJNT_SLIDE),
+            ):
+                raise ValueError(f"joint {name!r} must be a hinge or slide joint")
+            self._qpos_adr[i] = self.model.jnt_qposadr[jid]
+            self._dof_adr[i] = self.model.jnt_dofadr[jid]
+        self.lower = np.array([self.model.jnt_range[self._jid(n)][0] for n in joints])
+        self.upper = np.array([self.model.jnt_range[self._jid(n)][1] for n in joints])
+        self.ee_site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, ee_site)
+        if self.ee_site < 0:
+            raise ValueError(f"end-effector site {ee_site!r} not found in the MuJoCo model")
+        self._jacp = np.zeros((3, self.model.nv))
+        self._jacr = np.zeros((3, self.model.nv))
+
+    def _jid(self, name: str) -> int:
+        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
+
+    @property
+    def n(self) -> int:
+        return len(self.joint_names)
+
+    def body_id(self, name: str) -> int:
+        bid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if bid < 0:
+            raise ValueError(f"body {name!r} not found in the MuJoCo model")
+        return bid
+
+    def update(self, q: np.ndarray, extra: dict[int, float] | None = None) -> None:
+        """Set the commanded joints (and optionally other qpos addresses) and run FK."""
+        self.data.qpos[self._qpos_adr] = q
+        if extra:
+            for adr, val in extra.items():
+                self.data.qpos[adr] = val
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)
+
+    def point(self, frame: FramePoint) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World position, world rotation and 6 x n Jacobian of a body-attached point."""
+        xmat = self.data.xmat[frame.body_id].reshape(3, 3)
+        pos = self.data.xpos[frame.body_id] + xmat @ frame.offset
+        mujoco.mj_jac(self.model, self.data, self._jacp, self._jacr, pos, frame.body_id)
+        jac = np.vstack((self._jacp[:, self._dof_adr], self._jacr[:, self._dof_adr]))
+        return pos, xmat @ frame.rotation, jac
+
+    def frame_set(self, frames: Sequence[FramePoint]) -> FrameSet:
+        return FrameSet(frames, self.model.nv, self._dof_adr)
+
+    def points(self, fs: FrameSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Batched `point`: world positions (K, 3), rotations (K, 3, 3), Jacobians (K, 6, n)."""
+        xmat = self.data.xmat[fs.body_ids].reshape(-1, 3, 3)
+        pos = self.data.xpos[fs.body_ids] + np.matvec(xmat, fs.offsets)
+        full = fs._jac_full
+        for k in range(len(fs.body_ids)):
+            mujoco.mj_jac(self.model, self.data, full[k, :3], full[k, 3:], pos[k], fs.body_ids[k])
+        jac = full[:, :, fs._dof_slice] if fs._dof_slice is not None else full[:, :, fs._dofs]
+        return pos, xmat @ fs.rotations, jac
+
+    def end_effector(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World position, rotation and 6 x n Jacobian of the end-effector site."""
+        sid = self.ee_site
+        pos = self.data.site_xpos[sid].copy()
+        mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, sid)
+        jac = np.vstack((self._jacp[:, self._dof_adr], self._jacr[:, self._dof_adr]))
+        return pos, self.data.site_xmat[sid].reshape(3, 3).copy(), jac

@@ -1,0 +1,247 @@
+"""The barrier program: one QP over the command u and every z-rate.
+
+    min  |u - u_nom|^2_W + sum_i |zdot_i - zdot_nom,i|^2_Wz
+    s.t. a_u,i . u + a_z,i . zdot_i + bias_i >= 0      (one row per guard x hazard pair)
+         u_min <= u <= u_max
+
+Rows arrive through `BarrierRow` (what each guarded ellipsoid contributes); the program
+stacks them into persistent buffers and solves with DAQP (exact dual active set) or a
+persistent OSQP workspace (warm-started ADMM). The Hessian is diagonal.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+SOLVERS = ("daqp", "osqp")
+FAILURE_POLICIES = ("nominal", "hold", "least-violation")
+_INF = 1e30
+
+
+class _Discard(io.TextIOBase):
+    def write(self, text: str) -> int:
+        return len(text)
+
+
+_DISCARD = _Discard()
+
+
+@dataclass
+class BarrierRow:
+    """One constraint row a_u . u + a_z . zdot + bias >= 0, with bias = alpha h (+ hazard term)."""
+
+    a_u: np.ndarray
+    a_z: np.ndarray
+    bias: float
+
+
+@dataclass(frozen=True)
+class QPSolution:
+    """What one solve produced, in the spirit of qpsolvers' Solution."""
+
+    u: np.ndarray
+    zdot: np.ndarray  # (P, 3)
+    status: str  # "optimal", "infeasible", "solver_error"
+    active: np.ndarray  # (P,) bool: rows at their bound
+    solve_ms: float
+    iterations: int
+
+    @property
+    def found(self) -> bool:
+        return self.status == "optimal"
+
+
+class BarrierProgram:
+    """Persistent QP for `n_u` command entries and `n_rows` rows (each with its own 3-vector z)."""
+
+    def __init__(
+        self,
+        n_u: int,
+        n_rows: int,
+        command_weight: np.ndarray,
+        z_weight: float = 1.0,
+        u_min: np.ndarray | None = None,
+        u_max: np.ndarray | None = None,
+        solver: str = "daqp",
+        active_tol: float = 1e-7,
+    ) -> None:
+        if solver not in SOLVERS:
+            raise ValueError(f"unknown barrier solver {solver!r}; choose one of {SOLVERS}")
+        w = np.asarray(command_weight, dtype=float)
+        w = np.full(n_u, float(w)) if w.ndim == 0 else w
+        if w.shape != (n_u,) or np.any(w <= 0) or not np.all(np.isfinite(w)):
+            raise ValueError(f"command_weight must be {n_u} positive finite values, got {w}")
+        if not (z_weight > 0 and math.isfinite(z_weight)):
+            raise ValueError(f"z_weight must be positive, got {z_weight}")
+        self.n_u, self.n_rows, self.solver = n_u, n_rows, solver
+        self.n_x = n_u + 3 * n_rows
+        self.hdiag = np.concatenate((2.0 * w, np.full(3 * n_rows, 2.0 * z_weight)))
+        self.H = np.diag(self.hdiag)
+        self.A = np.zeros((n_rows, self.n_x))
+        self.lower = np.full(n_u + n_rows, -_INF)
+        self.upper = np.full(n_u + n_rows, _INF)
+        if u_min is not None:
+            self.lower[:n_u] = np.broadcast_to(np.asarray(u_min, dtype=float), (n_u,))
+        if u_max is not None:
+            self.upper[:n_u] = np.broadcast_to(np.asarray(u_max, dtype=float), (n_u,))
+        if np.any(self.lower[:n_u] > self.upper[:n_u]):
+            raise ValueError("command bounds: u_min must not exceed u_max")
+        self.sense = np.zeros(n_u + n_rows, dtype=np.int32)
+        self.target = np.zeros(self.n_x)
+        self.active_tol = active_tol
+        # Row i's z-rate block sits at A[i, n + 3i : n + 3i + 3].
+        rows_idx = np.arange(n_rows)[:, None]
+        self._a_z_index = (rows_idx, n_u + 3 * rows_idx + np.arange(3)[None, :])
+        self._osqp = None
+        self._prev_x: np.ndarray | None = None
+
+    def load(
+        self, u_nom: np.ndarray, zdot_nom: np.ndarray, a_u: np.ndarray, a_z: np.ndarray, bias: np.ndarray
+    ) -> None:
+        """Copy the step's nominal inputs and stacked rows (P, n), (P, 3), (P,) into the buffers."""
+        n, p = self.n_u, self.n_rows
+        if a_u.shape != (p, n) or a_z.shape != (p, 3) or np.shape(bias) != (p,):
+            raise ValueError(
+                f"barrier rows must be ({p}, {n}), ({p}, 3), ({p},); got "
+                f"{a_u.shape}, {a_z.shape}, {np.shape(bias)}"
+            )
+        self.target[:n] = u_nom
+        self.target[n:] = np.ravel(zdot_nom)
+        self.A[:, :n] = a_u
+        self.A[self._a_z_index] = a_z
+        self.lower[n:] = -bias
+
+    def load_rows(self, u_nom: np.ndarray, zdot_nom: np.ndarray, rows: list[BarrierRow]) -> None:
+        """Stack rows contributed one by one (e.g. extra user barriers) and load them."""
+        if len(rows) != self.n_rows:
+            raise ValueError(f"expected {self.n_rows} barrier rows, got {len(rows)}")
+        self.load(
+            u_nom,
+            zdot_nom,
+            np.array([r.a_u for r in rows], dtype=float).reshape(self.n_rows, self.n_u),
+            np.array([r.a_z for r in rows], dtype=float).reshape(self.n_rows, 3),
+            np.array([r.bias for r in rows], dtype=float),
+        )
+
+    def solve(self) -> QPSolution:
+        t0 = time.perf_counter()
+        if self.solver == "daqp":
+            x, status, iters = self._solve_daqp()
+        else:
+            x, status, iters = self._solve_osqp()
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        n = self.n_u
+        if x is None:
+            x = self.target.copy()
+        active = (self.A @ x - self.lower[n:]) <= self.active_tol
+        return QPSolution(x[:n].copy(), x[n:].reshape(-1, 3).copy(), status, active, solve_ms, iters)
+
+    def _solve_daqp(self):
+        import daqp
+
+        f = -self.hdiag * self.target
+        x, _, flag, info = daqp.solve(self.H, f, self.A, self.upper, self.lower, self.sense)
+        if flag in (1, 2):
+            return np.asarray(x), "optimal", int(info["iterations"])
+        return None, ("infeasible" if flag == -1 else "solver_error"), int(info.get("iterations", 0))
+
+    def _setup_osqp(self):
+        import osqp
+        from scipy import sparse
+
+        n = self.n_u
+        a_full = np.vstack((self.A, np.hstack((np.eye(n), np.zeros((n, self.n_x - n))))))
+        mask = a_full != 0
+        mask[: self.n_rows, :n] = True
+        for i in range(self.n_rows):
+            mask[i, n + 3 * i : n + 3 * i + 3] = True
+        pattern = sparse.csc_matrix(mask.astype(float))
+        rows, cols = pattern.nonzero()
+        order = np.lexsort((rows, cols))  # CSC order: by column, then row
+        self._osqp_rows, self._osqp_cols = rows[order], cols[order]
+        solver = osqp.OSQP()
+        with contextlib.redirect_stdout(_DISCARD):
+            solver.setup(
+                P=sparse.diags(self.hdiag, format="csc"),
+                q=-self.hdiag * self.target,
+                A=pattern.tocsc(),
+                l=self._osqp_bounds(self.lower),
+                u=self._osqp_bounds(self.upper),
+                verbose=False,
+                eps_abs=1e-8,
+                eps_rel=1e-8,
+                polishing=True,
+                warm_starting=True,
+                max_iter=4000,
+            )
+        self._osqp = solver
+
+    def _osqp_bounds(self, b: np.ndarray) -> np.ndarray:
+        n = self.n_u
+        out = np.concatenate((b[n:], b[:n]))
+        return np.clip(out, -np.inf, np.inf)
+
+    def _solve_osqp(self):
+        if self._osqp is None:
+            self._setup_osqp()
+        n = self.n_u
+        a_full = np.vstack((self.A, np.hstack((np.eye(n), np.zeros((n, self.n_x - n))))))
+        lo = np.concatenate((self.lower[n:], self.lower[:n]))
+        hi = np.concatenate((self.upper[n:], self.upper[:n]))
+        lo[lo <= -_INF] = -np.inf
+        hi[hi >= _INF] = np.inf
+        # OSQP prints "Polishing not needed" through Python's sys.stdout: keep it off the loop's.
+        with contextlib.redirect_stdout(_DISCARD):
+            self._osqp.update(
+                q=-self.hdiag * self.target,
+                Ax=a_full[self._osqp_rows, self._osqp_cols],
+                l=lo,
+                u=hi,
+            )
+            res = self._osqp.solve(raise_error=False)
+        status = res.info.status
+        iters = int(res.info.iter)
+        if status in ("solved", "solved inaccurate"):
+            return np.asarray(res.x), "optimal", iters
+        if "infeasible" in status:
+            return None, "infeasible", iters
+        return None, "solver_error", iters
+
+    def solve_least_violation(self, penalty: float = 1e6) -> QPSolution:
+        """Re-solve with one slack per row (quadratic penalty): always feasible within bounds."""
+        import daqp
+
+        t0 = time.perf_counter()
+        n, p = self.n_u, self.n_rows
+        hdiag = np.concatenate((self.hdiag, np.full(p, 2.0 * penalty)))
+        a = np.hstack((self.A, np.eye(p)))
+        lower = np.concatenate((self.lower[:n], self.lower[n:]))
+        upper = np.concatenate((self.upper[:n], self.upper[n:]))
+        f = -hdiag * np.concatenate((self.target, np.zeros(p)))
+        x, _, flag, info = daqp.solve(np.diag(hdiag), f, a, upper, lower, self.sense)
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        if flag not in (1, 2):
+            return QPSolution(
+                self.target[:n].copy(),
+                np.zeros((p, 3)),
+                "solver_error",
+                np.zeros(p, dtype=bool),
+                solve_ms,
+                int(info.get("iterations", 0)),
+            )
+        x = np.asarray(x)
+        active = (a @ x - self.lower[n:]) <= self.active_tol
+        return QPSolution(
+            x[:n].copy(),
+            x[n : n + 3 * p].reshape(-1, 3).copy(),
+            "optimal",
+            active,
+            solve_ms,
+            int(info["iterations"]),
+        )

@@ -1,0 +1,345 @@
+"""The shield step: kinematics -> one row per guard x hazard -> the barrier program -> command."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from .barrier import max_separation, separation_barriers
+from .command_space import EndEffectorTwistSpace, JointVelocitySpace
+from .ellipsoid import Ellipsoid
+from .guards import SO101_DEFAULT_GUARDS, GuardedEllipsoid, GuardSet
+from .kinematics import ArmKinematics, FramePoint
+from .program import FAILURE_POLICIES, SOLVERS, BarrierProgram, QPSolution
+
+COMMAND_SPACES = ("joint-velocity", "ee-twist")
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    """Barrier parameters; defaults are the paper's (W = I/25, Wz = I, alpha = 10, gain 10)."""
+
+    alpha: float = 10.0
+    command_weight: float = 1.0 / 25.0
+    z_weight: float = 1.0
+    z_gain: float = 10.0
+    dt: float = 0.05
+    command_limit: float | None = None  # |u_i| <= limit (rad/s or m/s, rad/s)
+    failure_policy: str = "least-violation"
+    hazard_velocity: bool = False
+    solver: str = "daqp"
+    command_space: str = "joint-velocity"
+    guards: tuple[str, ...] = SO101_DEFAULT_GUARDS
+    pinv_damping: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for name in ("alpha", "command_weight", "z_weight", "dt"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"shield.{name} must be a positive number, got {value!r}")
+        if not (math.isfinite(self.z_gain) and self.z_gain >= 0):
+            raise ValueError(f"shield.z_gain must be non-negative, got {self.z_gain!r}")
+        if self.command_limit is not None and not (self.command_limit > 0):
+            raise ValueError(f"shield.command_limit must be positive, got {self.command_limit!r}")
+        if self.failure_policy not in FAILURE_POLICIES:
+            raise ValueError(
+                f"shield.failure_policy {self.failure_policy!r} unknown; choose one of {FAILURE_POLICIES}"
+            )
+        if self.solver not in SOLVERS:
+            raise ValueError(f"shield.solver {self.solver!r} unknown; choose one of {SOLVERS}")
+        if self.command_space not in COMMAND_SPACES:
+            raise ValueError(
+                f"shield.command_space {self.command_space!r} unknown; choose one of {COMMAND_SPACES}"
+            )
+        object.__setattr__(self, "guards", tuple(self.guards))
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "shield") -> ShieldConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
+        try:
+            return cls(**data)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{where}: {exc}") from None
+
+
+@dataclass(frozen=True)
+class ShieldResult:
+    """The outcome of one filtered command."""
+
+    command: np.ndarray
+    nominal: np.ndarray
+    status: str  # "optimal", "infeasible", "solver_error", "invalid_input"
+    fallback: str | None  # the failure policy applied, if any
+    h: np.ndarray
+    active: np.ndarray
+    row_names: tuple[str, ...]
+    corrected: bool
+    solve_ms: float
+    step_ms: float
+    iterations: int
+
+    @property
+    def min_h(self) -> float:
+        return float(np.min(self.h)) if self.h.size else math.inf
+
+
+@dataclass
+class ShieldStats:
+    steps: int = 0
+    corrected: int = 0
+    infeasible: int = 0
+    solver_errors: int = 0
+    invalid_inputs: int = 0
+    fallbacks: dict[str, int] = field(default_factory=dict)
+
+    def record(self, result: ShieldResult) -> None:
+        self.steps += 1
+        self.corrected += int(result.corrected)
+        self.infeasible += int(result.status == "infeasible")
+        self.solver_errors += int(result.status == "solver_error")
+        self.invalid_inputs += int(result.status == "invalid_input")
+        if result.fallback is not None:
+            self.fallbacks[result.fallback] = self.fallbacks.get(result.fallback, 0) + 1
+
+
+class Shield:
+    """Filters commands so that every guarded ellipsoid stays clear of every hazard."""
+
+    def __init__(
+        self,
+        kinematics: ArmKinematics,
+        guards: Sequence[GuardedEllipsoid],
+        config: ShieldConfig | None = None,
+        n_hazards: int = 1,
+    ) -> None:
+        self.config = config or ShieldConfig()
+        self.kin = kinematics
+        self.guards = list(guards)
+        if not self.guards:
+            raise ValueError("a shield needs at least one guarded ellipsoid")
+        if n_hazards < 1:
+            raise ValueError(f"n_hazards must be >= 1, got {n_hazards}")
+        self.n_hazards = n_hazards
+        cfg = self.config
+        if cfg.command_space == "joint-velocity":
+            self.space = JointVelocitySpace(kinematics.n)
+        else:
+            self.space = EndEffectorTwistSpace(cfg.pinv_damping)
+        self._frames = kinematics.frame_set(
+            [FramePoint(kinematics.body_id(g.body), g.local.center, g.local.rotation) for g in self.guards]
+        )
+        self._inv_axes = np.array([1.0 / g.local.semi_axes for g in self.guards])
+        self.row_names = tuple(
+            f"{g.name}/hazard{j}" if n_hazards > 1 else g.name for j in range(n_hazards) for g in self.guards
+        )
+        n_rows = len(self.row_names)
+        limit = cfg.command_limit
+        self.program = BarrierProgram(
+            self.space.n,
+            n_rows,
+            command_weight=cfg.command_weight,
+            z_weight=cfg.z_weight,
+            u_min=None if limit is None else -limit,
+            u_max=None if limit is None else limit,
+            solver=cfg.solver,
+        )
+        self.z = np.tile([1.0, 0.0, 0.0], (n_rows, 1))  # replaced by reset() before first use
+        self._z_ready = False
+        self._zdot_nom = np.zeros((n_rows, 3))
+        self._h = np.zeros(n_rows)
+        k = len(self.guards)
+        self._hz_centers = np.zeros((n_rows, 3))
+        self._hz_shapes = np.zeros((n_rows, 3, 3))
+        self._hz_vel = np.zeros((n_rows, 3))
+        self._guard_of_row = np.tile(np.arange(k), n_hazards)
+        self.stats = ShieldStats()
+
+    @classmethod
+    def for_so101(
+        cls,
+        config: ShieldConfig | None = None,
+        guard_file: str | os.PathLike | None = None,
+        model_path: str | os.PathLike | None = None,
+        n_hazards: int = 1,
+    ) -> Shield:
+        """The SO-101 shield from its MuJoCo model and the committed guard file."""
+        from hardware.descriptions import (
+            SO101_ARM_JOINTS,
+            SO101_EE_SITE,
+            SO101_GUARDS_FILE,
+            so101_mjcf,
+        )
+
+        config = config or ShieldConfig()
+        guard_set = GuardSet.load(Path(guard_file) if guard_file else SO101_GUARDS_FILE)
+        kin = ArmKinematics(so101_mjcf(model_path), SO101_ARM_JOINTS, SO101_EE_SITE)
+        return cls(kin, guard_set.select(config.guards), config, n_hazards)
+
+    # -- geometry -----------------------------------------------------------------
+
+    def guard_poses(self, q: np.ndarray) -> list[Ellipsoid]:
+        """World-frame guarded ellipsoids at joint state q (for display and tests)."""
+        self.kin.update(np.asarray(q, dtype=float))
+        pos, rot, _ = self.kin.points(self._frames)
+        return [Ellipsoid(p, r, g.local.semi_axes) for p, r, g in zip(pos, rot, self.guards, strict=True)]
+
+    def reset(self, q: np.ndarray, hazards: Sequence[Ellipsoid]) -> None:
+        """Start every z at the best separating plane for the current state."""
+        hazards = self._check_hazards(hazards)
+        worlds = self.guard_poses(q)
+        i = 0
+        for hz in hazards:
+            for ell in worlds:
+                _, self.z[i] = max_separation(ell.center, ell.shape_matrix, hz.center, hz.shape_matrix)
+                i += 1
+        self._z_ready = True
+
+    def _check_hazards(self, hazards: Sequence[Ellipsoid]) -> Sequence[Ellipsoid]:
+        if isinstance(hazards, Ellipsoid):
+            hazards = (hazards,)
+        if len(hazards) != self.n_hazards:
+            raise ValueError(f"shield built for {self.n_hazards} hazard(s), got {len(hazards)}")
+        return hazards
+
+    # -- the step -----------------------------------------------------------------
+
+    def filter(
+        self,
+        q: np.ndarray,
+        u_nom: np.ndarray,
+        hazards: Sequence[Ellipsoid],
+        hazard_velocities: Sequence[np.ndarray] | None = None,
+    ) -> ShieldResult:
+        """Filter one command u_nom at joint state q. Never raises on bad numbers: invalid
+        inputs give a hold (zero command) with status "invalid_input"."""
+        t0 = time.perf_counter()
+        hazards = self._check_hazards(hazards)
+        q = np.asarray(q, dtype=float)
+        u_nom = np.asarray(u_nom, dtype=float)
+        n = self.space.n
+        if (
+            q.shape != (self.kin.n,)
+            or u_nom.shape != (n,)
+            or not math.isfinite(float(q.sum()) + float(u_nom.sum()))
+            or (hazard_velocities is not None and not np.all(np.isfinite(hazard_velocities)))
+        ):
+            return self._finish(
+                QPSolution(
+                    np.zeros(n), self._zdot_nom, "invalid_input", np.zeros(len(self.row_names), bool), 0.0, 0
+                ),
+                u_nom if u_nom.shape == (n,) else np.full(n, np.nan),
+                "hold",
+                t0,
+                integrate=False,
+            )
+        self.assemble(q, u_nom, hazards, hazard_velocities)
+        return self.solve_loaded(u_nom, t0)
+
+    def assemble(
+        self,
+        q: np.ndarray,
+        u_nom: np.ndarray,
+        hazards: Sequence[Ellipsoid],
+        hazard_velocities: Sequence[np.ndarray] | None = None,
+    ) -> None:
+        """Kinematics and barrier coefficients for one step, loaded into the program
+        (inputs already validated by `filter`; exposed so a benchmark can time it alone)."""
+        if not self._z_ready:
+            self.reset(q, hazards)
+        cfg = self.config
+        kin = self.kin
+        kin.update(q)
+        if cfg.command_space == "ee-twist":
+            self.space.prepare(kin.end_effector()[2])
+        pos, rot, jac = kin.points(self._frames)
+        inv_shapes = (rot * self._inv_axes[:, None, :]) @ rot.transpose(0, 2, 1)
+        gmap = self.space.map(jac)
+        k = len(self.guards)
+        use_velocity = cfg.hazard_velocity and hazard_velocities is not None
+        for j, hz in enumerate(hazards):
+            self._hz_centers[j * k : (j + 1) * k] = hz.center
+            self._hz_shapes[j * k : (j + 1) * k] = hz.shape_matrix
+            if use_velocity:
+                self._hz_vel[j * k : (j + 1) * k] = hazard_velocities[j]
+        if self.n_hazards > 1:
+            g = self._guard_of_row
+            pos, inv_shapes, gmap = pos[g], inv_shapes[g], gmap[g]
+        c = separation_barriers(pos, inv_shapes, self._hz_centers, self._hz_shapes, self.z)
+        a_u = np.vecmat(c.twist, gmap)
+        bias = cfg.alpha * c.h
+        if use_velocity:
+            bias = bias + np.vecdot(c.hazard_position, self._hz_vel)
+        np.multiply(c.z_rate, cfg.z_gain, out=self._zdot_nom)
+        self._h[:] = c.h
+        self.program.load(u_nom, self._zdot_nom, a_u, c.z_rate, bias)
+
+    def solve_loaded(self, u_nom: np.ndarray, t0: float) -> ShieldResult:
+        """Solve the loaded program, apply the failure policy, integrate z."""
+        cfg = self.config
+        n = self.space.n
+        sol = self.program.solve()
+        fallback = None
+        if not sol.found:
+            fallback = cfg.failure_policy
+            if fallback == "least-violation":
+                relaxed = self.program.solve_least_violation()
+                sol = QPSolution(
+                    relaxed.u,
+                    relaxed.zdot,
+                    sol.status,
+                    relaxed.active,
+                    sol.solve_ms + relaxed.solve_ms,
+                    sol.iterations + relaxed.iterations,
+                )
+            else:
+                u = u_nom.copy() if fallback == "nominal" else np.zeros(n)
+                sol = QPSolution(u, self._zdot_nom, sol.status, sol.active, sol.solve_ms, sol.iterations)
+        return self._finish(sol, u_nom, fallback, t0, integrate=True)
+
+    def _finish(self, sol: QPSolution, u_nom, fallback, t0, integrate: bool) -> ShieldResult:
+        if integrate:
+            z, dt = self.z, self.config.dt
+            zdot = sol.zdot
+            z += dt * (zdot - np.vecdot(zdot, z)[:, None] * z)
+            z /= np.sqrt(np.vecdot(z, z))[:, None]
+        corrected = not bool(np.max(np.abs(sol.u - u_nom)) <= 1e-6)  # NaN nominal: corrected
+        result = ShieldResult(
+            command=sol.u,
+            nominal=np.array(u_nom, dtype=float),
+            status=sol.status,
+            fallback=fallback,
+            h=self._h.copy(),
+            active=sol.active,
+            row_names=self.row_names,
+            corrected=corrected,
+            solve_ms=sol.solve_ms,
+            step_ms=(time.perf_counter() - t0) * 1e3,
+            iterations=sol.iterations,
+        )
+        self.stats.record(result)
+        return result
+
+    def filter_joint_target(
+        self,
+        q: np.ndarray,
+        q_target: np.ndarray,
+        hazards: Sequence[Ellipsoid],
+        hazard_velocities: Sequence[np.ndarray] | None = None,
+    ) -> tuple[np.ndarray, ShieldResult]:
+        """Joint-position policies: u_nom = (q* - q)/dt, filtered, returned as q + dt u."""
+        if self.config.command_space != "joint-velocity":
+            raise ValueError("filter_joint_target needs command_space 'joint-velocity'")
+        q = np.asarray(q, dtype=float)
+        dt = self.config.dt
+        result = self.filter(q, (np.asarray(q_target, dtype=float) - q) / dt, hazards, hazard_velocities)
+        base = q if np.all(np.isfinite(q)) else np.full_like(q, np.nan)
+        return base + dt * result.command, result

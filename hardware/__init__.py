@@ -1,0 +1,1 @@
+"""Hardware backends (arm, camera) and their descriptions; imports nothing from the runtime."""

@@ -1,0 +1,1 @@
+"""Harnesses that measure the runtime: `profile` (cost per workload and device) and `evaluate`."""

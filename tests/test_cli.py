@@ -1,0 +1,37 @@
+"""Command-line entry points: exit codes and messages."""
+
+import json
+
+from edge_runtime.cli import main as edge_main
+from edge_runtime.shield import GuardSet
+from profiling.profile import main as profile_main
+
+
+def test_guards_command_writes_a_loadable_file(tmp_path, capsys):
+    out = tmp_path / "guards.yaml"
+    assert edge_main(["guards", "so101", "--write", "--out", str(out)]) == 0
+    gs = GuardSet.load(out)
+    assert len(gs.select(["gripper", "wrist", "forearm_distal", "forearm_mid", "forearm_proximal"])) == 5
+    assert "forearm_mid" in capsys.readouterr().out
+
+
+def test_guards_command_errors(tmp_path, capsys):
+    assert edge_main(["guards", "ur5"]) == 2
+    assert edge_main(["guards", "so101", "--model", str(tmp_path / "none.xml")]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_profile_barrier_json(capsys):
+    assert profile_main(["--workload", "barrier", "-n", "30", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    for key in ("p50_ms", "p99_ms", "n", "speedup_p99", "max_abs_diff"):
+        assert key in result
+    assert result["n"] == 30 and result["max_abs_diff"] < 1e-5
+    assert set(result["reference"]) >= {"name", "p50_ms", "p99_ms"}
+
+
+def test_profile_missing_device_exits_2(capsys):
+    assert profile_main(["--device", "npu", "--workload", "barrier"]) == 2
+    err = capsys.readouterr().err
+    assert "NPU" in err and "available" in err
+    assert profile_main(["--workload", "teleport"]) == 2
