@@ -51,13 +51,25 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", help="guard file path (default: hardware/descriptions/so101_guards.yaml)")
     g.set_defaults(func=_cmd_guards)
 
-    p = sub.add_parser("profile", help="characterize workloads on a device (same as `profile`)")
+    sub.add_parser("evaluate", help="protection on the simulated moving-hazard benchmark")
+
+    p = sub.add_parser(
+        "profile", help="characterize workloads on a device (same as `profile`)", add_help=False
+    )
     p.add_argument("args", nargs=argparse.REMAINDER)
     p.set_defaults(func=lambda a: __import__("profiling.profile", fromlist=["main"]).main(a.args))
     return parser
 
 
+_DELEGATED = {"evaluate": "profiling.evaluate", "profile": "profiling.profile"}
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in _DELEGATED:  # the harnesses parse their own arguments
+        import importlib
+
+        return int(importlib.import_module(_DELEGATED[argv[0]]).main(argv[1:]) or 0)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

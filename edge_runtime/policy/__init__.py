@@ -1,0 +1,1 @@
+"""Policies: observation in, a chunk of actions out."""

@@ -1,0 +1,121 @@
+"""The simulated world: physics stepping, the carried-until-touched hazard, contacts, rendering."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from hardware.descriptions import SO101_ARM_JOINTS, SO101_GRIPPER_JOINT
+
+from .motion import HazardMotion
+from .scene import SceneSpec, build_model
+
+ROBOT_BODIES = ("base", "shoulder", "upper_arm", "lower_arm", "wrist", "gripper", "moving_jaw_so101_v1")
+
+
+class SimWorld:
+    """One MuJoCo world. `step(targets, dt)` advances sim time by dt (no wall-clock pacing)."""
+
+    def __init__(self, scene: SceneSpec, motion: HazardMotion | None = None) -> None:
+        self.scene = scene
+        self.model = build_model(scene)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.arm_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in SO101_ARM_JOINTS])
+        self.arm_dadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in SO101_ARM_JOINTS])
+        self.gripper_qadr = m.jnt_qposadr[m.joint(SO101_GRIPPER_JOINT).id]
+        self.arm_act = np.array([m.actuator(n).id for n in SO101_ARM_JOINTS])
+        self.gripper_act = m.actuator(SO101_GRIPPER_JOINT).id
+        self.hazard_body = m.body("hazard").id
+        self.hazard_qadr = m.jnt_qposadr[m.joint("hazard_free").id]
+        self.hazard_dadr = m.jnt_dofadr[m.joint("hazard_free").id]
+        self.robot_bodies = {m.body(n).id for n in ROBOT_BODIES}
+        start = np.array([*scene.hazard_position, scene.hazard_height])
+        self.motion = motion or HazardMotion("stationary", start, np.array([1.0, 0.0]))
+        self.carried = True
+        self.touched = False
+        self._renderer: mujoco.Renderer | None = None
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    def reset(self, q_arm: np.ndarray, gripper: float = 0.0) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self.arm_qadr] = q_arm
+        self.data.qpos[self.gripper_qadr] = gripper
+        self.data.ctrl[self.arm_act] = q_arm
+        self.data.ctrl[self.gripper_act] = gripper
+        self.carried, self.touched = True, False
+        self._carry(0.0)
+        mujoco.mj_forward(self.model, self.data)
+
+    def _carry(self, t: float) -> None:
+        a = self.hazard_qadr
+        self.data.qpos[a : a + 3] = self.motion.position(t)
+        self.data.qpos[a + 3 : a + 7] = (1.0, 0.0, 0.0, 0.0)
+        d = self.hazard_dadr
+        self.data.qvel[d : d + 3] = self.motion.velocity(t)
+        self.data.qvel[d + 3 : d + 6] = 0.0
+
+    def robot_hazard_contact(self) -> bool:
+        m, d = self.model, self.data
+        hb = self.hazard_body
+        for i in range(d.ncon):
+            c = d.contact[i]
+            b1, b2 = m.geom_bodyid[c.geom[0]], m.geom_bodyid[c.geom[1]]
+            if (b1 == hb and b2 in self.robot_bodies) or (b2 == hb and b1 in self.robot_bodies):
+                return True
+        return False
+
+    def step(self, arm_targets: np.ndarray, gripper_target: float | None, dt: float) -> bool:
+        """Hold the joint targets for dt seconds; return whether the robot touched the hazard."""
+        self.data.ctrl[self.arm_act] = arm_targets
+        if gripper_target is not None:
+            self.data.ctrl[self.gripper_act] = gripper_target
+        n = max(1, round(dt / self.model.opt.timestep))
+        contact = False
+        for _ in range(n):
+            if self.carried:
+                self._carry(self.data.time)
+            mujoco.mj_step(self.model, self.data)
+            if self.robot_hazard_contact():
+                contact = True
+                self.carried = False
+        self.touched |= contact
+        return contact
+
+    def arm_q(self) -> np.ndarray:
+        return self.data.qpos[self.arm_qadr].copy()
+
+    def gripper_q(self) -> float:
+        return float(self.data.qpos[self.gripper_qadr])
+
+    def hazard_position(self) -> np.ndarray:
+        """The hazard body's origin after the last step (its free joint's position)."""
+        a = self.hazard_qadr
+        return self.data.qpos[a : a + 3].copy()
+
+    def commanded_hazard_position(self) -> np.ndarray:
+        return self.motion.position(self.data.time)
+
+    def render(self, camera: str = "external", depth: bool = False, segmentation: bool = False):
+        """RGB (uint8 HxWx3), depth (metres) or segmentation (object ids) from a camera."""
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(
+                self.model, self.model.vis.global_.offheight, self.model.vis.global_.offwidth
+            )
+        r = self._renderer
+        r.disable_depth_rendering()
+        r.disable_segmentation_rendering()
+        if depth:
+            r.enable_depth_rendering()
+        elif segmentation:
+            r.enable_segmentation_rendering()
+        r.update_scene(self.data, camera=camera)
+        return r.render().copy()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
