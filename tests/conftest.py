@@ -1,3 +1,7 @@
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless software rendering; before mujoco loads
+
 import numpy as np
 import pytest
 

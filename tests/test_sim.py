@@ -142,3 +142,20 @@ def test_evaluate_json(tmp_path):
     assert len(logs) == 4
     log = json.loads(logs[0].read_text())
     assert len(log["true"]) == len(log["commanded"]) == 100
+
+
+def test_rendering_rgb_depth_segmentation():
+    world = SimWorld(SceneSpec(hazard_position=(0.25, 0.0)))
+    world.reset(np.zeros(5))
+    rgb = world.render()
+    depth = world.render(depth=True)
+    seg = world.render(segmentation=True)
+    world.close()
+    assert rgb.shape == (480, 640, 3) and rgb.dtype == np.uint8
+    hazard_geoms = [g for g in range(world.model.ngeom) if world.model.geom_bodyid[g] == world.hazard_body]
+    mask = np.isin(seg[..., 0], hazard_geoms)
+    assert mask.sum() > 100, "the hazard must be visible from the external camera"
+    cam = world.data.cam_xpos[world.model.camera("external").id]
+    dist = np.linalg.norm(cam - world.hazard_position())
+    # Depth is metres along the optical axis: at most the Euclidean distance to the center, and close to it.
+    assert 0.5 * dist < np.median(depth[mask]) < 1.05 * dist
