@@ -183,19 +183,19 @@ class BarrierProgram:
         self._osqp = solver
 
     def _osqp_bounds(self, b: np.ndarray) -> np.ndarray:
+        """OSQP's constraint order is [rows; box], with infinite bounds as +-inf."""
         n = self.n_u
         out = np.concatenate((b[n:], b[:n]))
-        return np.clip(out, -np.inf, np.inf)
+        out[out <= -_INF] = -np.inf
+        out[out >= _INF] = np.inf
+        return out
 
     def _solve_osqp(self):
         if self._osqp is None:
             self._setup_osqp()
         n = self.n_u
         a_full = np.vstack((self.A, np.hstack((np.eye(n), np.zeros((n, self.n_x - n))))))
-        lo = np.concatenate((self.lower[n:], self.lower[:n]))
-        hi = np.concatenate((self.upper[n:], self.upper[:n]))
-        lo[lo <= -_INF] = -np.inf
-        hi[hi >= _INF] = np.inf
+        lo, hi = self._osqp_bounds(self.lower), self._osqp_bounds(self.upper)
         # OSQP prints "Polishing not needed" through Python's sys.stdout: keep it off the loop's.
         with contextlib.redirect_stdout(_DISCARD):
             self._osqp.update(
