@@ -62,8 +62,7 @@ def sample_states(shield: Shield, n: int, seed: int) -> list[BarrierSample]:
             for e in guards
         ):
             continue
-        _, _, jac = kin.points(shield._frames)
-        j_lin = jac[k, :3]
+        j_lin = shield.guard_kinematics(q)[2][k, :3]
         speed = rng.uniform(0.1, 0.5)
         u = np.linalg.pinv(j_lin) @ (speed * d) + rng.normal(scale=0.1, size=kin.n)
         out.append(BarrierSample(q, np.clip(u, -limit, limit), hazard))
@@ -100,8 +99,7 @@ def run(
     def timed_pass(step: Callable[[BarrierSample], np.ndarray], shield: Shield, label: str):
         times, commands = [], []
         for i, (s, z0) in enumerate(zip(samples, z_start, strict=True)):
-            shield.z[:] = z0
-            shield._z_ready = True
+            shield.set_z(z0)
             t0 = time.perf_counter()
             u = step(s)
             dt_ms = (time.perf_counter() - t0) * 1e3

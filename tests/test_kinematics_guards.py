@@ -34,18 +34,23 @@ def _random_q(kin, rng):
     return mid + 0.8 * half * rng.uniform(-1, 1, kin.n)
 
 
+def _point(kin, frame):
+    pos, rot, jac = kin.points(kin.frame_set([frame]))
+    return pos[0].copy(), rot[0].copy(), jac[0].copy()
+
+
 def test_point_jacobian_is_world_frame_linear_then_angular(kin, rng):
     frame = FramePoint(kin.body_id("lower_arm"), np.array([-0.07, 0.01, 0.02]), np.eye(3))
     for _ in range(5):
         q = _random_q(kin, rng)
         kin.update(q)
-        p0, r0, jac = kin.point(frame)
+        p0, r0, jac = _point(kin, frame)
         qdot = rng.normal(size=kin.n)
         eps = 1e-6
         kin.update(q + eps * qdot)
-        p1, r1, _ = kin.point(frame)
+        p1, r1, _ = _point(kin, frame)
         kin.update(q - eps * qdot)
-        pm, rm, _ = kin.point(frame)
+        pm, rm, _ = _point(kin, frame)
         v_fd = (p1 - pm) / (2 * eps)
         # dR/dt = [w]x R  =>  [w]x = dR/dt R^T (world angular velocity).
         wx = (r1 - rm) / (2 * eps) @ r0.T
@@ -64,7 +69,7 @@ def test_ee_twist_space_maps_through_the_pseudoinverse(kin, rng):
     kin.update(q)
     j_ee = kin.end_effector()[2]
     space.prepare(j_ee)
-    _, _, j_k = kin.point(frame)
+    _, _, j_k = _point(kin, frame)
     qdot = rng.normal(size=kin.n)
     twist = j_ee @ qdot  # a realizable end-effector twist
     assert np.allclose(space.map(j_k) @ twist, j_k @ qdot, atol=1e-6)

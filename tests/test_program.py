@@ -24,8 +24,7 @@ def test_program_matches_cvxpy_oracle(samples, solver, space):
     for s in samples:
         u_nom = s.u_nom if space == "joint-velocity" else rng.normal(scale=0.3, size=6)
         shield.reset(s.q, [s.hazard])
-        oracle_shield.z[:] = shield.z
-        oracle_shield._z_ready = True
+        oracle_shield.set_z(shield.z)
         r = shield.filter(s.q, u_nom, [s.hazard])
         oracle_shield.assemble(s.q, u_nom, [s.hazard])
         u_ref, status, _ = oracle.solve(oracle_shield.program)

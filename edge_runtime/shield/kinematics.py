@@ -99,19 +99,11 @@ class ArmKinematics:
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_comPos(self.model, self.data)
 
-    def point(self, frame: FramePoint) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """World position, world rotation and 6 x n Jacobian of a body-attached point."""
-        xmat = self.data.xmat[frame.body_id].reshape(3, 3)
-        pos = self.data.xpos[frame.body_id] + xmat @ frame.offset
-        mujoco.mj_jac(self.model, self.data, self._jacp, self._jacr, pos, frame.body_id)
-        jac = np.vstack((self._jacp[:, self._dof_adr], self._jacr[:, self._dof_adr]))
-        return pos, xmat @ frame.rotation, jac
-
     def frame_set(self, frames: Sequence[FramePoint]) -> FrameSet:
         return FrameSet(frames, self.model.nv, self._dof_adr)
 
     def points(self, fs: FrameSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Batched `point`: world positions (K, 3), rotations (K, 3, 3), Jacobians (K, 6, n)."""
+        """World positions (K, 3), rotations (K, 3, 3), Jacobians (K, 6, n)."""
         xmat = self.data.xmat[fs.body_ids].reshape(-1, 3, 3)
         pos = self.data.xpos[fs.body_ids] + np.matvec(xmat, fs.offsets)
         full = fs._jac_full

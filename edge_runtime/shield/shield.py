@@ -186,10 +186,23 @@ class Shield:
 
     # -- geometry -----------------------------------------------------------------
 
+    def guard_kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Copies of every guard's world center (K, 3), axes (K, 3, 3) and Jacobian (K, 6, n)."""
+        self.kin.update(np.asarray(q, dtype=float))
+        pos, rot, jac = self.kin.points(self._frames)
+        return pos.copy(), rot.copy(), jac.copy()
+
+    def set_z(self, z: np.ndarray) -> None:
+        """Set every row's auxiliary vector (e.g. to replay a recorded state); rows are renormalized."""
+        z = np.asarray(z, dtype=float)
+        if z.shape != self.z.shape or not np.all(np.isfinite(z)):
+            raise ValueError(f"z must be finite with shape {self.z.shape}, got {z.shape}")
+        self.z[:] = z / np.linalg.norm(z, axis=1, keepdims=True)
+        self._z_ready = True
+
     def guard_poses(self, q: np.ndarray) -> list[Ellipsoid]:
         """World-frame guarded ellipsoids at joint state q (for display and tests)."""
-        self.kin.update(np.asarray(q, dtype=float))
-        pos, rot, _ = self.kin.points(self._frames)
+        pos, rot, _ = self.guard_kinematics(q)
         return [Ellipsoid(p, r, g.local.semi_axes) for p, r, g in zip(pos, rot, self.guards, strict=True)]
 
     def reset(self, q: np.ndarray, hazards: Sequence[Ellipsoid]) -> None:
