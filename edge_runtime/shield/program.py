@@ -156,8 +156,9 @@ class BarrierProgram:
         from scipy import sparse
 
         n = self.n_u
-        a_full = np.vstack((self.A, np.hstack((np.eye(n), np.zeros((n, self.n_x - n))))))
-        mask = a_full != 0
+        # Rows then the box on u; the box block never changes, the rows are copied in per solve.
+        self._a_full = np.vstack((self.A, np.hstack((np.eye(n), np.zeros((n, self.n_x - n))))))
+        mask = self._a_full != 0
         mask[: self.n_rows, :n] = True
         for i in range(self.n_rows):
             mask[i, n + 3 * i : n + 3 * i + 3] = True
@@ -193,14 +194,13 @@ class BarrierProgram:
     def _solve_osqp(self):
         if self._osqp is None:
             self._setup_osqp()
-        n = self.n_u
-        a_full = np.vstack((self.A, np.hstack((np.eye(n), np.zeros((n, self.n_x - n))))))
+        self._a_full[: self.n_rows] = self.A
         lo, hi = self._osqp_bounds(self.lower), self._osqp_bounds(self.upper)
         # OSQP prints "Polishing not needed" through Python's sys.stdout: keep it off the loop's.
         with contextlib.redirect_stdout(_DISCARD):
             self._osqp.update(
                 q=-self.hdiag * self.target,
-                Ax=a_full[self._osqp_rows, self._osqp_cols],
+                Ax=self._a_full[self._osqp_rows, self._osqp_cols],
                 l=lo,
                 u=hi,
             )
@@ -221,10 +221,9 @@ class BarrierProgram:
         n, p = self.n_u, self.n_rows
         hdiag = np.concatenate((self.hdiag, np.full(p, 2.0 * penalty)))
         a = np.hstack((self.A, np.eye(p)))
-        lower = np.concatenate((self.lower[:n], self.lower[n:]))
-        upper = np.concatenate((self.upper[:n], self.upper[n:]))
         f = -hdiag * np.concatenate((self.target, np.zeros(p)))
-        x, _, flag, info = daqp.solve(np.diag(hdiag), f, a, upper, lower, self.sense)
+        # Slacks need no bound: a negative one would only tighten its row and add cost.
+        x, _, flag, info = daqp.solve(np.diag(hdiag), f, a, self.upper, self.lower, self.sense)
         solve_ms = (time.perf_counter() - t0) * 1e3
         if flag not in (1, 2):
             return QPSolution(
