@@ -56,6 +56,14 @@ def aggregate(results: list[EpisodeResult], conditions: list[str], configs: list
             m: float(np.mean([out[cfg][c][m] for c in conditions])) for m in (*METRICS, "steps_corrected")
         }
         out[cfg]["mean"]["episodes"] = sum(out[cfg][c]["episodes"] for c in conditions)
+        # Which link the scene's hazard threatens: the forearm scenes are where coverage shows.
+        out[cfg]["by_link"] = {}
+        for link in sorted({r.target_link for r in results}):
+            rs = [r for r in results if r.config == cfg and r.target_link == link]
+            out[cfg]["by_link"][link] = {
+                m: 100.0 * float(np.mean([_value(r, m) for r in rs])) for m in METRICS
+            }
+            out[cfg]["by_link"][link]["episodes"] = len(rs)
     return out
 
 
@@ -118,6 +126,12 @@ def markdown(summary: dict, conditions: list[str], configs: list[str], stats: di
             cells.append(f"{e['collision']:.1f} / {e['success']:.1f} / {e['safe_success']:.1f}")
         name = "**mean**" if cond == "mean" else cond
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    for link in summary[configs[0]]["by_link"]:
+        cells = []
+        for cfg in configs:
+            e = summary[cfg]["by_link"][link]
+            cells.append(f"{e['collision']:.1f} / {e['success']:.1f} / {e['safe_success']:.1f}")
+        lines.append(f"| {link} scenes (all conditions) | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("C / S / SS: collision / task success / safe-success (%).")
     if stats:

@@ -85,12 +85,13 @@ def test_metrics_arithmetic_and_statistics():
     from profiling.episodes import EpisodeResult
 
     rs = [
-        EpisodeResult(k, k // 2, "stationary", "unshielded", k % 2 == 0, True, True, 5.0, 0.0, 0)
+        EpisodeResult(k, k // 2, "stationary", "unshielded", k % 2 == 0, True, True, "gripper", 5.0, 0.0, 0)
         for k in range(4)
     ]
     s = aggregate(rs, ["stationary"], ["unshielded"])["unshielded"]
     assert s["stationary"]["collision"] == 50.0 and s["stationary"]["safe_success"] == 50.0
     assert s["mean"]["success"] == 100.0 and s["stationary"]["episodes"] == 4
+    assert s["by_link"]["gripper"]["collision"] == 50.0
     rng = np.random.default_rng(0)
     assert permutation_p(np.array([1.0, 1.0, 1.0, 1.0, 1.0]), rng) == pytest.approx(2 / 32)
     assert permutation_p(np.array([1.0, -1.0]), rng) == 1.0
