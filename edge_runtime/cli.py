@@ -51,6 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", help="guard file path (default: hardware/descriptions/so101_guards.yaml)")
     g.set_defaults(func=_cmd_guards)
 
+    sub.add_parser("run", help="the robot loop with the status server (default: simulated SO-101)")
     sub.add_parser("evaluate", help="protection on the simulated moving-hazard benchmark")
 
     p = sub.add_parser(
@@ -61,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_DELEGATED = {"evaluate": "profiling.evaluate", "profile": "profiling.profile"}
+_DELEGATED = {"evaluate": "profiling.evaluate", "profile": "profiling.profile", "run": "edge_runtime.runner"}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -118,7 +118,9 @@ def load_device_map(path: str | os.PathLike) -> DeviceMap:
     arm.setdefault("backend", "sim")
     if arm["backend"] not in ARM_BACKENDS:
         _fail(path, "arm.backend", arm["backend"], f"must be one of {ARM_BACKENDS}")
-    camera = _mapping(path, "camera", doc.get("camera"), {"backend", "serial", "extrinsics", "width", "height", "fps"})
+    camera = _mapping(
+        path, "camera", doc.get("camera"), {"backend", "serial", "extrinsics", "width", "height", "fps"}
+    )
     camera.setdefault("backend", "sim")
     if camera["backend"] not in CAMERA_BACKENDS:
         _fail(path, "camera.backend", camera["backend"], f"must be one of {CAMERA_BACKENDS}")
@@ -160,7 +162,12 @@ def load_device_map(path: str | os.PathLike) -> DeviceMap:
             options,
         )
     if workloads["barrier"].cadence.kind != "step":
-        _fail(path, "workloads.barrier.cadence", str(workloads["barrier"].cadence), "the barrier runs every step")
+        _fail(
+            path,
+            "workloads.barrier.cadence",
+            str(workloads["barrier"].cadence),
+            "the barrier runs every step",
+        )
 
     shield_raw = doc.get("shield") or {}
     if not isinstance(shield_raw, dict):

@@ -81,7 +81,7 @@ def run_episode(ep: Episode, condition: str, config: str, keep_log: bool = False
             infeasible += int(res.status == "infeasible")
         contact |= world.step(target, None, DT)
         q = world.arm_q()
-        disp = float(np.abs(world.hazard_position() - world.commanded_hazard_position()).sum())
+        disp = world.hazard_displacement()
         peak = max(peak, disp)
         collision |= disp > 1e-3
         if keep_log:

@@ -99,6 +99,10 @@ class SimWorld:
     def commanded_hazard_position(self) -> np.ndarray:
         return self.motion.position(self.data.time)
 
+    def hazard_displacement(self) -> float:
+        """Sum over axes of |true - commanded| hazard position (m): the collision criterion."""
+        return float(np.abs(self.hazard_position() - self.commanded_hazard_position()).sum())
+
     def render(self, camera: str = "external", depth: bool = False, segmentation: bool = False):
         """RGB (uint8 HxWx3), depth (metres) or segmentation (object ids) from a camera."""
         if self._renderer is None:

@@ -1,0 +1,20 @@
+# Default: simulated SO-101 and RGB-D camera, every workload on the CPU.
+control:
+  rate_hz: 20
+arm:
+  backend: sim
+camera:
+  backend: sim
+energy: rapl-psys          # reported as unavailable (with the reason) where RAPL cannot be read
+workloads:
+  policy:   {device: CPU, cadence: chunk, options: {kind: scripted, chunk: 10}}
+  barrier:  {device: CPU, cadence: step}
+  flow:     {device: CPU, cadence: stride 5}
+  detector: {device: CPU, cadence: reset}
+  namer:    {device: CPU, cadence: reset}
+shield:
+  command_limit: 3.0
+server:
+  host: 127.0.0.1
+  port: 8000
+  token_env: EDGE_RUNTIME_TOKEN   # control endpoints (stop, resume) need this token

@@ -1,0 +1,148 @@
+"""Chunked policies without stalls: the next chunk is computed while the current one executes.
+
+Hand-over rule (`ChunkSchedule`):
+- A chunk computed from the observation at step s holds the targets for steps s+1, s+2, ...
+- The next chunk is requested when `prefetch` actions of the current one remain.
+- At the boundary, the new chunk is taken from the entry for the current step (the entries for
+  steps that passed while it was computed are skipped). If it is not ready, the loop holds its
+  last safe command, counts a late chunk, and takes the chunk as soon as it arrives.
+- Synchronous mode (`background=False`) calls the policy inline at the boundary: the loop waits
+  for it. It exists to measure the stall the worker removes.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class ChunkResult:
+    actions: np.ndarray | None
+    request_step: int
+    call_ms: float
+    error: str | None = None
+
+
+class PolicyWorker:
+    """One background thread; at most one request in flight."""
+
+    def __init__(self, policy: Callable[[np.ndarray], np.ndarray]) -> None:
+        self.policy = policy
+        self._requests: queue.Queue = queue.Queue(maxsize=1)
+        self._results: queue.Queue = queue.Queue(maxsize=1)
+        self._busy = False
+        self._thread = threading.Thread(target=self._serve, name="policy-worker", daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while True:
+            item = self._requests.get()
+            if item is None:
+                return
+            obs, step = item
+            t0 = time.perf_counter()
+            try:
+                actions, err = np.asarray(self.policy(obs), dtype=float), None
+            except Exception as exc:  # reported to the loop as an event, never raised there
+                actions, err = None, f"{type(exc).__name__}: {exc}"
+            self._results.put(ChunkResult(actions, step, (time.perf_counter() - t0) * 1e3, err))
+
+    @property
+    def busy(self) -> bool:
+        return self._busy
+
+    def request(self, obs: np.ndarray, step: int) -> bool:
+        if self._busy:
+            return False
+        self._busy = True
+        self._requests.put((np.array(obs, dtype=float), step))
+        return True
+
+    def poll(self) -> ChunkResult | None:
+        try:
+            result = self._results.get_nowait()
+        except queue.Empty:
+            return None
+        self._busy = False
+        return result
+
+    def close(self) -> None:
+        self._requests.put(None)
+        self._thread.join(timeout=2.0)
+
+
+class ChunkSchedule:
+    """Which target to execute at each step, from chunks that arrive asynchronously."""
+
+    def __init__(
+        self,
+        policy: Callable[[np.ndarray], np.ndarray],
+        background: bool = True,
+        prefetch: int = 4,
+        on_chunk: Callable[[ChunkResult], None] | None = None,
+    ) -> None:
+        self.policy = policy
+        self.background = background
+        self.prefetch = prefetch
+        self.worker = PolicyWorker(policy) if background else None
+        self.on_chunk = on_chunk
+        self.current: ChunkResult | None = None
+        self.late = False
+
+    def _accept(self, result: ChunkResult) -> None:
+        if self.on_chunk is not None:
+            self.on_chunk(result)
+        if result.actions is not None and result.error is None:
+            self.current = result
+
+    def _remaining(self, step: int) -> int:
+        if self.current is None:
+            return 0
+        return len(self.current.actions) - (step - self.current.request_step - 1)
+
+    def target(self, step: int, obs: np.ndarray) -> np.ndarray | None:
+        """The target for this step, or None when no chunk covers it (the loop then holds)."""
+        if self.worker is None:
+            if self._remaining(step) <= 0:
+                t0 = time.perf_counter()
+                try:
+                    res = ChunkResult(np.asarray(self.policy(obs), dtype=float), step - 1, 0.0)
+                except Exception as exc:
+                    res = ChunkResult(None, step - 1, 0.0, f"{type(exc).__name__}: {exc}")
+                res.call_ms = (time.perf_counter() - t0) * 1e3
+                self._accept(res)
+        else:
+            done = self.worker.poll()
+            if done is not None:
+                self._accept(done)
+            if self._remaining(step) <= self.prefetch and not self.worker.busy:
+                self.worker.request(obs, step - 1)
+        remaining = self._remaining(step)
+        self.late = remaining <= 0
+        if self.late:
+            return None
+        return self.current.actions[step - self.current.request_step - 1]
+
+    def prime(self, obs: np.ndarray, step: int, timeout: float = 10.0) -> bool:
+        """Before the loop starts: wait for the first chunk (an episode has no command to hold yet)."""
+        if self.worker is None:
+            return self.target(step, obs) is not None
+        self.worker.request(obs, step - 1)
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            done = self.worker.poll()
+            if done is not None:
+                self._accept(done)
+                return self.current is not None
+            time.sleep(0.001)
+        return False
+
+    def close(self) -> None:
+        if self.worker is not None:
+            self.worker.close()

@@ -1,0 +1,324 @@
+"""`edge-runtime run`: the robot loop with the status server.
+
+On the simulated backends, each episode is a task from `sim_tasks` (an SO-101 sweep past a
+moving hazard) under one of the six motion conditions in turn. The hazard estimate comes from
+the simulator's ground truth, refreshed at the flow cadence; it is labelled as such, because the
+perception workloads (namer, detector, flow) are not part of this build yet.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from hardware.sim.motion import CONDITIONS, HazardMotion
+
+from .device_map import DEVICE_MAPS_DIR, DeviceMapError, available_devices, load_device_map, resolve
+from .energy import open_meter
+from .policy.scripted import WaypointPolicy
+from .scheduler import ControlLoop, LoopConfig
+from .shield import Shield
+from .sim_tasks import INITS_PER_SCENE, hazard_local_ellipsoid, make_episode, probe_shield
+from .telemetry import Telemetry
+
+HORIZON = 100
+IMPLEMENTED = {"barrier", "policy"}
+NOT_IN_BUILD = {
+    "flow": "optical-flow tracker not in this build: hazard from simulator ground truth at the flow cadence",
+    "detector": "open-vocabulary detector not in this build: hazard geometry from the simulator",
+    "namer": "hazard namer not in this build",
+}
+KEEP_LOGS = 50
+
+
+class HardwareUnavailable(RuntimeError):
+    """A backend named in the device map cannot be used on this machine."""
+
+
+def _check_backends(dmap) -> None:
+    missing = []
+    if dmap.arm["backend"] != "sim":
+        missing.append(
+            f"arm backend {dmap.arm['backend']!r} (port {dmap.arm.get('port', '?')}) is not available "
+            "in this build; use arm.backend: sim"
+        )
+    if dmap.camera["backend"] != "sim":
+        missing.append(f"camera backend {dmap.camera['backend']!r} is not available in this build")
+    if missing:
+        raise HardwareUnavailable("; ".join(missing))
+
+
+def _rotate_logs(log_dir: Path) -> None:
+    files = sorted(log_dir.glob("episode_*.json"))
+    for old in files[:-KEEP_LOGS]:
+        old.unlink(missing_ok=True)
+
+
+class Run:
+    def __init__(self, dmap, episodes: int, realtime: bool, seed: int, log_dir: Path | None) -> None:
+        self.dmap = dmap
+        self.episodes = episodes
+        self.realtime = realtime
+        self.seed = seed
+        self.log_dir = log_dir
+        self.tel = Telemetry()
+        self.stop_event = threading.Event()
+        self.resume_event = threading.Event()
+        self.resume_event.set()
+        self.loop: ControlLoop | None = None
+        self.summaries: list[dict] = []
+
+    # control endpoints
+    def request_stop(self) -> None:
+        self.stop_event.set()
+        if self.loop is not None:
+            self.loop.stop_requested = True
+        self.tel.set(state="stopping")
+
+    def request_resume(self) -> None:
+        if self.loop is not None:
+            self.loop.paused = False
+        self.tel.set(state="running")
+
+    def describe_devices(self) -> list[str]:
+        devices, why = available_devices()
+        resolved = resolve(self.dmap, devices)
+        table, lines = {}, []
+        for name, r in resolved.items():
+            note = r.note
+            if name not in IMPLEMENTED:
+                note = NOT_IN_BUILD[name]
+            table[name] = {
+                "requested": r.requested,
+                "device": r.device,
+                "full_name": r.full_name,
+                "note": note,
+            }
+            target = f"{r.device} ({r.full_name})" if r.device else "unavailable"
+            lines.append(f"  {name:9s} -> {target}{'  [' + note + ']' if note else ''}")
+        if why:
+            lines.append(f"  ({why})")
+        self.tel.set(devices=table)
+        unresolved = [n for n, r in resolved.items() if r.device is None and n in IMPLEMENTED]
+        if unresolved:
+            raise HardwareUnavailable(
+                "no device for " + ", ".join(f"{n} ({resolved[n].note})" for n in unresolved)
+            )
+        return lines
+
+    def run_episode(self, index: int) -> dict:
+        from hardware.sim.arm import SimSO101Arm
+        from hardware.sim.world import SimWorld
+
+        ep = make_episode(self.seed, index * INITS_PER_SCENE)  # a new scene every episode
+        condition = CONDITIONS[index % len(CONDITIONS)]
+        start = np.array([*ep.scene.hazard_position, ep.scene.hazard_height])
+        world = SimWorld(ep.scene, HazardMotion(condition, start, ep.motion_dir))
+        world.reset(ep.q_start)
+        local = hazard_local_ellipsoid(world)
+
+        def hazard_source():
+            rot = world.data.xmat[world.hazard_body].reshape(3, 3)
+            vel = world.data.qvel[world.hazard_dadr : world.hazard_dadr + 3].copy()
+            return local.transformed(rot, world.hazard_position()), vel
+
+        shield = Shield.for_so101(self.dmap.shield)
+        policy = WaypointPolicy(
+            ep.q_goal, dt=self.dmap.period, chunk=int(self.dmap.workloads["policy"].options.get("chunk", 10))
+        )
+        stride = self.dmap.workloads.get("flow")
+        cfg = LoopConfig(
+            period=self.dmap.period,
+            realtime=self.realtime,
+            hazard_stride=stride.cadence.stride if stride and stride.cadence.kind == "stride" else 1,
+        )
+        flags = {"collision": False, "peak": 0.0}
+        log = {"true": [], "commanded": [], "estimated": []}
+
+        def on_step(k: int) -> None:
+            d = world.hazard_displacement()
+            flags["peak"] = max(flags["peak"], d)
+            flags["collision"] |= d > 1e-3
+            if self.log_dir is not None:
+                log["true"].append(world.hazard_position().round(5).tolist())
+                log["commanded"].append(world.commanded_hazard_position().round(5).tolist())
+                est = self.loop.hazard.center if self.loop.hazard is not None else None
+                log["estimated"].append(None if est is None else np.round(est, 5).tolist())
+
+        arm = SimSO101Arm(world, dt=self.dmap.period)
+        with arm:
+            self.loop = ControlLoop(arm, shield, lambda q: policy(q).actions, hazard_source, self.tel, cfg)
+            self.tel.set(state="running")
+            try:
+                self.loop.run(HORIZON, on_step)
+            finally:
+                self.loop.hold()
+                self.loop.close()
+        probe = probe_shield()
+        probe.kin.update(ep.q_goal)
+        goal = probe.kin.end_effector()[0]
+        probe.kin.update(world.arm_q())
+        success = bool(np.linalg.norm(probe.kin.end_effector()[0] - goal) < 0.02)
+        world.close()
+        summary = {
+            "episode": index,
+            "condition": condition,
+            "collision": flags["collision"],
+            "contact": world.touched,
+            "success": success,
+            "peak_displacement_mm": 1e3 * flags["peak"],
+            "steps": len(log["true"]) or HORIZON,
+        }
+        self.tel.count("episodes")
+        self.tel.count("collisions", int(summary["collision"]))
+        self.tel.count("contacts", int(summary["contact"]))
+        self.tel.count("successes", int(success))
+        if self.log_dir is not None:  # after the episode, off the control path
+            (self.log_dir / f"episode_{index:04d}.json").write_text(json.dumps({**summary, **log}))
+            _rotate_logs(self.log_dir)
+        self.summaries.append(summary)
+        return summary
+
+
+def _status_line(tel: Telemetry, ep: int, total: int) -> str:
+    s = tel.snapshot()
+    b = s["latency"].get("barrier", {})
+    c = s["counters"]
+    h = s["hazard"].get("min_h_m")
+    hmm = f"{1e3 * h:6.1f} mm" if h is not None and np.isfinite(h) else "   -   "
+    nan = float("nan")
+    return (
+        f"[{s['state']}] episode {ep}/{total} step {c['steps']:6d} | barrier p50 {b.get('p50_ms', nan):.3f}"
+        f" p99 {b.get('p99_ms', nan):.3f} ms | jitter p99 {s['jitter']['p99_ms']:.2f} ms"
+        f" | interventions {c['interventions']} holds {c['holds']} | min h {hmm}"
+    )
+
+
+def summary_text(run: Run, energy: dict) -> str:
+    s = run.tel.snapshot()
+    c = s["counters"]
+    lines = [
+        f"episodes {c['episodes']} | collisions {c['collisions']} | contacts {c['contacts']} | "
+        f"successes {c['successes']} | interventions {c['interventions']} of {c['steps']} steps | "
+        f"holds {c['holds']} | infeasible {c['infeasible']} | overruns {c['overruns']} | "
+        f"late chunks {c['chunks_late']}",
+        f"loop jitter p50 {s['jitter']['p50_ms']:.2f} ms, p99 {s['jitter']['p99_ms']:.2f} ms",
+    ]
+    for name, lat in sorted(s["latency"].items()):
+        lines.append(
+            f"  {name:8s} p50 {lat['p50_ms']:8.3f} ms  p99 {lat['p99_ms']:8.3f} ms  ({lat['count']} calls)"
+        )
+    if energy.get("available"):
+        lines.append(
+            f"energy: {energy['energy_j']:.1f} J above the {energy['idle_w']:.1f} W idle floor "
+            f"over {energy['seconds']:.1f} s"
+        )
+    else:
+        lines.append(f"energy: unavailable ({energy['reason']})")
+    lines.append(f"resident memory {s['memory']['rss_bytes'] / 2**20:.1f} MiB")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="edge-runtime run", description=__doc__)
+    p.add_argument("--device-map", type=Path, default=DEVICE_MAPS_DIR / "sim.yaml")
+    p.add_argument("--episodes", type=int, default=6)
+    p.add_argument("--no-realtime", action="store_true", help="run as fast as possible (sim time only)")
+    p.add_argument("--port", type=int, help="status server port (default from the device map; 0: any free)")
+    p.add_argument("--host", help="status server host (default 127.0.0.1)")
+    p.add_argument("--no-server", action="store_true")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-dir", type=Path, default=Path("runs"), help="per-episode logs (last 50 kept)")
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        print(f"edge-runtime run: --episodes must be at least 1, got {args.episodes}", file=sys.stderr)
+        return 2
+    try:
+        dmap = load_device_map(args.device_map)
+        _check_backends(dmap)
+    except (DeviceMapError, HardwareUnavailable) as exc:
+        print(f"edge-runtime run: {exc}", file=sys.stderr)
+        return 2
+    args.log_dir.mkdir(parents=True, exist_ok=True)
+    run = Run(dmap, args.episodes, not args.no_realtime, args.seed, args.log_dir)
+    try:
+        lines = run.describe_devices()
+    except HardwareUnavailable as exc:
+        print(f"edge-runtime run: {exc}", file=sys.stderr)
+        return 2
+    print(f"device map {dmap.path}:")
+    print("\n".join(lines))
+
+    meter, why = open_meter(dmap.energy)
+    energy = {"available": False, "reason": why}
+    if meter is not None:
+        meter.measure_idle(1.0)
+        e0 = meter.sample()
+    run.tel.set(energy=energy)
+
+    server = None
+    if not args.no_server:
+        from .server.app import StatusServer, create_app
+
+        token = os.environ.get(dmap.server.get("token_env", ""), "") or None
+        app = create_app(run.tel, token, run.request_stop, run.request_resume)
+        host = args.host or dmap.server["host"]
+        port = dmap.server["port"] if args.port is None else args.port
+        server = StatusServer(app, host, port)
+        try:
+            server.start()
+        except OSError as exc:
+            print(f"edge-runtime run: {exc}", file=sys.stderr)
+            return 2
+        print(f"status: http://{host}:{server.port}/  (JSON at /status, Prometheus at /metrics)")
+
+    current = {"ep": 0}
+    done = threading.Event()
+
+    def report() -> None:
+        tty = sys.stdout.isatty()
+        while not done.wait(0.5 if tty else 5.0):
+            line = _status_line(run.tel, current["ep"], args.episodes)
+            print("\r" + line if tty else line, end="" if tty else "\n", flush=True)
+
+    reporter = threading.Thread(target=report, daemon=True)
+    reporter.start()
+    code = 0
+    try:
+        for k in range(args.episodes):
+            if run.stop_event.is_set():
+                break
+            current["ep"] = k + 1
+            run.run_episode(k)
+    except KeyboardInterrupt:
+        run.request_stop()
+        code = 130
+    finally:
+        done.set()
+        reporter.join(timeout=1.0)
+        if meter is not None:
+            reading = meter.between(e0, meter.sample())
+            energy = {
+                "available": True,
+                "energy_j": reading.joules - meter.idle_w * reading.seconds,
+                "idle_w": meter.idle_w,
+                "seconds": reading.seconds,
+                "power_w": reading.watts - meter.idle_w,
+            }
+            run.tel.set(energy=energy)
+        run.tel.set(state="stopped")
+        print()
+        print(summary_text(run, energy))
+        if server is not None:
+            server.stop()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

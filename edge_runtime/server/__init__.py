@@ -1,0 +1,1 @@
+"""The status service: FastAPI app, dashboard page and its assets."""

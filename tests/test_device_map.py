@@ -1,0 +1,67 @@
+"""Device maps: the shipped ones load; every malformed one names file, key and value."""
+
+import pytest
+
+from edge_runtime.device_map import DEVICE_MAPS_DIR, DeviceMapError, load_device_map, resolve
+
+SIM = (DEVICE_MAPS_DIR / "sim.yaml").read_text()
+
+
+@pytest.mark.parametrize("name", ["sim.yaml", "laptop-igpu.yaml", "laptop-npu.yaml"])
+def test_shipped_maps_load(name):
+    dmap = load_device_map(DEVICE_MAPS_DIR / name)
+    assert dmap.workloads["barrier"].device == "CPU" and dmap.period == pytest.approx(0.05)
+    assert dmap.shield.dt == pytest.approx(0.05)
+
+
+def test_flow_cadence_and_fallbacks_parse():
+    dmap = load_device_map(DEVICE_MAPS_DIR / "laptop-npu.yaml")
+    assert str(dmap.workloads["flow"].cadence) == "stride 5" and dmap.workloads["flow"].cadence.stride == 5
+    assert dmap.workloads["policy"].fallback == ("GPU", "CPU")
+
+
+def test_resolution_applies_fallbacks():
+    dmap = load_device_map(DEVICE_MAPS_DIR / "laptop-npu.yaml")
+    r = resolve(dmap, {"CPU": "Some CPU"})
+    assert r["policy"].device == "CPU" and "fell back" in r["policy"].note
+    assert r["barrier"].device == "CPU" and r["barrier"].full_name == "Some CPU"
+    r = resolve(dmap, {"CPU": "c", "GPU": "Intel Arc", "NPU": "Intel NPU"})
+    assert r["policy"].device == "NPU" and r["detector"].full_name == "Intel Arc"
+
+
+@pytest.mark.parametrize(
+    "old, new, key",
+    [
+        ("rate_hz: 20", "rate_hz: 0", "control.rate_hz"),
+        ("backend: sim\ncamera", "backend: ur5\ncamera", "arm.backend"),
+        ("device: CPU, cadence: step", "device: TPU, cadence: step", "workloads.barrier.device"),
+        ("cadence: stride 5", "cadence: stride 0", "workloads.flow.cadence"),
+        ("cadence: stride 5", "cadence: sometimes", "workloads.flow.cadence"),
+        ("device: CPU, cadence: step", "device: CPU, cadence: chunk", "workloads.barrier.cadence"),
+        ("  namer:", "  teleporter:", "workloads.teleporter"),
+        ("energy: rapl-psys", "energy: smart-plug", "energy"),
+        ("command_limit: 3.0", "command_limt: 3.0", "unknown key"),
+        ("server:", "sever:", "sever"),
+        ("port: 8000", "port: eighty", "server.port"),
+    ],
+)
+def test_bad_maps_name_file_key_and_value(tmp_path, old, new, key):
+    assert old in SIM
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(SIM.replace(old, new, 1))
+    with pytest.raises(DeviceMapError) as exc:
+        load_device_map(bad)
+    msg = str(exc.value)
+    assert str(bad) in msg and key in msg
+
+
+def test_missing_and_unparsable_files(tmp_path):
+    with pytest.raises(DeviceMapError, match="not found"):
+        load_device_map(tmp_path / "none.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("workloads: [")
+    with pytest.raises(DeviceMapError, match="not valid YAML"):
+        load_device_map(bad)
+    bad.write_text(SIM.replace("backend: sim\nenergy", "backend: sim\n  extrinsics: missing.yaml\nenergy"))
+    with pytest.raises(DeviceMapError, match=r"camera.extrinsics.*file not found"):
+        load_device_map(bad)

@@ -1,0 +1,148 @@
+"""The control loop: period held across chunk boundaries, the measured stall, fault reactions."""
+
+import time
+
+import numpy as np
+import pytest
+
+from edge_runtime.policy.scripted import WaypointPolicy
+from edge_runtime.policy.worker import ChunkSchedule
+from edge_runtime.scheduler import ControlLoop, LoopConfig
+from edge_runtime.shield import Shield
+from edge_runtime.sim_tasks import hazard_local_ellipsoid, make_episode
+from edge_runtime.telemetry import Telemetry
+from hardware.sim.arm import SimSO101Arm
+from hardware.sim.motion import HazardMotion
+from hardware.sim.world import SimWorld
+
+
+def _setup(policy_wrap=None, hazard_wrap=None, **cfg):
+    ep = make_episode(0, 4)  # a gripper scene
+    start = np.array([*ep.scene.hazard_position, ep.scene.hazard_height])
+    world = SimWorld(ep.scene, HazardMotion("escape150", start, ep.motion_dir))
+    world.reset(ep.q_start)
+    local = hazard_local_ellipsoid(world)
+    planner = WaypointPolicy(ep.q_goal)
+
+    def policy(q):
+        return planner(q).actions
+
+    def hazard():
+        return local.transformed(np.eye(3), world.hazard_position()), np.zeros(3)
+
+    arm = SimSO101Arm(world)
+    arm.connect()
+    tel = Telemetry()
+    loop = ControlLoop(
+        arm,
+        Shield.for_so101(),
+        policy_wrap(policy) if policy_wrap else policy,
+        hazard_wrap(hazard) if hazard_wrap else hazard,
+        tel,
+        LoopConfig(**cfg),
+    )
+    return loop, tel, world
+
+
+def _slow(policy, seconds=0.15):
+    def call(q):
+        time.sleep(seconds)  # a policy call as long as pi0.5's on an iGPU
+        return policy(q)
+
+    return call
+
+
+def test_period_is_held_across_chunk_boundaries_with_the_worker_and_stalls_without():
+    periods = {}
+    for background in (True, False):
+        loop, _tel, _ = _setup(policy_wrap=_slow, realtime=True, background_policy=background, prefetch=5)
+        loop.run(45)
+        loop.close()
+        periods[background] = np.array(loop.periods_ms)
+    with_worker, synchronous = periods[True], periods[False]
+    # With the worker every period stays near 50 ms; synchronously each boundary stalls for the call.
+    assert np.max(with_worker) < 50 + 30
+    assert np.max(synchronous) > 50 + 100
+    assert np.sum(synchronous > 120) >= 3  # one stall per 10-action chunk
+
+
+def test_late_chunk_holds_and_is_counted():
+    loop, tel, _ = _setup(policy_wrap=lambda p: _slow(p, 0.3), realtime=True, prefetch=1)
+    loop.run(25)
+    loop.close()
+    c = tel.counters
+    assert c["chunks_late"] > 0 and c["holds"] >= c["chunks_late"]
+    assert c["steps"] == 25
+
+
+def test_policy_nan_and_exception_lead_to_hold_and_event():
+    calls = {"n": 0}
+
+    def faulty(policy):
+        def call(q):
+            calls["n"] += 1
+            if calls["n"] == 2:
+                raise RuntimeError("model crashed")
+            out = policy(q)
+            if calls["n"] == 3:
+                out[4] = np.nan
+            return out
+
+        return call
+
+    loop, tel, _ = _setup(policy_wrap=faulty, realtime=False, background_policy=False)
+    loop.run(60)
+    loop.close()
+    kinds = [(e.kind, e.workload) for e in tel.events]
+    assert ("fault", "policy") in kinds
+    assert tel.counters["holds"] > 0 and tel.counters["steps"] == 60
+    assert np.all(np.isfinite(loop.last_safe))
+
+
+def test_hazard_fault_keeps_last_estimate_and_barrier_timeout_holds(monkeypatch):
+    calls = {"n": 0}
+
+    def faulty(hazard):
+        def call():
+            calls["n"] += 1
+            if calls["n"] == 3:
+                raise OSError("camera stopped")
+            return hazard()
+
+        return call
+
+    loop, tel, _ = _setup(hazard_wrap=faulty, realtime=False, background_policy=False, hazard_stride=1)
+    real = loop.shield.filter_joint_target
+
+    def slow_filter(*a, **k):
+        if tel.counters["steps"] == 10:
+            time.sleep(0.02)  # past the 10 ms barrier deadline
+        return real(*a, **k)
+
+    monkeypatch.setattr(loop.shield, "filter_joint_target", slow_filter)
+    loop.run(20)
+    loop.close()
+    details = [e.detail for e in tel.events]
+    assert any("camera stopped" in d for d in details)
+    assert any("TimeoutError" in d for d in details)
+    assert tel.counters["holds"] == 1 and tel.counters["steps"] == 20
+
+
+def test_schedule_skips_entries_that_passed_while_computing():
+    sched = ChunkSchedule(lambda q: np.arange(10.0)[:, None] * np.ones(5), background=False)
+    assert sched.target(0, np.zeros(5))[0] == 0.0
+    assert sched.target(3, np.zeros(5))[0] == 3.0
+    assert sched.target(10, np.zeros(5))[0] == 0.0  # a new chunk at the boundary
+
+
+@pytest.mark.parametrize("n", [3])
+def test_telemetry_is_bounded(n):
+    tel = Telemetry(series_len=10, events_len=5)
+    for i in range(1000):
+        tel.record_latency("barrier", float(i % 7))
+        tel.event("hold", "barrier", str(i))
+        tel.step(0.1, 0.2, 0.01, np.zeros(3), i % n == 0)
+    snap = tel.snapshot()
+    assert len(snap["series"]) == 10 and len(tel.events) == 5
+    assert snap["events"]["counts"]["hold"] == 1000
+    assert snap["latency"]["barrier"]["count"] == 1000 and snap["latency"]["barrier"]["p50_ms"] == 3.0
