@@ -54,6 +54,17 @@ def _check_backends(dmap) -> None:
         raise HardwareUnavailable("; ".join(missing))
 
 
+def _release_heap() -> None:
+    """Give freed heap back to the OS between episodes: compiling a scene with meshes leaves
+    ~300 MB of freed-but-held glibc arenas otherwise. No effect off glibc."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 def _rotate_logs(log_dir: Path) -> None:
     files = sorted(log_dir.glob("episode_*.json"))
     for old in files[:-KEEP_LOGS]:
@@ -73,6 +84,7 @@ class Run:
         self.resume_event.set()
         self.loop: ControlLoop | None = None
         self.summaries: list[dict] = []
+        self.shield = Shield.for_so101(dmap.shield)  # one model for the whole run; z is reset per episode
 
     # control endpoints
     def request_stop(self) -> None:
@@ -116,6 +128,7 @@ class Run:
         from hardware.sim.arm import SimSO101Arm
         from hardware.sim.world import SimWorld
 
+        _release_heap()  # the previous episode's world is gone by now
         ep = make_episode(self.seed, index * INITS_PER_SCENE)  # a new scene every episode
         condition = CONDITIONS[index % len(CONDITIONS)]
         start = np.array([*ep.scene.hazard_position, ep.scene.hazard_height])
@@ -128,7 +141,6 @@ class Run:
             vel = world.data.qvel[world.hazard_dadr : world.hazard_dadr + 3].copy()
             return local.transformed(rot, world.hazard_position()), vel
 
-        shield = Shield.for_so101(self.dmap.shield)
         policy = WaypointPolicy(
             ep.q_goal, dt=self.dmap.period, chunk=int(self.dmap.workloads["policy"].options.get("chunk", 10))
         )
@@ -153,10 +165,15 @@ class Run:
 
         arm = SimSO101Arm(world, dt=self.dmap.period)
         with arm:
-            self.loop = ControlLoop(arm, shield, lambda q: policy(q).actions, hazard_source, self.tel, cfg)
+            self.loop = ControlLoop(
+                arm, self.shield, lambda q: policy(q).actions, hazard_source, self.tel, cfg
+            )
             self.tel.set(state="running")
+            interrupted = False
             try:
                 self.loop.run(HORIZON, on_step)
+            except KeyboardInterrupt:
+                interrupted = True  # finish the episode's bookkeeping, then stop
             finally:
                 self.loop.hold()
                 self.loop.close()
@@ -173,7 +190,8 @@ class Run:
             "contact": world.touched,
             "success": success,
             "peak_displacement_mm": 1e3 * flags["peak"],
-            "steps": len(log["true"]) or HORIZON,
+            "steps": self.loop.steps_done,
+            "interrupted": interrupted,
         }
         self.tel.count("episodes")
         self.tel.count("collisions", int(summary["collision"]))
@@ -183,6 +201,8 @@ class Run:
             (self.log_dir / f"episode_{index:04d}.json").write_text(json.dumps({**summary, **log}))
             _rotate_logs(self.log_dir)
         self.summaries.append(summary)
+        if interrupted:
+            raise KeyboardInterrupt
         return summary
 
 

@@ -76,6 +76,7 @@ class ControlLoop:
         self.stop_requested = False
         self.paused = False
         self.periods_ms: list[float] = []
+        self.steps_done = 0
         self._last: tuple = (math.nan, math.nan, (math.nan,) * 3, False)
 
     def _on_chunk(self, result: ChunkResult) -> None:
@@ -192,6 +193,7 @@ class ControlLoop:
                 )
             barrier_ms, min_h, center, corrected = self._last
             tel.step(jitter_ms, barrier_ms, min_h, center, corrected)
+            self.steps_done = k + 1
             if on_step is not None:
                 on_step(k)
 

@@ -34,6 +34,21 @@ class FrameSet:
         self._dof_slice = slice(lo, lo + len(dofs)) if contiguous else None
 
 
+def kinematic_model(path: str | os.PathLike) -> mujoco.MjModel:
+    """The model's bodies, joints and sites without its meshes: the same kinematics, ~4 MB
+    instead of ~60 MB, and no mesh processing at load."""
+    try:
+        spec = mujoco.MjSpec.from_file(str(path))
+        for geom in list(spec.geoms):
+            if geom.type == mujoco.mjtGeom.mjGEOM_MESH:
+                spec.delete(geom)
+        for mesh in list(spec.meshes):
+            spec.delete(mesh)
+        return spec.compile()
+    except Exception as exc:  # MuJoCo raises ValueError with the parser's message
+        raise ValueError(f"cannot load MuJoCo model {path}: {exc}") from None
+
+
 class ArmKinematics:
     """Positions, orientations and 6 x n Jacobians ([linear; angular], world frame).
 
@@ -47,13 +62,7 @@ class ArmKinematics:
         joints: Sequence[str],
         ee_site: str,
     ) -> None:
-        if isinstance(model, mujoco.MjModel):
-            self.model = model
-        else:
-            try:
-                self.model = mujoco.MjModel.from_xml_path(str(model))
-            except Exception as exc:  # MuJoCo raises ValueError with the parser's message
-                raise ValueError(f"cannot load MuJoCo model {model}: {exc}") from None
+        self.model = model if isinstance(model, mujoco.MjModel) else kinematic_model(model)
         self.data = mujoco.MjData(self.model)
         self.joint_names = tuple(joints)
         self._qpos_adr = np.empty(len(joints), dtype=int)

@@ -1,0 +1,87 @@
+"""Soak: run the simulated robot loop in real time for a while and watch resident memory.
+
+    python -m profiling.soak --minutes 30 --json profiling/results/soak.json
+
+Episodes follow one another (a new scene each); the status server runs beside them and is
+polled like a dashboard would be. RSS is sampled every --sample seconds; growth is measured from
+the end of --warmup minutes to the end. Per-episode logs go to a temporary folder and are
+rotated by the runner (last 50 kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import psutil
+
+from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
+from edge_runtime.runner import Run
+from edge_runtime.server.app import StatusServer, create_app
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m profiling.soak", description=__doc__)
+    p.add_argument("--minutes", type=float, default=30.0)
+    p.add_argument("--warmup", type=float, default=3.0, help="minutes before the baseline sample")
+    p.add_argument("--sample", type=float, default=30.0, help="seconds between RSS samples")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args(argv)
+
+    dmap = load_device_map(DEVICE_MAPS_DIR / "sim.yaml")
+    log_dir = Path(tempfile.mkdtemp(prefix="soak-logs-"))
+    run = Run(dmap, episodes=10**9, realtime=True, seed=0, log_dir=log_dir)
+    run.describe_devices()
+    server = StatusServer(create_app(run.tel, None, run.request_stop, run.request_resume), "127.0.0.1", 0)
+    server.start()
+    proc = psutil.Process()
+    samples: list[tuple[float, int]] = []
+    t0 = time.monotonic()
+    stop = threading.Event()
+
+    def watch() -> None:
+        while not stop.wait(args.sample):
+            urllib.request.urlopen(f"http://127.0.0.1:{server.port}/status").read()
+            samples.append((time.monotonic() - t0, proc.memory_info().rss))
+            if time.monotonic() - t0 > 60 * args.minutes:
+                run.request_stop()
+                return
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    k = 0
+    while not run.stop_event.is_set():
+        run.run_episode(k)
+        k += 1
+    stop.set()
+    server.stop()
+    base = [rss for t, rss in samples if t >= 60 * args.warmup]
+    growth = (base[-1] - base[0]) / 2**20 if len(base) >= 2 else float("nan")
+    s = run.tel.snapshot()
+    result = {
+        "command": "python -m profiling.soak " + " ".join(argv or []),
+        "minutes": args.minutes,
+        "episodes": k,
+        "steps": s["counters"]["steps"],
+        "rss_mib_after_warmup": base[0] / 2**20 if base else None,
+        "rss_mib_end": samples[-1][1] / 2**20 if samples else None,
+        "rss_growth_mib_after_warmup": growth,
+        "jitter_p99_ms": s["jitter"]["p99_ms"],
+        "barrier": s["latency"].get("barrier"),
+        "overruns": s["counters"]["overruns"],
+        "log_files_kept": len(list(log_dir.glob("episode_*.json"))),
+        "samples": [[round(t, 1), rss] for t, rss in samples],
+    }
+    print(json.dumps({k: v for k, v in result.items() if k != "samples"}, indent=2))
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

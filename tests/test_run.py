@@ -1,0 +1,79 @@
+"""`edge-runtime run` end to end: exit codes, summary, logs, Ctrl-C."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+
+from edge_runtime.cli import main
+
+
+def test_run_two_episodes_no_realtime(tmp_path, capsys):
+    code = main(["run", "--episodes", "2", "--no-realtime", "--port", "0", "--log-dir", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "episodes 2" in out and "barrier  p50" in out and "energy: unavailable" in out
+    assert "optical-flow tracker not in this build" in out
+    logs = sorted(tmp_path.glob("episode_*.json"))
+    assert len(logs) == 2
+    log = json.loads(logs[0].read_text())
+    assert len(log["true"]) == len(log["estimated"]) == 100
+
+
+def test_real_rig_map_without_hardware_exits_2(capsys):
+    assert main(["run", "--device-map", "device_maps/so101-d455.yaml"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "arm backend 'so101'" in err[0] and "/dev/ttyACM0" in err[0]
+
+
+def test_bad_arguments_exit_2(tmp_path, capsys):
+    assert main(["run", "--episodes", "0"]) == 2
+    bad = tmp_path / "m.yaml"
+    bad.write_text("workloads: {barrier: {device: TPU, cadence: step}}\n")
+    assert main(["run", "--device-map", str(bad)]) == 2
+    assert "workloads.barrier.device" in capsys.readouterr().err
+
+
+def test_ctrl_c_stops_cleanly_with_summary(tmp_path):
+    env = {**os.environ, "EDGE_RUNTIME_TOKEN": "t0k"}
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "edge_runtime.cli",
+            "run",
+            "--episodes",
+            "50",
+            "--port",
+            "0",
+            "--log-dir",
+            str(tmp_path),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    url = None
+    t0 = time.time()
+    while url is None and time.time() - t0 < 60:
+        line = proc.stdout.readline()
+        if line.startswith("status: "):
+            url = line.split()[1]
+    assert url, "the status server must come up"
+    deadline = time.time() + 30
+    while time.time() < deadline:
+        status = json.loads(urllib.request.urlopen(url + "status").read())
+        if status["counters"]["steps"] > 20:
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "episodes 1" in out and "barrier" in out  # summary printed, the cut episode counted
+    assert "Traceback" not in err
+    log = json.loads(next(tmp_path.glob("episode_*.json")).read_text())
+    assert log["interrupted"] and 20 < log["steps"] < 100
