@@ -166,6 +166,7 @@ def run(
         "active_rows_mean": float(act.mean()),
         "steps_with_active_row": float(np.mean(act > 0)),
         "steps_corrected": float(np.mean(corrected)),
+        "samples_ms": list(map(float, t_ours)),
     }
 
 

@@ -1,7 +1,10 @@
-"""`profile`: latency characterization of each runtime workload on a named device.
+"""`profile`: latency (and, where RAPL is readable, energy) of each workload on a named device.
 
-Workloads here: `barrier` (the shield step, CPU). Each prints a readable table, or one JSON
-object with --json; --out DIR also writes <workload>_<device>.json and .md there.
+Workloads in this build: `barrier` (the shield step, CPU only, against the paper's CVXPY+OSQP
+formulation in the same run) and `policy` (the scripted waypoint policy: pi0.5 is not part of
+this build). `--workload all` runs every workload available on the device. One workload prints
+its own JSON object (top-level p50_ms/p99_ms); several print {"device", "workloads": {...}}.
+--out DIR writes <workload>_<device>.json, .md and a latency plot (.png) there.
 """
 
 from __future__ import annotations
@@ -10,34 +13,37 @@ import argparse
 import json
 import platform
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
-WORKLOADS = ("barrier",)
-CPU_ONLY = {"barrier": "the barrier QP is microsecond-scale; an accelerator dispatch costs more"}
+import numpy as np
+
+WORKLOADS = ("barrier", "policy")
+CPU_ONLY = {
+    "barrier": "the barrier QP is microsecond-scale; an accelerator dispatch costs more",
+    "policy": "the scripted policy is plain numpy; pi0.5 on GPU/NPU is not part of this build",
+}
+NOT_IN_BUILD = {
+    "flow": "optical-flow tracker not in this build",
+    "detector": "open-vocabulary detector not in this build",
+    "namer": "hazard namer not in this build",
+}
 
 
 def available_devices() -> tuple[list[str], str]:
-    """OpenVINO's device list (full names), or CPU alone with the reason."""
+    """OpenVINO's device list, or CPU alone with the reason."""
     try:
         import openvino as ov
     except ImportError:
-        return ["CPU"], "OpenVINO is not installed (pip install 'edge-runtime[policy]')"
-    core = ov.Core()
-    return list(core.available_devices), ""
+        return ["CPU"], "OpenVINO is not installed"
+    return list(ov.Core().available_devices), ""
 
 
 def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import numpy
+    from edge_runtime.device_map import _cpu_name
 
-    return {"cpu": cpu, "python": platform.python_version(), "numpy": numpy.__version__}
+    return {"cpu": _cpu_name(), "python": platform.python_version(), "numpy": np.__version__}
 
 
 def _progress(i: int, n: int, label: str) -> None:
@@ -47,21 +53,101 @@ def _progress(i: int, n: int, label: str) -> None:
         print(f"\r{label:20s} [{bar:30s}] {i}/{n}", end="" if i < n else "\n", file=sys.stderr)
 
 
+def _policy_bench(n: int, seed: int, progress) -> tuple[dict, Callable[[], object]]:
+    from edge_runtime.policy.scripted import WaypointPolicy
+
+    rng = np.random.default_rng(seed)
+    policy = WaypointPolicy(rng.uniform(-1, 1, 5))
+    states = rng.uniform(-1, 1, (n + 20, 5))
+    times = []
+    for i, q in enumerate(states):
+        t0 = time.perf_counter()
+        policy(q)
+        if i >= 20:
+            times.append((time.perf_counter() - t0) * 1e3)
+        progress(i + 1, len(states), "policy (scripted)")
+    p50, p99 = np.percentile(times, (50, 99))
+    result = {
+        "workload": "policy",
+        "implementation": "scripted joint-space waypoint policy, 10-action chunks (pi0.5 not in this build)",
+        "device": "CPU",
+        "n": len(times),
+        "p50_ms": float(p50),
+        "p99_ms": float(p99),
+        "samples_ms": times,
+    }
+    return result, lambda: policy(states[0])
+
+
+def _barrier_bench(n: int, seed: int, progress) -> tuple[dict, Callable[[], object]]:
+    from . import barrier_bench
+
+    result = barrier_bench.run(n=n, seed=seed, progress=progress)
+    sample = barrier_bench.sample_states(barrier_bench.Shield.for_so101(), 1, seed)[0]
+    shield = barrier_bench.Shield.for_so101(barrier_bench.ShieldConfig(command_limit=3.0))
+    shield.reset(sample.q, [sample.hazard])
+    return result, lambda: shield.filter(sample.q, sample.u_nom, [sample.hazard])
+
+
+BENCHES = {"barrier": _barrier_bench, "policy": _policy_bench}
+
+
+def _markdown(results: dict[str, dict]) -> str:
+    from . import barrier_bench
+
+    out = [
+        "| workload | implementation | p50 (ms) | p99 (ms) | n | energy above idle (J) |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for name, r in results.items():
+        e = r.get("energy", {})
+        ej = f"{e['energy_j']:.4g}" if e.get("available") else f"unavailable: {e.get('reason', '-')}"
+        out.append(
+            f"| {name} | {r['implementation']} | {r['p50_ms']:.3f} | {r['p99_ms']:.3f} | {r['n']} | {ej} |"
+        )
+    if "barrier" in results:
+        out += ["", barrier_bench.markdown(results["barrier"])]
+    return "\n".join(out)
+
+
+def _plot(results: dict[str, dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.2), squeeze=False)
+    for ax, (name, r) in zip(axes[0], results.items(), strict=True):
+        ax.hist(r["samples_ms"], bins=60, color="#2a6")
+        ax.axvline(r["p50_ms"], color="k", lw=1, label=f"p50 {r['p50_ms']:.3f} ms")
+        ax.axvline(r["p99_ms"], color="r", lw=1, label=f"p99 {r['p99_ms']:.3f} ms")
+        ax.set_title(name)
+        ax.set_xlabel("latency (ms)")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="profile", description=__doc__)
     parser.add_argument("--device", default="cpu", choices=("cpu", "gpu", "npu"))
-    parser.add_argument("--workload", default="barrier", help=f"one of {', '.join(WORKLOADS)}")
+    parser.add_argument("--workload", default="all", help=f"all, or a comma list of {', '.join(WORKLOADS)}")
     parser.add_argument("-n", type=int, default=2000, help="timed samples per workload")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--out", type=Path, help="also write JSON and Markdown into this folder")
+    parser.add_argument("--out", type=Path, help="also write JSON, Markdown and a PNG plot into this folder")
+    parser.add_argument("--energy-repeats", type=int, default=200, help="isolated calls per energy figure")
     args = parser.parse_args(argv)
 
-    if args.workload not in WORKLOADS:
-        print(
-            f"profile: unknown workload {args.workload!r}; available: {', '.join(WORKLOADS)}", file=sys.stderr
-        )
-        return 2
+    requested = list(WORKLOADS) if args.workload == "all" else [w.strip() for w in args.workload.split(",")]
+    for w in requested:
+        if w in NOT_IN_BUILD:
+            print(f"profile: workload {w!r}: {NOT_IN_BUILD[w]}", file=sys.stderr)
+            return 2
+        if w not in WORKLOADS:
+            print(f"profile: unknown workload {w!r}; available: {', '.join(WORKLOADS)}", file=sys.stderr)
+            return 2
     if args.n < 1:
         print(f"profile: -n must be at least 1, got {args.n}", file=sys.stderr)
         return 2
@@ -76,26 +162,44 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
             return 2
-        if args.workload in CPU_ONLY:
-            print(
-                f"profile: workload {args.workload} runs on CPU only: {CPU_ONLY[args.workload]}",
-                file=sys.stderr,
-            )
+        runnable = [w for w in requested if w not in CPU_ONLY]
+        if not runnable:
+            why = "; ".join(f"{w}: {CPU_ONLY[w]}" for w in requested)
+            print(f"profile: no workload of this build runs on {device} ({why})", file=sys.stderr)
             return 2
+        requested = runnable
 
-    from . import barrier_bench
+    from edge_runtime.energy import open_meter
 
-    result = barrier_bench.run(n=args.n, seed=args.seed, progress=_progress)
-    result["machine"] = machine()
-    table = barrier_bench.markdown(result)
+    meter, why = open_meter("rapl-psys")
+    if meter is not None:
+        meter.measure_idle(2.0)
+    results = {}
+    for w in requested:
+        result, call = BENCHES[w](args.n, args.seed, _progress)
+        if meter is not None:
+            result["energy"] = {"available": True, **meter.per_invocation(call, args.energy_repeats)}
+        else:
+            result["energy"] = {"available": False, "reason": why}
+        results[w] = result
+    info = machine()
+    table = _markdown(results)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-        stem = args.out / f"{args.workload}_{device.lower()}"
-        stem.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
+        stem = args.out / f"{'_'.join(results)}_{device.lower()}"
         cmd = f"profile --device {args.device} --workload {args.workload} -n {args.n} --seed {args.seed}"
-        stem.with_suffix(".md").write_text(f"`{cmd}` on {result['machine']['cpu']}\n\n{table}\n")
+        doc = {"command": cmd, "machine": info, "workloads": results}
+        stem.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
+        stem.with_suffix(".md").write_text(f"`{cmd}` on {info['cpu']}\n\n{table}\n")
+        _plot(results, stem.with_suffix(".png"))
     if args.json:
-        print(json.dumps(result, indent=2))
+        slim = {k: {kk: vv for kk, vv in v.items() if kk != "samples_ms"} for k, v in results.items()}
+        doc = (
+            {**slim[requested[0]], "machine": info}
+            if len(slim) == 1
+            else {"device": device, "machine": info, "workloads": slim}
+        )
+        print(json.dumps(doc, indent=2))
     else:
         print(table)
     return 0
