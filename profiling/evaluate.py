@@ -26,9 +26,11 @@ def _parse_list(text: str, known: tuple[str, ...], what: str) -> list[str]:
     return items
 
 
-def _run(task: tuple[int, int, str, str, str | None]) -> EpisodeResult:
-    seed, key, condition, config, log_dir = task
-    result = run_episode(make_episode(seed, key), condition, config, keep_log=log_dir is not None)
+def _run(task: tuple[int, int, str, str, str | None, int]) -> EpisodeResult:
+    seed, key, condition, config, log_dir, stride = task
+    result = run_episode(
+        make_episode(seed, key), condition, config, keep_log=log_dir is not None, stride=stride
+    )
     if log_dir is not None:
         path = Path(log_dir) / f"{config}_{condition}_{key:04d}.json"
         path.write_text(json.dumps({"key": key, "condition": condition, "config": config, **result.log}))
@@ -151,6 +153,20 @@ def markdown(summary: dict, conditions: list[str], configs: list[str], stats: di
     return "\n".join(lines)
 
 
+def _perception(args, conditions: list[str]) -> int:
+    from . import perception_report
+
+    rep = perception_report.report(args.seed, args.episodes, conditions, args.stride, workers=args.workers)
+    table = perception_report.markdown(rep)
+    print(table)
+    cmd = "edge-runtime evaluate " + " ".join(sys.argv[2:] if len(sys.argv) > 2 else [])
+    if args.json is not None:
+        args.json.write_text(json.dumps({"command": cmd, **rep}, indent=2) + "\n")
+    if args.markdown is not None:
+        args.markdown.write_text(table + "\n")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edge-runtime evaluate", description=__doc__)
     p.add_argument("--conditions", default="all", help=f"comma list of {', '.join(CONDITIONS)}, or all")
@@ -165,6 +181,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path, help="write results JSON here")
     p.add_argument("--markdown", type=Path, help="write the Markdown table here")
     p.add_argument("--log-dir", type=Path, help="write one per-step log per episode here")
+    p.add_argument("--stride", type=int, default=5, help="control steps between optical-flow updates")
+    p.add_argument(
+        "--report",
+        choices=("protection", "perception"),
+        default="protection",
+        help="perception: fit and tracking accuracy instead of the protection table",
+    )
     return p
 
 
@@ -177,13 +200,22 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
         if args.workers < 1:
             raise ValueError(f"--workers must be at least 1, got {args.workers}")
+        if args.stride < 1:
+            raise ValueError(f"--stride must be at least 1, got {args.stride}")
     except ValueError as exc:
         print(f"edge-runtime evaluate: {exc}", file=sys.stderr)
         return 2
+    if args.report == "perception":
+        return _perception(args, conditions)
     if args.log_dir is not None:
         args.log_dir.mkdir(parents=True, exist_ok=True)
     log_dir = str(args.log_dir) if args.log_dir else None
-    tasks = [(args.seed, k, c, g, log_dir) for c in conditions for g in configs for k in range(args.episodes)]
+    tasks = [
+        (args.seed, k, c, g, log_dir, args.stride)
+        for c in conditions
+        for g in configs
+        for k in range(args.episodes)
+    ]
     results: list[EpisodeResult] = []
     with Pool(args.workers) as pool:
         for i, r in enumerate(pool.imap_unordered(_run, tasks, chunksize=2), 1):

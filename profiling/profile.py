@@ -19,13 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-WORKLOADS = ("barrier", "policy")
+WORKLOADS = ("barrier", "flow", "policy")
 CPU_ONLY = {
     "barrier": "the barrier QP is microsecond-scale; an accelerator dispatch costs more",
     "policy": "the scripted policy is plain numpy; pi0.5 on GPU/NPU is not part of this build",
+    "flow": "sparse LK on a few dozen points is shorter than an accelerator dispatch",
 }
 NOT_IN_BUILD = {
-    "flow": "optical-flow tracker not in this build",
     "detector": "open-vocabulary detector not in this build",
     "namer": "hazard namer not in this build",
 }
@@ -89,7 +89,42 @@ def _barrier_bench(n: int, seed: int, progress) -> tuple[dict, Callable[[], obje
     return result, lambda: shield.filter(sample.q, sample.u_nom, [sample.hazard])
 
 
-BENCHES = {"barrier": _barrier_bench, "policy": _policy_bench}
+def _flow_bench(n: int, seed: int, progress) -> tuple[dict, Callable[[], object]]:
+    """Tracker updates on a rendered sequence (escape 300, stride 5: frames 0.25 s apart),
+    deployed (ROI) and full-frame variants on the same frames."""
+    from edge_runtime.perception.flow import FlowConfig, FlowTracker
+
+    from .perception_report import rendered_sequence
+
+    frames, fit = rendered_sequence(seed, key=4, condition="escape300", count=20)
+    variants = {"roi": FlowConfig(), "full-frame": FlowConfig(use_roi=False)}
+    times: dict[str, list[float]] = {k: [] for k in variants}
+    done = 0
+    while done < n:
+        for name, cfg in variants.items():
+            tracker = FlowTracker(cfg)
+            tracker.reset(frames[0], fit)
+            for f in frames[1:]:
+                times[name].append(tracker.update(f).ms)
+        done += len(frames) - 1
+        progress(min(done, n), n, "flow")
+    p = {k: np.percentile(v[:n], (50, 99)) for k, v in times.items()}
+    result = {
+        "workload": "flow",
+        "implementation": "pyramidal LK forward/backward on a region of interest (deployed)",
+        "device": "CPU",
+        "n": min(n, len(times["roi"])),
+        "p50_ms": float(p["roi"][0]),
+        "p99_ms": float(p["roi"][1]),
+        "full_frame": {"p50_ms": float(p["full-frame"][0]), "p99_ms": float(p["full-frame"][1])},
+        "samples_ms": times["roi"][:n],
+    }
+    tracker = FlowTracker(variants["roi"])
+    tracker.reset(frames[0], fit)
+    return result, lambda: tracker.update(frames[1])
+
+
+BENCHES = {"barrier": _barrier_bench, "flow": _flow_bench, "policy": _policy_bench}
 
 
 def _markdown(results: dict[str, dict]) -> str:

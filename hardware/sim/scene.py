@@ -66,12 +66,26 @@ def build_model(scene: SceneSpec) -> mujoco.MjModel:
     light.pos = [0.2, 0.0, 1.5]
     light.castshadow = False
 
+    # Printed-label-like speckle: real hazards carry texture, and sparse flow needs some.
+    tex = spec.add_texture()
+    tex.name = "hazard_label"
+    tex.type = mujoco.mjtTexture.mjTEXTURE_CUBE
+    tex.builtin = mujoco.mjtBuiltin.mjBUILTIN_FLAT
+    tex.mark = mujoco.mjtMark.mjMARK_RANDOM
+    tex.random = 0.25
+    tex.rgb1 = [0.8, 0.15, 0.1]
+    tex.markrgb = [0.95, 0.9, 0.8]
+    tex.width = tex.height = 128
+    mat = spec.add_material()
+    mat.name = "hazard_material"
+    mat.textures = ["", "hazard_label"] + [""] * 8
+    mat.texuniform = True
+
     hz = world.add_body()
     hz.name = "hazard"
     hz.pos = [scene.hazard_position[0], scene.hazard_position[1], scene.hazard_height]
     hz.add_freejoint().name = "hazard_free"
     sx, sy, sz = scene.hazard_size
-    rgba = [0.85, 0.15, 0.1, 1]
     parts: list[tuple[int, list[float], list[float]]] = []
     if scene.hazard_shape == "box":
         parts.append((mujoco.mjtGeom.mjGEOM_BOX, [sx, sy, sz], [0, 0, 0]))
@@ -87,7 +101,7 @@ def build_model(scene: SceneSpec) -> mujoco.MjModel:
         g.type = gtype
         g.size = size
         g.pos = pos
-        g.rgba = rgba
+        g.material = "hazard_material"  # a geom rgba would override the material's texture
         g.mass = 0.15 / len(parts)
         g.contype, g.conaffinity = 3, 3  # collides with the arm (1) and the table (2)
         g.friction = [0.6, 0.005, 0.0001]

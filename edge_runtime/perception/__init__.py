@@ -1,0 +1,1 @@
+"""Hazard perception: namer, detector, depth -> ellipsoid fit, optical-flow transport."""

@@ -1,0 +1,116 @@
+"""Reset-time hazard fit: detection boxes crop registered depth -> base-frame points -> filters ->
+minimum-volume enclosing ellipsoid.
+
+Filters, in order, for each view:
+1. workspace: above the table plane and within reach of the base;
+2. outliers: only the depth layer of the box's center (drops background and foreground seen
+   through the box), then points far from the median (a MAD bound);
+3. density, after the views are fused: a voxel grid that drops sparse voxels (speckle) and keeps
+   one centroid per voxel.
+
+A fit with too few points is refused with a reason, never returned.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from hardware.camera import RGBDFrame
+
+from ..shield import Ellipsoid, fit_mvee
+from .detector import Detection
+from .geometry import back_project, clip_box
+
+
+class FitRefused(ValueError):
+    """The fit was refused; the message says why."""
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    table_z: float = 0.0
+    min_height: float = 0.004  # above the table plane
+    max_height: float = 0.5
+    max_radius: float = 0.7  # from the robot base
+    depth_band: float = 0.06  # metres around the median depth of the box center
+    mad_k: float = 4.0
+    voxel: float = 0.004
+    min_voxel_points: int = 2
+    min_points: int = 50
+
+
+@dataclass(frozen=True)
+class HazardFit:
+    ellipsoid: Ellipsoid
+    n_points: int  # voxel centroids the MVEE saw
+    n_raw: int  # valid depth pixels in the boxes
+    kept_fraction: float
+    views: int
+
+
+def _view_points(frame: RGBDFrame, det: Detection, cfg: FitConfig) -> tuple[np.ndarray, int]:
+    h, w = frame.depth.shape
+    x0, y0, x1, y1 = clip_box(det.box, w, h)
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        raise FitRefused(f"box {tuple(det.box)} is empty or outside the {w}x{h} image")
+    patch = frame.depth[y0:y1, x0:x1]
+    valid = np.isfinite(patch) & (patch > 0)
+    if not valid.any():
+        raise FitRefused(f"box {tuple(det.box)} has no valid depth")
+    # Depth layer of the box center (the middle half of the box).
+    cy0, cy1 = y0 + (y1 - y0) // 4, y1 - (y1 - y0) // 4
+    cx0, cx1 = x0 + (x1 - x0) // 4, x1 - (x1 - x0) // 4
+    center = frame.depth[cy0:cy1, cx0:cx1]
+    center = center[np.isfinite(center) & (center > 0)]
+    if center.size == 0:
+        raise FitRefused(f"box {tuple(det.box)} has no valid depth near its center")
+    d0 = float(np.median(center))
+    layer = frame.depth.copy()
+    layer[~(np.abs(layer - d0) <= cfg.depth_band)] = 0.0
+    pts = back_project(layer, frame.intrinsics, frame.extrinsics, (x0, y0, x1, y1))
+    n_raw = int(valid.sum())
+    z = pts[:, 2] - cfg.table_z
+    r = np.linalg.norm(pts[:, :2], axis=1)
+    pts = pts[(z >= cfg.min_height) & (z <= cfg.max_height) & (r <= cfg.max_radius)]
+    if len(pts):
+        med = np.median(pts, axis=0)
+        dist = np.linalg.norm(pts - med, axis=1)
+        mad = np.median(np.abs(dist - np.median(dist))) + 1e-6
+        pts = pts[dist <= np.median(dist) + cfg.mad_k * 1.4826 * mad]
+    return pts, n_raw
+
+
+def voxel_filter(points: np.ndarray, voxel: float, min_points: int) -> np.ndarray:
+    """Centroids of voxels holding at least `min_points` points."""
+    if len(points) == 0:
+        return points
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
+    sums = np.zeros((counts.size, 3))
+    np.add.at(sums, inverse, points)
+    keep = counts >= min_points
+    return sums[keep] / counts[keep, None]
+
+
+def fit_hazard(views: Sequence[tuple[RGBDFrame, Detection]], config: FitConfig | None = None) -> HazardFit:
+    """Fuse every (frame, selected detection) view into one MVEE hazard ellipsoid."""
+    cfg = config or FitConfig()
+    if not views:
+        raise FitRefused("no view with a detection to fit")
+    clouds, n_raw = [], 0
+    for frame, det in views:
+        pts, raw = _view_points(frame, det, cfg)
+        clouds.append(pts)
+        n_raw += raw
+    fused = np.vstack(clouds)
+    pts = voxel_filter(fused, cfg.voxel, cfg.min_voxel_points)
+    if len(pts) < cfg.min_points:
+        raise FitRefused(
+            f"only {len(pts)} points survive the filters (need {cfg.min_points}; {n_raw} valid depth pixels)"
+        )
+    ell = fit_mvee(pts, min_semi_axis=0.005).ellipsoid
+    return HazardFit(ell, len(pts), n_raw, float(len(fused)) / max(n_raw, 1), len(views))

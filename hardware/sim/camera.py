@@ -1,0 +1,89 @@
+"""Simulated RGB-D camera behind the `RGBDCamera` interface (MuJoCo offscreen rendering).
+
+Depth is rendered in metres along the optical axis and is registered to color by construction.
+`read_segmentation()` gives per-pixel geom ids: the simulator's oracle detector uses it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from hardware.camera import Extrinsics, Intrinsics, RGBDFrame
+
+from .world import SimWorld
+
+_MJ_TO_CV = np.diag([1.0, -1.0, -1.0])  # MuJoCo cameras look along -z with y up
+
+
+class SimRGBDCamera:
+    def __init__(self, world: SimWorld, camera: str = "external") -> None:
+        self.world = world
+        self.camera = camera
+        self.name = f"sim-{camera}"
+        m = world.model
+        self.cam_id = m.camera(camera).id
+        self.width, self.height = int(m.vis.global_.offwidth), int(m.vis.global_.offheight)
+        fy = 0.5 * self.height / math.tan(math.radians(m.cam_fovy[self.cam_id]) / 2)
+        self.intrinsics = Intrinsics(
+            fy, fy, (self.width - 1) / 2, (self.height - 1) / 2, self.width, self.height
+        )
+        self._renderer: mujoco.Renderer | None = None
+
+    @property
+    def is_connected(self) -> bool:
+        return self._renderer is not None
+
+    def connect(self) -> None:
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.world.model, self.height, self.width)
+
+    def disconnect(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self) -> SimRGBDCamera:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.disconnect()
+
+    def extrinsics(self) -> Extrinsics:
+        d = self.world.data
+        rot = d.cam_xmat[self.cam_id].reshape(3, 3) @ _MJ_TO_CV
+        return Extrinsics(rot.copy(), d.cam_xpos[self.cam_id].copy())
+
+    def _render(self, depth: bool = False, segmentation: bool = False) -> np.ndarray:
+        if self._renderer is None:
+            raise RuntimeError(f"{self.name} is not connected; call connect() first")
+        r = self._renderer
+        r.disable_depth_rendering()
+        r.disable_segmentation_rendering()
+        if depth:
+            r.enable_depth_rendering()
+        elif segmentation:
+            r.enable_segmentation_rendering()
+        r.update_scene(self.world.data, camera=self.camera)
+        return r.render()
+
+    def read(self) -> RGBDFrame:
+        color = self._render().copy()
+        depth = self._render(depth=True).astype(np.float32)
+        depth[depth > 10.0] = 0.0  # nothing hit (beyond the far plane): no depth, as on a D455
+        return RGBDFrame(color, depth, self.world.time, self.intrinsics, self.extrinsics())
+
+    def read_color(self) -> np.ndarray:
+        return self._render().copy()
+
+    def read_depth(self) -> np.ndarray:
+        depth = self._render(depth=True).astype(np.float32)
+        depth[depth > 10.0] = 0.0
+        return depth
+
+    def read_segmentation(self) -> np.ndarray:
+        """(H, W) geom id per pixel, -1 where nothing was hit."""
+        return self._render(segmentation=True)[..., 0].copy()
