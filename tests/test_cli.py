@@ -36,16 +36,16 @@ def test_profile_missing_device_exits_2(capsys):
     assert "NPU" in err and "available" in err
     assert profile_main(["--device", "npu"]) == 2
     assert profile_main(["--workload", "teleport"]) == 2
-    assert profile_main(["--workload", "flow"]) == 2
+    assert profile_main(["--workload", "detector"]) == 2
     assert "not in this build" in capsys.readouterr().err
 
 
 def test_profile_all_on_cpu_writes_json_markdown_and_plot(tmp_path, capsys):
     assert profile_main(["-n", "20", "--json", "--out", str(tmp_path)]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert set(doc["workloads"]) == {"barrier", "policy"}
+    assert set(doc["workloads"]) == {"barrier", "flow", "policy"}
     for w in doc["workloads"].values():
         assert w["p99_ms"] >= w["p50_ms"] > 0
         assert w["energy"]["available"] is False and w["energy"]["reason"]
-    assert (tmp_path / "barrier_policy_cpu.png").stat().st_size > 1000
-    assert "| policy |" in (tmp_path / "barrier_policy_cpu.md").read_text()
+    assert (tmp_path / "barrier_flow_policy_cpu.png").stat().st_size > 1000
+    assert "| policy |" in (tmp_path / "barrier_flow_policy_cpu.md").read_text()
