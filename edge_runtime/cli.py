@@ -39,6 +39,43 @@ def _cmd_guards(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    if args.what != "detector":
+        print(
+            f"edge-runtime export: {args.what!r} is not exportable in this build (detector)", file=sys.stderr
+        )
+        return 2
+    try:
+        from .perception import grounding_dino_export as gde
+    except ImportError:
+        print(
+            "edge-runtime export: needs torch and transformers (pip install 'edge-runtime[export]')",
+            file=sys.stderr,
+        )
+        return 2
+    if (args.checkpoint is None) == (args.random_config is None):
+        print(
+            "edge-runtime export detector: give exactly one of --checkpoint DIR or --random-config tiny",
+            file=sys.stderr,
+        )
+        return 2
+    out = Path(args.out)
+    if args.random_config is not None:
+        if args.random_config != "tiny":
+            print(
+                f"edge-runtime export: unknown --random-config {args.random_config!r} (tiny)", file=sys.stderr
+            )
+            return 2
+        checkpoint = gde.tiny_random_checkpoint(out / "random-checkpoint")
+    else:
+        checkpoint = Path(args.checkpoint)
+    gde.export(checkpoint, out, tuple(args.image_size), args.text_len)
+    print(f"wrote {out / 'detector.xml'} and {out / 'manifest.json'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="edge-runtime", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -50,6 +87,15 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--write", action="store_true", help="write the guard file")
     g.add_argument("--out", help="guard file path (default: hardware/descriptions/so101_guards.yaml)")
     g.set_defaults(func=_cmd_guards)
+
+    x = sub.add_parser("export", help="convert a model to OpenVINO (detector)")
+    x.add_argument("what", help="detector")
+    x.add_argument("--checkpoint", help="local transformers checkpoint directory (Grounding DINO)")
+    x.add_argument("--random-config", help="tiny: a small random-weight model of the same architecture")
+    x.add_argument("--out", required=True)
+    x.add_argument("--image-size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
+    x.add_argument("--text-len", type=int, default=32)
+    x.set_defaults(func=_cmd_export)
 
     sub.add_parser("run", help="the robot loop with the status server (default: simulated SO-101)")
     sub.add_parser("evaluate", help="protection on the simulated moving-hazard benchmark")
