@@ -22,6 +22,7 @@ from hardware.sim.motion import CONDITIONS, HazardMotion
 from .device_map import DEVICE_MAPS_DIR, DeviceMapError, available_devices, load_device_map, resolve
 from .energy import open_meter
 from .policy.scripted import WaypointPolicy
+from .policy.worker import PolicyWorker
 from .scheduler import ControlLoop, LoopConfig
 from .shield import Shield
 from .sim_tasks import INITS_PER_SCENE, hazard_local_ellipsoid, make_episode, probe_shield
@@ -65,6 +66,17 @@ def _release_heap() -> None:
         pass
 
 
+def _limit_arenas() -> None:
+    """Two glibc malloc arenas instead of 8 per core: threads that come and go (server, policy)
+    otherwise each keep a fragmented arena. No effect off glibc."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").mallopt(-8, 2)  # M_ARENA_MAX
+    except (OSError, AttributeError):
+        pass
+
+
 def _rotate_logs(log_dir: Path) -> None:
     files = sorted(log_dir.glob("episode_*.json"))
     for old in files[:-KEEP_LOGS]:
@@ -85,6 +97,8 @@ class Run:
         self.loop: ControlLoop | None = None
         self.summaries: list[dict] = []
         self.shield = Shield.for_so101(dmap.shield)  # one model for the whole run; z is reset per episode
+        self.worker = PolicyWorker(lambda q: None)  # one policy thread for the whole run
+        _limit_arenas()
 
     # control endpoints
     def request_stop(self) -> None:
@@ -166,7 +180,13 @@ class Run:
         arm = SimSO101Arm(world, dt=self.dmap.period)
         with arm:
             self.loop = ControlLoop(
-                arm, self.shield, lambda q: policy(q).actions, hazard_source, self.tel, cfg
+                arm,
+                self.shield,
+                lambda q: policy(q).actions,
+                hazard_source,
+                self.tel,
+                cfg,
+                worker=self.worker,
             )
             self.tel.set(state="running")
             interrupted = False

@@ -17,7 +17,7 @@ import numpy as np
 
 from hardware.arm import ARM_KEYS
 
-from .policy.worker import ChunkResult, ChunkSchedule
+from .policy.worker import ChunkResult, ChunkSchedule, PolicyWorker
 from .shield import Ellipsoid, Shield
 from .telemetry import Telemetry
 
@@ -56,6 +56,7 @@ class ControlLoop:
         config: LoopConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
+        worker: PolicyWorker | None = None,
     ) -> None:
         self.arm = arm
         self.shield = shield
@@ -69,6 +70,7 @@ class ControlLoop:
             background=self.config.background_policy,
             prefetch=self.config.prefetch,
             on_chunk=self._on_chunk,
+            worker=worker,
         )
         self.hazard: Ellipsoid | None = None
         self.hazard_velocity = np.zeros(3)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tempfile
 import threading
 import time
@@ -64,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     growth = (base[-1] - base[0]) / 2**20 if len(base) >= 2 else float("nan")
     s = run.tel.snapshot()
     result = {
-        "command": "python -m profiling.soak " + " ".join(argv or []),
+        "command": "python -m profiling.soak " + " ".join(sys.argv[1:] if argv is None else argv),
         "minutes": args.minutes,
         "episodes": k,
         "steps": s["counters"]["steps"],

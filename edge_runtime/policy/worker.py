@@ -86,11 +86,15 @@ class ChunkSchedule:
         background: bool = True,
         prefetch: int = 4,
         on_chunk: Callable[[ChunkResult], None] | None = None,
+        worker: PolicyWorker | None = None,
     ) -> None:
         self.policy = policy
         self.background = background
         self.prefetch = prefetch
-        self.worker = PolicyWorker(policy) if background else None
+        self._owns_worker = worker is None
+        if background and worker is not None:
+            worker.policy = policy  # a long-lived worker (one thread per run) serves this episode
+        self.worker = (worker or PolicyWorker(policy)) if background else None
         self.on_chunk = on_chunk
         self.current: ChunkResult | None = None
         self.late = False
@@ -143,6 +147,12 @@ class ChunkSchedule:
             time.sleep(0.001)
         return False
 
-    def close(self) -> None:
-        if self.worker is not None:
+    def close(self, timeout: float = 10.0) -> None:
+        if self.worker is None:
+            return
+        if self._owns_worker:
             self.worker.close()
+            return
+        t_end = time.monotonic() + timeout  # drain a request in flight so the next episode starts clean
+        while self.worker.busy and self.worker.poll() is None and time.monotonic() < t_end:
+            time.sleep(0.001)
