@@ -1,9 +1,11 @@
 """`edge-runtime run`: the robot loop with the status server.
 
 On the simulated backends, each episode is a task from `sim_tasks` (an SO-101 sweep past a
-moving hazard) under one of the six motion conditions in turn. The hazard estimate comes from
-the simulator's ground truth, refreshed at the flow cadence; it is labelled as such, because the
-perception workloads (namer, detector, flow) are not part of this build yet.
+moving hazard) under one of the six motion conditions in turn. At reset the namer names the
+hazard, the detector boxes it in the external camera (oracle boxes from the segmentation render,
+or Grounding DINO when the device map gives a model directory), the depth fit makes its
+ellipsoid, and the flow tracker carries it at the flow cadence. In real time, the simulated
+camera renders in its own thread, like a real camera's stream.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import json
 import os
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -25,16 +28,11 @@ from .policy.scripted import WaypointPolicy
 from .policy.worker import PolicyWorker
 from .scheduler import ControlLoop, LoopConfig
 from .shield import Shield
-from .sim_tasks import INITS_PER_SCENE, hazard_local_ellipsoid, make_episode, probe_shield
+from .sim_tasks import INITS_PER_SCENE, make_episode, probe_shield
 from .telemetry import Telemetry
 
 HORIZON = 100
-IMPLEMENTED = {"barrier", "policy"}
-NOT_IN_BUILD = {
-    "flow": "optical-flow tracker not in this build: hazard from simulator ground truth at the flow cadence",
-    "detector": "open-vocabulary detector not in this build: hazard geometry from the simulator",
-    "namer": "hazard namer not in this build",
-}
+IMPLEMENTED = {"barrier", "policy", "flow", "detector", "namer"}
 KEEP_LOGS = 50
 
 
@@ -117,9 +115,7 @@ class Run:
         resolved = resolve(self.dmap, devices)
         table, lines = {}, []
         for name, r in resolved.items():
-            note = r.note
-            if name not in IMPLEMENTED:
-                note = NOT_IN_BUILD[name]
+            note = r.note or self._backend_note(name)
             table[name] = {
                 "requested": r.requested,
                 "device": r.device,
@@ -138,6 +134,71 @@ class Run:
             )
         return lines
 
+    def _backend_note(self, name: str) -> str:
+        opts = self.dmap.workloads[name].options if name in self.dmap.workloads else {}
+        if name == "detector":
+            return (
+                "Grounding DINO (OpenVINO)"
+                if opts.get("model_dir")
+                else "oracle boxes from the simulator's segmentation"
+            )
+        if name == "namer":
+            return (
+                "VLM (OpenVINO GenAI)"
+                if opts.get("model_dir")
+                else f"configured phrase {opts.get('phrase', 'hazard')!r}"
+            )
+        if name == "policy":
+            return "scripted waypoint policy (pi0.5 not in this build)"
+        if name == "flow":
+            return "sparse LK on the external camera"
+        return ""
+
+    def _perceive(self, world, stream: bool):
+        """Reset-time perception (namer, detector, depth fit) and the flow tracker's camera."""
+        from hardware.sim.camera import SimRGBDCamera, StreamingSimCamera
+
+        from .perception.detector import SegmentationOracleDetector, select
+        from .perception.fit import fit_hazard
+        from .perception.flow import FlowTracker
+        from .perception.grounding_dino import GroundingDinoDetector
+        from .perception.namer import ConfiguredNamer, VlmNamer
+
+        w = self.dmap.workloads
+        det_opts = w["detector"].options if "detector" in w else {}
+        namer_opts = w["namer"].options if "namer" in w else {}
+        reset_cam = SimRGBDCamera(world)
+        reset_cam.connect()
+        try:
+            frame = reset_cam.read()
+            t0 = time.perf_counter()
+            if namer_opts.get("model_dir"):
+                namer = VlmNamer(namer_opts["model_dir"], w["namer"].device, namer_opts.get("candidates"))
+            else:
+                namer = ConfiguredNamer(namer_opts.get("phrase", "hazard"), namer_opts.get("candidates"))
+            phrase = namer.name_hazard(namer_opts.get("instruction", "move past the object"), frame.color)
+            self.tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
+            t0 = time.perf_counter()
+            if det_opts.get("model_dir"):
+                detector = GroundingDinoDetector(det_opts["model_dir"], w["detector"].device)
+            else:
+                geoms = [
+                    g for g in range(world.model.ngeom) if world.model.geom_bodyid[g] == world.hazard_body
+                ]
+                detector = SegmentationOracleDetector(reset_cam.read_segmentation, geoms)
+            det = select(detector.detect(frame.color, phrase))
+            self.tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
+            if det is None:
+                raise ValueError(f"no detection of {phrase!r} at reset")
+            fit = fit_hazard([(frame, det)]).ellipsoid
+            tracker = FlowTracker()
+            tracker.reset(frame, fit)
+        finally:
+            reset_cam.disconnect()
+        camera = StreamingSimCamera(world) if stream else SimRGBDCamera(world)
+        camera.connect()
+        return tracker, camera
+
     def run_episode(self, index: int) -> dict:
         from hardware.sim.arm import SimSO101Arm
         from hardware.sim.world import SimWorld
@@ -148,12 +209,20 @@ class Run:
         start = np.array([*ep.scene.hazard_position, ep.scene.hazard_height])
         world = SimWorld(ep.scene, HazardMotion(condition, start, ep.motion_dir))
         world.reset(ep.q_start)
-        local = hazard_local_ellipsoid(world)
+        try:
+            tracker, camera = self._perceive(world, stream=self.realtime)
+        except (ValueError, RuntimeError) as exc:
+            self.tel.event("fault", "perception", f"{exc}; the arm holds this episode")
+            tracker, camera = None, None
 
         def hazard_source():
-            rot = world.data.xmat[world.hazard_body].reshape(3, 3)
-            vel = world.data.qvel[world.hazard_dadr : world.hazard_dadr + 3].copy()
-            return local.transformed(rot, world.hazard_position()), vel
+            if tracker is None:
+                raise RuntimeError("no hazard estimate (reset perception failed)")
+            r = tracker.update(camera.read())
+            self.tel.record_latency("flow", r.ms)
+            if not r.accepted:
+                self.tel.event("flow_hold", "flow", r.reason)
+            return tracker.ellipsoid(), r.velocity
 
         policy = WaypointPolicy(
             ep.q_goal, dt=self.dmap.period, chunk=int(self.dmap.workloads["policy"].options.get("chunk", 10))
@@ -168,6 +237,8 @@ class Run:
         log = {"true": [], "commanded": [], "estimated": []}
 
         def on_step(k: int) -> None:
+            if camera is not None and hasattr(camera, "publish"):
+                camera.publish()
             d = world.hazard_displacement()
             flags["peak"] = max(flags["peak"], d)
             flags["collision"] |= d > 1e-3
@@ -197,6 +268,8 @@ class Run:
             finally:
                 self.loop.hold()
                 self.loop.close()
+                if camera is not None:
+                    camera.disconnect()
         probe = probe_shield()
         probe.kin.update(ep.q_goal)
         goal = probe.kin.end_effector()[0]

@@ -110,7 +110,7 @@ class ControlLoop:
             return
         ms = (time.perf_counter() - t0) * 1e3
         self.telemetry.record_latency("hazard", ms)
-        if ms > self.config.hazard_deadline_ms:
+        if self.config.realtime and ms > self.config.hazard_deadline_ms:
             self.telemetry.event("overrun", "hazard", f"{ms:.1f} ms > {self.config.hazard_deadline_ms} ms")
         self.hazard, self.hazard_velocity = hazard, velocity
 

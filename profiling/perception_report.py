@@ -139,7 +139,8 @@ def report(seed: int, episodes: int, conditions: list[str], stride: int = 5, wor
 
 def markdown(rep: dict) -> str:
     lines = [
-        f"Reset fit (oracle boxes, external camera), {rep['episodes']} static scenes: median center error "
+        f"Reset fit (oracle boxes, external camera), {rep['episodes']} static episodes "
+        f"({max(1, rep['episodes'] // 4)} scenes): median center error "
         f"{rep['fit_center_error_median_mm']:.1f} mm, p90 {rep['fit_center_error_p90_mm']:.1f} mm"
         f" ({len(rep['fits_refused'])} refused).",
         "",

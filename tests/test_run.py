@@ -16,7 +16,7 @@ def test_run_two_episodes_no_realtime(tmp_path, capsys):
     out = capsys.readouterr().out
     assert code == 0
     assert "episodes 2" in out and "barrier  p50" in out and "energy: unavailable" in out
-    assert "optical-flow tracker not in this build" in out
+    assert "oracle boxes from the simulator" in out and "flow     p50" in out
     logs = sorted(tmp_path.glob("episode_*.json"))
     assert len(logs) == 2
     log = json.loads(logs[0].read_text())

@@ -87,3 +87,95 @@ class SimRGBDCamera:
     def read_segmentation(self) -> np.ndarray:
         """(H, W) geom id per pixel, -1 where nothing was hit."""
         return self._render(segmentation=True)[..., 0].copy()
+
+
+class StreamingSimCamera:
+    """A simulated camera with its own frame rate, like a real one: a thread renders the latest
+    published sim state into frames while the control loop steps physics. The loop calls
+    `publish()` after each step and `read()` returns the newest frame (it never waits on a render,
+    except for the very first frame)."""
+
+    def __init__(self, world: SimWorld, camera: str = "external") -> None:
+        import threading
+
+        self.world = world
+        self._snapshot = mujoco.MjData(world.model)
+        self._cam = SimRGBDCamera(world, camera)
+        self._cam.world = _SnapshotWorld(world.model, self._snapshot)
+        self.name = f"sim-stream-{camera}"
+        self.intrinsics = self._cam.intrinsics
+        self._lock = threading.Lock()
+        self._state: tuple | None = None
+        self._frame: RGBDFrame | None = None
+        self._new_state = threading.Event()
+        self._first = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.frames = 0
+        self.error: str | None = None
+
+    @property
+    def is_connected(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def connect(self) -> None:
+        import threading
+
+        self.publish()
+        self._thread = threading.Thread(target=self._serve, name=self.name, daemon=True)
+        self._thread.start()
+
+    def publish(self) -> None:
+        d = self.world.data
+        with self._lock:
+            self._state = (d.qpos.copy(), d.time)
+        self._new_state.set()
+
+    def _serve(self) -> None:
+        try:
+            self._cam.connect()  # the GL context belongs to this thread
+            while not self._stop.is_set():
+                if not self._new_state.wait(0.1):
+                    continue
+                self._new_state.clear()
+                with self._lock:
+                    qpos, t = self._state
+                self._snapshot.qpos[:] = qpos
+                self._snapshot.time = t
+                mujoco.mj_kinematics(self.world.model, self._snapshot)
+                mujoco.mj_camlight(self.world.model, self._snapshot)
+                frame = self._cam.read()
+                with self._lock:
+                    self._frame = frame
+                self.frames += 1
+                self._first.set()
+        except Exception as exc:  # reported by read(); the loop then holds the hazard estimate
+            self.error = f"{type(exc).__name__}: {exc}"
+            self._first.set()
+        finally:
+            self._cam.disconnect()
+
+    def read(self, timeout: float = 5.0) -> RGBDFrame:
+        if not self._first.wait(timeout):
+            raise TimeoutError(f"{self.name}: no frame within {timeout} s")
+        if self.error is not None:
+            raise RuntimeError(f"{self.name}: {self.error}")
+        with self._lock:
+            return self._frame
+
+    def disconnect(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+
+class _SnapshotWorld:
+    """What SimRGBDCamera needs of a world (model, data, time), backed by a state snapshot."""
+
+    def __init__(self, model, data) -> None:
+        self.model, self.data = model, data
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
