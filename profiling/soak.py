@@ -6,6 +6,11 @@ Episodes follow one another (a new scene each); the status server runs beside th
 polled like a dashboard would be. RSS is sampled every --sample seconds; growth is measured from
 the end of --warmup minutes to the end. Per-episode logs go to a temporary folder and are
 rotated by the runner (last 50 kept).
+
+RSS is read between episodes (after the runner returns freed heap), because a scene's compile
+briefly holds a few hundred MB: sampled mid-episode, that transient would read as growth.
+Growth is the median of the last five between-episode readings minus the median of the first
+five after warm-up.
 """
 
 from __future__ import annotations
@@ -55,27 +60,36 @@ def main(argv: list[str] | None = None) -> int:
 
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
+    from edge_runtime.runner import _release_heap
+
+    between: list[tuple[float, int]] = []
     k = 0
     while not run.stop_event.is_set():
         run.run_episode(k)
+        _release_heap()
+        between.append((time.monotonic() - t0, proc.memory_info().rss))
         k += 1
     stop.set()
     server.stop()
-    base = [rss for t, rss in samples if t >= 60 * args.warmup]
-    growth = (base[-1] - base[0]) / 2**20 if len(base) >= 2 else float("nan")
+    import numpy as np
+
+    base = [rss for t, rss in between if t >= 60 * args.warmup]
+    growth = (np.median(base[-5:]) - np.median(base[:5])) / 2**20 if len(base) >= 10 else float("nan")
     s = run.tel.snapshot()
     result = {
         "command": "python -m profiling.soak " + " ".join(sys.argv[1:] if argv is None else argv),
         "minutes": args.minutes,
         "episodes": k,
         "steps": s["counters"]["steps"],
-        "rss_mib_after_warmup": base[0] / 2**20 if base else None,
-        "rss_mib_end": samples[-1][1] / 2**20 if samples else None,
-        "rss_growth_mib_after_warmup": growth,
+        "rss_mib_after_warmup": float(np.median(base[:5])) / 2**20 if base else None,
+        "rss_mib_end": float(np.median(base[-5:])) / 2**20 if base else None,
+        "rss_growth_mib_after_warmup": float(growth),
+        "rss_mib_peak_mid_episode": max(r for _, r in samples) / 2**20 if samples else None,
         "jitter_p99_ms": s["jitter"]["p99_ms"],
         "barrier": s["latency"].get("barrier"),
         "overruns": s["counters"]["overruns"],
         "log_files_kept": len(list(log_dir.glob("episode_*.json"))),
+        "between_episodes": [[round(t, 1), rss] for t, rss in between],
         "samples": [[round(t, 1), rss] for t, rss in samples],
     }
     print(json.dumps({k: v for k, v in result.items() if k != "samples"}, indent=2))
