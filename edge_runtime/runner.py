@@ -195,7 +195,14 @@ class Run:
             tracker.reset(frame, fit)
         finally:
             reset_cam.disconnect()
-        camera = StreamingSimCamera(world) if stream else SimRGBDCamera(world)
+        flow = w.get("flow")
+        stride = flow.cadence.stride if flow is not None and flow.cadence.kind == "stride" else 1
+        # Render only as often as the tracker reads (rendering costs ~75 ms a frame here).
+        camera = (
+            StreamingSimCamera(world, fps=1.0 / (stride * self.dmap.period))
+            if stream
+            else SimRGBDCamera(world)
+        )
         camera.connect()
         return tracker, camera
 
@@ -219,7 +226,8 @@ class Run:
             if tracker is None:
                 raise RuntimeError("no hazard estimate (reset perception failed)")
             r = tracker.update(camera.read())
-            self.tel.record_latency("flow", r.ms)
+            if self.loop is not None and self.loop.steps_done > 0:
+                self.tel.record_latency("flow", r.ms)
             if not r.accepted:
                 self.tel.event("flow_hold", "flow", r.reason)
             return tracker.ellipsoid(), r.velocity

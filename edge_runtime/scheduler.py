@@ -97,7 +97,7 @@ class ControlLoop:
     def _send(self, target: np.ndarray) -> None:
         self.arm.send_action({k: math.degrees(v) for k, v in zip(ARM_KEYS, target, strict=True)})
 
-    def _update_hazard(self, step: int) -> None:
+    def _update_hazard(self, step: int, record: bool = True) -> None:
         if self.hazard is not None and step % self.config.hazard_stride != 0:
             return
         t0 = time.perf_counter()
@@ -109,6 +109,9 @@ class ControlLoop:
             self.telemetry.event("fault", "hazard", f"{type(exc).__name__}: {exc}; kept last estimate")
             return
         ms = (time.perf_counter() - t0) * 1e3
+        if not record:  # the reset-time estimate (first frame, fit) is not a loop update
+            self.hazard, self.hazard_velocity = hazard, velocity
+            return
         self.telemetry.record_latency("hazard", ms)
         if self.config.realtime and ms > self.config.hazard_deadline_ms:
             self.telemetry.event("overrun", "hazard", f"{ms:.1f} ms > {self.config.hazard_deadline_ms} ms")
@@ -167,7 +170,7 @@ class ControlLoop:
         q0 = self._read_q()
         if not self.schedule.prime(q0, 0):
             tel.event("fault", "policy", "no first chunk before the episode started; holding")
-        self._update_hazard(0)
+        self._update_hazard(0, record=False)
         if self.hazard is not None:
             self.shield.reset(q0, [self.hazard])  # z at the best planes before the deadline applies
         start = self.clock()

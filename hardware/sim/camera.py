@@ -95,10 +95,12 @@ class StreamingSimCamera:
     `publish()` after each step and `read()` returns the newest frame (it never waits on a render,
     except for the very first frame)."""
 
-    def __init__(self, world: SimWorld, camera: str = "external") -> None:
+    def __init__(self, world: SimWorld, camera: str = "external", fps: float | None = None) -> None:
         import threading
 
         self.world = world
+        self.min_interval = 0.0 if not fps else 1.0 / fps  # sim seconds between rendered frames
+        self._last_t = -1e9
         self._snapshot = mujoco.MjData(world.model)
         self._cam = SimRGBDCamera(world, camera)
         self._cam.world = _SnapshotWorld(world.model, self._snapshot)
@@ -127,6 +129,9 @@ class StreamingSimCamera:
 
     def publish(self) -> None:
         d = self.world.data
+        if d.time - self._last_t < self.min_interval - 1e-9:
+            return
+        self._last_t = d.time
         with self._lock:
             self._state = (d.qpos.copy(), d.time)
         self._new_state.set()
