@@ -28,22 +28,24 @@ def hazard_geoms(world: SimWorld) -> list[int]:
     return [g for g in range(world.model.ngeom) if world.model.geom_bodyid[g] == world.hazard_body]
 
 
-def track_episode(
-    seed: int, key: int, condition: str, stride: int = 5, flow: FlowConfig | None = None
-) -> dict:
+def _reset_view(seed: int, key: int, condition: str):
+    """The episode's world at reset, a connected camera, its first frame and the oracle box."""
     ep = make_episode(seed, key)
     start = np.array([*ep.scene.hazard_position, ep.scene.hazard_height])
     world = SimWorld(ep.scene, HazardMotion(condition, start, ep.motion_dir))
     world.reset(ep.q_start)
     cam = SimRGBDCamera(world)
     cam.connect()
+    frame = cam.read()
+    oracle = SegmentationOracleDetector(cam.read_segmentation, hazard_geoms(world))
+    return ep, world, cam, frame, select(oracle.detect(frame.color, "hazard"))
+
+
+def track_episode(
+    seed: int, key: int, condition: str, stride: int = 5, flow: FlowConfig | None = None
+) -> dict:
+    ep, world, cam, frame, det = _reset_view(seed, key, condition)
     try:
-        frame = cam.read()
-        det = select(
-            SegmentationOracleDetector(cam.read_segmentation, hazard_geoms(world)).detect(
-                frame.color, "hazard"
-            )
-        )
         if det is None:
             return {"key": key, "fit_error_mm": None, "reason": "hazard not visible at reset"}
         truth0 = hazard_local_ellipsoid(world).transformed(np.eye(3), world.hazard_position()).center
@@ -79,17 +81,9 @@ def track_episode(
 
 def rendered_sequence(seed: int, key: int, condition: str, count: int, stride: int = 5):
     """Frames at the flow cadence (arm held at its start pose) and the reset fit."""
-    ep = make_episode(seed, key)
-    start = np.array([*ep.scene.hazard_position, ep.scene.hazard_height])
-    world = SimWorld(ep.scene, HazardMotion(condition, start, ep.motion_dir))
-    world.reset(ep.q_start)
-    cam = SimRGBDCamera(world)
-    cam.connect()
-    frames = [cam.read()]
-    det = select(
-        SegmentationOracleDetector(cam.read_segmentation, hazard_geoms(world)).detect(frames[0].color, "x")
-    )
-    fit = fit_hazard([(frames[0], det)]).ellipsoid
+    ep, world, cam, frame, det = _reset_view(seed, key, condition)
+    frames = [frame]
+    fit = fit_hazard([(frame, det)]).ellipsoid
     for _ in range(count):
         world.step(ep.q_start, None, stride * DT)
         frames.append(cam.read())

@@ -146,15 +146,19 @@ def test_evaluate_json(tmp_path):
 
 
 def test_rendering_rgb_depth_segmentation():
+    from hardware.camera import RGBDCamera
+    from hardware.sim.camera import SimRGBDCamera
+
     world = SimWorld(SceneSpec(hazard_position=(0.25, 0.0)))
     world.reset(np.zeros(5))
-    rgb = world.render()
-    depth = world.render(depth=True)
-    seg = world.render(segmentation=True)
-    world.close()
+    with SimRGBDCamera(world) as cam:
+        assert isinstance(cam, RGBDCamera)
+        frame = cam.read()
+        seg = cam.read_segmentation()
+    rgb, depth = frame.color, frame.depth
     assert rgb.shape == (480, 640, 3) and rgb.dtype == np.uint8
     hazard_geoms = [g for g in range(world.model.ngeom) if world.model.geom_bodyid[g] == world.hazard_body]
-    mask = np.isin(seg[..., 0], hazard_geoms)
+    mask = np.isin(seg, hazard_geoms)
     assert mask.sum() > 100, "the hazard must be visible from the external camera"
     cam = world.data.cam_xpos[world.model.camera("external").id]
     dist = np.linalg.norm(cam - world.hazard_position())

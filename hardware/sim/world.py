@@ -1,4 +1,4 @@
-"""The simulated world: physics stepping, the carried-until-touched hazard, contacts, rendering."""
+"""The simulated world: physics stepping, the carried-until-touched hazard, contacts."""
 
 from __future__ import annotations
 
@@ -34,7 +34,6 @@ class SimWorld:
         self.motion = motion or HazardMotion("stationary", start, np.array([1.0, 0.0]))
         self.carried = True
         self.touched = False
-        self._renderer: mujoco.Renderer | None = None
 
     @property
     def time(self) -> float:
@@ -103,23 +102,5 @@ class SimWorld:
         """Sum over axes of |true - commanded| hazard position (m): the collision criterion."""
         return float(np.abs(self.hazard_position() - self.commanded_hazard_position()).sum())
 
-    def render(self, camera: str = "external", depth: bool = False, segmentation: bool = False):
-        """RGB (uint8 HxWx3), depth (metres) or segmentation (object ids) from a camera."""
-        if self._renderer is None:
-            self._renderer = mujoco.Renderer(
-                self.model, self.model.vis.global_.offheight, self.model.vis.global_.offwidth
-            )
-        r = self._renderer
-        r.disable_depth_rendering()
-        r.disable_segmentation_rendering()
-        if depth:
-            r.enable_depth_rendering()
-        elif segmentation:
-            r.enable_segmentation_rendering()
-        r.update_scene(self.data, camera=camera)
-        return r.render().copy()
-
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        """Nothing to release: cameras own their renderers (hardware/sim/camera.py)."""
