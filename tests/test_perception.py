@@ -62,6 +62,22 @@ def test_fit_recovers_the_box_top_and_rejects_planted_outliers():
     assert noisy.kept_fraction < 1.0 and noisy.views == 1
 
 
+def test_fit_fuses_two_views():
+    frame, det = _box_scene()
+    # A second camera 10 cm to the side, same orientation: the same box seen from elsewhere.
+    ext2 = Extrinsics(frame.extrinsics.rotation, frame.extrinsics.translation + np.array([0.1, 0.0, 0.0]))
+    uv, _ = project(np.array([[0.02, -0.01, 0.1], [0.08, 0.05, 0.1]]), INTR, ext2)
+    (u0, v1), (u1, v0) = np.round(uv).astype(int)
+    depth2 = np.full((480, 640), 1.0, dtype=np.float32)
+    depth2[v0:v1, u0:u1] = 0.9
+    frame2 = RGBDFrame(frame.color, depth2, 0.0, INTR, ext2)
+    det2 = Detection((u0 - 10, v0 - 10, u1 + 10, v1 + 10), 0.9, "box")
+    single = fit_hazard([(frame, det)])
+    fused = fit_hazard([(frame, det), (frame2, det2)])
+    assert fused.views == 2 and fused.n_raw > single.n_raw
+    assert np.allclose(fused.ellipsoid.center, single.ellipsoid.center, atol=3e-3)
+
+
 def test_fit_bad_input():
     frame, det = _box_scene()
     with pytest.raises(FitRefused, match="empty or outside"):
