@@ -54,8 +54,13 @@ def _check_backends(dmap) -> None:
 
 
 def _release_heap() -> None:
-    """Give freed heap back to the OS between episodes: compiling a scene with meshes leaves
-    ~300 MB of freed-but-held glibc arenas otherwise. No effect off glibc."""
+    """Between episodes: collect the finished episode's reference cycles now (world, camera and
+    loop refer to each other; left to the cyclic collector they pile up for dozens of episodes,
+    ~65 MB each), then give freed heap back to the OS (a scene compile leaves ~300 MB of
+    freed-but-held glibc arenas otherwise)."""
+    import gc
+
+    gc.collect()
     try:
         import ctypes
 
