@@ -95,25 +95,32 @@ class Run:
         self.log_dir = log_dir
         self.tel = Telemetry()
         self.stop_event = threading.Event()
-        self.resume_event = threading.Event()
-        self.resume_event.set()
+        self.halted = False
         self.loop: ControlLoop | None = None
         self.summaries: list[dict] = []
         self.shield = Shield.for_so101(dmap.shield)  # one model for the whole run; z is reset per episode
         self.worker = PolicyWorker(lambda q: None)  # one policy thread for the whole run
         _limit_arenas()
 
-    # control endpoints
-    def request_stop(self) -> None:
+    # control endpoints: stop halts the arm (it holds its last safe command) until resume
+    def request_halt(self) -> None:
+        self.halted = True
+        if self.loop is not None:
+            self.loop.paused = True
+        self.tel.set(state="halted")
+
+    def request_resume(self) -> None:
+        self.halted = False
+        if self.loop is not None:
+            self.loop.paused = False
+        self.tel.set(state="running")
+
+    def request_exit(self) -> None:
+        """End the run after the current step (Ctrl-C, a soak's deadline)."""
         self.stop_event.set()
         if self.loop is not None:
             self.loop.stop_requested = True
         self.tel.set(state="stopping")
-
-    def request_resume(self) -> None:
-        if self.loop is not None:
-            self.loop.paused = False
-        self.tel.set(state="running")
 
     def describe_devices(self) -> list[str]:
         devices, why = available_devices()
@@ -272,7 +279,8 @@ class Run:
                 cfg,
                 worker=self.worker,
             )
-            self.tel.set(state="running")
+            self.loop.paused = self.halted
+            self.tel.set(state="halted" if self.halted else "running")
             interrupted = False
             try:
                 self.loop.run(HORIZON, on_step)
@@ -393,7 +401,7 @@ def main(argv: list[str] | None = None) -> int:
         from .server.app import StatusServer, create_app
 
         token = os.environ.get(dmap.server.get("token_env", ""), "") or None
-        app = create_app(run.tel, token, run.request_stop, run.request_resume)
+        app = create_app(run.tel, token, run.request_halt, run.request_resume)
         host = args.host or dmap.server["host"]
         port = dmap.server["port"] if args.port is None else args.port
         server = StatusServer(app, host, port)
@@ -423,7 +431,7 @@ def main(argv: list[str] | None = None) -> int:
             current["ep"] = k + 1
             run.run_episode(k)
     except KeyboardInterrupt:
-        run.request_stop()
+        run.request_exit()
         code = 130
     finally:
         done.set()

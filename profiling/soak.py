@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     log_dir = Path(tempfile.mkdtemp(prefix="soak-logs-"))
     run = Run(dmap, episodes=10**9, realtime=True, seed=0, log_dir=log_dir)
     run.describe_devices()
-    server = StatusServer(create_app(run.tel, None, run.request_stop, run.request_resume), "127.0.0.1", 0)
+    server = StatusServer(create_app(run.tel, None, run.request_halt, run.request_resume), "127.0.0.1", 0)
     server.start()
     proc = psutil.Process()
     samples: list[tuple[float, int]] = []
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
             urllib.request.urlopen(f"http://127.0.0.1:{server.port}/status").read()
             samples.append((time.monotonic() - t0, proc.memory_info().rss))
             if time.monotonic() - t0 > 60 * args.minutes:
-                run.request_stop()
+                run.request_exit()
                 return
 
     watcher = threading.Thread(target=watch, daemon=True)

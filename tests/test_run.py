@@ -77,3 +77,17 @@ def test_ctrl_c_stops_cleanly_with_summary(tmp_path):
     assert "Traceback" not in err
     log = json.loads(next(tmp_path.glob("episode_*.json")).read_text())
     assert log["interrupted"] and 20 < log["steps"] < 100
+
+
+def test_halt_holds_the_arm_until_resume():
+    from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
+    from edge_runtime.runner import Run
+
+    run = Run(load_device_map(DEVICE_MAPS_DIR / "sim.yaml"), 2, False, 0, None)
+    run.request_halt()
+    run.run_episode(1)
+    c = run.tel.counters
+    assert c["holds"] == c["steps"] == 100 and run.tel.state == "halted"
+    run.request_resume()
+    run.run_episode(1)
+    assert run.tel.counters["holds"] == 100 and run.tel.counters["steps"] == 200

@@ -4,7 +4,8 @@ GET /status   JSON snapshot (schema in the README)
 GET /metrics  Prometheus text exposition
 GET /events   server-sent events: one snapshot every `interval` seconds
 GET /         the dashboard page
-POST /control/stop, /control/resume   need `Authorization: Bearer <token>`
+POST /control/stop (the arm halts, holding its last safe command) and /control/resume
+      need `Authorization: Bearer <token>`
 """
 
 from __future__ import annotations
@@ -112,7 +113,7 @@ def create_app(
     def stop(authorization: str | None = Header(default=None)) -> dict:
         _authorize(authorization)
         on_stop()
-        return {"ok": True, "state": "stopping"}
+        return {"ok": True, "state": "halted"}
 
     @app.post("/control/resume")
     def resume(authorization: str | None = Header(default=None)) -> dict:
