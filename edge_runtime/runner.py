@@ -31,7 +31,7 @@ from .shield import Shield
 from .sim_tasks import INITS_PER_SCENE, make_episode, probe_shield
 from .telemetry import Telemetry
 
-HORIZON = 100
+HORIZON = 160  # control steps (8 s): room for a shielded sweep to finish
 IMPLEMENTED = {"barrier", "policy", "flow", "detector", "namer"}
 KEEP_LOGS = 50
 
@@ -362,7 +362,7 @@ def summary_text(run: Run, energy: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="edge-runtime run", description=__doc__)
     p.add_argument("--device-map", type=Path, default=DEVICE_MAPS_DIR / "sim.yaml")
-    p.add_argument("--episodes", type=int, default=6)
+    p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--no-realtime", action="store_true", help="run as fast as possible (sim time only)")
     p.add_argument("--port", type=int, help="status server port (default from the device map; 0: any free)")
     p.add_argument("--host", help="status server host (default 127.0.0.1)")

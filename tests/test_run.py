@@ -20,7 +20,7 @@ def test_run_two_episodes_no_realtime(tmp_path, capsys):
     logs = sorted(tmp_path.glob("episode_*.json"))
     assert len(logs) == 2
     log = json.loads(logs[0].read_text())
-    assert len(log["true"]) == len(log["estimated"]) == 100
+    assert len(log["true"]) == len(log["estimated"]) == 160
 
 
 def test_real_rig_map_without_hardware_exits_2(capsys):
@@ -76,7 +76,7 @@ def test_ctrl_c_stops_cleanly_with_summary(tmp_path):
     assert "episodes 1" in out and "barrier" in out  # summary printed, the cut episode counted
     assert "Traceback" not in err
     log = json.loads(next(tmp_path.glob("episode_*.json")).read_text())
-    assert log["interrupted"] and 20 < log["steps"] < 100
+    assert log["interrupted"] and 20 < log["steps"] < 160
 
 
 def test_halt_holds_the_arm_until_resume():
@@ -87,7 +87,7 @@ def test_halt_holds_the_arm_until_resume():
     run.request_halt()
     run.run_episode(1)
     c = run.tel.counters
-    assert c["holds"] == c["steps"] == 100 and run.tel.state == "halted"
+    assert c["holds"] == c["steps"] == 160 and run.tel.state == "halted"
     run.request_resume()
     run.run_episode(1)
-    assert run.tel.counters["holds"] == 100 and run.tel.counters["steps"] == 200
+    assert run.tel.counters["holds"] == 160 and run.tel.counters["steps"] == 320
