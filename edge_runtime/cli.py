@@ -40,13 +40,17 @@ def _cmd_guards(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
+    if args.what == "pi05":
+        return _export_pi05(args)
+    if args.what != "detector":
+        print(f"edge-runtime export: unknown model {args.what!r} (detector, pi05)", file=sys.stderr)
+        return 2
+    return _export_detector(args)
+
+
+def _export_detector(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    if args.what != "detector":
-        print(
-            f"edge-runtime export: {args.what!r} is not exportable in this build (detector)", file=sys.stderr
-        )
-        return 2
     try:
         from .perception import grounding_dino_export as gde
     except ImportError:
@@ -76,6 +80,47 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export_pi05(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    try:
+        from .policy.pi05 import checkpoint as ckpt
+        from .policy.pi05 import export as px
+        from .policy.pi05.config import SERVING_CONFIGS, ServingShape
+    except ImportError as exc:
+        print(f"edge-runtime export pi05: needs torch, openvino and nncf ({exc})", file=sys.stderr)
+        return 2
+    if (args.checkpoint is None) == (args.random_config is None):
+        print("edge-runtime export pi05: give exactly one of --checkpoint DIR or --random-config NAME", file=sys.stderr)
+        return 2
+    if args.random_config is not None:
+        model = px.random_model(args.random_config, seed=args.seed)
+        source = {"random_config": args.random_config, "seed": args.seed}
+    else:
+        try:
+            model = ckpt.load_checkpoint(Path(args.checkpoint))
+        except ckpt.CheckpointError as exc:
+            print(f"edge-runtime export pi05: {exc}", file=sys.stderr)
+            return 2
+        source = {"checkpoint": str(Path(args.checkpoint).resolve())}
+    preset = SERVING_CONFIGS[args.serving]
+    shape = ServingShape(
+        cameras=args.cameras or preset["cameras"],
+        text_tokens=args.text_tokens or preset["text_tokens"],
+        chunk_size=model.spec.chunk_size,
+    )
+    tokenizer = Path(args.tokenizer) if args.tokenizer else None
+    if tokenizer is None and args.checkpoint and (Path(args.checkpoint) / "tokenizer.model").is_file():
+        tokenizer = Path(args.checkpoint) / "tokenizer.model"
+    manifest = px.export(model, Path(args.out), shape, args.weights, source, tokenizer)
+    mib = sum(g["bin_bytes"] for g in manifest["graphs"].values()) / 2**20
+    print(
+        f"wrote {args.out}: encode/cache/denoise, {shape.cameras} cameras, {shape.text_tokens} text tokens, "
+        f"prefix {manifest['prefix_len']}, chunk {shape.chunk_size}, {args.weights} weights ({mib:.1f} MiB)"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="edge-runtime", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -88,13 +133,21 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", help="guard file path (default: hardware/descriptions/so101_guards.yaml)")
     g.set_defaults(func=_cmd_guards)
 
-    x = sub.add_parser("export", help="convert a model to OpenVINO (detector)")
-    x.add_argument("what", help="detector")
-    x.add_argument("--checkpoint", help="local transformers checkpoint directory (Grounding DINO)")
-    x.add_argument("--random-config", help="tiny: a small random-weight model of the same architecture")
+    x = sub.add_parser("export", help="convert a model to OpenVINO (detector, pi05)")
+    x.add_argument("what", help="detector or pi05")
+    x.add_argument("--checkpoint", help="local checkpoint directory (transformers Grounding DINO; lerobot pi05)")
+    x.add_argument(
+        "--random-config", help="a random-weight model of the same architecture (detector: tiny; pi05: tiny, bench, pi05)"
+    )
     x.add_argument("--out", required=True)
-    x.add_argument("--image-size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
-    x.add_argument("--text-len", type=int, default=32)
+    x.add_argument("--image-size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"), help="detector")
+    x.add_argument("--text-len", type=int, default=32, help="detector")
+    x.add_argument("--serving", choices=("released", "deployed"), default="deployed", help="pi05 shape preset")
+    x.add_argument("--cameras", type=int, help="pi05: camera slots (overrides --serving)")
+    x.add_argument("--text-tokens", type=int, help="pi05: padded text budget (overrides --serving)")
+    x.add_argument("--weights", choices=("f32", "f16", "int8"), default="f16", help="pi05 weight storage")
+    x.add_argument("--tokenizer", help="pi05: SentencePiece tokenizer.model to ship with the export")
+    x.add_argument("--seed", type=int, default=0, help="pi05 random weights")
     x.set_defaults(func=_cmd_export)
 
     sub.add_parser("run", help="the robot loop with the status server (default: simulated SO-101)")

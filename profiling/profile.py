@@ -1,8 +1,9 @@
 """`profile`: latency (and, where RAPL is readable, energy) of each workload on a named device.
 
 Workloads in this build: `barrier` (the shield step, CPU only, against the paper's CVXPY+OSQP
-formulation in the same run) and `policy` (the scripted waypoint policy: pi0.5 is not part of
-this build). `--workload all` runs every workload available on the device. One workload prints
+formulation in the same run), `flow` and `policy`: the scripted waypoint policy by default, or
+pi0.5 on OpenVINO with `--policy-config released,deployed` (random weights of the real
+architecture; see policy_bench.py). `--workload all` runs every workload available on the device. One workload prints
 its own JSON object (top-level p50_ms/p99_ms); several print {"device", "workloads": {...}}.
 --out DIR writes <workload>_<device>.json, .md and a latency plot (.png) there.
 """
@@ -22,7 +23,7 @@ import numpy as np
 WORKLOADS = ("barrier", "flow", "policy")
 CPU_ONLY = {
     "barrier": "the barrier QP is microsecond-scale; an accelerator dispatch costs more",
-    "policy": "the scripted policy is plain numpy; pi0.5 on GPU/NPU is not part of this build",
+    "policy": "the scripted policy is plain numpy (pi0.5 runs on any device: --policy-config)",
     "flow": "sparse LK on a few dozen points is shorter than an accelerator dispatch",
 }
 NOT_IN_BUILD = {
@@ -69,7 +70,7 @@ def _policy_bench(n: int, seed: int, progress) -> tuple[dict, Callable[[], objec
     p50, p99 = np.percentile(times, (50, 99))
     result = {
         "workload": "policy",
-        "implementation": "scripted joint-space waypoint policy, 10-action chunks (pi0.5 not in this build)",
+        "implementation": "scripted joint-space waypoint policy, 10-action chunks",
         "device": "CPU",
         "n": len(times),
         "p50_ms": float(p50),
@@ -125,6 +126,7 @@ def _flow_bench(n: int, seed: int, progress) -> tuple[dict, Callable[[], object]
 
 
 BENCHES = {"barrier": _barrier_bench, "flow": _flow_bench, "policy": _policy_bench}
+POLICY_CONFIGS = ("scripted", "released", "deployed")
 
 
 def _markdown(results: dict[str, dict]) -> str:
@@ -142,6 +144,10 @@ def _markdown(results: dict[str, dict]) -> str:
         )
     if "barrier" in results:
         out += ["", barrier_bench.markdown(results["barrier"])]
+    if "configs" in results.get("policy", {}):
+        from . import policy_bench
+
+        out += ["", policy_bench.markdown(results["policy"])]
     return "\n".join(out)
 
 
@@ -173,7 +179,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--out", type=Path, help="also write JSON, Markdown and a PNG plot into this folder")
     parser.add_argument("--energy-repeats", type=int, default=200, help="isolated calls per energy figure")
+    parser.add_argument(
+        "--policy-config",
+        default="scripted",
+        help="policy workload: scripted, or a comma list of pi0.5 serving configs (released, deployed)",
+    )
+    parser.add_argument("--policy-calls", type=int, default=50, help="timed calls per pi0.5 config")
     args = parser.parse_args(argv)
+    policy_configs = [c.strip() for c in args.policy_config.split(",")]
+    bad = [c for c in policy_configs if c not in POLICY_CONFIGS]
+    if bad or ("scripted" in policy_configs and len(policy_configs) > 1):
+        print(
+            f"profile: --policy-config {args.policy_config!r}: give scripted, or a comma list of released, deployed",
+            file=sys.stderr,
+        )
+        return 2
+    pi05 = policy_configs != ["scripted"]
 
     requested = list(WORKLOADS) if args.workload == "all" else [w.strip() for w in args.workload.split(",")]
     for w in requested:
@@ -197,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
             return 2
-        runnable = [w for w in requested if w not in CPU_ONLY]
+        runnable = [w for w in requested if w not in CPU_ONLY or (w == "policy" and pi05)]
         if not runnable:
             why = "; ".join(f"{w}: {CPU_ONLY[w]}" for w in requested)
             print(f"profile: no workload of this build runs on {device} ({why})", file=sys.stderr)
@@ -211,7 +232,12 @@ def main(argv: list[str] | None = None) -> int:
         meter.measure_idle(2.0)
     results = {}
     for w in requested:
-        result, call = BENCHES[w](args.n, args.seed, _progress)
+        if w == "policy" and pi05:
+            from . import policy_bench
+
+            result, call = policy_bench.run(policy_configs, args.policy_calls, args.seed, device, _progress)
+        else:
+            result, call = BENCHES[w](args.n, args.seed, _progress)
         if meter is not None:
             result["energy"] = {"available": True, **meter.per_invocation(call, args.energy_repeats)}
         else:
@@ -223,6 +249,8 @@ def main(argv: list[str] | None = None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         stem = args.out / f"{'_'.join(results)}_{device.lower()}"
         cmd = f"profile --device {args.device} --workload {args.workload} -n {args.n} --seed {args.seed}"
+        if pi05:
+            cmd += f" --policy-config {args.policy_config} --policy-calls {args.policy_calls}"
         doc = {"command": cmd, "machine": info, "workloads": results}
         stem.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
         stem.with_suffix(".md").write_text(f"`{cmd}` on {info['cpu']}\n\n{table}\n")
