@@ -91,7 +91,10 @@ def _export_pi05(args: argparse.Namespace) -> int:
         print(f"edge-runtime export pi05: needs torch, openvino and nncf ({exc})", file=sys.stderr)
         return 2
     if (args.checkpoint is None) == (args.random_config is None):
-        print("edge-runtime export pi05: give exactly one of --checkpoint DIR or --random-config NAME", file=sys.stderr)
+        print(
+            "edge-runtime export pi05: give exactly one of --checkpoint DIR or --random-config NAME",
+            file=sys.stderr,
+        )
         return 2
     if args.random_config is not None:
         model = px.random_model(args.random_config, seed=args.seed)
@@ -112,7 +115,11 @@ def _export_pi05(args: argparse.Namespace) -> int:
     tokenizer = Path(args.tokenizer) if args.tokenizer else None
     if tokenizer is None and args.checkpoint and (Path(args.checkpoint) / "tokenizer.model").is_file():
         tokenizer = Path(args.checkpoint) / "tokenizer.model"
-    manifest = px.export(model, Path(args.out), shape, args.weights, source, tokenizer)
+    stats = Path(args.stats) if args.stats else None
+    if stats is None and args.checkpoint:
+        stats = next(iter(sorted(Path(args.checkpoint).glob("*normalizer*.safetensors"))), None)
+    normalization = px.read_normalizer_stats(stats) if stats is not None else None
+    manifest = px.export(model, Path(args.out), shape, args.weights, source, tokenizer, normalization)
     mib = sum(g["bin_bytes"] for g in manifest["graphs"].values()) / 2**20
     print(
         f"wrote {args.out}: encode/cache/denoise, {shape.cameras} cameras, {shape.text_tokens} text tokens, "
@@ -135,19 +142,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     x = sub.add_parser("export", help="convert a model to OpenVINO (detector, pi05)")
     x.add_argument("what", help="detector or pi05")
-    x.add_argument("--checkpoint", help="local checkpoint directory (transformers Grounding DINO; lerobot pi05)")
     x.add_argument(
-        "--random-config", help="a random-weight model of the same architecture (detector: tiny; pi05: tiny, bench, pi05)"
+        "--checkpoint", help="local checkpoint directory (transformers Grounding DINO; lerobot pi05)"
+    )
+    x.add_argument(
+        "--random-config",
+        help="a random-weight model of the same architecture (detector: tiny; pi05: tiny, bench, pi05)",
     )
     x.add_argument("--out", required=True)
     x.add_argument("--image-size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"), help="detector")
     x.add_argument("--text-len", type=int, default=32, help="detector")
-    x.add_argument("--serving", choices=("released", "deployed"), default="deployed", help="pi05 shape preset")
+    x.add_argument(
+        "--serving", choices=("released", "deployed"), default="deployed", help="pi05 shape preset"
+    )
     x.add_argument("--cameras", type=int, help="pi05: camera slots (overrides --serving)")
     x.add_argument("--text-tokens", type=int, help="pi05: padded text budget (overrides --serving)")
     x.add_argument("--weights", choices=("f32", "f16", "int8"), default="f16", help="pi05 weight storage")
     x.add_argument("--tokenizer", help="pi05: SentencePiece tokenizer.model to ship with the export")
     x.add_argument("--seed", type=int, default=0, help="pi05 random weights")
+    x.add_argument("--stats", help="pi05: lerobot normalizer .safetensors (default: found in --checkpoint)")
     x.set_defaults(func=_cmd_export)
 
     sub.add_parser("run", help="the robot loop with the status server (default: simulated SO-101)")

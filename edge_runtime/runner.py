@@ -100,7 +100,37 @@ class Run:
         self.summaries: list[dict] = []
         self.shield = Shield.for_so101(dmap.shield)  # one model for the whole run; z is reset per episode
         self.worker = PolicyWorker(lambda q: None)  # one policy thread for the whole run
+        self.pi05 = None  # Pi05Runtime when the device map's policy is pi0.5 (compiled once per run)
         _limit_arenas()
+
+    def load_policy(self) -> None:
+        """Compile pi0.5 when the device map asks for it; HardwareUnavailable says what is missing."""
+        opts = self.dmap.workloads["policy"].options
+        kind = opts.get("kind", "scripted")
+        if kind == "scripted":
+            return
+        if kind != "pi05":
+            raise HardwareUnavailable(
+                f"{self.dmap.path}: workloads.policy.options.kind {kind!r} (scripted, pi05)"
+            )
+        for key in ("export", "task"):
+            if not opts.get(key):
+                raise HardwareUnavailable(
+                    f"{self.dmap.path}: workloads.policy.options.{key} is required for pi05"
+                )
+        from .policy.pi05.runtime import Pi05Runtime, Pi05RuntimeError
+
+        devices, _ = available_devices()
+        device = resolve(self.dmap, devices)["policy"].device
+        try:
+            self.pi05 = Pi05Runtime(
+                Path(opts["export"]),
+                device=device,
+                steps=int(opts.get("steps", 5)),
+                cache_dir=opts.get("cache_dir"),
+            )
+        except (Pi05RuntimeError, OSError, ValueError) as exc:
+            raise HardwareUnavailable(f"pi0.5 policy: {exc}") from None
 
     # control endpoints: stop halts the arm (it holds its last safe command) until resume
     def request_halt(self) -> None:
@@ -161,7 +191,9 @@ class Run:
                 else f"configured phrase {opts.get('phrase', 'hazard')!r}"
             )
         if name == "policy":
-            return "scripted waypoint policy (pi0.5 not in this build)"
+            if opts.get("kind") == "pi05":
+                return f"pi0.5 on OpenVINO ({opts.get('export')}, {opts.get('steps', 5)} flow steps)"
+            return "scripted waypoint policy"
         if name == "flow":
             return "sparse LK on the external camera"
         return ""
@@ -218,6 +250,24 @@ class Run:
         camera.connect()
         return tracker, camera
 
+    def _episode_policy(self, ep, camera):
+        opts = self.dmap.workloads["policy"].options
+        if self.pi05 is None:
+            return WaypointPolicy(ep.q_goal, dt=self.dmap.period, chunk=int(opts.get("chunk", 10)))
+        from .policy.pi05.joint_policy import Pi05JointPolicy
+
+        latest = {"rgb": camera.read().color if camera is not None else None}
+
+        def images() -> list[np.ndarray]:
+            if latest["rgb"] is None:
+                raise RuntimeError("no camera frame for pi0.5 (reset perception failed)")
+            if camera is not None and hasattr(camera, "publish"):
+                latest["rgb"] = camera.read().color  # the streaming camera is read off the loop thread
+            return [latest["rgb"]]
+
+        kin = self.shield.kin
+        return Pi05JointPolicy(self.pi05, opts["task"], images, (kin.lower, kin.upper))
+
     def run_episode(self, index: int) -> dict:
         from hardware.sim.arm import SimSO101Arm
         from hardware.sim.world import SimWorld
@@ -244,9 +294,7 @@ class Run:
                 self.tel.event("flow_hold", "flow", r.reason)
             return tracker.ellipsoid(), r.velocity
 
-        policy = WaypointPolicy(
-            ep.q_goal, dt=self.dmap.period, chunk=int(self.dmap.workloads["policy"].options.get("chunk", 10))
-        )
+        policy = self._episode_policy(ep, camera)
         stride = self.dmap.workloads.get("flow")
         cfg = LoopConfig(
             period=self.dmap.period,
@@ -273,7 +321,7 @@ class Run:
             self.loop = ControlLoop(
                 arm,
                 self.shield,
-                lambda q: policy(q).actions,
+                policy,
                 hazard_source,
                 self.tel,
                 cfg,
@@ -383,6 +431,7 @@ def main(argv: list[str] | None = None) -> int:
     run = Run(dmap, args.episodes, not args.no_realtime, args.seed, args.log_dir)
     try:
         lines = run.describe_devices()
+        run.load_policy()
     except HardwareUnavailable as exc:
         print(f"edge-runtime run: {exc}", file=sys.stderr)
         return 2

@@ -84,6 +84,9 @@ class ControlLoop:
     def _on_chunk(self, result: ChunkResult) -> None:
         tel = self.telemetry
         tel.record_latency("policy", result.call_ms)
+        if result.timing is not None:
+            for name, ms in result.timing.parts().items():
+                tel.record_latency(name, ms)
         tel.count("chunks")
         bad = result.error or (result.actions is not None and not np.all(np.isfinite(result.actions)))
         if bad:

@@ -23,13 +23,13 @@ import numpy as np
 
 from edge_runtime.policy.pi05.config import SERVING_CONFIGS
 
-ARCH = "bench"
+DEFAULT_ARCH = "bench"
 CACHE = Path(os.environ.get("EDGE_RUNTIME_CACHE", Path.home() / ".cache" / "edge-runtime")) / "pi05-exports"
 WARMUP = 3
 
 
-def _export_dir(config: str, weights: str, seed: int) -> Path:
-    out = CACHE / f"{ARCH}-{config}-{weights}-s{seed}"
+def _export_dir(config: str, weights: str, seed: int, arch: str) -> Path:
+    out = CACHE / f"{arch}-{config}-{weights}-s{seed}"
     manifest = out / "manifest.json"
     preset = SERVING_CONFIGS[config]
     if manifest.is_file():
@@ -38,12 +38,25 @@ def _export_dir(config: str, weights: str, seed: int) -> Path:
             preset["cameras"],
             preset["text_tokens"],
             weights,
-        ) and m.get("source") == {"random_config": ARCH, "seed": seed}:
+        ) and m.get("source") == {"random_config": arch, "seed": seed}:
             return out
     cmd = [
-        sys.executable, "-m", "edge_runtime.cli", "export", "pi05", "--random-config", ARCH,
-        "--serving", config, "--weights", weights, "--seed", str(seed), "--out", str(out),
-    ]  # fmt: skip
+        sys.executable,
+        "-m",
+        "edge_runtime.cli",
+        "export",
+        "pi05",
+        "--random-config",
+        arch,
+        "--serving",
+        config,
+        "--weights",
+        weights,
+        "--seed",
+        str(seed),
+        "--out",
+        str(out),
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"export failed ({' '.join(cmd)}):\n{done.stderr[-2000:]}")
@@ -77,13 +90,15 @@ def _pct(xs: list[float]) -> dict:
     return {"p50_ms": float(p50), "p99_ms": float(p99)}
 
 
-def run(configs: list[str], n: int, seed: int, device: str, progress) -> tuple[dict, object]:
+def run(
+    configs: list[str], n: int, seed: int, device: str, progress, arch: str = DEFAULT_ARCH
+) -> tuple[dict, object]:
     from edge_runtime.policy.pi05.runtime import Pi05Runtime
 
     results, runtimes, samples = {}, {}, {}
     for config in configs:
         steps = SERVING_CONFIGS[config]["steps"]
-        directory = _export_dir(config, "f32", seed)
+        directory = _export_dir(config, "f32", seed, arch)
         rss0 = _rss_mib()
         rt = Pi05Runtime(directory, device=device, steps=steps)
         inputs = _inputs(rt, seed)
@@ -94,7 +109,9 @@ def run(configs: list[str], n: int, seed: int, device: str, progress) -> tuple[d
         for i in range(n):
             timings.append(rt.sample(*inputs).timing)
             progress(i + 1, n, f"policy ({config})")
-        parts = {k: _pct([getattr(t, f"{k}_ms") for t in timings]) for k in ("call", "encode", "cache", "loop")}
+        parts = {
+            k: _pct([getattr(t, f"{k}_ms") for t in timings]) for k in ("call", "encode", "cache", "loop")
+        }
         results[config] = {
             **SERVING_CONFIGS[config],
             "prefix_len": rt.manifest["prefix_len"],
@@ -104,11 +121,14 @@ def run(configs: list[str], n: int, seed: int, device: str, progress) -> tuple[d
             "compiled_rss_mib": round(rss1 - rss0, 1),
             "compile_s": round(rt.compile_s, 2),
         }
-        runtimes[config], samples[config] = rt, [t.call_ms for t in timings]
+        samples[config] = [t.call_ms for t in timings]
+        runtimes.clear()  # only the last configuration stays compiled (for the energy figure)
+        runtimes[config] = rt
+        del rt
     last = configs[-1]
     out = {
         "workload": "policy",
-        "implementation": f"pi0.5 on OpenVINO, random weights ('{ARCH}' architecture), {', '.join(configs)}",
+        "implementation": f"pi0.5 on OpenVINO, random weights ('{arch}' architecture), {', '.join(configs)}",
         "device": device,
         "n": n,
         "p50_ms": results[last]["call"]["p50_ms"],
@@ -120,34 +140,39 @@ def run(configs: list[str], n: int, seed: int, device: str, progress) -> tuple[d
         out["speedup"] = results["released"]["call"]["p50_ms"] / results["deployed"]["call"]["p50_ms"]
     # Numerics with the inference precision pinned to f32 (the CPU default here is bf16).
     pin = None if device.startswith("NPU") else "f32"
-    exact = {c: Pi05Runtime(_export_dir(c, "f32", seed), device=device, precision=pin) for c in configs}
+    exact = {c: Pi05Runtime(_export_dir(c, "f32", seed, arch), device=device, precision=pin) for c in configs}
+    # (compiled after the timing, so the timed calls ran with nothing else resident)
     base = exact[last]
     inputs = _inputs(base, seed)
     out["numerics_precision"] = pin or "device default"
     out["flow_steps"] = {
-        "rel_diff_5_vs_10": _rel(base.sample(*inputs, steps=5).actions, base.sample(*inputs, steps=10).actions),
+        "rel_diff_5_vs_10": _rel(
+            base.sample(*inputs, steps=5).actions, base.sample(*inputs, steps=10).actions
+        ),
         "shape": last,
     }
     if "released" in exact and "deployed" in exact:
         rel, dep = exact["released"], exact["deployed"]
         out["prefix_trimming"] = {
             "rel_diff_deployed_vs_released_same_steps": _rel(
-                dep.sample(*_inputs(dep, seed), steps=5).actions, rel.sample(*_inputs(rel, seed), steps=5).actions
+                dep.sample(*_inputs(dep, seed), steps=5).actions,
+                rel.sample(*_inputs(rel, seed), steps=5).actions,
             )
         }
-    out["weights"] = _weights(last, seed, device, pin)
+    out["weights"] = _weights(last, seed, device, pin, arch)
     out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     rt = runtimes[last]
-    return out, lambda: rt.sample(*inputs)
+    timed_inputs = _inputs(rt, seed)
+    return out, lambda: rt.sample(*timed_inputs)
 
 
-def _weights(config: str, seed: int, device: str, precision: str | None) -> dict:
+def _weights(config: str, seed: int, device: str, precision: str | None, arch: str) -> dict:
     from edge_runtime.policy.pi05.runtime import Pi05Runtime
 
     steps = SERVING_CONFIGS[config]["steps"]
     out, reference = {}, None
     for w in ("f32", "f16", "int8"):
-        rt = Pi05Runtime(_export_dir(config, w, seed), device=device, steps=steps, precision=precision)
+        rt = Pi05Runtime(_export_dir(config, w, seed, arch), device=device, steps=steps, precision=precision)
         actions = rt.sample(*_inputs(rt, seed)).actions
         reference = actions if reference is None else reference
         out[w] = {"bytes": rt.weight_bytes, "rel_err_vs_f32": _rel(actions, reference)}
@@ -158,7 +183,8 @@ def _weights(config: str, seed: int, device: str, precision: str | None) -> dict
 
 def markdown(r: dict) -> str:
     rows = [
-        "| config | cameras | text | prefix | steps | call p50/p99 (ms) | encode | cache | loop | weights (MiB) | K/V (MiB) |",
+        "| config | cameras | text | prefix | steps | call p50/p99 (ms) | encode | cache | loop "
+        "| weights (MiB) | K/V (MiB) |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, c in r["configs"].items():
@@ -170,16 +196,22 @@ def markdown(r: dict) -> str:
         )
     if "speedup" in r:
         rows.append(f"\nspeedup (released p50 / deployed p50, same run): **{r['speedup']:.2f}x**")
-    rows.append(f"\n5 vs 10 flow steps, actions' max relative difference: {r['flow_steps']['rel_diff_5_vs_10']:.3g}")
+    rows.append(
+        f"\n5 vs 10 flow steps, actions' max relative difference: {r['flow_steps']['rel_diff_5_vs_10']:.3g}"
+    )
     if "prefix_trimming" in r:
         rows.append(
             "deployed vs released shape at the same steps: "
-            f"{r['prefix_trimming']['rel_diff_deployed_vs_released_same_steps']:.3g} (masked slots and padding)"
+            f"{r['prefix_trimming']['rel_diff_deployed_vs_released_same_steps']:.3g}"
+            " (masked slots and padding)"
         )
     w = r["weights"]
     rows.append(
-        "\nweights: " + ", ".join(f"{k} {w[k]['bytes'] / 2**20:.1f} MiB (rel. err {w[k]['rel_err_vs_f32']:.2g})"
-                                  for k in ("f32", "f16", "int8"))
+        "\nweights: "
+        + ", ".join(
+            f"{k} {w[k]['bytes'] / 2**20:.1f} MiB (rel. err {w[k]['rel_err_vs_f32']:.2g})"
+            for k in ("f32", "f16", "int8")
+        )
         + f"; int8/f16 = {w['int8_over_f16_bytes']:.2f}"
     )
     rows.append(f"process peak RSS: {r['peak_rss_mib']:.0f} MiB")

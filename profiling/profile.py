@@ -3,8 +3,9 @@
 Workloads in this build: `barrier` (the shield step, CPU only, against the paper's CVXPY+OSQP
 formulation in the same run), `flow` and `policy`: the scripted waypoint policy by default, or
 pi0.5 on OpenVINO with `--policy-config released,deployed` (random weights of the real
-architecture; see policy_bench.py). `--workload all` runs every workload available on the device. One workload prints
-its own JSON object (top-level p50_ms/p99_ms); several print {"device", "workloads": {...}}.
+architecture; see policy_bench.py). `--workload all` runs every workload available on the
+device. One workload prints its own JSON object (top-level p50_ms/p99_ms); several print
+{"device", "workloads": {...}}.
 --out DIR writes <workload>_<device>.json, .md and a latency plot (.png) there.
 """
 
@@ -185,12 +186,16 @@ def main(argv: list[str] | None = None) -> int:
         help="policy workload: scripted, or a comma list of pi0.5 serving configs (released, deployed)",
     )
     parser.add_argument("--policy-calls", type=int, default=50, help="timed calls per pi0.5 config")
+    parser.add_argument(
+        "--policy-arch", default="bench", help="pi0.5 random-weight architecture (bench, tiny)"
+    )
     args = parser.parse_args(argv)
     policy_configs = [c.strip() for c in args.policy_config.split(",")]
     bad = [c for c in policy_configs if c not in POLICY_CONFIGS]
     if bad or ("scripted" in policy_configs and len(policy_configs) > 1):
         print(
-            f"profile: --policy-config {args.policy_config!r}: give scripted, or a comma list of released, deployed",
+            f"profile: --policy-config {args.policy_config!r}: "
+            "give scripted, or a comma list of released, deployed",
             file=sys.stderr,
         )
         return 2
@@ -235,7 +240,9 @@ def main(argv: list[str] | None = None) -> int:
         if w == "policy" and pi05:
             from . import policy_bench
 
-            result, call = policy_bench.run(policy_configs, args.policy_calls, args.seed, device, _progress)
+            result, call = policy_bench.run(
+                policy_configs, args.policy_calls, args.seed, device, _progress, args.policy_arch
+            )
         else:
             result, call = BENCHES[w](args.n, args.seed, _progress)
         if meter is not None:
@@ -251,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
         cmd = f"profile --device {args.device} --workload {args.workload} -n {args.n} --seed {args.seed}"
         if pi05:
             cmd += f" --policy-config {args.policy_config} --policy-calls {args.policy_calls}"
+            cmd += f" --policy-arch {args.policy_arch}"
         doc = {"command": cmd, "machine": info, "workloads": results}
         stem.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
         stem.with_suffix(".md").write_text(f"`{cmd}` on {info['cpu']}\n\n{table}\n")

@@ -67,7 +67,7 @@ def import_lerobot_pi05():
     """lerobot's pi05 modeling module, or ImportError saying why not."""
     if not _torchvision_loads():
         sys.meta_path.insert(0, _TorchvisionStandIn())
-    from lerobot.policies.pi05 import modeling_pi05  # noqa: PLC0415
+    from lerobot.policies.pi05 import modeling_pi05
 
     return modeling_pi05
 
@@ -103,7 +103,11 @@ def build_reference(small: dict | None = None, device: str = "cpu"):
         with torch.device(device):
             return m.PI05Pytorch(config)
 
-    real_variant, real_vlm_cls, real_expert_cls = m.get_gemma_config, m.PaliGemmaForConditionalGenerationWithPiGemma, m.PiGemmaForCausalLM
+    real_variant, real_vlm_cls, real_expert_cls = (
+        m.get_gemma_config,
+        m.PaliGemmaForConditionalGenerationWithPiGemma,
+        m.PiGemmaForCausalLM,
+    )
     vocab = small["vocab_size"]
 
     def variant(name: str):
@@ -115,7 +119,7 @@ def build_reference(small: dict | None = None, device: str = "cpu"):
             setattr(config.vision_config, key, value)
         config.vision_config.projection_dim = small["vlm"]["width"]
         config.text_config.vocab_size = vocab
-        config._vocab_size = vocab  # noqa: SLF001
+        config._vocab_size = vocab
         config.image_token_index = vocab - 1
         return real_vlm_cls(config)
 
@@ -123,12 +127,20 @@ def build_reference(small: dict | None = None, device: str = "cpu"):
         config.vocab_size = vocab
         return real_expert_cls(config)
 
-    m.get_gemma_config, m.PaliGemmaForConditionalGenerationWithPiGemma, m.PiGemmaForCausalLM = variant, vlm_cls, expert_cls
+    m.get_gemma_config, m.PaliGemmaForConditionalGenerationWithPiGemma, m.PiGemmaForCausalLM = (
+        variant,
+        vlm_cls,
+        expert_cls,
+    )
     try:
         with torch.device(device):
             return m.PI05Pytorch(config)
     finally:
-        m.get_gemma_config, m.PaliGemmaForConditionalGenerationWithPiGemma, m.PiGemmaForCausalLM = real_variant, real_vlm_cls, real_expert_cls
+        m.get_gemma_config, m.PaliGemmaForConditionalGenerationWithPiGemma, m.PiGemmaForCausalLM = (
+            real_variant,
+            real_vlm_cls,
+            real_expert_cls,
+        )
 
 
 def parameter_table(model) -> dict[str, list[int]]:
@@ -136,8 +148,14 @@ def parameter_table(model) -> dict[str, list[int]]:
 
 
 SMALL = {
-    "vision": {"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "intermediate_size": 64,
-               "patch_size": 8, "image_size": 32},
+    "vision": {
+        "hidden_size": 32,
+        "num_hidden_layers": 2,
+        "num_attention_heads": 2,
+        "intermediate_size": 64,
+        "patch_size": 8,
+        "image_size": 32,
+    },
     "vlm": {"width": 48, "depth": 2, "mlp_dim": 96, "num_heads": 4, "num_kv_heads": 1, "head_dim": 16},
     "expert": {"width": 32, "depth": 2, "mlp_dim": 64, "num_heads": 4, "num_kv_heads": 1, "head_dim": 16},
     "vocab_size": 512,
@@ -169,9 +187,16 @@ def parity(seed: int = 0, steps: int = 10) -> dict:
     token_mask = torch.arange(16)[None] < 11
     noise = torch.randn(1, SMALL["chunk_size"], SMALL["max_action_dim"])
     with torch.no_grad():
-        expected = ref.sample_actions(images, image_mask, tokens, token_mask, noise=noise.clone(), num_steps=steps)
+        expected = ref.sample_actions(
+            images, image_mask, tokens, token_mask, noise=noise.clone(), num_steps=steps
+        )
         got = ours.sample_actions(
-            torch.stack(images, dim=1), torch.stack(image_mask, dim=1), tokens, token_mask, noise.clone(), steps
+            torch.stack(images, dim=1),
+            torch.stack(image_mask, dim=1),
+            tokens,
+            token_mask,
+            noise.clone(),
+            steps,
         )
     err = (got - expected).abs().max().item()
     return {
@@ -196,12 +221,14 @@ def main(argv: list[str] | None = None) -> int:
     model = build_reference(device="meta")
     table = parameter_table(model)
     tied = sorted(
-        name for name, t in model.state_dict(keep_vars=True).items()
+        name
+        for name, t in model.state_dict(keep_vars=True).items()
         if any(t is other and name != n2 for n2, other in model.state_dict(keep_vars=True).items())
     )
     args.write.parent.mkdir(parents=True, exist_ok=True)
     header = {
-        "source": f"lerobot {lerobot_version()} lerobot.policies.pi05.modeling_pi05.PI05Pytorch(PI05Config())",
+        "source": f"lerobot {lerobot_version()} "
+        "lerobot.policies.pi05.modeling_pi05.PI05Pytorch(PI05Config())",
         "command": "python scripts/lerobot_pi05_reference.py --write " + str(args.write),
         "tied": tied,
     }

@@ -7,15 +7,10 @@ planned open-loop from the state it was called at.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class ActionChunk:
-    actions: np.ndarray  # (chunk, n) joint-position targets, radians
-    call_ms: float
+from .chunk import PolicyChunk, PolicyTiming
 
 
 class WaypointPolicy:
@@ -26,7 +21,7 @@ class WaypointPolicy:
         self.max_step = max_speed * dt
         self.chunk = chunk
 
-    def __call__(self, q: np.ndarray) -> ActionChunk:
+    def __call__(self, q: np.ndarray) -> PolicyChunk:
         t0 = time.perf_counter()
         out = np.empty((self.chunk, self.goal.size))
         cur = np.asarray(q, dtype=float).copy()
@@ -35,4 +30,4 @@ class WaypointPolicy:
             scale = np.max(np.abs(delta)) / self.max_step
             cur = cur + (delta / scale if scale > 1.0 else delta)
             out[i] = cur
-        return ActionChunk(out, (time.perf_counter() - t0) * 1e3)
+        return PolicyChunk(out, PolicyTiming((time.perf_counter() - t0) * 1e3))

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .chunk import PolicyChunk, PolicyTiming
+
 
 @dataclass
 class ChunkResult:
@@ -27,12 +29,26 @@ class ChunkResult:
     request_step: int
     call_ms: float
     error: str | None = None
+    timing: PolicyTiming | None = None
+
+
+def _call(policy: Callable, obs, step: int) -> ChunkResult:
+    """One policy call; a policy may return a PolicyChunk or a bare (chunk, n) array."""
+    t0 = time.perf_counter()
+    try:
+        out = policy(obs)
+        timing = out.timing if isinstance(out, PolicyChunk) else None
+        actions = np.asarray(out.actions if isinstance(out, PolicyChunk) else out, dtype=float)
+        err = None
+    except Exception as exc:  # reported to the loop as an event, never raised there
+        actions, timing, err = None, None, f"{type(exc).__name__}: {exc}"
+    return ChunkResult(actions, step, (time.perf_counter() - t0) * 1e3, err, timing)
 
 
 class PolicyWorker:
     """One background thread; at most one request in flight."""
 
-    def __init__(self, policy: Callable[[np.ndarray], np.ndarray]) -> None:
+    def __init__(self, policy: Callable) -> None:
         self.policy = policy
         self._requests: queue.Queue = queue.Queue(maxsize=1)
         self._results: queue.Queue = queue.Queue(maxsize=1)
@@ -46,12 +62,7 @@ class PolicyWorker:
             if item is None:
                 return
             obs, step = item
-            t0 = time.perf_counter()
-            try:
-                actions, err = np.asarray(self.policy(obs), dtype=float), None
-            except Exception as exc:  # reported to the loop as an event, never raised there
-                actions, err = None, f"{type(exc).__name__}: {exc}"
-            self._results.put(ChunkResult(actions, step, (time.perf_counter() - t0) * 1e3, err))
+            self._results.put(_call(self.policy, obs, step))
 
     @property
     def busy(self) -> bool:
@@ -114,13 +125,7 @@ class ChunkSchedule:
         """The target for this step, or None when no chunk covers it (the loop then holds)."""
         if self.worker is None:
             if self._remaining(step) <= 0:
-                t0 = time.perf_counter()
-                try:
-                    res = ChunkResult(np.asarray(self.policy(obs), dtype=float), step - 1, 0.0)
-                except Exception as exc:
-                    res = ChunkResult(None, step - 1, 0.0, f"{type(exc).__name__}: {exc}")
-                res.call_ms = (time.perf_counter() - t0) * 1e3
-                self._accept(res)
+                self._accept(_call(self.policy, obs, step - 1))
         else:
             done = self.worker.poll()
             if done is not None:

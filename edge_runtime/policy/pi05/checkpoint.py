@@ -39,9 +39,10 @@ def spec_from_lerobot_config(path: Path) -> Pi05Spec:
     if cfg.get("type", "pi05") != "pi05":
         raise CheckpointError(f"{path}: key 'type' is {cfg.get('type')!r}, expected 'pi05'")
     try:
-        vlm, expert = _VARIANTS[cfg.get("paligemma_variant", "gemma_2b")], _VARIANTS[
-            cfg.get("action_expert_variant", "gemma_300m")
-        ]
+        vlm, expert = (
+            _VARIANTS[cfg.get("paligemma_variant", "gemma_2b")],
+            _VARIANTS[cfg.get("action_expert_variant", "gemma_300m")],
+        )
     except KeyError as exc:
         raise CheckpointError(f"{path}: unknown Gemma variant {exc} (known: {sorted(_VARIANTS)})") from None
     res = cfg.get("image_resolution", [224, 224])
@@ -68,7 +69,9 @@ def load_state(model: Pi05Model, state: dict[str, torch.Tensor], source: str) ->
         lines = [f"{source}: does not match the pi0.5 architecture"]
         for label, keys in (("missing", missing), ("unexpected", unexpected)):
             if keys:
-                lines.append(f"  {len(keys)} {label}: " + ", ".join(keys[:5]) + (" ..." if len(keys) > 5 else ""))
+                lines.append(
+                    f"  {len(keys)} {label}: " + ", ".join(keys[:5]) + (" ..." if len(keys) > 5 else "")
+                )
         for k in wrong[:5]:
             lines.append(f"  shape of {k}: checkpoint {tuple(state[k].shape)}, model {tuple(own[k].shape)}")
         raise CheckpointError("\n".join(lines))

@@ -55,7 +55,9 @@ class Pi05Spec:
         if v.depth != e.depth:
             raise ValueError(f"vlm depth {v.depth} != expert depth {e.depth}: pi0.5 pairs layer by layer")
         if (v.kv_heads, v.head_dim) != (e.kv_heads, e.head_dim):
-            raise ValueError("vlm and expert must share kv_heads and head_dim (the expert reads the prefix cache)")
+            raise ValueError(
+                "vlm and expert must share kv_heads and head_dim (the expert reads the prefix cache)"
+            )
         if v.heads % v.kv_heads or e.heads % e.kv_heads:
             raise ValueError("heads must be a multiple of kv_heads")
         if e.width % 2:

@@ -56,7 +56,10 @@ def example_inputs(spec: Pi05Spec, shape: ServingShape, seed: int = 0) -> dict[s
             "images": torch.rand(1, shape.cameras, 3, s, s, generator=g) * 2 - 1,
             "tokens": torch.randint(0, spec.vocab_size, (1, shape.text_tokens), generator=g),
         },
-        "cache": {"prefix": torch.randn(1, L, spec.vlm.width, generator=g), "prefix_mask": torch.ones(1, L, dtype=torch.bool)},
+        "cache": {
+            "prefix": torch.randn(1, L, spec.vlm.width, generator=g),
+            "prefix_mask": torch.ones(1, L, dtype=torch.bool),
+        },
         "denoise": {
             "x_t": torch.randn(1, shape.chunk_size, spec.max_action_dim, generator=g),
             "t": torch.ones(1),
@@ -113,6 +116,7 @@ def export(
     weights: str = "f32",
     source: dict | None = None,
     tokenizer: Path | None = None,
+    normalization: dict | None = None,
 ) -> dict:
     """Write encode/cache/denoise graphs and manifest.json into `out`; returns the manifest."""
     import openvino as ov
@@ -155,8 +159,28 @@ def export(
         "parameters": sum(p.numel() for p in model.parameters()),
         "graphs": graphs,
         "tokenizer": "tokenizer.model" if tokenizer is not None else None,
+        "normalization": normalization,
         "source": source or {},
         "export_s": round(time.perf_counter() - t0, 2),
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
+
+
+def read_normalizer_stats(path: Path) -> dict:
+    """q01/q99 of state and action from a lerobot normalizer `.safetensors` (pi0.5 uses quantiles)."""
+    from safetensors.numpy import load_file
+
+    tensors = load_file(str(path))
+    out: dict[str, dict] = {}
+    for feature, key in (("state", "observation.state"), ("action", "action")):
+        found = {}
+        for q in ("q01", "q99"):
+            names = [k for k in tensors if k.endswith(f"{key}.{q}")]
+            if not names:
+                raise ValueError(
+                    f"{path}: no '{key}.{q}' tensor (keys: {', '.join(sorted(tensors)[:8])} ...)"
+                )
+            found[q] = tensors[names[0]].astype(float).ravel().tolist()
+        out[feature] = found
+    return out

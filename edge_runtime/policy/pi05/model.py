@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F  # noqa: N812
+import torch.nn.functional as F
 from torch import nn
 
 from .config import GemmaSpec, Pi05Spec, VisionSpec
@@ -162,7 +162,9 @@ def rope_frequencies(head_dim: int) -> torch.Tensor:
     return 1.0 / (10000.0 ** (torch.arange(0, head_dim, 2, dtype=torch.float64) / head_dim))
 
 
-def _rope_tables(positions: torch.Tensor, freq: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+def _rope_tables(
+    positions: torch.Tensor, freq: tuple[torch.Tensor, torch.Tensor]
+) -> tuple[torch.Tensor, torch.Tensor]:
     """cos, sin of shape (B, 1, L, head_dim) for RoPE with theta 10000 (Gemma)."""
     p = positions.to(torch.float32)[..., None]
     angles = p * freq[0] + p * freq[1]
@@ -208,7 +210,10 @@ class Pi05Model(nn.Module):
         self.action_out_proj = nn.Linear(w, spec.max_action_dim)
         self.time_mlp_in = nn.Linear(w, w)
         self.time_mlp_out = nn.Linear(w, w)
-        for name, values in (("time_freq", time_frequencies(spec)), ("rope_freq", rope_frequencies(spec.vlm.head_dim))):
+        for name, values in (
+            ("time_freq", time_frequencies(spec)),
+            ("rope_freq", rope_frequencies(spec.vlm.head_dim)),
+        ):
             hi, lo = split_f16(values)
             self.register_buffer(f"{name}_hi", hi, persistent=False)
             self.register_buffer(f"{name}_lo", lo, persistent=False)
@@ -230,7 +235,9 @@ class Pi05Model(nn.Module):
         lang = lm.embed_tokens(tokens) * self.spec.vlm.width**0.5
         return torch.cat((feats, lang), dim=1)
 
-    def prefix_cache(self, prefix: torch.Tensor, prefix_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def prefix_cache(
+        self, prefix: torch.Tensor, prefix_mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """prefix (B, L, W), prefix_mask (B, L) bool -> K, V of shape (layers, B, kv_heads, L, head_dim)."""
         s = self.spec.vlm
         b, n, _ = prefix.shape

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..chunk import PolicyChunk, PolicyTiming
 from .config import Pi05Spec, ServingShape
 from .prompt import PromptTokenizer, preprocess_image
 
@@ -22,21 +23,6 @@ SUPPORTED_MANIFEST = ("edge-runtime pi05 openvino", 1)
 
 class Pi05RuntimeError(RuntimeError):
     pass
-
-
-@dataclass(frozen=True)
-class PolicyTiming:
-    encode_ms: float
-    cache_ms: float
-    loop_ms: float
-    call_ms: float
-    steps: int
-
-
-@dataclass(frozen=True)
-class PolicyChunk:
-    actions: np.ndarray  # (chunk, action_dim)
-    timing: PolicyTiming
 
 
 @dataclass
@@ -69,7 +55,9 @@ def read_manifest(directory: Path) -> dict:
         if not xml.is_file() or not xml.with_suffix(".bin").is_file():
             raise Pi05RuntimeError(f"{xml}: listed in the manifest but missing")
         if xml.with_suffix(".bin").stat().st_size != graph["bin_bytes"]:
-            raise Pi05RuntimeError(f"{xml.with_suffix('.bin')}: size differs from the manifest (mixed exports?)")
+            raise Pi05RuntimeError(
+                f"{xml.with_suffix('.bin')}: size differs from the manifest (mixed exports?)"
+            )
     return manifest
 
 
@@ -145,7 +133,9 @@ class Pi05Runtime:
         """Preprocessed inputs (camera slots and text padded to the export's shape) -> one chunk."""
         steps = self.steps if steps is None else steps
         p = self.spec.vision.patches
-        mask = np.concatenate([np.repeat(np.asarray(image_mask, bool), p), np.asarray(token_mask, bool)])[None]
+        mask = np.concatenate([np.repeat(np.asarray(image_mask, bool), p), np.asarray(token_mask, bool)])[
+            None
+        ]
         t0 = time.perf_counter()
         enc = self._req["encode"]
         enc.infer({"images": images[None].astype(np.float32, copy=False), "tokens": tokens[None]})
@@ -166,7 +156,7 @@ class Pi05Runtime:
         t3 = time.perf_counter()
         ms = 1e3
         return PolicyChunk(
-            x[0].copy(), PolicyTiming((t1 - t0) * ms, (t2 - t1) * ms, (t3 - t2) * ms, (t3 - t0) * ms, steps)
+            x[0].copy(), PolicyTiming((t3 - t0) * ms, (t1 - t0) * ms, (t2 - t1) * ms, (t3 - t2) * ms, steps)
         )
 
     def prepare(self, obs: Pi05Observation) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -175,7 +165,9 @@ class Pi05Runtime:
         if not 1 <= len(obs.images) <= c:
             raise ValueError(f"got {len(obs.images)} camera images; this export takes 1..{c}")
         if self.tokenizer is None:
-            raise Pi05RuntimeError(f"{self.directory}: exported without a tokenizer (pass --tokenizer to export)")
+            raise Pi05RuntimeError(
+                f"{self.directory}: exported without a tokenizer (pass --tokenizer to export)"
+            )
         size = self.spec.vision.image_size
         slots = [preprocess_image(im, size) for im in obs.images]
         slots += [self._blank] * (c - len(slots))  # masked slots: never attended, as in lerobot
@@ -186,5 +178,7 @@ class Pi05Runtime:
     def __call__(self, obs: Pi05Observation) -> PolicyChunk:
         noise = obs.noise
         if noise is None:
-            noise = self._rng.standard_normal((self.shape.chunk_size, self.spec.max_action_dim)).astype(np.float32)
+            noise = self._rng.standard_normal((self.shape.chunk_size, self.spec.max_action_dim)).astype(
+                np.float32
+            )
         return self.sample(*self.prepare(obs), noise)

@@ -1,0 +1,31 @@
+"""What a chunked policy returns: the actions and where the call's time went.
+
+Every policy the scheduler drives is `policy(observation) -> PolicyChunk`. A VLA splits its call
+into prefix encoding, cache construction and the flow loop; a scripted policy has only the call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PolicyTiming:
+    call_ms: float
+    encode_ms: float | None = None
+    cache_ms: float | None = None
+    loop_ms: float | None = None
+    steps: int | None = None
+
+    def parts(self) -> dict[str, float]:
+        """The measured parts, by telemetry name (policy_encode, ...)."""
+        named = {"encode": self.encode_ms, "cache": self.cache_ms, "loop": self.loop_ms}
+        return {f"policy_{k}": v for k, v in named.items() if v is not None}
+
+
+@dataclass(frozen=True)
+class PolicyChunk:
+    actions: np.ndarray  # (chunk, n) targets
+    timing: PolicyTiming

@@ -1,0 +1,381 @@
+"""pi0.5: lerobot's names and shapes, OpenVINO vs PyTorch, masked-slot invariance, the runtime."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+ov = pytest.importorskip("openvino")
+
+from edge_runtime.policy.pi05 import checkpoint as ckpt  # noqa: E402
+from edge_runtime.policy.pi05.config import NAMED_SPECS, ServingShape  # noqa: E402
+from edge_runtime.policy.pi05.export import export, random_model  # noqa: E402
+from edge_runtime.policy.pi05.model import Pi05Model  # noqa: E402
+from edge_runtime.policy.pi05.prompt import PromptTooLong, discretize_state, format_prompt  # noqa: E402
+from edge_runtime.policy.pi05.runtime import Pi05Observation, Pi05Runtime, Pi05RuntimeError  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXTURE = ROOT / "tests" / "fixtures" / "pi05_lerobot_params.json"
+TINY = NAMED_SPECS["tiny"]
+
+
+def _inputs(shape: ServingShape, real_cameras: int = 2, used_tokens: int = 11, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    s = TINY.vision.image_size
+    images = np.full((shape.cameras, 3, s, s), -1.0, np.float32)
+    images[:real_cameras] = rng.uniform(-1, 1, (real_cameras, 3, s, s))
+    tokens = np.zeros(shape.text_tokens, np.int64)
+    tokens[:used_tokens] = rng.integers(1, TINY.vocab_size, used_tokens)
+    noise = rng.standard_normal((TINY.chunk_size, TINY.max_action_dim)).astype(np.float32)
+    return (
+        images,
+        np.arange(shape.cameras) < real_cameras,
+        tokens,
+        np.arange(shape.text_tokens) < used_tokens,
+        noise,
+    )
+
+
+def _torch_actions(model, images, image_mask, tokens, token_mask, noise, steps=10):
+    t = torch.from_numpy
+    return model.sample_actions(
+        t(images)[None], t(image_mask)[None], t(tokens)[None], t(token_mask)[None], t(noise)[None], steps
+    )[0].numpy()
+
+
+def _rel(a, b) -> float:
+    return float(np.abs(a - b).max() / np.abs(b).max())
+
+
+@pytest.fixture(scope="module")
+def tiny_model():
+    return random_model("tiny", seed=3)
+
+
+@pytest.fixture(scope="module")
+def tokenizer_file(tmp_path_factory) -> Path:
+    """A small SentencePiece model trained on the fly, with PaliGemma's special ids."""
+    spm = pytest.importorskip("sentencepiece")
+    words = (
+        "pick place the red cube blue bowl left right move arm gripper open close slowly task state action"
+    )
+    lines = [" ".join(np.random.default_rng(i).permutation(words.split())) for i in range(200)]
+    lines += [format_prompt("pick the cube", np.random.default_rng(i).uniform(-1, 1, 6)) for i in range(200)]
+    buf = io.BytesIO()
+    spm.SentencePieceTrainer.train(
+        sentence_iterator=iter(lines),
+        model_writer=buf,
+        vocab_size=120,
+        hard_vocab_limit=False,
+        pad_id=0,
+        eos_id=1,
+        bos_id=2,
+        unk_id=3,
+        model_type="unigram",
+        minloglevel=2,
+    )
+    path = tmp_path_factory.mktemp("tok") / "tokenizer.model"
+    path.write_bytes(buf.getvalue())
+    return path
+
+
+@pytest.fixture(scope="module")
+def exports(tmp_path_factory, tiny_model, tokenizer_file) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("pi05")
+    out = {}
+    for name, shape, weights in (
+        ("released", ServingShape(3, 40, TINY.chunk_size), "f32"),
+        ("deployed", ServingShape(2, 32, TINY.chunk_size), "f32"),
+        ("deployed-f16", ServingShape(2, 32, TINY.chunk_size), "f16"),
+        ("deployed-int8", ServingShape(2, 32, TINY.chunk_size), "int8"),
+    ):
+        export(tiny_model, root / name, shape, weights, {"random_config": "tiny", "seed": 3}, tokenizer_file)
+        out[name] = root / name
+    return out
+
+
+def test_parameter_names_and_shapes_match_lerobots_pi05():
+    """Full size, on the meta device: every name lerobot's PI05Pytorch has, with its shape."""
+    fixture = json.loads(FIXTURE.read_text())
+    with torch.device("meta"):
+        ours = {k: list(v.shape) for k, v in Pi05Model(NAMED_SPECS["pi05"]).state_dict().items()}
+    theirs = {k: v for k, v in fixture["parameters"].items() if k not in ckpt.UNUSED_KEYS}
+    assert sorted(set(theirs) - set(ours)) == [] and sorted(set(ours) - set(theirs)) == []
+    assert {k: v for k, v in ours.items() if theirs[k] != v} == {}
+    assert sum(np.prod(v) for v in ours.values()) > 3.2e9  # PaliGemma 3B + the 300M expert
+
+
+def _lerobot_python() -> str | None:
+    candidate = os.environ.get("EDGE_RUNTIME_LEROBOT_PYTHON") or str(
+        ROOT / ".venv-lerobot" / "bin" / "python"
+    )
+    return candidate if Path(candidate).is_file() else None
+
+
+@pytest.mark.skipif(
+    _lerobot_python() is None, reason="no lerobot>=0.6 environment (.venv-lerobot; see README)"
+)
+def test_actions_match_lerobots_own_pi05_on_shared_random_weights():
+    done = subprocess.run(
+        [_lerobot_python(), str(ROOT / "scripts" / "lerobot_pi05_reference.py"), "--parity"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["reference_abs_max"] > 0.1  # a non-degenerate chunk
+    assert result["max_rel_diff"] < 1e-5, result
+
+
+def test_openvino_f32_matches_pytorch(tiny_model, exports):
+    rt = Pi05Runtime(exports["released"], precision="f32")
+    inputs = _inputs(rt.shape)
+    got = rt.sample(*inputs, steps=10)
+    expected = _torch_actions(tiny_model, *inputs, steps=10)
+    assert _rel(got.actions, expected) < 1e-4
+    t = got.timing
+    assert t.steps == 10 and min(t.encode_ms, t.cache_ms, t.loop_ms) > 0
+    assert t.call_ms >= t.encode_ms + t.cache_ms + t.loop_ms - 1e-6
+
+
+def test_dropping_the_masked_camera_and_trimming_padding_leave_actions_unchanged(tiny_model, exports):
+    released = Pi05Runtime(exports["released"], precision="f32")
+    deployed = Pi05Runtime(exports["deployed"], precision="f32")
+    a = released.sample(*_inputs(released.shape), steps=5).actions
+    b = deployed.sample(*_inputs(deployed.shape), steps=5).actions
+    assert _rel(b, a) < 1e-5
+    # ... and the masked slot's content does not matter either (it is never attended).
+    images, im, tok, tm, noise = _inputs(released.shape)
+    images[2] = np.random.default_rng(9).uniform(-1, 1, images[2].shape)
+    assert _rel(released.sample(images, im, tok, tm, noise, steps=5).actions, a) < 1e-5
+    # A real camera and a real token do matter.
+    images, im, tok, tm, noise = _inputs(released.shape)
+    tok[0] = (tok[0] + 1) % TINY.vocab_size
+    assert _rel(released.sample(images, im, tok, tm, noise, steps=5).actions, a) > 1e-4
+
+
+def test_five_steps_differ_from_ten_and_the_difference_is_measured(exports):
+    rt = Pi05Runtime(exports["deployed"], precision="f32")
+    inputs = _inputs(rt.shape)
+    a5, a10 = rt.sample(*inputs, steps=5), rt.sample(*inputs, steps=10)
+    assert _rel(a5.actions, a10.actions) > 1e-4
+    assert (a5.timing.steps, a10.timing.steps) == (5, 10)
+
+
+def test_int8_weights_are_about_half_of_f16_and_actions_stay_close(exports):
+    f32 = Pi05Runtime(exports["deployed"], precision="f32")
+    f16 = Pi05Runtime(exports["deployed-f16"], precision="f32")
+    int8 = Pi05Runtime(exports["deployed-int8"], precision="f32")
+    assert f16.weight_bytes < 0.6 * f32.weight_bytes
+    assert int8.weight_bytes < 0.75 * f16.weight_bytes  # the tiny model's norms and biases stay f32
+    inputs = _inputs(f32.shape)
+    ref = f32.sample(*inputs).actions
+    assert _rel(f16.sample(*inputs).actions, ref) < 1e-2
+    assert _rel(int8.sample(*inputs).actions, ref) < 0.1
+
+
+def test_runtime_from_an_observation_with_prompt_and_images(exports):
+    rt = Pi05Runtime(exports["released"], precision="f32")
+    rgb = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    obs = Pi05Observation([rgb, rgb], np.zeros(6), "pick the red cube", noise=None)
+    chunk = rt(obs)
+    assert chunk.actions.shape == (TINY.chunk_size, TINY.max_action_dim) and np.all(
+        np.isfinite(chunk.actions)
+    )
+    images, image_mask, tokens, token_mask = rt.prepare(obs)
+    assert image_mask.tolist() == [True, True, False] and np.all(images[2] == -1.0)
+    assert tokens[0] == 2 and token_mask.sum() > 5 and not token_mask[-1]
+    with pytest.raises(PromptTooLong, match="text budget is 40"):
+        rt(Pi05Observation([rgb], np.zeros(6), "pick " * 40))
+    with pytest.raises(ValueError, match=r"1\.\.3"):
+        rt(Pi05Observation([rgb] * 4, np.zeros(6), "pick"))
+
+
+def test_state_is_discretized_into_256_bins():
+    bins = discretize_state(np.array([-1.0, -0.999, 0.0, 0.999, 1.0, 5.0]))
+    assert bins.tolist() == [0, 0, 128, 255, 255, 255]
+    assert format_prompt("pick_cube\n", np.array([0.0])) == "Task: pick cube, State: 128;\nAction: "
+
+
+def test_runtime_errors_name_what_is_missing(tmp_path, exports):
+    with pytest.raises(Pi05RuntimeError, match="no such export directory"):
+        Pi05Runtime(tmp_path / "nope")
+    with pytest.raises(Pi05RuntimeError, match=r"manifest\.json: missing"):
+        Pi05Runtime(tmp_path)
+    with pytest.raises(Pi05RuntimeError, match=r"'NPU' is not available.*CPU"):
+        Pi05Runtime(exports["deployed"], device="NPU")
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    for f in exports["deployed"].iterdir():
+        (broken / f.name).write_bytes(f.read_bytes())
+    (broken / "denoise.bin").write_bytes(b"\0" * 10)
+    with pytest.raises(Pi05RuntimeError, match=r"denoise\.bin: size differs"):
+        Pi05Runtime(broken)
+    manifest = json.loads((broken / "manifest.json").read_text())
+    manifest["version"] = 99
+    (broken / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(Pi05RuntimeError, match="format/version"):
+        Pi05Runtime(broken)
+
+
+def _write_checkpoint(model, directory: Path, prefix: str = "model.") -> None:
+    from safetensors.torch import save_file
+
+    directory.mkdir(parents=True, exist_ok=True)
+    state = {prefix + k: v.contiguous() for k, v in model.state_dict().items()}
+    state[prefix + ckpt.UNUSED_KEYS[0]] = torch.zeros(4, 4)
+    save_file(state, str(directory / "model.safetensors"))
+
+
+def test_checkpoint_loads_strictly_and_mismatches_are_listed(tmp_path, tiny_model):
+    _write_checkpoint(tiny_model, tmp_path / "ok")
+    from safetensors.torch import load_file
+
+    model = Pi05Model(TINY)
+    ckpt.load_state(model, load_file(str(tmp_path / "ok" / "model.safetensors")), "ok")
+    for (name, a), b in zip(model.state_dict().items(), tiny_model.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+    state = dict(tiny_model.state_dict())
+    del state["action_in_proj.weight"]
+    state["paligemma_with_expert.extra.weight"] = torch.zeros(1)
+    state["action_out_proj.bias"] = torch.zeros(3)
+    with pytest.raises(ckpt.CheckpointError) as err:
+        ckpt.load_state(Pi05Model(TINY), state, "bad.safetensors")
+    text = str(err.value)
+    assert (
+        "1 missing: action_in_proj.weight" in text
+        and "1 unexpected: paligemma_with_expert.extra.weight" in text
+    )
+    assert "shape of action_out_proj.bias: checkpoint (3,)" in text
+    with pytest.raises(ckpt.CheckpointError, match=r"no config\.json"):
+        ckpt.load_checkpoint(tmp_path / "ok")
+    (tmp_path / "ok" / "config.json").write_text(json.dumps({"type": "pi0"}))
+    with pytest.raises(ckpt.CheckpointError, match="'type' is 'pi0'"):
+        ckpt.load_checkpoint(tmp_path / "ok")
+
+
+def test_export_cli_random_config_writes_a_manifest(tmp_path):
+    out = tmp_path / "exp"
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "edge_runtime.cli",
+            "export",
+            "pi05",
+            "--random-config",
+            "tiny",
+            "--serving",
+            "released",
+            "--text-tokens",
+            "20",
+            "--weights",
+            "f16",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert done.returncode == 0, done.stderr
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["shape"] == {"cameras": 3, "text_tokens": 20, "chunk_size": TINY.chunk_size}
+    assert manifest["prefix_len"] == 3 * TINY.vision.patches + 20 and manifest["weights"] == "f16"
+    assert manifest["graphs"]["cache"]["inputs"]["prefix"] == [1, manifest["prefix_len"], TINY.vlm.width]
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "edge_runtime.cli",
+            "export",
+            "pi05",
+            "--random-config",
+            "huge",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert bad.returncode == 2 and "unknown random config 'huge'" in bad.stderr
+
+
+def test_profile_policy_configs_reports_breakdown_speedup_and_memory(tmp_path):
+    env = {**os.environ, "EDGE_RUNTIME_CACHE": str(tmp_path)}
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "profiling.profile",
+            "--workload",
+            "policy",
+            "--policy-config",
+            "released,deployed",
+            "--policy-arch",
+            "tiny",
+            "--policy-calls",
+            "4",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=env,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    r = json.loads(done.stdout)
+    assert set(r["configs"]) == {"released", "deployed"} and r["speedup"] > 0
+    for c in r["configs"].values():
+        assert all(c[k]["p99_ms"] >= c[k]["p50_ms"] > 0 for k in ("call", "encode", "cache", "loop"))
+        assert c["weights_bytes"] > 0 and c["kv_cache_bytes"] > 0
+    assert r["configs"]["released"]["prefix_len"] == 3 * TINY.vision.patches + 200
+    assert r["configs"]["deployed"]["kv_cache_bytes"] < r["configs"]["released"]["kv_cache_bytes"]
+    assert r["prefix_trimming"]["rel_diff_deployed_vs_released_same_steps"] < 1e-5
+    assert r["flow_steps"]["rel_diff_5_vs_10"] > 1e-4
+    assert r["weights"]["int8"]["bytes"] < r["weights"]["f16"]["bytes"] < r["weights"]["f32"]["bytes"]
+    assert r["peak_rss_mib"] > 0
+
+
+def test_run_drives_the_sim_arm_with_pi05(tmp_path, exports, capsys):
+    from edge_runtime.cli import main
+
+    dmap = tmp_path / "pi05.yaml"
+    dmap.write_text(
+        "workloads:\n"
+        f"  policy: {{device: CPU, cadence: chunk, options: {{kind: pi05, export: {exports['released']}, "
+        "task: pick the red cube, steps: 3}}\n"
+        "  barrier: {device: CPU, cadence: step}\n  flow: {device: CPU, cadence: stride 5}\n"
+    )
+    code = main(
+        [
+            "run",
+            "--device-map",
+            str(dmap),
+            "--episodes",
+            "1",
+            "--no-realtime",
+            "--no-server",
+            "--log-dir",
+            str(tmp_path / "logs"),
+        ]
+    )
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "pi0.5 on OpenVINO" in out and "policy_encode" in out and "policy_loop" in out
+    missing = tmp_path / "missing.yaml"
+    missing.write_text(dmap.read_text().replace(str(exports["released"]), str(tmp_path / "nope")))
+    assert main(["run", "--device-map", str(missing), "--episodes", "1", "--no-server"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no such export directory" in err[0]
