@@ -128,7 +128,72 @@ def _export_pi05(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import cv2
+
+    from hardware.calibration import procedure as proc
+    from hardware.calibration.extrinsics import save_extrinsics
+
+    if args.what == "marker":
+        out = Path(args.out or "aruco_marker.png")
+        cv2.imwrite(str(out), proc.marker_image(args.marker_id))
+        print(f"wrote {out}: print it so that the black square is {1e3 * args.marker_length:.0f} mm wide")
+        return 0
+    from .device_map import DeviceMapError, load_device_map
+    from .real_rig import RigUnavailable, _path, arm_config, camera_config
+
+    try:
+        dmap = load_device_map(Path(args.device_map))
+        cam_cfg = camera_config(dmap)
+    except (DeviceMapError, RigUnavailable) as exc:
+        print(f"edge-runtime calibrate: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else _path(dmap, dmap.camera["extrinsics"])
+    if args.from_pairs:
+        pairs = proc.load_pairs(Path(args.from_pairs))
+    else:
+        from hardware.realsense.d455 import CameraUnavailable, D455Camera
+        from hardware.so101.arm import ArmUnavailable, SO101Arm
+
+        arm, cam, problems = SO101Arm(arm_config(dmap)), D455Camera(cam_cfg), []
+        try:
+            arm.connect(torque=False)  # moved by hand
+        except ArmUnavailable as exc:
+            problems.append(f"arm: {exc}")
+        try:
+            cam.connect(require_extrinsics=False)
+        except CameraUnavailable as exc:
+            problems.append(f"camera: {exc}")
+        if problems:
+            arm.disconnect()
+            cam.disconnect()
+            print(f"edge-runtime calibrate: {'; '.join(problems)}", file=sys.stderr)
+            return 2
+        try:
+            pairs = proc.touch_marker_session(
+                cam.read, arm.get_observation, args.pairs, args.marker_length, out.with_suffix(".pairs.yaml")
+            )
+        finally:
+            arm.disconnect()
+            cam.disconnect()
+    ext, rms = proc.solve_rigid(pairs)
+    print(f"{len(pairs)} pairs, RMS residual {1e3 * rms:.1f} mm")
+    if 1e3 * rms > proc.MAX_RMS_MM:
+        print(
+            f"edge-runtime calibrate: residual above {proc.MAX_RMS_MM} mm; not written (re-take the pairs)",
+            file=sys.stderr,
+        )
+        return 1
+    save_extrinsics(out, cam_cfg.serial, ext, "touch-marker", 1e3 * rms, len(pairs))
+    print(f"wrote {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from .device_map import DEVICE_MAPS_DIR
+
     parser = argparse.ArgumentParser(prog="edge-runtime", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -162,6 +227,18 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--seed", type=int, default=0, help="pi05 random weights")
     x.add_argument("--stats", help="pi05: lerobot normalizer .safetensors (default: found in --checkpoint)")
     x.set_defaults(func=_cmd_export)
+
+    c = sub.add_parser("calibrate", help="camera-to-base extrinsics: touch an ArUco marker with the gripper")
+    c.add_argument("what", choices=("extrinsics", "marker"))
+    c.add_argument("--device-map", default=str(DEVICE_MAPS_DIR / "so101-d455.yaml"))
+    c.add_argument("--pairs", type=int, default=6, help="marker positions to touch")
+    c.add_argument("--marker-length", type=float, default=0.04, help="printed marker side (m)")
+    c.add_argument("--marker-id", type=int, default=0)
+    c.add_argument("--from-pairs", help="solve from a saved .pairs.yaml instead of the rig")
+    c.add_argument(
+        "--out", help="output (default: the device map's camera.extrinsics; marker: aruco_marker.png)"
+    )
+    c.set_defaults(func=_cmd_calibrate)
 
     sub.add_parser("run", help="the robot loop with the status server (default: simulated SO-101)")
     sub.add_parser("evaluate", help="protection on the simulated moving-hazard benchmark")

@@ -114,12 +114,20 @@ def load_device_map(path: str | os.PathLike) -> DeviceMap:
     if not isinstance(rate, (int, float)) or not 1 <= rate <= 1000:
         _fail(path, "control.rate_hz", rate, "must be a number between 1 and 1000")
 
-    arm = _mapping(path, "arm", doc.get("arm"), {"backend", "port", "calibration_dir", "id"})
+    arm = _mapping(
+        path,
+        "arm",
+        doc.get("arm"),
+        {"backend", "port", "calibration_dir", "id", "max_step_deg", "hold_s", "io_timeout_ms"},
+    )
     arm.setdefault("backend", "sim")
     if arm["backend"] not in ARM_BACKENDS:
         _fail(path, "arm.backend", arm["backend"], f"must be one of {ARM_BACKENDS}")
     camera = _mapping(
-        path, "camera", doc.get("camera"), {"backend", "serial", "extrinsics", "width", "height", "fps"}
+        path,
+        "camera",
+        doc.get("camera"),
+        {"backend", "serial", "extrinsics", "width", "height", "fps", "timeout_ms", "hold_s", "wrist"},
     )
     camera.setdefault("backend", "sim")
     if camera["backend"] not in CAMERA_BACKENDS:
@@ -127,11 +135,11 @@ def load_device_map(path: str | os.PathLike) -> DeviceMap:
     for key in ("calibration_dir",):
         if key in arm and not Path(str(arm[key])).expanduser().is_dir():
             _fail(path, f"arm.{key}", arm[key], "directory not found")
-    if "extrinsics" in camera:
-        ext = Path(str(camera["extrinsics"]))
-        ext = ext if ext.is_absolute() else path.parent.parent / ext
-        if not ext.is_file():
-            _fail(path, "camera.extrinsics", camera["extrinsics"], "file not found")
+    for key in ("max_step_deg", "hold_s"):
+        if key in arm and (not isinstance(arm[key], (int, float)) or arm[key] <= 0):
+            _fail(path, f"arm.{key}", arm[key], "must be a positive number")
+    # camera.extrinsics is checked when the camera connects: a missing file there is one of the
+    # things `run` lists as missing (it comes from calibration), not a malformed map.
 
     energy = doc.get("energy", "rapl-psys")
     if energy not in ENERGY_SOURCES:

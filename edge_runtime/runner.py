@@ -40,17 +40,8 @@ class HardwareUnavailable(RuntimeError):
     """A backend named in the device map cannot be used on this machine."""
 
 
-def _check_backends(dmap) -> None:
-    missing = []
-    if dmap.arm["backend"] != "sim":
-        missing.append(
-            f"arm backend {dmap.arm['backend']!r} (port {dmap.arm.get('port', '?')}) is not available "
-            "in this build; use arm.backend: sim"
-        )
-    if dmap.camera["backend"] != "sim":
-        missing.append(f"camera backend {dmap.camera['backend']!r} is not available in this build")
-    if missing:
-        raise HardwareUnavailable("; ".join(missing))
+def _is_real(dmap) -> bool:
+    return dmap.arm["backend"] != "sim" or dmap.camera["backend"] != "sim"
 
 
 def _release_heap() -> None:
@@ -411,6 +402,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="edge-runtime run", description=__doc__)
     p.add_argument("--device-map", type=Path, default=DEVICE_MAPS_DIR / "sim.yaml")
     p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--episode-s", type=float, default=30.0, help="real rig: seconds per episode")
     p.add_argument("--no-realtime", action="store_true", help="run as fast as possible (sim time only)")
     p.add_argument("--port", type=int, help="status server port (default from the device map; 0: any free)")
     p.add_argument("--host", help="status server host (default 127.0.0.1)")
@@ -423,15 +415,23 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         dmap = load_device_map(args.device_map)
-        _check_backends(dmap)
-    except (DeviceMapError, HardwareUnavailable) as exc:
+    except DeviceMapError as exc:
         print(f"edge-runtime run: {exc}", file=sys.stderr)
         return 2
     args.log_dir.mkdir(parents=True, exist_ok=True)
     run = Run(dmap, args.episodes, not args.no_realtime, args.seed, args.log_dir)
+    rig = None
     try:
         lines = run.describe_devices()
-        run.load_policy()
+        if _is_real(dmap):
+            from .real_rig import RigUnavailable, open_rig
+
+            try:
+                rig = open_rig(run)
+            except RigUnavailable as exc:
+                raise HardwareUnavailable(str(exc)) from None
+        else:
+            run.load_policy()
     except HardwareUnavailable as exc:
         print(f"edge-runtime run: {exc}", file=sys.stderr)
         return 2
@@ -478,11 +478,23 @@ def main(argv: list[str] | None = None) -> int:
             if run.stop_event.is_set():
                 break
             current["ep"] = k + 1
-            run.run_episode(k)
+            if rig is None:
+                run.run_episode(k)
+            else:
+                from .real_rig import run_real_episode
+
+                run_real_episode(run, rig, k, round(args.episode_s * dmap.rate_hz))
     except KeyboardInterrupt:
         run.request_exit()
         code = 130
+    except Exception as exc:  # an arm fault (torque is already off) or a camera that stopped
+        if rig is None:
+            raise
+        print(f"\nedge-runtime run: {type(exc).__name__}: {exc}", file=sys.stderr)
+        code = 1
     finally:
+        if rig is not None:
+            rig.close()
         done.set()
         reporter.join(timeout=1.0)
         if meter is not None:

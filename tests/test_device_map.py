@@ -62,6 +62,16 @@ def test_missing_and_unparsable_files(tmp_path):
     bad.write_text("workloads: [")
     with pytest.raises(DeviceMapError, match="not valid YAML"):
         load_device_map(bad)
-    bad.write_text(SIM.replace("backend: sim\nenergy", "backend: sim\n  extrinsics: missing.yaml\nenergy"))
-    with pytest.raises(DeviceMapError, match=r"camera.extrinsics.*file not found"):
+    bad.write_text(SIM.replace("backend: sim\nenergy", "backend: sim\n  resolution: 4k\nenergy"))
+    with pytest.raises(DeviceMapError, match=r"camera.resolution.*unknown key"):
         load_device_map(bad)
+
+
+def test_real_rig_keys_are_validated(tmp_path):
+    rig = load_device_map(DEVICE_MAPS_DIR / "so101-d455.yaml")
+    assert rig.arm["max_step_deg"] == 4.0 and rig.camera["wrist"] == "/dev/video4"
+    text = (DEVICE_MAPS_DIR / "so101-d455.yaml").read_text().replace("max_step_deg: 4.0", "max_step_deg: -1")
+    path = tmp_path / "rig.yaml"
+    path.write_text(text)
+    with pytest.raises(DeviceMapError, match=r"arm.max_step_deg.*positive"):
+        load_device_map(path)

@@ -23,10 +23,22 @@ def test_run_two_episodes_no_realtime(tmp_path, capsys):
     assert len(log["true"]) == len(log["estimated"]) == 160
 
 
-def test_real_rig_map_without_hardware_exits_2(capsys):
-    assert main(["run", "--device-map", "device_maps/so101-d455.yaml"]) == 2
+def test_real_rig_map_without_hardware_exits_2_naming_every_missing_part(capsys):
+    assert main(["run", "--device-map", "device_maps/so101-d455.yaml", "--no-server"]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in captured.err
+    line = err[0]
+    assert "arm:" in line and "/dev/ttyACM0" in line and "my_so101_follower.json" in line
+    assert "camera:" in line and "serial 000000000000" in line
+    assert "d455_extrinsics.yaml" in line and "/dev/video4" in line
+    assert "detector:" in line and "pi0.5 policy:" in line
+
+
+def test_calibrate_without_hardware_exits_2(capsys):
+    assert main(["calibrate", "extrinsics"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "arm backend 'so101'" in err[0] and "/dev/ttyACM0" in err[0]
+    assert len(err) == 1 and "/dev/ttyACM0" in err[0] and "no RealSense with serial" in err[0]
 
 
 def test_bad_arguments_exit_2(tmp_path, capsys):

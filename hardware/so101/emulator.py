@@ -33,7 +33,7 @@ STS3215_MODEL = 777
 # Register addresses (STS/SMS series control table, as lerobot's feetech tables name them).
 FIRMWARE_MAJOR, FIRMWARE_MINOR, MODEL_NUMBER, ID = 0, 1, 3, 5
 MIN_LIMIT, MAX_LIMIT, HOMING_OFFSET = 9, 11, 31
-TORQUE_ENABLE, GOAL_POSITION, LOCK, PRESENT_POSITION, MOVING = 40, 42, 55, 56, 66
+TORQUE_ENABLE, GOAL_POSITION, LOCK, PRESENT_POSITION, STATUS, MOVING = 40, 42, 55, 56, 65, 66
 ERROR_OVERLOAD = 0x20
 
 
@@ -101,8 +101,11 @@ class Servo:
             target = min(max(self.word(GOAL_POSITION), lo), hi) + self.homing
             delta = target - self.actual
             self.actual += max(-self.speed * dt, min(self.speed * dt, delta))
-        self.regs[MOVING] = int(self.regs[TORQUE_ENABLE] and abs(self.word(GOAL_POSITION) + self.homing - self.actual) > 1)
+        self.regs[MOVING] = int(
+            self.regs[TORQUE_ENABLE] and abs(self.word(GOAL_POSITION) + self.homing - self.actual) > 1
+        )
         self._set_word(PRESENT_POSITION, (round(self.actual) - self.homing) % 4096)
+        self.regs[STATUS] = self.fault.error_status  # the firmware latches its error bits here too
 
     def write(self, addr: int, data: bytes) -> None:
         self.regs[addr : addr + len(data)] = data
@@ -111,10 +114,13 @@ class Servo:
 class FeetechEmulator:
     """Servos with the given ids on a pty; `port` is the path to open. Use as a context manager."""
 
-    def __init__(self, ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6), start: dict[int, int] | None = None) -> None:
+    def __init__(
+        self, ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6), start: dict[int, int] | None = None
+    ) -> None:
         self.servos = {i: Servo(i) for i in ids}
-        for i, counts in (start or {}).items():
+        for i, counts in (start or {}).items():  # power-up: the goal register reads the position
             self.servos[i].actual = float(counts)
+            self.servos[i]._set_word(GOAL_POSITION, counts)
             self.servos[i].step()
         self.goals: list[GoalRecord] = []
         self.torque_log: list[tuple[float, int, int]] = []  # (t, id, Torque_Enable value)
@@ -159,6 +165,12 @@ class FeetechEmulator:
             s = self.servos[servo_id]
             s.step()
             return s.word(PRESENT_POSITION)
+
+    def move_by_hand(self, servo_id: int, counts: int) -> None:
+        """Torque off, someone moves the joint: the position changes, the goal register does not."""
+        with self._lock:
+            self.servos[servo_id].actual = float(counts)
+            self.servos[servo_id].step()
 
     def torque(self, servo_id: int) -> int:
         with self._lock:

@@ -39,7 +39,8 @@ class CommandGuard:
         ]
         if outside:
             raise ArmFault(
-                "joints outside their limits at connect: " + "; ".join(outside)
+                "joints outside their limits at connect: "
+                + "; ".join(outside)
                 + ". Move them inside by hand with torque off, then connect again."
             )
         self.last = measured.copy()

@@ -1,0 +1,182 @@
+"""`edge-runtime run` on the real rig: the SO-101 follower, the external D455, a wrist camera.
+
+Opening the rig tries every part the device map names (arm, camera, wrist camera, detector,
+pi0.5 export) and, if any is missing, releases what did open (torque off) and reports all of them
+on one line; `run` then exits 2. An episode: the namer names the hazard, Grounding DINO boxes it
+in the D455's color image, the aligned depth inside the box gives its ellipsoid, and the flow
+tracker carries it at the flow cadence while pi0.5 drives the arm through the shield.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hardware.calibration.extrinsics import ExtrinsicsError
+from hardware.opencv_camera import ColorCameraUnavailable, OpenCVColorCamera
+from hardware.realsense.d455 import CameraUnavailable, D455Camera, D455Config
+from hardware.so101.arm import ArmUnavailable, SO101Arm, SO101Config
+from hardware.so101.safety import ArmFault
+
+from .scheduler import ControlLoop, LoopConfig
+
+
+class RigUnavailable(RuntimeError):
+    pass
+
+
+def _path(dmap, value) -> Path:
+    p = Path(str(value)).expanduser()
+    return p if p.is_absolute() else dmap.path.parent.parent / p
+
+
+def arm_config(dmap) -> SO101Config:
+    a = dmap.arm
+    kwargs = {k: a[k] for k in ("max_step_deg", "hold_s", "io_timeout_ms") if k in a}
+    return SO101Config(
+        port=str(a.get("port", "/dev/ttyACM0")),
+        id=str(a.get("id", "my_so101_follower")),
+        calibration_dir=_path(dmap, a["calibration_dir"]) if a.get("calibration_dir") else None,
+        **kwargs,
+    )
+
+
+def camera_config(dmap) -> D455Config:
+    c = dmap.camera
+    if not c.get("serial") or not c.get("extrinsics"):
+        raise RigUnavailable(f"{dmap.path}: camera.serial and camera.extrinsics are required for the D455")
+    kwargs = {k: c[k] for k in ("width", "height", "fps", "timeout_ms", "hold_s") if k in c}
+    return D455Config(serial=str(c["serial"]), extrinsics=_path(dmap, c["extrinsics"]), **kwargs)
+
+
+@dataclass
+class Rig:
+    arm: SO101Arm | None = None
+    camera: D455Camera | None = None
+    wrist: OpenCVColorCamera | None = None
+    detector: object | None = None
+
+    def close(self) -> None:
+        for part in (self.wrist, self.camera, self.arm):
+            if part is not None:
+                try:
+                    part.disconnect()
+                except Exception:
+                    pass
+
+
+def open_rig(run) -> Rig:
+    """Connect every part; RigUnavailable lists everything that is missing, on one line."""
+    from .perception.grounding_dino import DetectorUnavailable, GroundingDinoDetector
+
+    dmap, rig, problems = run.dmap, Rig(), []
+    if dmap.arm["backend"] != "so101" or dmap.camera["backend"] != "d455":
+        raise RigUnavailable("the real rig needs arm.backend: so101 and camera.backend: d455 together")
+    try:
+        arm = SO101Arm(arm_config(dmap))
+        arm.connect()
+        rig.arm = arm
+    except (ArmUnavailable, ArmFault) as exc:
+        problems.append(f"arm: {exc}")
+    try:
+        cam = D455Camera(camera_config(dmap))
+        cam.connect()
+        rig.camera = cam
+    except (CameraUnavailable, ExtrinsicsError, RigUnavailable) as exc:
+        problems.append(f"camera: {exc}")
+    if dmap.camera.get("wrist") is not None:
+        try:
+            wrist = OpenCVColorCamera(dmap.camera["wrist"])
+            wrist.connect()
+            rig.wrist = wrist
+        except ColorCameraUnavailable as exc:
+            problems.append(str(exc))
+    det = dmap.workloads.get("detector")
+    if det is None or not det.options.get("model_dir"):
+        problems.append(
+            "detector: the real rig needs workloads.detector.options.model_dir (a Grounding DINO export)"
+        )
+    else:
+        try:
+            rig.detector = GroundingDinoDetector(_path(dmap, det.options["model_dir"]), det.device)
+        except DetectorUnavailable as exc:
+            problems.append(str(exc))
+    if dmap.workloads["policy"].options.get("kind", "scripted") != "pi05":
+        problems.append(
+            "policy: the scripted policy only runs in simulation; set workloads.policy.options.kind: pi05"
+        )
+    else:
+        try:
+            run.load_policy()
+        except Exception as exc:
+            problems.append(str(exc))
+    if problems:
+        rig.close()
+        raise RigUnavailable("; ".join(problems))
+    return rig
+
+
+def run_real_episode(run, rig: Rig, index: int, steps: int) -> dict:
+    """One episode on the rig; the arm holds its last safe command at the end."""
+    from .perception.detector import select
+    from .perception.fit import fit_hazard
+    from .perception.flow import FlowTracker
+    from .perception.namer import ConfiguredNamer, VlmNamer
+    from .policy.pi05.joint_policy import Pi05JointPolicy
+
+    w = run.dmap.workloads
+    namer_opts = w["namer"].options if "namer" in w else {}
+    frame = rig.camera.read()
+    t0 = time.perf_counter()
+    if namer_opts.get("model_dir"):
+        namer = VlmNamer(
+            _path(run.dmap, namer_opts["model_dir"]), w["namer"].device, namer_opts.get("candidates")
+        )
+    else:
+        namer = ConfiguredNamer(namer_opts.get("phrase", "hazard"), namer_opts.get("candidates"))
+    phrase = namer.name_hazard(w["policy"].options.get("task", ""), frame.color)
+    run.tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
+    t0 = time.perf_counter()
+    det = select(rig.detector.detect(frame.color, phrase))
+    run.tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
+    if det is None:
+        run.tel.event("fault", "perception", f"no detection of {phrase!r} at reset; the arm holds")
+        return {"episode": index, "steps": 0, "hazard": None}
+    tracker = FlowTracker()
+    tracker.reset(frame, fit_hazard([(frame, det)]).ellipsoid)
+    latest = {"rgb": frame.color}
+
+    def hazard_source():
+        f = rig.camera.read()
+        latest["rgb"] = f.color  # the policy reads this copy: one consumer of the D455 stream
+        r = tracker.update(f)
+        if not r.accepted:
+            run.tel.event("flow_hold", "flow", r.reason)
+        return tracker.ellipsoid(), r.velocity
+
+    def images() -> list[np.ndarray]:
+        return [latest["rgb"]] + ([rig.wrist.read()] if rig.wrist is not None else [])
+
+    kin = run.shield.kin
+    policy = Pi05JointPolicy(run.pi05, w["policy"].options["task"], images, (kin.lower, kin.upper))
+    flow = w.get("flow")
+    cfg = LoopConfig(
+        period=run.dmap.period,
+        realtime=True,
+        hazard_stride=flow.cadence.stride if flow and flow.cadence.kind == "stride" else 1,
+    )
+    run.loop = ControlLoop(rig.arm, run.shield, policy, hazard_source, run.tel, cfg, worker=run.worker)
+    run.loop.paused = run.halted
+    try:
+        run.loop.run(steps)
+    finally:
+        try:
+            run.loop.hold()
+        except ArmFault:
+            pass
+        run.loop.close()
+    run.tel.count("episodes")
+    return {"episode": index, "steps": run.loop.steps_done, "hazard": phrase}

@@ -1,0 +1,284 @@
+"""The physical SO-101 follower through lerobot's FeetechMotorsBus (feetech-servo-sdk underneath).
+
+Units and names are lerobot's: "<motor>.pos", degrees for the five arm joints (degrees mode, zero
+at the middle of the calibrated range, which is also the zero of `so101_new_calib.xml`), 0..100
+for the gripper. Calibration is lerobot's JSON file for this arm's id, in lerobot's directory
+(`$HF_LEROBOT_CALIBRATION/robots/so101_follower/<id>.json`, by default under
+~/.cache/huggingface/lerobot/calibration), or the directory given as `calibration_dir`.
+
+Around the bus sits our own safety layer (`safety.py`), whatever the policy and the shield do:
+- every goal is inside the model's joint limits (less a margin) and within `max_step_deg` of the
+  previous goal; the first is anchored at the position measured at connect;
+- the bus timeout is short (`io_timeout_ms`). A read that fails returns the last good observation
+  and the arm holds (no new goal is sent; the servos keep their last one) until failures last
+  `hold_s`; then torque goes off on every servo that answers and `ArmFault` is raised;
+- every `status_every` reads the servos' Status registers are read; an error bit (voltage, sensor,
+  temperature, current, overload) turns torque off and raises `ArmFault`;
+- torque goes off on disconnect, also when the context manager exits on an exception.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hardware.arm import ARM_KEYS, GRIPPER_KEY
+from hardware.descriptions import SO101_ARM_JOINTS, SO101_GRIPPER_JOINT, so101_mjcf
+
+from .safety import ArmFault, CommandGuard, CommWatchdog
+
+log = logging.getLogger(__name__)
+MOTOR_NAMES = (*SO101_ARM_JOINTS, SO101_GRIPPER_JOINT)
+STATUS_BITS = {0: "voltage", 1: "sensor", 2: "temperature", 3: "current", 5: "overload"}
+
+
+class ArmUnavailable(RuntimeError):
+    """The arm cannot be reached or is not set up (port, lerobot, calibration)."""
+
+
+@dataclass(frozen=True)
+class SO101Config:
+    port: str
+    id: str = "my_so101_follower"
+    calibration_dir: Path | None = None
+    max_step_deg: float = 4.0  # per command: 80 deg/s at 20 Hz
+    gripper_max_step: float = 10.0  # per command, 0..100 units
+    limit_margin_deg: float = 2.0
+    io_timeout_ms: int = 20
+    hold_s: float = 0.25
+    status_every: int = 10
+
+
+def lerobot_calibration_dir() -> Path:
+    """Where lerobot keeps SO-101 follower calibrations (it honours $HF_LEROBOT_CALIBRATION)."""
+    base = os.environ.get("HF_LEROBOT_CALIBRATION")
+    if base is None:
+        home = (
+            os.environ.get("HF_LEROBOT_HOME")
+            or Path(os.environ.get("HF_HOME", Path.home() / ".cache" / "huggingface")) / "lerobot"
+        )
+        base = Path(home) / "calibration"
+    return Path(base).expanduser() / "robots" / "so101_follower"
+
+
+def load_calibration(path: Path) -> dict:
+    """lerobot's calibration JSON -> {motor: MotorCalibration}; errors name the file and the key."""
+    from lerobot.motors import MotorCalibration
+
+    if not path.is_file():
+        raise ArmUnavailable(
+            f"no SO-101 calibration at {path}: run `lerobot-calibrate --robot.type=so101_follower "
+            f"--robot.port=<port> --robot.id={path.stem}` first (or set arm.calibration_dir)"
+        )
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ArmUnavailable(f"{path}: not JSON ({exc})") from None
+    out = {}
+    for motor in MOTOR_NAMES:
+        entry = raw.get(motor)
+        if not isinstance(entry, dict):
+            raise ArmUnavailable(f"{path}: key {motor!r} missing")
+        try:
+            out[motor] = MotorCalibration(
+                **{k: int(entry[k]) for k in ("id", "drive_mode", "homing_offset", "range_min", "range_max")}
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ArmUnavailable(f"{path}: {motor}: {exc!r}") from None
+    return out
+
+
+def model_limits_deg(margin: float) -> tuple[np.ndarray, np.ndarray]:
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_path(str(so101_mjcf()))
+    rng = np.array([model.jnt_range[model.joint(j).id] for j in SO101_ARM_JOINTS])
+    return np.degrees(rng[:, 0]) + margin, np.degrees(rng[:, 1]) - margin
+
+
+class SO101Arm:
+    """lerobot-shaped arm: connect, get_observation, send_action, disconnect; a context manager."""
+
+    name = "so101"
+
+    def __init__(self, config: SO101Config, limits_deg: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        self.config = config
+        lo, hi = limits_deg if limits_deg is not None else model_limits_deg(config.limit_margin_deg)
+        lo, hi = np.append(lo, 0.0), np.append(hi, 100.0)
+        step = np.append(np.full(len(SO101_ARM_JOINTS), config.max_step_deg), config.gripper_max_step)
+        self.guard = CommandGuard(list(MOTOR_NAMES), lo, hi, step)
+        self.watchdog = CommWatchdog(config.hold_s)
+        self.bus = None
+        self._last_obs: dict[str, float] | None = None
+        self._reads = 0
+        self.faulted: str | None = None
+        self.passive = False
+
+    @property
+    def calibration_path(self) -> Path:
+        return (self.config.calibration_dir or lerobot_calibration_dir()) / f"{self.config.id}.json"
+
+    @property
+    def is_connected(self) -> bool:
+        return self.bus is not None
+
+    def __enter__(self) -> SO101Arm:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.disconnect()
+
+    def connect(self, torque: bool = True) -> None:
+        """Open the bus and take control; `torque=False` only reads (calibration by hand)."""
+        problems = []
+        try:
+            from lerobot.motors import Motor, MotorNormMode
+            from lerobot.motors.feetech import FeetechMotorsBus, OperatingMode
+        except ImportError as exc:
+            problems.append(
+                f"lerobot's Feetech bus is not installed ({exc}): pip install 'edge-runtime[robot]'"
+            )
+        if not Path(self.config.port).exists():
+            problems.append(f"serial port {self.config.port} does not exist (is the arm's USB plugged in?)")
+        calibration = None
+        try:
+            calibration = load_calibration(self.calibration_path)
+        except (ArmUnavailable, ImportError) as exc:
+            problems.append(str(exc))
+        if problems:
+            raise ArmUnavailable("; ".join(problems))
+        motors = {
+            m: Motor(
+                i + 1,
+                "sts3215",
+                MotorNormMode.RANGE_0_100 if m == SO101_GRIPPER_JOINT else MotorNormMode.DEGREES,
+            )
+            for i, m in enumerate(MOTOR_NAMES)
+        }
+        bus = FeetechMotorsBus(self.config.port, motors, calibration)
+        try:
+            bus.connect()
+        except (ConnectionError, OSError, RuntimeError) as exc:
+            raise ArmUnavailable(
+                f"SO-101 on {self.config.port}: {str(exc).strip().splitlines()[0]}"
+            ) from None
+        self.bus = bus
+        try:
+            bus.set_timeout(self.config.io_timeout_ms)
+            if not bus.is_calibrated:
+                bus.write_calibration(calibration)  # the file is the reference, as lerobot's follower does
+            # Not lerobot's `torque_disabled()`: it turns torque back on with whatever goal the servos
+            # hold, and an arm moved by hand since then would jump there. The goal is set first.
+            bus.disable_torque()
+            bus.configure_motors()
+            for motor in MOTOR_NAMES:
+                bus.write("Operating_Mode", motor, OperatingMode.POSITION.value)
+                bus.write("P_Coefficient", motor, 16)
+                bus.write("I_Coefficient", motor, 0)
+                bus.write("D_Coefficient", motor, 32)
+            bus.write("Max_Torque_Limit", SO101_GRIPPER_JOINT, 500)
+            bus.write("Protection_Current", SO101_GRIPPER_JOINT, 250)
+            bus.write("Overload_Torque", SO101_GRIPPER_JOINT, 25)
+            present = bus.sync_read("Present_Position")
+            self.passive = not torque
+            if torque:
+                self.guard.start(np.array([present[m] for m in MOTOR_NAMES]))
+                bus.sync_write("Goal_Position", present)  # hold where it stands when torque comes on
+                bus.enable_torque()
+        except ArmFault:
+            self._torque_off()
+            raise
+        except (ConnectionError, OSError, RuntimeError) as exc:
+            self._torque_off()
+            raise ArmUnavailable(f"SO-101 on {self.config.port}: setup failed: {exc}") from None
+        self._last_obs = self._as_obs(present)
+        self.watchdog.ok()
+
+    @staticmethod
+    def _as_obs(values: dict[str, float]) -> dict[str, float]:
+        return {f"{m}.pos": float(values[m]) for m in MOTOR_NAMES}
+
+    def _torque_off(self) -> None:
+        if self.bus is None:
+            return
+        for motor in MOTOR_NAMES:  # one by one: a dead servo must not keep the others powered
+            try:
+                self.bus.write("Torque_Enable", motor, 0)
+            except Exception as exc:
+                log.warning("torque off failed on %s: %s", motor, exc)
+
+    def _trip(self, why: str) -> None:
+        self.faulted = why
+        self._torque_off()
+        raise ArmFault(f"SO-101 on {self.config.port}: {why}; torque is off")
+
+    def get_observation(self) -> dict[str, float]:
+        if self.bus is None:
+            raise ArmUnavailable("SO-101 is not connected")
+        if self.faulted:
+            raise ArmFault(f"SO-101 faulted earlier: {self.faulted}")
+        self._reads += 1
+        try:
+            present = self.bus.sync_read("Present_Position")
+            if self.config.status_every and self._reads % self.config.status_every == 0:
+                self._check_status()
+        except (ConnectionError, OSError) as exc:
+            if self.watchdog.failed(str(exc).strip()):
+                self._trip(f"no answer for {self.config.hold_s:.2f} s ({self.watchdog.last_error})")
+            return dict(self._last_obs)  # stale: the arm holds meanwhile
+        self.watchdog.ok()
+        self._last_obs = self._as_obs(present)
+        return dict(self._last_obs)
+
+    def _check_status(self) -> None:
+        status = self.bus.sync_read("Status", normalize=False)
+        bad = {m: v for m, v in status.items() if v & sum(1 << b for b in STATUS_BITS)}
+        if bad:
+            text = ", ".join(
+                f"{m}: {'+'.join(n for b, n in STATUS_BITS.items() if v & (1 << b))}" for m, v in bad.items()
+            )
+            self._trip(f"servo error status ({text})")
+
+    def send_action(self, action: dict[str, float]) -> dict[str, float]:
+        """Send the guarded goal; returns what was sent (lerobot's convention). Holds while failing."""
+        if self.bus is None:
+            raise ArmUnavailable("SO-101 is not connected")
+        if self.faulted:
+            raise ArmFault(f"SO-101 faulted earlier: {self.faulted}")
+        if self.passive:
+            raise ArmUnavailable("SO-101 was connected with torque off (read only)")
+        previous = self.guard.last.copy()
+        requested = previous.copy()
+        keys = [*ARM_KEYS, GRIPPER_KEY]
+        for i, key in enumerate(keys):
+            if key in action:
+                requested[i] = float(action[key])
+        if self.watchdog.holding:
+            return {k: float(v) for k, v in zip(keys, previous, strict=True)}
+        goal = self.guard.apply(requested)
+        try:
+            self.bus.sync_write(
+                "Goal_Position", {m: float(g) for m, g in zip(MOTOR_NAMES, goal, strict=True)}
+            )
+        except (ConnectionError, OSError) as exc:
+            self.guard.last = previous
+            if self.watchdog.failed(str(exc)):
+                self._trip(f"writes failing for {self.config.hold_s:.2f} s ({exc})")
+            return {k: float(v) for k, v in zip(keys, previous, strict=True)}
+        return {k: float(v) for k, v in zip(keys, goal, strict=True)}
+
+    def disconnect(self) -> None:
+        if self.bus is None:
+            return
+        self._torque_off()
+        try:
+            self.bus.disconnect(disable_torque=False)
+        except Exception as exc:
+            log.warning("closing %s: %s", self.config.port, exc)
+        self.bus = None
