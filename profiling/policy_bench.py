@@ -95,36 +95,37 @@ def run(
 ) -> tuple[dict, object]:
     from edge_runtime.policy.pi05.runtime import Pi05Runtime
 
-    results, runtimes, samples = {}, {}, {}
-    for config in configs:
-        steps = SERVING_CONFIGS[config]["steps"]
+    results, runtimes, inputs, timings = {}, {}, {}, {}
+    for config in configs:  # compile one by one, so each one's resident memory is its own
         directory = _export_dir(config, "f32", seed, arch)
         rss0 = _rss_mib()
-        rt = Pi05Runtime(directory, device=device, steps=steps)
-        inputs = _inputs(rt, seed)
+        rt = Pi05Runtime(directory, device=device, steps=SERVING_CONFIGS[config]["steps"])
+        inputs[config] = _inputs(rt, seed)
         for _ in range(WARMUP):
-            rt.sample(*inputs)
-        rss1 = _rss_mib()
-        timings = []
-        for i in range(n):
-            timings.append(rt.sample(*inputs).timing)
-            progress(i + 1, n, f"policy ({config})")
-        parts = {
-            k: _pct([getattr(t, f"{k}_ms") for t in timings]) for k in ("call", "encode", "cache", "loop")
-        }
+            rt.sample(*inputs[config])
+        runtimes[config], timings[config] = rt, []
         results[config] = {
             **SERVING_CONFIGS[config],
             "prefix_len": rt.manifest["prefix_len"],
-            **parts,
             "weights_bytes": rt.weight_bytes,
             "kv_cache_bytes": rt.kv_cache_bytes,
-            "compiled_rss_mib": round(rss1 - rss0, 1),
+            "compiled_rss_mib": round(_rss_mib() - rss0, 1),
             "compile_s": round(rt.compile_s, 2),
         }
-        samples[config] = [t.call_ms for t in timings]
-        runtimes.clear()  # only the last configuration stays compiled (for the energy figure)
-        runtimes[config] = rt
-        del rt
+    # Interleaved calls: a slow spell of a shared machine hits every configuration alike, so the
+    # ratio between them is not an artefact of which one ran first.
+    for i in range(n):
+        for config in configs:
+            timings[config].append(runtimes[config].sample(*inputs[config]).timing)
+        progress(i + 1, n, "policy (" + ", ".join(configs) + ")")
+    samples = {}
+    for config in configs:
+        ts = timings[config]
+        for k in ("call", "encode", "cache", "loop"):
+            results[config][k] = _pct([getattr(t, f"{k}_ms") for t in ts])
+        samples[config] = [t.call_ms for t in ts]
+    for config in configs[:-1]:
+        del runtimes[config]  # only the last configuration stays compiled (for the energy figure)
     last = configs[-1]
     out = {
         "workload": "policy",
@@ -141,14 +142,11 @@ def run(
     # Numerics with the inference precision pinned to f32 (the CPU default here is bf16).
     pin = None if device.startswith("NPU") else "f32"
     exact = {c: Pi05Runtime(_export_dir(c, "f32", seed, arch), device=device, precision=pin) for c in configs}
-    # (compiled after the timing, so the timed calls ran with nothing else resident)
     base = exact[last]
-    inputs = _inputs(base, seed)
+    same = _inputs(base, seed)
     out["numerics_precision"] = pin or "device default"
     out["flow_steps"] = {
-        "rel_diff_5_vs_10": _rel(
-            base.sample(*inputs, steps=5).actions, base.sample(*inputs, steps=10).actions
-        ),
+        "rel_diff_5_vs_10": _rel(base.sample(*same, steps=5).actions, base.sample(*same, steps=10).actions),
         "shape": last,
     }
     if "released" in exact and "deployed" in exact:
@@ -162,8 +160,7 @@ def run(
     out["weights"] = _weights(last, seed, device, pin, arch)
     out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     rt = runtimes[last]
-    timed_inputs = _inputs(rt, seed)
-    return out, lambda: rt.sample(*timed_inputs)
+    return out, lambda: rt.sample(*inputs[last])
 
 
 def _weights(config: str, seed: int, device: str, precision: str | None, arch: str) -> dict:
