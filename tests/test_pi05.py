@@ -263,77 +263,29 @@ def test_checkpoint_loads_strictly_and_mismatches_are_listed(tmp_path, tiny_mode
         ckpt.load_checkpoint(tmp_path / "ok")
 
 
+def _cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", *args], capture_output=True, text=True, cwd=ROOT, env=env, timeout=600
+    )
+
+
 def test_export_cli_random_config_writes_a_manifest(tmp_path):
     out = tmp_path / "exp"
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "edge_runtime.cli",
-            "export",
-            "pi05",
-            "--random-config",
-            "tiny",
-            "--serving",
-            "released",
-            "--text-tokens",
-            "20",
-            "--weights",
-            "f16",
-            "--out",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-    )
+    args = "--random-config tiny --serving released --text-tokens 20 --weights f16 --out"
+    done = _cli("edge_runtime.cli", "export", "pi05", *args.split(), str(out))
     assert done.returncode == 0, done.stderr
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["shape"] == {"cameras": 3, "text_tokens": 20, "chunk_size": TINY.chunk_size}
     assert manifest["prefix_len"] == 3 * TINY.vision.patches + 20 and manifest["weights"] == "f16"
     assert manifest["graphs"]["cache"]["inputs"]["prefix"] == [1, manifest["prefix_len"], TINY.vlm.width]
-    bad = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "edge_runtime.cli",
-            "export",
-            "pi05",
-            "--random-config",
-            "huge",
-            "--out",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-    )
+    bad = _cli("edge_runtime.cli", "export", "pi05", "--random-config", "huge", "--out", str(out))
     assert bad.returncode == 2 and "unknown random config 'huge'" in bad.stderr
 
 
 def test_profile_policy_configs_reports_breakdown_speedup_and_memory(tmp_path):
     env = {**os.environ, "EDGE_RUNTIME_CACHE": str(tmp_path)}
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "profiling.profile",
-            "--workload",
-            "policy",
-            "--policy-config",
-            "released,deployed",
-            "--policy-arch",
-            "tiny",
-            "--policy-calls",
-            "4",
-            "--json",
-        ],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        env=env,
-        timeout=600,
-    )
+    args = "--workload policy --policy-config released,deployed --policy-arch tiny --policy-calls 4 --json"
+    done = _cli("profiling.profile", *args.split(), env=env)
     assert done.returncode == 0, done.stderr[-3000:]
     r = json.loads(done.stdout)
     assert set(r["configs"]) == {"released", "deployed"} and r["speedup"] > 0
