@@ -331,3 +331,21 @@ def test_run_drives_the_sim_arm_with_pi05(tmp_path, exports, capsys):
     assert main(["run", "--device-map", str(missing), "--episodes", "1", "--no-server"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no such export directory" in err[0]
+
+
+def test_the_runtime_side_never_imports_torch(exports):
+    """The loop process: pi0.5 runtime, joint policy, scheduler, runner. Torch stays out of it."""
+    code = (
+        "import sys, numpy as np\n"
+        "import edge_runtime.runner, edge_runtime.scheduler\n"
+        "from edge_runtime.policy.pi05.joint_policy import Pi05JointPolicy\n"
+        "from edge_runtime.policy.pi05.runtime import Pi05Runtime\n"
+        f"rt = Pi05Runtime({str(exports['deployed'])!r})\n"
+        "img = np.zeros((48, 64, 3), np.uint8)\n"
+        "p = Pi05JointPolicy(rt, 'pick', lambda: [img], (-np.ones(5), np.ones(5)))\n"
+        "assert p(np.zeros(5)).actions.shape == (10, 5)\n"
+        "print('torch' in sys.modules)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "False"

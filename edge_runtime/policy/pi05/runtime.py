@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +30,7 @@ class Pi05Observation:
     images: list[np.ndarray]  # HxWx3 uint8 RGB, one per real camera, in the export's camera order
     state: np.ndarray  # normalized to [-1, 1] (the checkpoint's normalizer runs before this)
     task: str
-    noise: np.ndarray | None = field(default=None)  # (chunk, max_action_dim); drawn when None
+    noise: np.ndarray | None = None  # (chunk, max_action_dim); drawn when None
 
 
 def read_manifest(directory: Path) -> dict:
