@@ -28,9 +28,9 @@ from hardware.realsense.d455 import (  # noqa: E402
 W, H = 64, 48
 
 
-def _intr(fx=50.0):
+def _intr(fx=50.0, width=W, height=H):
     i = rs.intrinsics()
-    i.width, i.height, i.fx, i.fy, i.ppx, i.ppy = W, H, fx, fx, 32.0, 24.0
+    i.width, i.height, i.fx, i.fy, i.ppx, i.ppy = width, height, fx, fx, width / 2, height / 2
     i.model, i.coeffs = rs.distortion.none, [0.0] * 5
     return i
 
@@ -38,7 +38,8 @@ def _intr(fx=50.0):
 class SoftwareD455:
     """Depth (Z16, 1 mm units) and color (RGB8) sensors, 6 cm apart along x, into a syncer."""
 
-    def __init__(self, baseline=0.06):
+    def __init__(self, baseline=0.06, width=W, height=H, fx=50.0):
+        self.width, self.height, self.fx = width, height, fx
         self.dev = rs.software_device()
         self.depth_s, self.color_s = self.dev.add_sensor("Depth"), self.dev.add_sensor("Color")
         self.dprof = self.depth_s.add_video_stream(self._stream(rs.stream.depth, 0, 2, rs.format.z16))
@@ -55,11 +56,10 @@ class SoftwareD455:
         self.color_s.start(self.sync)
         self.n = 0
 
-    @staticmethod
-    def _stream(kind, uid, bpp, fmt):
+    def _stream(self, kind, uid, bpp, fmt):
         s = rs.video_stream()
-        s.type, s.index, s.uid, s.width, s.height, s.fps, s.bpp, s.fmt = kind, 0, uid, W, H, 30, bpp, fmt
-        s.intrinsics = _intr()
+        s.type, s.index, s.uid, s.fps, s.bpp, s.fmt = kind, 0, uid, 30, bpp, fmt
+        s.width, s.height, s.intrinsics = self.width, self.height, _intr(self.fx, self.width, self.height)
         return s
 
     def push(self, depth_mm: np.ndarray, color: np.ndarray) -> None:
@@ -69,7 +69,7 @@ class SoftwareD455:
             (self.color_s, self.cprof, color, 3),
         ):
             f = rs.software_video_frame()
-            f.pixels, f.bpp, f.stride = data, bpp, W * bpp
+            f.pixels, f.bpp, f.stride = data, bpp, self.width * bpp
             f.timestamp, f.domain, f.frame_number = (
                 1000.0 * self.n / 30,
                 rs.timestamp_domain.hardware_clock,

@@ -60,8 +60,7 @@ def tiny_model():
     return random_model("tiny", seed=3)
 
 
-@pytest.fixture(scope="module")
-def tokenizer_file(tmp_path_factory) -> Path:
+def train_tokenizer(path: Path) -> Path:
     """A small SentencePiece model trained on the fly, with PaliGemma's special ids."""
     spm = pytest.importorskip("sentencepiece")
     words = (
@@ -71,20 +70,16 @@ def tokenizer_file(tmp_path_factory) -> Path:
     lines += [format_prompt("pick the cube", np.random.default_rng(i).uniform(-1, 1, 6)) for i in range(200)]
     buf = io.BytesIO()
     spm.SentencePieceTrainer.train(
-        sentence_iterator=iter(lines),
-        model_writer=buf,
-        vocab_size=120,
-        hard_vocab_limit=False,
-        pad_id=0,
-        eos_id=1,
-        bos_id=2,
-        unk_id=3,
-        model_type="unigram",
-        minloglevel=2,
-    )
-    path = tmp_path_factory.mktemp("tok") / "tokenizer.model"
+        sentence_iterator=iter(lines), model_writer=buf, vocab_size=120, hard_vocab_limit=False,
+        pad_id=0, eos_id=1, bos_id=2, unk_id=3, model_type="unigram", minloglevel=2,
+    )  # fmt: skip
     path.write_bytes(buf.getvalue())
     return path
+
+
+@pytest.fixture(scope="module")
+def tokenizer_file(tmp_path_factory) -> Path:
+    return train_tokenizer(tmp_path_factory.mktemp("tok") / "tokenizer.model")
 
 
 @pytest.fixture(scope="module")
