@@ -39,13 +39,21 @@ def _cmd_guards(args: argparse.Namespace) -> int:
     return 0
 
 
+_RANDOM_CONFIGS = {"detector": "tiny", "pi05": "tiny, bench, pi05"}
+
+
 def _cmd_export(args: argparse.Namespace) -> int:
-    if args.what == "pi05":
-        return _export_pi05(args)
-    if args.what != "detector":
+    if args.what not in _RANDOM_CONFIGS:
         print(f"edge-runtime export: unknown model {args.what!r} (detector, pi05)", file=sys.stderr)
         return 2
-    return _export_detector(args)
+    if (args.checkpoint is None) == (args.random_config is None):
+        print(
+            f"edge-runtime export {args.what}: give exactly one of --checkpoint DIR or "
+            f"--random-config {_RANDOM_CONFIGS[args.what].replace(', ', '|')}",
+            file=sys.stderr,
+        )
+        return 2
+    return _export_pi05(args) if args.what == "pi05" else _export_detector(args)
 
 
 def _export_detector(args: argparse.Namespace) -> int:
@@ -56,12 +64,6 @@ def _export_detector(args: argparse.Namespace) -> int:
     except ImportError:
         print(
             "edge-runtime export: needs torch and transformers (pip install 'edge-runtime[export]')",
-            file=sys.stderr,
-        )
-        return 2
-    if (args.checkpoint is None) == (args.random_config is None):
-        print(
-            "edge-runtime export detector: give exactly one of --checkpoint DIR or --random-config tiny",
             file=sys.stderr,
         )
         return 2
@@ -89,12 +91,6 @@ def _export_pi05(args: argparse.Namespace) -> int:
         from .policy.pi05.config import SERVING_CONFIGS, ServingShape
     except ImportError as exc:
         print(f"edge-runtime export pi05: needs torch, openvino and nncf ({exc})", file=sys.stderr)
-        return 2
-    if (args.checkpoint is None) == (args.random_config is None):
-        print(
-            "edge-runtime export pi05: give exactly one of --checkpoint DIR or --random-config NAME",
-            file=sys.stderr,
-        )
         return 2
     if args.random_config is not None:
         model = px.random_model(args.random_config, seed=args.seed)
