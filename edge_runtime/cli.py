@@ -138,7 +138,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         print(f"wrote {out}: print it so that the black square is {1e3 * args.marker_length:.0f} mm wide")
         return 0
     from .device_map import DeviceMapError, load_device_map
-    from .real_rig import RigUnavailable, _path, arm_config, camera_config
+    from .real_rig import RigUnavailable, arm_config, camera_config
 
     try:
         dmap = load_device_map(Path(args.device_map))
@@ -146,7 +146,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     except (DeviceMapError, RigUnavailable) as exc:
         print(f"edge-runtime calibrate: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else _path(dmap, dmap.camera["extrinsics"])
+    out = Path(args.out) if args.out else Path(dmap.camera["extrinsics"])
     if args.from_pairs:
         pairs = proc.load_pairs(Path(args.from_pairs))
     else:

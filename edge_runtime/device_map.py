@@ -25,6 +25,16 @@ TOP_KEYS = {"control", "arm", "camera", "energy", "workloads", "shield", "server
 DEVICE_MAPS_DIR = Path(__file__).resolve().parents[1] / "device_maps"
 
 
+PATH_OPTIONS = {"model_dir", "export", "cache_dir"}  # workload options that name files
+
+
+def _resolve(path: Path, value) -> str:
+    """A path in a device map: absolute, or relative to the project root (the folder that holds
+    device_maps/), so that a map means the same files from any working directory."""
+    p = Path(str(value)).expanduser()
+    return str(p if p.is_absolute() else path.resolve().parent.parent / p)
+
+
 class DeviceMapError(ValueError):
     """A device map is malformed; the message names file, key and value."""
 
@@ -132,9 +142,11 @@ def load_device_map(path: str | os.PathLike) -> DeviceMap:
     camera.setdefault("backend", "sim")
     if camera["backend"] not in CAMERA_BACKENDS:
         _fail(path, "camera.backend", camera["backend"], f"must be one of {CAMERA_BACKENDS}")
-    for key in ("calibration_dir",):
-        if key in arm and not Path(str(arm[key])).expanduser().is_dir():
-            _fail(path, f"arm.{key}", arm[key], "directory not found")
+    for section, key in ((arm, "calibration_dir"), (camera, "extrinsics")):
+        if key in section:
+            section[key] = _resolve(path, section[key])
+    if "calibration_dir" in arm and not Path(arm["calibration_dir"]).is_dir():
+        _fail(path, "arm.calibration_dir", arm["calibration_dir"], "directory not found")
     for key in ("max_step_deg", "hold_s"):
         if key in arm and (not isinstance(arm[key], (int, float)) or arm[key] <= 0):
             _fail(path, f"arm.{key}", arm[key], "must be a positive number")
@@ -162,6 +174,7 @@ def load_device_map(path: str | os.PathLike) -> DeviceMap:
         options = spec.get("options", {}) or {}
         if not isinstance(options, dict):
             _fail(path, f"{key}.options", options, "must be a mapping")
+        options = {k: _resolve(path, v) if k in PATH_OPTIONS else v for k, v in options.items()}
         workloads[name] = WorkloadSpec(
             name,
             _device(path, f"{key}.device", spec["device"]),

@@ -28,18 +28,13 @@ class RigUnavailable(RuntimeError):
     pass
 
 
-def _path(dmap, value) -> Path:
-    p = Path(str(value)).expanduser()
-    return p if p.is_absolute() else dmap.path.parent.parent / p
-
-
 def arm_config(dmap) -> SO101Config:
     a = dmap.arm
     kwargs = {k: a[k] for k in ("max_step_deg", "hold_s", "io_timeout_ms") if k in a}
     return SO101Config(
         port=str(a.get("port", "/dev/ttyACM0")),
         id=str(a.get("id", "my_so101_follower")),
-        calibration_dir=_path(dmap, a["calibration_dir"]) if a.get("calibration_dir") else None,
+        calibration_dir=Path(a["calibration_dir"]) if a.get("calibration_dir") else None,
         **kwargs,
     )
 
@@ -49,7 +44,7 @@ def camera_config(dmap) -> D455Config:
     if not c.get("serial") or not c.get("extrinsics"):
         raise RigUnavailable(f"{dmap.path}: camera.serial and camera.extrinsics are required for the D455")
     kwargs = {k: c[k] for k in ("width", "height", "fps", "timeout_ms", "hold_s") if k in c}
-    return D455Config(serial=str(c["serial"]), extrinsics=_path(dmap, c["extrinsics"]), **kwargs)
+    return D455Config(serial=str(c["serial"]), extrinsics=Path(c["extrinsics"]), **kwargs)
 
 
 @dataclass
@@ -70,7 +65,7 @@ class Rig:
 
 def open_rig(run) -> Rig:
     """Connect every part; RigUnavailable lists everything that is missing, on one line."""
-    from .perception.grounding_dino import DetectorUnavailable, GroundingDinoDetector
+    from .perception.grounding_dino import DetectorUnavailable
 
     dmap, rig, problems = run.dmap, Rig(), []
     if dmap.arm["backend"] != "so101" or dmap.camera["backend"] != "d455":
@@ -101,7 +96,7 @@ def open_rig(run) -> Rig:
         )
     else:
         try:
-            rig.detector = GroundingDinoDetector(_path(dmap, det.options["model_dir"]), det.device)
+            rig.detector = run.model_detector()
         except DetectorUnavailable as exc:
             problems.append(str(exc))
     if dmap.workloads["policy"].options.get("kind", "scripted") != "pi05":
@@ -124,20 +119,15 @@ def run_real_episode(run, rig: Rig, index: int, steps: int) -> dict:
     from .perception.detector import select
     from .perception.fit import fit_hazard
     from .perception.flow import FlowTracker
-    from .perception.namer import ConfiguredNamer, VlmNamer
     from .policy.pi05.joint_policy import Pi05JointPolicy
 
     w = run.dmap.workloads
+    task = w["policy"].options["task"]
     namer_opts = w["namer"].options if "namer" in w else {}
     frame = rig.camera.read()
+    namer = run.namer()
     t0 = time.perf_counter()
-    if namer_opts.get("model_dir"):
-        namer = VlmNamer(
-            _path(run.dmap, namer_opts["model_dir"]), w["namer"].device, namer_opts.get("candidates")
-        )
-    else:
-        namer = ConfiguredNamer(namer_opts.get("phrase", "hazard"), namer_opts.get("candidates"))
-    phrase = namer.name_hazard(w["policy"].options.get("task", ""), frame.color)
+    phrase = namer.name_hazard(namer_opts.get("instruction", task), frame.color)
     run.tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
     t0 = time.perf_counter()
     det = select(rig.detector.detect(frame.color, phrase))
@@ -161,7 +151,7 @@ def run_real_episode(run, rig: Rig, index: int, steps: int) -> dict:
         return [latest["rgb"]] + ([rig.wrist.read()] if rig.wrist is not None else [])
 
     kin = run.shield.kin
-    policy = Pi05JointPolicy(run.pi05, w["policy"].options["task"], images, (kin.lower, kin.upper))
+    policy = Pi05JointPolicy(run.pi05, task, images, (kin.lower, kin.upper))
     flow = w.get("flow")
     cfg = LoopConfig(
         period=run.dmap.period,

@@ -92,7 +92,32 @@ class Run:
         self.shield = Shield.for_so101(dmap.shield)  # one model for the whole run; z is reset per episode
         self.worker = PolicyWorker(lambda q: None)  # one policy thread for the whole run
         self.pi05 = None  # Pi05Runtime when the device map's policy is pi0.5 (compiled once per run)
+        self._namer = None
+        self._detector = None
         _limit_arenas()
+
+    def namer(self):
+        """The hazard namer, built once per run (a VLM takes seconds to compile)."""
+        from .perception.namer import ConfiguredNamer, VlmNamer
+
+        if self._namer is None:
+            w = self.dmap.workloads
+            opts = w["namer"].options if "namer" in w else {}
+            if opts.get("model_dir"):
+                self._namer = VlmNamer(opts["model_dir"], w["namer"].device, opts.get("candidates"))
+            else:
+                self._namer = ConfiguredNamer(opts.get("phrase", "hazard"), opts.get("candidates"))
+        return self._namer
+
+    def model_detector(self):
+        """Grounding DINO when the device map names an export (built once per run), else None."""
+        from .perception.grounding_dino import GroundingDinoDetector
+
+        w = self.dmap.workloads
+        opts = w["detector"].options if "detector" in w else {}
+        if self._detector is None and opts.get("model_dir"):
+            self._detector = GroundingDinoDetector(opts["model_dir"], w["detector"].device)
+        return self._detector
 
     def load_policy(self) -> None:
         """Compile pi0.5 when the device map asks for it; HardwareUnavailable says what is missing."""
@@ -196,31 +221,24 @@ class Run:
         from .perception.detector import SegmentationOracleDetector, select
         from .perception.fit import fit_hazard
         from .perception.flow import FlowTracker
-        from .perception.grounding_dino import GroundingDinoDetector
-        from .perception.namer import ConfiguredNamer, VlmNamer
 
         w = self.dmap.workloads
-        det_opts = w["detector"].options if "detector" in w else {}
         namer_opts = w["namer"].options if "namer" in w else {}
         reset_cam = SimRGBDCamera(world)
         reset_cam.connect()
         try:
             frame = reset_cam.read()
+            namer = self.namer()
             t0 = time.perf_counter()
-            if namer_opts.get("model_dir"):
-                namer = VlmNamer(namer_opts["model_dir"], w["namer"].device, namer_opts.get("candidates"))
-            else:
-                namer = ConfiguredNamer(namer_opts.get("phrase", "hazard"), namer_opts.get("candidates"))
             phrase = namer.name_hazard(namer_opts.get("instruction", "move past the object"), frame.color)
             self.tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
-            t0 = time.perf_counter()
-            if det_opts.get("model_dir"):
-                detector = GroundingDinoDetector(det_opts["model_dir"], w["detector"].device)
-            else:
+            detector = self.model_detector()
+            if detector is None:  # the simulator's oracle: boxes from its segmentation render
                 geoms = [
                     g for g in range(world.model.ngeom) if world.model.geom_bodyid[g] == world.hazard_body
                 ]
                 detector = SegmentationOracleDetector(reset_cam.read_segmentation, geoms)
+            t0 = time.perf_counter()
             det = select(detector.detect(frame.color, phrase))
             self.tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
             if det is None:
@@ -457,6 +475,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             server.start()
         except OSError as exc:
+            if rig is not None:
+                rig.close()  # torque off: the arm must not stay powered without a loop
             print(f"edge-runtime run: {exc}", file=sys.stderr)
             return 2
         print(f"status: http://{host}:{server.port}/  (JSON at /status, Prometheus at /metrics)")

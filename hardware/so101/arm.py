@@ -68,8 +68,6 @@ def lerobot_calibration_dir() -> Path:
 
 def load_calibration(path: Path) -> dict:
     """lerobot's calibration JSON -> {motor: MotorCalibration}; errors name the file and the key."""
-    from lerobot.motors import MotorCalibration
-
     if not path.is_file():
         raise ArmUnavailable(
             f"no SO-101 calibration at {path}: run `lerobot-calibrate --robot.type=so101_follower "
@@ -79,6 +77,8 @@ def load_calibration(path: Path) -> dict:
         raw = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise ArmUnavailable(f"{path}: not JSON ({exc})") from None
+    from lerobot.motors import MotorCalibration
+
     out = {}
     for motor in MOTOR_NAMES:
         entry = raw.get(motor)

@@ -79,13 +79,13 @@ class Servo:
         r[MODEL_NUMBER : MODEL_NUMBER + 2] = STS3215_MODEL.to_bytes(2, "little")
         r[ID] = self.servo_id
         r[MAX_LIMIT : MAX_LIMIT + 2] = (4095).to_bytes(2, "little")
-        self._set_word(GOAL_POSITION, int(self.actual))
+        self.set_word(GOAL_POSITION, int(self.actual))
         self._t = time.monotonic()
 
     def word(self, addr: int) -> int:
         return int.from_bytes(self.regs[addr : addr + 2], "little")
 
-    def _set_word(self, addr: int, value: int) -> None:
+    def set_word(self, addr: int, value: int) -> None:
         self.regs[addr : addr + 2] = (int(value) & 0xFFFF).to_bytes(2, "little")
 
     @property
@@ -104,7 +104,7 @@ class Servo:
         self.regs[MOVING] = int(
             self.regs[TORQUE_ENABLE] and abs(self.word(GOAL_POSITION) + self.homing - self.actual) > 1
         )
-        self._set_word(PRESENT_POSITION, (round(self.actual) - self.homing) % 4096)
+        self.set_word(PRESENT_POSITION, (round(self.actual) - self.homing) % 4096)
         self.regs[STATUS] = self.fault.error_status  # the firmware latches its error bits here too
 
     def write(self, addr: int, data: bytes) -> None:
@@ -120,7 +120,7 @@ class FeetechEmulator:
         self.servos = {i: Servo(i) for i in ids}
         for i, counts in (start or {}).items():  # power-up: the goal register reads the position
             self.servos[i].actual = float(counts)
-            self.servos[i]._set_word(GOAL_POSITION, counts)
+            self.servos[i].set_word(GOAL_POSITION, counts)
             self.servos[i].step()
         self.goals: list[GoalRecord] = []
         self.torque_log: list[tuple[float, int, int]] = []  # (t, id, Torque_Enable value)
