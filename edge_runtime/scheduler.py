@@ -71,6 +71,7 @@ class ControlLoop:
             prefetch=self.config.prefetch,
             on_chunk=self._on_chunk,
             worker=worker,
+            wait_late_s=0.0 if self.config.realtime else 10.0,
         )
         self.hazard: Ellipsoid | None = None
         self.hazard_velocity = np.zeros(3)

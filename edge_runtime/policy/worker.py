@@ -8,6 +8,8 @@ Hand-over rule (`ChunkSchedule`):
   last safe command, counts a late chunk, and takes the chunk as soon as it arrives.
 - Synchronous mode (`background=False`) calls the policy inline at the boundary: the loop waits
   for it. It exists to measure the stall the worker removes.
+- Off the clock (`wait_late_s` > 0: simulation run as fast as possible), a late chunk is waited
+  for instead of held through, so that a run does not depend on how busy the machine was.
 """
 
 from __future__ import annotations
@@ -75,9 +77,10 @@ class PolicyWorker:
         self._requests.put((np.array(obs, dtype=float), step))
         return True
 
-    def poll(self) -> ChunkResult | None:
+    def poll(self, wait: float = 0.0) -> ChunkResult | None:
+        """The finished chunk, if any; `wait` seconds at most for the one in flight."""
         try:
-            result = self._results.get_nowait()
+            result = self._results.get(timeout=wait) if wait > 0 else self._results.get_nowait()
         except queue.Empty:
             return None
         self._busy = False
@@ -98,10 +101,12 @@ class ChunkSchedule:
         prefetch: int = 4,
         on_chunk: Callable[[ChunkResult], None] | None = None,
         worker: PolicyWorker | None = None,
+        wait_late_s: float = 0.0,
     ) -> None:
         self.policy = policy
         self.background = background
         self.prefetch = prefetch
+        self.wait_late_s = wait_late_s
         self._owns_worker = worker is None
         if background and worker is not None:
             worker.policy = policy  # a long-lived worker (one thread per run) serves this episode
@@ -132,6 +137,10 @@ class ChunkSchedule:
                 self._accept(done)
             if self._remaining(step) <= self.prefetch and not self.worker.busy:
                 self.worker.request(obs, step - 1)
+            if self._remaining(step) <= 0 and self.wait_late_s > 0:
+                done = self.worker.poll(self.wait_late_s)  # off the clock: wait rather than hold
+                if done is not None:
+                    self._accept(done)
         remaining = self._remaining(step)
         self.late = remaining <= 0
         if self.late:
