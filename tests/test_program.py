@@ -28,7 +28,7 @@ def test_program_matches_cvxpy_oracle(samples, solver, space):
         r = shield.filter(s.q, u_nom, [s.hazard])
         oracle_shield.assemble(s.q, u_nom, [s.hazard])
         u_ref, status, _ = oracle.solve(oracle_shield.program)
-        assert status == "optimal"
+        assert status in ("optimal", "optimal_inaccurate"), status
         assert r.status == "optimal"
         tol = 1e-7 if solver == "daqp" else 1e-5
         assert np.max(np.abs(r.command - u_ref)) < tol

@@ -213,6 +213,11 @@ class BarrierProgram:
             return None, "infeasible", iters
         return None, "solver_error", iters
 
+    def clip_command(self, u: np.ndarray) -> np.ndarray:
+        """u inside the command box (what the `nominal` failure policy may send)."""
+        n = self.n_u
+        return np.clip(u, self.lower[:n], self.upper[:n])
+
     def solve_least_violation(self, penalty: float = 1e6) -> QPSolution:
         """Re-solve with one slack per row (quadratic penalty): always feasible within bounds."""
         import daqp

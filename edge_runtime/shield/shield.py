@@ -31,6 +31,7 @@ class ShieldConfig:
     z_gain: float = 10.0
     dt: float = 0.05
     command_limit: float | None = None  # |u_i| <= limit (rad/s or m/s, rad/s)
+    margin: float = 0.0  # every row keeps its plane this far (m) from the hazard, on top of h >= 0
     failure_policy: str = "least-violation"
     hazard_velocity: bool = False
     solver: str = "daqp"
@@ -45,8 +46,12 @@ class ShieldConfig:
                 raise ValueError(f"shield.{name} must be a positive number, got {value!r}")
         if not (math.isfinite(self.z_gain) and self.z_gain >= 0):
             raise ValueError(f"shield.z_gain must be non-negative, got {self.z_gain!r}")
-        if self.command_limit is not None and not (self.command_limit > 0):
-            raise ValueError(f"shield.command_limit must be positive, got {self.command_limit!r}")
+        if self.command_limit is not None and not (
+            isinstance(self.command_limit, (int, float)) and 0 < self.command_limit < 1e6
+        ):
+            raise ValueError(f"shield.command_limit must be a positive number, got {self.command_limit!r}")
+        if not (isinstance(self.margin, (int, float)) and 0 <= self.margin < 1.0):
+            raise ValueError(f"shield.margin must be in [0, 1) m, got {self.margin!r}")
         if self.failure_policy not in FAILURE_POLICIES:
             raise ValueError(
                 f"shield.failure_policy {self.failure_policy!r} unknown; choose one of {FAILURE_POLICIES}"
@@ -160,6 +165,7 @@ class Shield:
         self._hz_centers = np.zeros((n_rows, 3))
         self._hz_shapes = np.zeros((n_rows, 3, 3))
         self._hz_vel = np.zeros((n_rows, 3))
+        self._margin = np.zeros(n_rows)
         self._guard_of_row = np.tile(np.arange(k), n_hazards)
         self.stats = ShieldStats()
 
@@ -231,9 +237,13 @@ class Shield:
         u_nom: np.ndarray,
         hazards: Sequence[Ellipsoid],
         hazard_velocities: Sequence[np.ndarray] | None = None,
+        hazard_margins: Sequence[float] | None = None,
     ) -> ShieldResult:
         """Filter one command u_nom at joint state q. Never raises on bad numbers: invalid
-        inputs give a hold (zero command) with status "invalid_input"."""
+        inputs give a hold (zero command) with status "invalid_input".
+
+        `hazard_margins` (m, one per hazard) is each estimate's uncertainty radius: the rows then
+        keep their planes that much farther from the hazard, on top of `config.margin`."""
         t0 = time.perf_counter()
         hazards = self._check_hazards(hazards)
         q = np.asarray(q, dtype=float)
@@ -244,6 +254,7 @@ class Shield:
             or u_nom.shape != (n,)
             or not math.isfinite(float(q.sum()) + float(u_nom.sum()))
             or (hazard_velocities is not None and not np.all(np.isfinite(hazard_velocities)))
+            or (hazard_margins is not None and not np.all(np.isfinite(hazard_margins)))
         ):
             return self._finish(
                 QPSolution(
@@ -254,7 +265,7 @@ class Shield:
                 t0,
                 integrate=False,
             )
-        self.assemble(q, u_nom, hazards, hazard_velocities)
+        self.assemble(q, u_nom, hazards, hazard_velocities, hazard_margins)
         return self.solve_loaded(u_nom, t0)
 
     def assemble(
@@ -263,6 +274,7 @@ class Shield:
         u_nom: np.ndarray,
         hazards: Sequence[Ellipsoid],
         hazard_velocities: Sequence[np.ndarray] | None = None,
+        hazard_margins: Sequence[float] | None = None,
     ) -> None:
         """Kinematics and barrier coefficients for one step, loaded into the program
         (inputs already validated by `filter`; exposed so a benchmark can time it alone)."""
@@ -283,17 +295,24 @@ class Shield:
             self._hz_shapes[j * k : (j + 1) * k] = hz.shape_matrix
             if use_velocity:
                 self._hz_vel[j * k : (j + 1) * k] = hazard_velocities[j]
+            extra = 0.0 if hazard_margins is None else max(0.0, float(hazard_margins[j]))
+            self._margin[j * k : (j + 1) * k] = cfg.margin + extra
         if self.n_hazards > 1:
             g = self._guard_of_row
             pos, inv_shapes, gmap = pos[g], inv_shapes[g], gmap[g]
         c = separation_barriers(pos, inv_shapes, self._hz_centers, self._hz_shapes, self.z)
         a_u = np.vecmat(c.twist, gmap)
-        bias = cfg.alpha * c.h
+        # h - margin is the distance from the plane to the hazard grown by a margin-ball (its
+        # Minkowski sum): the support function grows by exactly the margin in every direction.
+        bias = cfg.alpha * (c.h - self._margin)
         if use_velocity:
             bias = bias + np.vecdot(c.hazard_position, self._hz_vel)
-        np.multiply(c.z_rate, cfg.z_gain, out=self._zdot_nom)
+        # The z update keeps z on the unit sphere and discards zdot's radial part, so the row may
+        # only count the tangent part of dh/dz (its radial part would be slack that never acts).
+        z_rate = c.z_rate - np.vecdot(c.z_rate, self.z)[:, None] * self.z
+        np.multiply(z_rate, cfg.z_gain, out=self._zdot_nom)
         self._h[:] = c.h
-        self.program.load(u_nom, self._zdot_nom, a_u, c.z_rate, bias)
+        self.program.load(u_nom, self._zdot_nom, a_u, z_rate, bias)
 
     def solve_loaded(self, u_nom: np.ndarray, t0: float) -> ShieldResult:
         """Solve the loaded program, apply the failure policy, integrate z."""
@@ -303,8 +322,10 @@ class Shield:
         fallback = None
         if not sol.found:
             fallback = cfg.failure_policy
-            if fallback == "least-violation":
-                relaxed = self.program.solve_least_violation()
+            relaxed = self.program.solve_least_violation() if fallback == "least-violation" else None
+            if relaxed is not None and not relaxed.found:
+                fallback = "hold"  # the relaxed solve failed too: never pass the nominal on
+            if relaxed is not None and relaxed.found:
                 sol = QPSolution(
                     relaxed.u,
                     relaxed.zdot,
@@ -313,8 +334,8 @@ class Shield:
                     sol.solve_ms + relaxed.solve_ms,
                     sol.iterations + relaxed.iterations,
                 )
-            else:
-                u = u_nom.copy() if fallback == "nominal" else np.zeros(n)
+            elif fallback != "least-violation":
+                u = self.program.clip_command(u_nom) if fallback == "nominal" else np.zeros(n)
                 sol = QPSolution(u, self._zdot_nom, sol.status, sol.active, sol.solve_ms, sol.iterations)
         return self._finish(sol, u_nom, fallback, t0, integrate=True)
 
@@ -347,12 +368,15 @@ class Shield:
         q_target: np.ndarray,
         hazards: Sequence[Ellipsoid],
         hazard_velocities: Sequence[np.ndarray] | None = None,
+        hazard_margins: Sequence[float] | None = None,
     ) -> tuple[np.ndarray, ShieldResult]:
         """Joint-position policies: u_nom = (q* - q)/dt, filtered, returned as q + dt u."""
         if self.config.command_space != "joint-velocity":
             raise ValueError("filter_joint_target needs command_space 'joint-velocity'")
         q = np.asarray(q, dtype=float)
         dt = self.config.dt
-        result = self.filter(q, (np.asarray(q_target, dtype=float) - q) / dt, hazards, hazard_velocities)
+        result = self.filter(
+            q, (np.asarray(q_target, dtype=float) - q) / dt, hazards, hazard_velocities, hazard_margins
+        )
         base = q if np.all(np.isfinite(q)) else np.full_like(q, np.nan)
         return base + dt * result.command, result
