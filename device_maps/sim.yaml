@@ -1,4 +1,6 @@
-# Default: simulated SO-101 and RGB-D camera, every workload on the CPU.
+# Default: simulated SO-101 and RGB-D camera, every workload on the CPU. This is the `deployed`
+# configuration of `edge-runtime evaluate`: fit + flow, the hazard-velocity term, the hazard's
+# uncertainty margin and stall recovery.
 control:
   rate_hz: 20
 arm:
@@ -14,6 +16,10 @@ workloads:
   namer:    {device: CPU, cadence: reset}
 shield:
   command_limit: 3.0
+  hazard_velocity: true
+  guards: [gripper, wrist, forearm_distal, forearm_mid, forearm_proximal, upper_arm]
+uncertainty: {}            # defaults: fit radius 15 mm, +50 mm/s of estimate age, at most 50 mm
+recovery: {}               # defaults: stall after 10 steps below 25 % progress; detour via the tuck pose
 server:
   host: 127.0.0.1
   port: 8000

@@ -6,6 +6,7 @@ resolved against what OpenVINO reports on this machine, applying each workload's
 
 from __future__ import annotations
 
+import math
 import os
 import re
 from dataclasses import dataclass, field
@@ -13,6 +14,8 @@ from pathlib import Path
 
 import yaml
 
+from .hazard_sources import UncertaintyConfig
+from .recovery import RecoveryConfig
 from .shield import ShieldConfig
 
 WORKLOADS = ("policy", "detector", "namer", "barrier", "flow")
@@ -21,7 +24,7 @@ CAMERA_BACKENDS = ("sim", "d455")
 ENERGY_SOURCES = ("rapl-psys", "none")
 _DEVICE = re.compile(r"^(CPU|GPU(\.\d+)?|NPU|AUTO)$")
 _STRIDE = re.compile(r"^stride\s+(\d+)$")
-TOP_KEYS = {"control", "arm", "camera", "energy", "workloads", "shield", "server"}
+TOP_KEYS = {"control", "arm", "camera", "energy", "workloads", "shield", "server", "recovery", "uncertainty"}
 DEVICE_MAPS_DIR = Path(__file__).resolve().parents[1] / "device_maps"
 
 
@@ -67,6 +70,13 @@ class DeviceMap:
     workloads: dict[str, WorkloadSpec]
     shield: ShieldConfig
     server: dict
+    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
+    uncertainty: UncertaintyConfig = field(default_factory=lambda: UncertaintyConfig(enabled=False))
+
+    @property
+    def flow_stride(self) -> int:
+        flow = self.workloads.get("flow")
+        return flow.cadence.stride if flow is not None and flow.cadence.kind == "stride" else 1
 
     @property
     def period(self) -> float:
@@ -193,17 +203,40 @@ def load_device_map(path: str | os.PathLike) -> DeviceMap:
     shield_raw = doc.get("shield") or {}
     if not isinstance(shield_raw, dict):
         _fail(path, "shield", shield_raw, "expected a mapping")
+    shield_raw = {"dt": 1.0 / rate, **shield_raw}
+    if arm["backend"] == "so101":
+        # The command box is the arm's own step bound, so that what the shield certifies is what
+        # the arm's step guard lets through (it never has to clip a certified command).
+        step = arm.get("max_step_deg", 4.0)
+        if not (isinstance(step, (int, float)) and 0 < step <= 30):
+            _fail(path, "arm.max_step_deg", step, "must be a number of degrees in (0, 30]")
+        box = math.radians(step) * rate
+        limit = shield_raw.get("command_limit")
+        shield_raw["command_limit"] = box if not isinstance(limit, (int, float)) else min(limit, box)
     try:
-        shield = ShieldConfig.from_dict({"dt": 1.0 / rate, **shield_raw}, where=f"{path}: shield")
+        shield = ShieldConfig.from_dict(shield_raw, where=f"{path}: shield")
     except ValueError as exc:
         raise DeviceMapError(str(exc)) from None
+    sections = {}
+    for key, cls in (("recovery", RecoveryConfig), ("uncertainty", UncertaintyConfig)):
+        raw = doc.get(key)
+        if raw is not None and not isinstance(raw, dict):
+            _fail(path, key, raw, "expected a mapping")
+        try:
+            sections[key] = cls.from_dict(
+                {"enabled": True, **raw} if raw is not None else {"enabled": False}, where=f"{path}: {key}"
+            )
+        except ValueError as exc:
+            raise DeviceMapError(str(exc)) from None
 
     server = _mapping(path, "server", doc.get("server"), {"host", "port", "token_env"})
     server.setdefault("host", "127.0.0.1")
     server.setdefault("port", 8000)
     if not isinstance(server["port"], int) or not 0 <= server["port"] <= 65535:
         _fail(path, "server.port", server["port"], "must be an integer port")
-    return DeviceMap(path, float(rate), arm, camera, energy, workloads, shield, server)
+    return DeviceMap(
+        path, float(rate), arm, camera, energy, workloads, shield, server, sections["recovery"], sections["uncertainty"]
+    )
 
 
 @dataclass(frozen=True)

@@ -17,8 +17,11 @@ import numpy as np
 
 from hardware.arm import ARM_KEYS
 
+from .hazard_sources import HazardEstimate
 from .policy.worker import ChunkResult, ChunkSchedule, PolicyWorker
+from .recovery import StallRecovery
 from .shield import Ellipsoid, Shield
+from .shield.shield import ShieldResult
 from .telemetry import Telemetry
 
 
@@ -31,32 +34,39 @@ class LoopConfig:
     hazard_deadline_ms: float = 20.0
     background_policy: bool = True
     prefetch: int = 4
+    extrapolate: bool = False  # move the held hazard estimate along its velocity between updates
 
 
 @dataclass
 class StepOutcome:
     target: np.ndarray
     held: bool
+    active: bool = False  # a barrier row was active
+    recovering: bool = False
 
 
 class ControlLoop:
     """Drives one arm through one episode at a time.
 
-    `policy(q) -> (chunk, n)` targets; `hazard_source() -> (Ellipsoid, velocity)` is the
-    hazard estimate workload (run every `hazard_stride` steps).
+    `policy(q) -> (chunk, n)` targets; `hazard_source() -> HazardEstimate` (or a tuple
+    (Ellipsoid, velocity)) is the hazard estimate workload, run every `hazard_stride` steps.
+    `shield=None` runs unshielded (the benchmark's baseline; `run` never does). `recovery`, when
+    given, replaces the policy's nominal with a detour after a stall (edge_runtime.recovery).
     """
 
     def __init__(
         self,
         arm,
-        shield: Shield,
+        shield: Shield | None,
         policy: Callable[[np.ndarray], np.ndarray],
-        hazard_source: Callable[[], tuple[Ellipsoid, np.ndarray]],
+        hazard_source: Callable[[], HazardEstimate | tuple[Ellipsoid, np.ndarray]],
         telemetry: Telemetry,
         config: LoopConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
         worker: PolicyWorker | None = None,
+        recovery: StallRecovery | None = None,
+        joint_keys: tuple[str, ...] = ARM_KEYS,
     ) -> None:
         self.arm = arm
         self.shield = shield
@@ -65,6 +75,8 @@ class ControlLoop:
         self.config = config or LoopConfig()
         self.clock = clock
         self.sleep = sleep
+        self.recovery = recovery
+        self.keys = tuple(joint_keys)
         self.schedule = ChunkSchedule(
             policy,
             background=self.config.background_policy,
@@ -73,14 +85,23 @@ class ControlLoop:
             worker=worker,
             wait_late_s=0.0 if self.config.realtime else 10.0,
         )
-        self.hazard: Ellipsoid | None = None
-        self.hazard_velocity = np.zeros(3)
+        self.estimate: HazardEstimate | None = None
+        self._estimate_step = 0
         self.last_safe: np.ndarray | None = None
         self.stop_requested = False
         self.paused = False
         self.periods_ms: list[float] = []
         self.steps_done = 0
-        self._last: tuple = (math.nan, math.nan, (math.nan,) * 3, False)
+        self.last_result: ShieldResult | None = None
+        self._last: tuple = (math.nan, math.nan, (math.nan,) * 3, False, 0.0)
+
+    @property
+    def hazard(self) -> Ellipsoid | None:
+        return None if self.estimate is None else self.estimate.ellipsoid
+
+    @property
+    def hazard_velocity(self) -> np.ndarray:
+        return np.zeros(3) if self.estimate is None else self.estimate.velocity
 
     def _on_chunk(self, result: ChunkResult) -> None:
         tel = self.telemetry
@@ -96,54 +117,88 @@ class ControlLoop:
 
     def _read_q(self) -> np.ndarray:
         obs = self.arm.get_observation()
-        return np.radians([obs[k] for k in ARM_KEYS])
+        return np.radians([obs[k] for k in self.keys])
 
-    def _send(self, target: np.ndarray) -> None:
-        self.arm.send_action({k: math.degrees(v) for k, v in zip(ARM_KEYS, target, strict=True)})
+    def _send(self, target: np.ndarray) -> np.ndarray:
+        """Send the target; what the arm reports it sent becomes the last safe command."""
+        sent = self.arm.send_action({k: math.degrees(v) for k, v in zip(self.keys, target, strict=True)})
+        if isinstance(sent, dict) and all(k in sent for k in self.keys):
+            return np.radians([float(sent[k]) for k in self.keys])
+        return np.array(target, dtype=float)
 
     def _update_hazard(self, step: int, record: bool = True) -> None:
-        if self.hazard is not None and step % self.config.hazard_stride != 0:
+        if self.shield is None:
+            return  # unshielded (the benchmark's baseline): nothing reads an estimate
+        if self.estimate is not None and step % self.config.hazard_stride != 0:
             return
         t0 = time.perf_counter()
         try:
-            hazard, velocity = self.hazard_source()
-            if not (np.all(np.isfinite(hazard.center)) and np.all(np.isfinite(velocity))):
+            est = self.hazard_source()
+            if not isinstance(est, HazardEstimate):
+                est = HazardEstimate(est[0], np.asarray(est[1], dtype=float))
+            if not (
+                np.all(np.isfinite(est.ellipsoid.center))
+                and np.all(np.isfinite(est.velocity))
+                and math.isfinite(est.radius)
+            ):
                 raise ValueError("non-finite hazard estimate")
         except Exception as exc:
             self.telemetry.event("fault", "hazard", f"{type(exc).__name__}: {exc}; kept last estimate")
             return
         ms = (time.perf_counter() - t0) * 1e3
+        self.estimate, self._estimate_step = est, step
         if not record:  # the reset-time estimate (first frame, fit) is not a loop update
-            self.hazard, self.hazard_velocity = hazard, velocity
             return
         self.telemetry.record_latency("hazard", ms)
         if self.config.realtime and ms > self.config.hazard_deadline_ms:
             self.telemetry.event("overrun", "hazard", f"{ms:.1f} ms > {self.config.hazard_deadline_ms} ms")
-        self.hazard, self.hazard_velocity = hazard, velocity
+
+    def current_estimate(self, step: int) -> HazardEstimate | None:
+        """The held estimate at this step: aged (radius grown) and, if configured, extrapolated."""
+        if self.estimate is None:
+            return None
+        elapsed = (step - self._estimate_step) * self.config.period
+        return self.estimate.at(elapsed, self.config.extrapolate)
+
+    def _nominal(self, step: int, q: np.ndarray) -> tuple[np.ndarray | None, bool]:
+        rec = self.recovery
+        if rec is not None and rec.active:
+            target = rec.target(q)
+            if rec.active:
+                return target, True
+            rec.handed_back = False
+            self.telemetry.event("recovery", "barrier", f"detour done at step {step}; fresh chunk")
+            self.schedule.restart(step, q)
+        return self.schedule.target(step, q), False
 
     def step(self, step: int) -> StepOutcome:
-        """One control step (no pacing): observe, hazard, policy target, barrier, send."""
+        """One control step (no pacing): observe, hazard, nominal target, barrier, send."""
         tel = self.telemetry
         q = self._read_q()
         if self.last_safe is None:
             self.last_safe = q.copy()  # the first command starts from the measured position
         self._update_hazard(step)
-        nominal = self.schedule.target(step, q)
-        held, corrected, min_h = False, False, math.nan
+        est = self.current_estimate(step)
+        nominal, recovering = self._nominal(step, q)
+        held, corrected, min_h, active = False, False, math.nan, False
+        self.last_result = None
         t0 = time.perf_counter()
-        if nominal is None or self.hazard is None or self.paused:
+        if nominal is None or (self.shield is not None and est is None) or self.paused:
             held = True
             if nominal is None and not self.paused:
                 tel.count("chunks_late")
                 tel.event("chunk_late", "policy", f"no chunk covers step {step}; holding")
             target = self.last_safe
+        elif self.shield is None:
+            target = np.asarray(nominal, dtype=float)
         else:
             try:
                 target, result = self.shield.filter_joint_target(
-                    q, nominal, [self.hazard], hazard_velocities=[self.hazard_velocity]
+                    q, nominal, [est.ellipsoid], hazard_velocities=[est.velocity], hazard_margins=[est.radius]
                 )
+                self.last_result = result
                 ms = (time.perf_counter() - t0) * 1e3
-                min_h, corrected = result.min_h, result.corrected
+                min_h, corrected, active = result.min_h, result.corrected, bool(result.active.any())
                 if result.status == "invalid_input":
                     raise ValueError("non-finite or misshapen policy target")
                 if result.status != "optimal":
@@ -159,15 +214,21 @@ class ControlLoop:
         barrier_ms = (time.perf_counter() - t0) * 1e3
         if held:
             tel.count("holds")
-        else:
+        elif self.shield is not None:
             tel.record_latency("barrier", barrier_ms)
-        self._send(target)
-        self.last_safe = np.array(target, dtype=float)
-        center = self.hazard.center if self.hazard is not None else (math.nan,) * 3
-        self._last = (barrier_ms, min_h, center, corrected)
-        return StepOutcome(self.last_safe, held)
+        self.last_safe = self._send(target)
+        rec = self.recovery
+        if rec is not None and not held and not recovering and est is not None:
+            if rec.observe(q, np.asarray(nominal, dtype=float), self.last_safe, active):
+                radius = float(np.max(est.ellipsoid.semi_axes[:2])) + est.radius
+                rec.start(q, np.asarray(nominal, dtype=float), est.ellipsoid.center, radius)
+                tel.count("recoveries")
+                tel.event("recovery", "barrier", f"stalled at step {step}; detour via the tuck pose")
+        center = est.ellipsoid.center if est is not None else (math.nan,) * 3
+        self._last = (barrier_ms, min_h, center, corrected, 0.0 if est is None else est.radius)
+        return StepOutcome(self.last_safe, held, active, recovering)
 
-    def run(self, steps: int, on_step: Callable[[int], None] | None = None) -> None:
+    def run(self, steps: int, on_step: Callable[[int, StepOutcome], None] | None = None) -> None:
         """Run `steps` paced steps (or as fast as possible when not realtime)."""
         cfg = self.config
         tel = self.telemetry
@@ -175,7 +236,9 @@ class ControlLoop:
         if not self.schedule.prime(q0, 0):
             tel.event("fault", "policy", "no first chunk before the episode started; holding")
         self._update_hazard(0, record=False)
-        if self.hazard is not None:
+        if self.recovery is not None:
+            self.recovery.reset()
+        if self.hazard is not None and self.shield is not None:
             self.shield.reset(q0, [self.hazard])  # z at the best planes before the deadline applies
         start = self.clock()
         prev = None
@@ -192,7 +255,7 @@ class ControlLoop:
                 self.periods_ms.append((began - prev) * 1e3)
             prev = began
             jitter_ms = (began - due) * 1e3 if cfg.realtime else 0.0
-            self.step(k)
+            outcome = self.step(k)
             elapsed = self.clock() - began
             tel.record_latency("step", elapsed * 1e3)
             if cfg.realtime and self.clock() > due + cfg.period:
@@ -200,16 +263,16 @@ class ControlLoop:
                 tel.event(
                     "overrun", "loop", f"step {k} ended {1e3 * (self.clock() - due):.1f} ms after it was due"
                 )
-            barrier_ms, min_h, center, corrected = self._last
-            tel.step(jitter_ms, barrier_ms, min_h, center, corrected)
+            barrier_ms, min_h, center, corrected, radius = self._last
+            tel.step(jitter_ms, barrier_ms, min_h, center, corrected, radius)
             self.steps_done = k + 1
             if on_step is not None:
-                on_step(k)
+                on_step(k, outcome)
 
     def hold(self) -> None:
         """Send the last safe command once more (used on stop and on faults outside a step)."""
         if self.last_safe is not None:
-            self._send(self.last_safe)
+            self.last_safe = self._send(self.last_safe)
 
     def close(self) -> None:
         self.schedule.close()

@@ -73,6 +73,7 @@ class Telemetry:
             "successes": 0,
             "chunks": 0,
             "chunks_late": 0,
+            "recoveries": 0,
         }
         self.events: deque[Event] = deque(maxlen=events_len)
         self.event_counts: dict[str, int] = {}
@@ -99,14 +100,26 @@ class Telemetry:
             self.events.append(Event(time.time(), kind, workload, detail))
             self.event_counts[kind] = self.event_counts.get(kind, 0) + 1
 
-    def step(self, jitter_ms: float, barrier_ms: float, min_h: float, hazard_center, corrected: bool) -> None:
+    def step(
+        self,
+        jitter_ms: float,
+        barrier_ms: float,
+        min_h: float,
+        hazard_center,
+        corrected: bool,
+        hazard_radius: float = 0.0,
+    ) -> None:
         """One control step's numbers, in one lock acquisition."""
         with self._lock:
             self.counters["steps"] += 1
             self.counters["interventions"] += int(corrected)
             self.jitter.add(abs(jitter_ms))
             c = hazard_center
-            self.hazard = {"center": [float(c[0]), float(c[1]), float(c[2])], "min_h_m": float(min_h)}
+            self.hazard = {
+                "center": [float(c[0]), float(c[1]), float(c[2])],
+                "min_h_m": float(min_h),
+                "radius_m": float(hazard_radius),
+            }
             self.series.append(
                 (
                     time.time() - self.started,

@@ -1,181 +1,52 @@
-"""Benchmark episodes (drawn by `edge_runtime.sim_tasks`) run under one configuration.
+"""Benchmark work units on the one episode driver (`edge_runtime.episode`): no loop of its own.
 
-Every configuration runs the same episode keys.
+A unit is one episode key under one condition: the feasibility search runs once, then every
+configuration runs the same episode through `SimEpisodeDriver`, off the clock, exactly as
+`edge-runtime run --no-realtime` would.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import json
+from pathlib import Path
 
-import numpy as np
+from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
+from edge_runtime.episode import EpisodeOutcome, SimEpisodeDriver, benchmark_configs
+from edge_runtime.feasibility import find_path
+from edge_runtime.scenes import make_episode
 
-from edge_runtime.policy.scripted import WaypointPolicy
-from edge_runtime.shield import Shield, ShieldConfig
-from edge_runtime.shield.guards import SO101_EE_GUARDS
-from edge_runtime.sim_tasks import Episode, hazard_local_ellipsoid, make_episode, probe_shield
-from hardware.sim.motion import HazardMotion
-from hardware.sim.world import SimWorld
+__all__ = ["CONFIGS", "EpisodeOutcome", "run_episode", "run_scene_condition"]
 
-__all__ = ["CONFIGS", "Episode", "EpisodeResult", "make_episode", "run_episode"]
-
-# configuration -> (coverage, hazard estimate, hazard-velocity term)
-CONFIG_SPECS = {
-    "unshielded": (None, None, False),
-    "ee-oracle": ("ee", "oracle", False),
-    "multilink-oracle": ("multilink", "oracle", False),
-    "multilink-frozen": ("multilink", "frozen", False),
-    "multilink-fit": ("multilink", "fit+true-motion", False),
-    "multilink-flow": ("multilink", "flow", False),
-    "multilink-flow-velocity": ("multilink", "flow", True),
-    "ee-flow": ("ee", "flow", False),
-}
-CONFIGS = tuple(CONFIG_SPECS)
-DT = 0.05
-HORIZON = 100  # control steps (5 s)
-SUCCESS_RADIUS = 0.02
+DEFAULT_MAP = DEVICE_MAPS_DIR / "sim.yaml"
+CONFIGS = tuple(benchmark_configs(load_device_map(DEFAULT_MAP)))
+_DRIVER: SimEpisodeDriver | None = None
 
 
-@dataclass
-class EpisodeResult:
-    key: int
-    scene_id: int
-    condition: str
-    config: str
-    collision: bool
-    contact: bool
-    success: bool
-    target_link: str
-    peak_displacement_mm: float
-    steps_corrected: float
-    infeasible_steps: int
-    log: dict = field(default_factory=dict, repr=False)
-    fit_refused: str | None = None
-
-    @property
-    def safe_success(self) -> bool:
-        return self.success and not self.collision
+def driver() -> SimEpisodeDriver:
+    """One driver per worker process (its shields are built once)."""
+    global _DRIVER
+    if _DRIVER is None:
+        _DRIVER = SimEpisodeDriver(load_device_map(DEFAULT_MAP), realtime=False)
+    return _DRIVER
 
 
-class _Perceived:
-    """Reset fit from the rendered external camera, then (optionally) flow transport."""
-
-    def __init__(self, world: SimWorld, with_flow: bool) -> None:
-        from edge_runtime.perception.detector import SegmentationOracleDetector, select
-        from edge_runtime.perception.fit import fit_hazard
-        from edge_runtime.perception.flow import FlowTracker
-        from hardware.sim.camera import SimRGBDCamera
-
-        self.camera = SimRGBDCamera(world)
-        self.camera.connect()
-        frame = self.camera.read()
-        geoms = [g for g in range(world.model.ngeom) if world.model.geom_bodyid[g] == world.hazard_body]
-        det = select(
-            SegmentationOracleDetector(self.camera.read_segmentation, geoms).detect(frame.color, "hazard")
-        )
-        if det is None:
-            self.close()
-            raise ValueError("hazard not visible from the external camera at reset")
-        try:
-            self.fit = fit_hazard([(frame, det)]).ellipsoid
-        except ValueError:
-            self.close()
-            raise
-        self.tracker = None
-        if with_flow:
-            self.tracker = FlowTracker()
-            self.tracker.reset(frame, self.fit)
-
-    def update(self) -> None:
-        self.tracker.update(self.camera.read())
-
-    def close(self) -> None:
-        self.camera.disconnect()
+def run_episode(seed: int, key: int, condition: str, config: str, keep_log: bool = False) -> EpisodeOutcome:
+    configs = benchmark_configs(driver().dmap)
+    if config not in configs:
+        raise ValueError(f"unknown configuration {config!r}; choose from {', '.join(configs)}")
+    return driver().run(make_episode(seed, key), condition, configs[config], keep_log=keep_log)
 
 
-def run_episode(
-    ep: Episode, condition: str, config: str, keep_log: bool = False, stride: int = 5
-) -> EpisodeResult:
-    if config not in CONFIG_SPECS:
-        raise ValueError(f"unknown configuration {config!r}; choose from {', '.join(CONFIGS)}")
-    if stride < 1:
-        raise ValueError(f"stride must be at least 1, got {stride}")
-    coverage, estimate, use_velocity = CONFIG_SPECS[config]
-    start = np.array([ep.scene.hazard_position[0], ep.scene.hazard_position[1], ep.scene.hazard_height])
-    world = SimWorld(ep.scene, HazardMotion(condition, start, ep.motion_dir))
-    world.reset(ep.q_start)
-    policy = WaypointPolicy(ep.q_goal, dt=DT)
-    shield = None
-    if coverage is not None:
-        guards = SO101_EE_GUARDS if coverage == "ee" else ShieldConfig().guards
-        shield = Shield.for_so101(
-            ShieldConfig(command_limit=3.0, guards=guards, hazard_velocity=use_velocity)
-        )
-    local = hazard_local_ellipsoid(world)
-    frozen = local.transformed(np.eye(3), world.hazard_position())
-    start_true = world.hazard_position()
-    perceived, refused = None, None
-    if estimate in ("flow", "fit+true-motion"):
-        try:
-            perceived = _Perceived(world, with_flow=estimate == "flow")
-        except ValueError as exc:
-            refused, shield = str(exc), None  # no estimate: the episode runs unshielded, and says so
-    probe = probe_shield()
-    probe.kin.update(ep.q_goal)
-    goal_ee = probe.kin.end_effector()[0]
-    q = world.arm_q()
-    collision = contact = False
-    peak = 0.0
-    corrected = infeasible = 0
-    log = {"true": [], "commanded": [], "estimated": []} if keep_log else {}
-    chunk = None
-    hazard = None
-    velocity = np.zeros(3)
-    for t in range(HORIZON):
-        if t % policy.chunk == 0:
-            chunk = policy(q).actions
-        target = chunk[t % policy.chunk]
-        if shield is not None:
-            if estimate == "frozen":
-                hazard = frozen
-            elif estimate == "oracle":
-                rot = world.data.xmat[world.hazard_body].reshape(3, 3)
-                hazard = local.transformed(rot, world.hazard_position())
-            elif estimate == "fit+true-motion":
-                hazard = perceived.fit.transformed(np.eye(3), world.hazard_position() - start_true)
-            else:
-                if t > 0 and t % stride == 0:
-                    perceived.update()
-                hazard = perceived.tracker.ellipsoid()
-                velocity = perceived.tracker.velocity
-            target, res = shield.filter_joint_target(q, target, [hazard], hazard_velocities=[velocity])
-            corrected += int(res.corrected)
-            infeasible += int(res.status == "infeasible")
-        contact |= world.step(target, None, DT)
-        q = world.arm_q()
-        disp = world.hazard_displacement()
-        peak = max(peak, disp)
-        collision |= disp > 1e-3
-        if keep_log:
-            log["true"].append(world.hazard_position().tolist())
-            log["commanded"].append(world.commanded_hazard_position().tolist())
-            log["estimated"].append(None if hazard is None else hazard.center.tolist())
-    probe.kin.update(q)
-    success = bool(np.linalg.norm(probe.kin.end_effector()[0] - goal_ee) < SUCCESS_RADIUS)
-    if perceived is not None:
-        perceived.close()
-    world.close()
-    return EpisodeResult(
-        ep.key,
-        ep.scene_id,
-        condition,
-        config,
-        collision,
-        contact,
-        success,
-        ep.target_link,
-        peak * 1e3,
-        corrected / HORIZON,
-        infeasible,
-        log,
-        refused,
-    )
+def run_scene_condition(task: tuple) -> tuple[dict, list[EpisodeOutcome]]:
+    seed, key, condition, configs, log_dir = task
+    ep = make_episode(seed, key)
+    flags = find_path(ep, condition).to_dict()
+    outcomes = []
+    for name in configs:
+        r = run_episode(seed, key, condition, name, keep_log=log_dir is not None)
+        if log_dir is not None:
+            path = Path(log_dir) / f"{name}_{condition}_{key:04d}.json"
+            path.write_text(json.dumps({"key": key, "condition": condition, "config": name, **r.log}))
+            r.log = {}
+        outcomes.append(r)
+    return flags, outcomes

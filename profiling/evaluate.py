@@ -13,9 +13,12 @@ import numpy as np
 
 from hardware.sim.motion import CONDITIONS
 
-from .episodes import CONFIGS, EpisodeResult, make_episode, run_episode
+from edge_runtime.scenes import INITS_PER_SCENE
 
-METRICS = ("collision", "contact", "success", "safe_success")
+from .episodes import CONFIGS, EpisodeOutcome, run_scene_condition
+
+METRICS = ("collision", "contact", "success", "safe_success", "stalled")
+DEFAULT_CONFIGS = "unshielded,multilink-oracle,deployed"
 
 
 def _parse_list(text: str, known: tuple[str, ...], what: str) -> list[str]:
@@ -26,47 +29,69 @@ def _parse_list(text: str, known: tuple[str, ...], what: str) -> list[str]:
     return items
 
 
-def _run(task: tuple[int, int, str, str, str | None, int]) -> EpisodeResult:
-    seed, key, condition, config, log_dir, stride = task
-    result = run_episode(
-        make_episode(seed, key), condition, config, keep_log=log_dir is not None, stride=stride
-    )
-    if log_dir is not None:
-        path = Path(log_dir) / f"{config}_{condition}_{key:04d}.json"
-        path.write_text(json.dumps({"key": key, "condition": condition, "config": config, **result.log}))
-        result.log = {}
-    return result
-
-
-def _value(r: EpisodeResult, metric: str) -> float:
+def _value(r: EpisodeOutcome, metric: str) -> float:
     return float(r.safe_success if metric == "safe_success" else getattr(r, metric))
 
 
-def aggregate(results: list[EpisodeResult], conditions: list[str], configs: list[str]) -> dict:
+def _rates(rs: list[EpisodeOutcome]) -> dict:
+    entry = {m: 100.0 * float(np.mean([_value(r, m) for r in rs])) if rs else float("nan") for m in METRICS}
+    entry["episodes"] = len(rs)
+    entry["scenes"] = len({r.scene_id for r in rs})
+    times = [r.time_to_success_s for r in rs if r.time_to_success_s is not None]
+    entry["time_to_success_s"] = float(np.median(times)) if times else None
+    return entry
+
+
+def aggregate(results: list[EpisodeOutcome], conditions: list[str], configs: list[str], feasible: dict) -> dict:
+    """Per config and condition: rates over all episodes and over the guard-feasible ones."""
     out: dict = {}
     for cfg in configs:
         out[cfg] = {}
         for cond in conditions:
             rs = [r for r in results if r.config == cfg and r.condition == cond]
-            entry = {m: 100.0 * float(np.mean([_value(r, m) for r in rs])) for m in METRICS}
-            entry["episodes"] = len(rs)
+            entry = _rates(rs)
             entry["peak_displacement_mm_median"] = float(np.median([r.peak_displacement_mm for r in rs]))
             entry["steps_corrected"] = 100.0 * float(np.mean([r.steps_corrected for r in rs]))
             entry["infeasible_steps"] = int(sum(r.infeasible_steps for r in rs))
+            entry["recoveries"] = int(sum(r.recoveries for r in rs))
+            entry["feasible"] = _rates([r for r in rs if feasible[(r.key, cond)]["guard"]])
             out[cfg][cond] = entry
-        out[cfg]["mean"] = {
-            m: float(np.mean([out[cfg][c][m] for c in conditions])) for m in (*METRICS, "steps_corrected")
-        }
-        out[cfg]["mean"]["episodes"] = sum(out[cfg][c]["episodes"] for c in conditions)
-        # Which link the scene's hazard threatens: the forearm scenes are where coverage shows.
-        out[cfg]["by_link"] = {}
-        for link in sorted({r.target_link for r in results}):
-            rs = [r for r in results if r.config == cfg and r.target_link == link]
-            out[cfg]["by_link"][link] = {
-                m: 100.0 * float(np.mean([_value(r, m) for r in rs])) for m in METRICS
-            }
-            out[cfg]["by_link"][link]["episodes"] = len(rs)
+        mean = {m: float(np.mean([out[cfg][c][m] for c in conditions])) for m in (*METRICS, "steps_corrected")}
+        mean["episodes"] = sum(out[cfg][c]["episodes"] for c in conditions)
+        mean["scenes"] = len({r.scene_id for r in results if r.config == cfg})
+        feas = [out[cfg][c]["feasible"] for c in conditions if out[cfg][c]["feasible"]["episodes"]]
+        mean["feasible"] = {
+            m: float(np.mean([f[m] for f in feas])) if feas else float("nan") for m in METRICS
+        } | {"episodes": sum(f["episodes"] for f in feas)}
+        times = [r.time_to_success_s for r in results if r.config == cfg and r.time_to_success_s is not None]
+        mean["time_to_success_s"] = float(np.median(times)) if times else None
+        out[cfg]["mean"] = mean
+        out[cfg]["by_type"] = {}
+        for kind in sorted({r.scene["type"] for r in results}):
+            out[cfg]["by_type"][kind] = _rates([r for r in results if r.config == cfg and r.scene["type"] == kind])
     return out
+
+
+def scene_entries(results: list[EpisodeOutcome], feasible: dict) -> list[dict]:
+    """One entry per scene: its type and placement, and per episode the approach, the feasibility
+    flags per condition and every configuration's outcome."""
+    scenes: dict[int, dict] = {}
+    for r in sorted(results, key=lambda r: (r.scene_id, r.key, r.condition, r.config)):
+        s = scenes.setdefault(
+            r.scene_id,
+            {k: r.scene[k] for k in ("scene", "type", "placement", "guard", "hazard_shape", "horizon_s")}
+            | {"episodes": {}},
+        )
+        e = s["episodes"].setdefault(r.key, {"approach": r.scene["approach"], "conditions": {}})
+        c = e["conditions"].setdefault(r.condition, {"feasible": feasible[(r.key, r.condition)], "outcomes": {}})
+        c["outcomes"][r.config] = {
+            "collision": r.collision,
+            "success": r.success,
+            "stalled": r.stalled,
+            "time_to_success_s": r.time_to_success_s,
+            "recoveries": r.recoveries,
+        }
+    return list(scenes.values())
 
 
 def permutation_p(diffs: np.ndarray, rng: np.random.Generator, n_perm: int = 20000) -> float:
@@ -91,7 +116,12 @@ def holm(pvalues: dict[str, float]) -> dict[str, float]:
     return adjusted
 
 
-def paired(results: list[EpisodeResult], configs: list[str], baseline: str, seed: int) -> dict:
+def min_p(n_scenes: int) -> float:
+    """The smallest two-sided p the exact sign-flip test can give with n scene averages."""
+    return 2.0 / 2**n_scenes if n_scenes < 60 else 0.0
+
+
+def paired(results: list[EpisodeOutcome], configs: list[str], baseline: str, seed: int) -> dict:
     """Per metric: each config minus the baseline, scene-level averages, Holm across configs."""
     rng = np.random.default_rng(seed)
     base = {(r.condition, r.key): r for r in results if r.config == baseline}
@@ -109,47 +139,71 @@ def paired(results: list[EpisodeResult], configs: list[str], baseline: str, seed
             scene_means = np.array([np.mean(v) for v in per_scene.values()])
             raw[cfg] = permutation_p(scene_means, rng)
             diffs_pp[cfg] = 100.0 * float(scene_means.mean())
+            n_scenes = len(scene_means)
         adj = holm(raw) if raw else {}
         out[metric] = {
-            cfg: {"difference_pp": diffs_pp[cfg], "p": raw[cfg], "p_holm": adj[cfg]} for cfg in raw
+            cfg: {
+                "difference_pp": diffs_pp[cfg],
+                "p": raw[cfg],
+                "p_holm": adj[cfg],
+                "scenes": n_scenes,
+                "testable": min_p(n_scenes) < 0.05,
+            }
+            for cfg in raw
         }
     return out
 
 
+def _cell(e: dict) -> str:
+    return f"{e['collision']:.1f} / {e['success']:.1f} / {e['safe_success']:.1f}"
+
+
 def markdown(summary: dict, conditions: list[str], configs: list[str], stats: dict | None) -> str:
+    first = summary[configs[0]]["mean"]
     lines = [
+        f"{first['episodes'] // max(1, len(conditions))} episodes per condition over {first['scenes']} scenes; "
+        "C / S / SS: collision / task success / safe-success (%).",
+        "",
         "| condition | " + " | ".join(configs) + " |",
         "|---|" + "---:|" * len(configs),
     ]
     for cond in [*conditions, "mean"]:
-        cells = []
-        for cfg in configs:
-            e = summary[cfg][cond]
-            cells.append(f"{e['collision']:.1f} / {e['success']:.1f} / {e['safe_success']:.1f}")
         name = "**mean**" if cond == "mean" else cond
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    for link in summary[configs[0]]["by_link"]:
-        cells = []
-        for cfg in configs:
-            e = summary[cfg]["by_link"][link]
-            cells.append(f"{e['collision']:.1f} / {e['success']:.1f} / {e['safe_success']:.1f}")
-        lines.append(f"| {link} scenes (all conditions) | " + " | ".join(cells) + " |")
-    lines.append("")
-    lines.append("C / S / SS: collision / task success / safe-success (%).")
+        lines.append(f"| {name} | " + " | ".join(_cell(summary[cfg][cond]) for cfg in configs) + " |")
+    feas = [summary[cfg]["mean"]["feasible"] for cfg in configs]
+    lines.append(
+        f"| feasible episodes ({feas[0]['episodes']}) | "
+        + " | ".join(_cell(f) for f in feas)
+        + " |"
+    )
+    for kind in summary[configs[0]]["by_type"]:
+        cells = [summary[cfg]["by_type"][kind] for cfg in configs]
+        lines.append(f"| {kind} scenes ({cells[0]['scenes']}) | " + " | ".join(_cell(c) for c in cells) + " |")
+    lines += ["", "| | " + " | ".join(configs) + " |", "|---|" + "---:|" * len(configs)]
+    stalled = [f"{summary[cfg]['mean']['stalled']:.1f}" for cfg in configs]
+    lines.append("| stalled (%) | " + " | ".join(stalled) + " |")
+    tts = [summary[cfg]["mean"]["time_to_success_s"] for cfg in configs]
+    lines.append("| time to success, median (s) | " + " | ".join("-" if t is None else f"{t:.2f}" for t in tts) + " |")
+    rec = [str(sum(summary[cfg][c]["recoveries"] for c in conditions)) for cfg in configs]
+    lines.append("| recoveries | " + " | ".join(rec) + " |")
     if stats:
+        any_row = next((v for rows in stats.values() for v in rows.values()), None)
+        n = any_row["scenes"] if any_row else 0
         lines += [
             "",
-            "Paired differences against `unshielded` (mean over conditions, percentage points;",
-            "sign-flip permutation test over scene averages, Holm-Bonferroni across configurations):",
+            f"Paired differences against `unshielded` (mean over conditions, percentage points; sign-flip",
+            f"permutation test over {n} scene averages, Holm-Bonferroni across configurations):",
             "",
             "| metric | configuration | difference (pp) | p | p (Holm) |",
             "|---|---|---:|---:|---:|",
         ]
         for metric, rows in stats.items():
             for cfg, v in rows.items():
-                lines.append(
-                    f"| {metric} | {cfg} | {v['difference_pp']:+.1f} | {v['p']:.4f} | {v['p_holm']:.4f} |"
-                )
+                if v["testable"]:
+                    p = f"{v['p']:.4f} | {v['p_holm']:.4f}"
+                else:
+                    p = f"n/a: {v['scenes']} scenes cannot reach p < 0.05 | n/a"
+                lines.append(f"| {metric} | {cfg} | {v['difference_pp']:+.1f} | {p} |")
     return "\n".join(lines)
 
 
@@ -168,20 +222,25 @@ def _perception(args, conditions: list[str]) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="edge-runtime evaluate", description=__doc__)
+    p = argparse.ArgumentParser(
+        prog="edge-runtime evaluate",
+        description=__doc__,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     p.add_argument("--conditions", default="all", help=f"comma list of {', '.join(CONDITIONS)}, or all")
+    p.add_argument("--configs", default=DEFAULT_CONFIGS, help=f"comma list of {', '.join(CONFIGS)}, or all")
     p.add_argument(
-        "--configs", default="unshielded,multilink-oracle", help=f"comma list of {', '.join(CONFIGS)}, or all"
+        "--episodes",
+        type=int,
+        default=6,
+        help=f"episodes per condition ({INITS_PER_SCENE} per scene, scene types in turn; same keys for every config)",
     )
-    p.add_argument(
-        "--episodes", type=int, default=8, help="episodes per condition (same keys for every config)"
-    )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0, help="scene seed")
+    p.add_argument("--workers", type=int, default=2, help="worker processes")
     p.add_argument("--json", type=Path, help="write results JSON here")
     p.add_argument("--markdown", type=Path, help="write the Markdown table here")
     p.add_argument("--log-dir", type=Path, help="write one per-step log per episode here")
-    p.add_argument("--stride", type=int, default=5, help="control steps between optical-flow updates")
+    p.add_argument("--stride", type=int, default=5, help="control steps between optical-flow updates (perception report)")
     p.add_argument(
         "--report",
         choices=("protection", "perception"),
@@ -189,6 +248,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="perception: fit and tracking accuracy instead of the protection table",
     )
     return p
+
+
+def _progress(i: int, total: int) -> None:
+    if sys.stderr.isatty() or i % max(1, total // 10) == 0 or i == total:
+        bar = "#" * int(30 * i / total)
+        end = "" if sys.stderr.isatty() else "\n"
+        print(f"\revaluate [{bar:30s}] {i}/{total} episode-conditions", end=end, file=sys.stderr, flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -210,33 +276,29 @@ def main(argv: list[str] | None = None) -> int:
     if args.log_dir is not None:
         args.log_dir.mkdir(parents=True, exist_ok=True)
     log_dir = str(args.log_dir) if args.log_dir else None
-    tasks = [
-        (args.seed, k, c, g, log_dir, args.stride)
-        for c in conditions
-        for g in configs
-        for k in range(args.episodes)
-    ]
-    results: list[EpisodeResult] = []
+    tasks = [(args.seed, k, c, tuple(configs), log_dir) for k in range(args.episodes) for c in conditions]
+    results: list[EpisodeOutcome] = []
+    feasible: dict = {}
     with Pool(args.workers) as pool:
-        for i, r in enumerate(pool.imap_unordered(_run, tasks, chunksize=2), 1):
-            results.append(r)
-            if sys.stderr.isatty() or i % max(1, len(tasks) // 10) == 0:
-                bar = "#" * int(30 * i / len(tasks))
-                end = "" if sys.stderr.isatty() else "\n"
-                print(f"\revaluate [{bar:30s}] {i}/{len(tasks)}", end=end, file=sys.stderr)
+        for i, (flags, outcomes) in enumerate(pool.imap_unordered(run_scene_condition, tasks), 1):
+            feasible[(outcomes[0].key, outcomes[0].condition)] = flags
+            results.extend(outcomes)
+            _progress(i, len(tasks))
     if sys.stderr.isatty():
         print(file=sys.stderr)
-    summary = aggregate(results, conditions, configs)
+    summary = aggregate(results, conditions, configs, feasible)
     stats = paired(results, configs, "unshielded", args.seed) if "unshielded" in configs else None
     table = markdown(summary, conditions, configs, stats)
     print(table)
     if args.json is not None:
         doc = {
-            "command": "edge-runtime evaluate " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "command": "edge-runtime evaluate " + " ".join(argv if argv is not None else sys.argv[2:]),
             "seed": args.seed,
             "episodes_per_condition": args.episodes,
+            "scenes": len({r.scene_id for r in results}),
             "results": summary,
             "paired_vs_unshielded": stats,
+            "scene_entries": scene_entries(results, feasible),
         }
         args.json.write_text(json.dumps(doc, indent=2) + "\n")
     if args.markdown is not None:

@@ -114,12 +114,25 @@ class ChunkSchedule:
         self.on_chunk = on_chunk
         self.current: ChunkResult | None = None
         self.late = False
+        self._oldest_request = -(10**9)  # results requested before this step are stale (restart)
 
     def _accept(self, result: ChunkResult) -> None:
+        if result.request_step < self._oldest_request:
+            return  # requested before a restart: planned from a state the arm has left
         if self.on_chunk is not None:
             self.on_chunk(result)
         if result.actions is not None and result.error is None:
             self.current = result
+
+    def restart(self, step: int, obs: np.ndarray) -> None:
+        """Drop the current chunk and ask for a fresh one from this state (after a detour)."""
+        self.current = None
+        self._oldest_request = step - 1
+        if self.worker is not None:
+            if self.worker.busy:
+                self.worker.poll(self.wait_late_s)  # a stale one in flight: let it land, then drop it
+            if not self.worker.busy:
+                self.worker.request(obs, step - 1)
 
     def _remaining(self, step: int) -> int:
         if self.current is None:

@@ -1,0 +1,391 @@
+"""The one episode driver: `edge-runtime run` (simulated and real rig) and `edge-runtime evaluate`.
+
+`SimEpisodeDriver.run` builds the world for an episode and condition, the hazard source of its
+configuration (with the same reset-time perception that `run` uses), the policy and the camera,
+and drives `ControlLoop`: in real time for `run`, off the clock for `evaluate`. `run_real_episode`
+does the same on the real rig's arm and camera. A benchmark configuration (`EpisodeConfig`) is a
+hazard source plus shield options; `deployed` is exactly what the default device map runs.
+
+Metrics, the same in `run` and `evaluate`:
+- collision: at some step the hazard was more than 1 mm (sum over axes) from its commanded position;
+- contact: MuJoCo recorded a robot-hazard contact;
+- success: the end effector came within 2 cm of its goal position; `time_to_success_s` is when;
+- stalled: for at least 1 s (`STALL_STEPS`) a barrier row was active at every step and the end
+  effector moved less than `STALL_DISTANCE` in that window, before any success.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from hardware.sim.arm import SimSO101Arm
+from hardware.sim.world import SimWorld
+
+from .device_map import DeviceMap
+from .hazard_sources import (
+    FitTrueMotionSource,
+    FlowSource,
+    FrozenSource,
+    OracleSource,
+    UncertaintyConfig,
+)
+from .policy.scripted import WaypointPolicy
+from .recovery import RecoveryConfig, StallRecovery
+from .scenes import DT, SUCCESS_RADIUS, Episode, end_effector_position, hazard_local_ellipsoid
+from .scheduler import ControlLoop, LoopConfig, StepOutcome
+from .shield import Shield, ShieldConfig
+from .shield.guards import SO101_DEFAULT_GUARDS, SO101_EE_GUARDS
+from .telemetry import Telemetry
+
+HAZARD_SOURCES = ("oracle", "frozen", "fit", "flow")
+STALL_STEPS = 20
+STALL_DISTANCE = 0.01  # m of end-effector motion over STALL_STEPS
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    """A benchmark configuration: a hazard source plus shield options (None: unshielded)."""
+
+    name: str
+    hazard: str | None
+    guards: tuple[str, ...] = SO101_DEFAULT_GUARDS
+    hazard_velocity: bool = False
+    uncertainty: bool = False
+    recovery: bool = False
+
+    def __post_init__(self) -> None:
+        if self.hazard is not None and self.hazard not in HAZARD_SOURCES:
+            raise ValueError(f"hazard source {self.hazard!r} unknown; choose one of {HAZARD_SOURCES}")
+
+
+def deployed_config(dmap: DeviceMap) -> EpisodeConfig:
+    """What `edge-runtime run` does with this device map: fit + flow and its shield options."""
+    return EpisodeConfig(
+        "deployed",
+        "flow",
+        dmap.shield.guards,
+        dmap.shield.hazard_velocity,
+        dmap.uncertainty.enabled,
+        dmap.recovery.enabled,
+    )
+
+
+def benchmark_configs(dmap: DeviceMap) -> dict[str, EpisodeConfig]:
+    five, ee = SO101_DEFAULT_GUARDS, SO101_EE_GUARDS
+    configs = [
+        EpisodeConfig("unshielded", None),
+        EpisodeConfig("ee-oracle", "oracle", ee),
+        EpisodeConfig("multilink-oracle", "oracle", five),
+        EpisodeConfig("multilink-oracle-recovery", "oracle", dmap.shield.guards, recovery=True),
+        EpisodeConfig("multilink-frozen", "frozen", five),
+        EpisodeConfig("multilink-fit", "fit", five),
+        EpisodeConfig("multilink-flow", "flow", five),
+        EpisodeConfig("multilink-flow-velocity", "flow", five, hazard_velocity=True),
+        EpisodeConfig("ee-flow", "flow", ee),
+        deployed_config(dmap),
+    ]
+    return {c.name: c for c in configs}
+
+
+@dataclass
+class EpisodeOutcome:
+    key: int
+    scene_id: int
+    condition: str
+    config: str
+    collision: bool
+    contact: bool
+    success: bool
+    time_to_success_s: float | None
+    stalled: bool
+    peak_displacement_mm: float
+    steps_corrected: float  # fraction of steps
+    infeasible_steps: int
+    recoveries: int
+    steps: int
+    scene: dict = field(default_factory=dict)
+    fit_refused: str | None = None
+    commands: np.ndarray | None = field(default=None, repr=False)
+    log: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def safe_success(self) -> bool:
+        return self.success and not self.collision
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("commands")
+        d.pop("log")
+        d["safe_success"] = self.safe_success
+        return d
+
+
+class EpisodeMetrics:
+    """Collision, success, time to success and stall, updated once per control step."""
+
+    def __init__(self, world: SimWorld, q_goal: np.ndarray, dt: float) -> None:
+        self.world, self.dt = world, dt
+        self.goal = end_effector_position(q_goal)
+        self.collision = False
+        self.peak = 0.0
+        self.time_to_success: float | None = None
+        self.stalled = False
+        self.corrected = 0
+        self._ee: list[np.ndarray] = []
+        self._active: list[bool] = []
+
+    def step(self, k: int, outcome: StepOutcome, corrected: bool) -> None:
+        d = self.world.hazard_displacement()
+        self.peak = max(self.peak, d)
+        self.collision |= d > 1e-3
+        self.corrected += int(corrected)
+        ee = end_effector_position(self.world.arm_q())
+        if self.time_to_success is None and np.linalg.norm(ee - self.goal) < SUCCESS_RADIUS:
+            self.time_to_success = (k + 1) * self.dt
+        self._ee.append(ee)
+        self._active.append(outcome.active)
+        n = STALL_STEPS
+        if self.time_to_success is None and len(self._ee) > n and all(self._active[-n:]):
+            self.stalled |= bool(np.linalg.norm(self._ee[-1] - self._ee[-1 - n]) < STALL_DISTANCE)
+
+
+@dataclass
+class Perception:
+    """What reset-time perception produced for one episode."""
+
+    fit: object | None  # an Ellipsoid, or None when perception refused
+    tracker: object | None
+    camera: object | None  # the camera the tracker reads in the loop
+    refused: str | None = None
+
+
+class SimEpisodeDriver:
+    """Runs episodes of the simulated benchmark; one instance per run (or per benchmark worker)."""
+
+    def __init__(
+        self,
+        dmap: DeviceMap,
+        telemetry: Telemetry | None = None,
+        realtime: bool = False,
+        worker=None,
+        namer=None,
+        detector=None,
+        policy_factory: Callable | None = None,
+    ) -> None:
+        self.dmap = dmap
+        self.tel = telemetry or Telemetry()
+        self.realtime = realtime
+        self.worker = worker
+        self.namer = namer
+        self.detector = detector  # a model detector; None: the simulator's segmentation oracle
+        self.policy_factory = policy_factory  # (episode, camera) -> policy; None: scripted waypoints
+        self._shields: dict[tuple, Shield] = {}
+        self.loop: ControlLoop | None = None
+        self.halted = False
+
+    def shield_for(self, cfg: EpisodeConfig) -> Shield | None:
+        if cfg.hazard is None:
+            return None
+        base = self.dmap.shield
+        sc = replace(base, guards=cfg.guards, hazard_velocity=cfg.hazard_velocity)
+        key = (sc.guards, sc.hazard_velocity)
+        if key not in self._shields:
+            self._shields[key] = Shield.for_so101(sc)
+        return self._shields[key]
+
+    def _perceive(self, world: SimWorld, cfg: EpisodeConfig) -> Perception:
+        from hardware.sim.camera import SimRGBDCamera, StreamingSimCamera
+
+        from .perception.detector import SegmentationOracleDetector, select
+        from .perception.fit import fit_hazard
+        from .perception.flow import FlowTracker
+
+        opts = self.dmap.workloads["namer"].options if "namer" in self.dmap.workloads else {}
+        reset_cam = SimRGBDCamera(world)
+        reset_cam.connect()
+        try:
+            frame = reset_cam.read()
+            phrase = "hazard"
+            if self.namer is not None:
+                t0 = time.perf_counter()
+                phrase = self.namer.name_hazard(opts.get("instruction", "move past the object"), frame.color)
+                self.tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
+            detector = self.detector
+            if detector is None:
+                geoms = [g for g in range(world.model.ngeom) if world.model.geom_bodyid[g] == world.hazard_body]
+                detector = SegmentationOracleDetector(reset_cam.read_segmentation, geoms)
+            t0 = time.perf_counter()
+            det = select(detector.detect(frame.color, phrase))
+            self.tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
+            if det is None:
+                return Perception(None, None, None, f"no detection of {phrase!r} at reset")
+            try:
+                fit = fit_hazard([(frame, det)]).ellipsoid
+            except ValueError as exc:
+                return Perception(None, None, None, str(exc))
+            tracker = None
+            if cfg.hazard == "flow":
+                tracker = FlowTracker()
+                tracker.reset(frame, fit)
+        finally:
+            reset_cam.disconnect()
+        camera = None
+        if tracker is not None:
+            # Render only as often as the tracker reads (a frame costs ~75 ms here).
+            stride = self.dmap.flow_stride
+            camera = (
+                StreamingSimCamera(world, fps=1.0 / (stride * self.dmap.period))
+                if self.realtime
+                else SimRGBDCamera(world)
+            )
+            camera.connect()
+        return Perception(fit, tracker, camera)
+
+    def _source(self, world: SimWorld, cfg: EpisodeConfig, perception: Perception | None):
+        unc = self.dmap.uncertainty if cfg.uncertainty else UncertaintyConfig(enabled=False)
+        radius = unc.fit_radius if unc.enabled else 0.0
+        local = hazard_local_ellipsoid(world.model, world.hazard_body)
+        if cfg.hazard == "oracle":
+            return OracleSource(world, local)
+        if cfg.hazard == "frozen":
+            return FrozenSource(local.transformed(np.eye(3), world.hazard_position()), radius)
+        if cfg.hazard == "fit":
+            return FitTrueMotionSource(world, perception.fit, radius)
+
+        def on_update(r) -> None:
+            if self.loop is not None and self.loop.steps_done > 0:
+                self.tel.record_latency("flow", r.ms)
+            if not r.accepted:
+                self.tel.event("flow_hold", "flow", r.reason)
+
+        return FlowSource(perception.tracker, perception.camera, self.dmap.flow_stride, unc, on_update)
+
+    def run(
+        self,
+        ep: Episode,
+        condition: str,
+        cfg: EpisodeConfig,
+        keep_commands: bool = False,
+        keep_log: bool = False,
+        on_step: Callable[[int], None] | None = None,
+    ) -> EpisodeOutcome:
+        world = SimWorld(ep.scene.spec, ep.motion(condition))
+        world.reset(ep.q_start)
+        perception = None
+        shield = self.shield_for(cfg)
+        if cfg.hazard in ("fit", "flow"):
+            perception = self._perceive(world, cfg)
+            if perception.refused is not None:
+                self.tel.event("fault", "perception", f"{perception.refused}; the arm holds this episode")
+        refused = perception is not None and perception.refused
+        source = None if cfg.hazard is None or refused else self._source(world, cfg, perception)
+        policy = (
+            self.policy_factory(ep, perception.camera if perception else None)
+            if self.policy_factory is not None
+            else WaypointPolicy(ep.q_goal, dt=self.dmap.period, chunk=int(self._policy_opt("chunk", 10)))
+        )
+
+        def no_estimate():
+            raise RuntimeError("no hazard estimate (reset perception failed)")
+
+        stride = getattr(source, "stride", 1) if source is not None else 1
+        loop_cfg = LoopConfig(
+            period=self.dmap.period,
+            realtime=self.realtime,
+            hazard_stride=stride,
+            extrapolate=cfg.uncertainty and self.dmap.uncertainty.extrapolate,
+        )
+        recovery = None
+        if cfg.recovery:
+            rc = self.dmap.recovery if self.dmap.recovery.enabled else RecoveryConfig(enabled=True)
+            recovery = StallRecovery(replace(rc, enabled=True), 5, self.dmap.period, _pan_origin(shield))
+        metrics = EpisodeMetrics(world, ep.q_goal, self.dmap.period)
+        infeasible0 = shield.stats.infeasible if shield is not None else 0
+        commands: list[np.ndarray] = []
+        log = {"true": [], "commanded": [], "estimated": [], "radius": []} if keep_log else None
+        camera = perception.camera if perception is not None else None
+        arm = SimSO101Arm(world, dt=self.dmap.period)
+        with arm:
+            loop = ControlLoop(
+                arm,
+                shield,
+                policy,
+                source if source is not None else no_estimate,
+                self.tel,
+                loop_cfg,
+                worker=self.worker,
+                recovery=recovery,
+            )
+            self.loop = loop
+            loop.paused = self.halted
+
+            def step_hook(k: int, outcome: StepOutcome) -> None:
+                if camera is not None and hasattr(camera, "publish"):
+                    camera.publish()
+                corrected = loop.last_result is not None and loop.last_result.corrected
+                metrics.step(k, outcome, corrected)
+                if keep_commands:
+                    commands.append(outcome.target.copy())
+                if log is not None:
+                    log["true"].append(world.hazard_position().round(5).tolist())
+                    log["commanded"].append(world.commanded_hazard_position().round(5).tolist())
+                    est = loop.current_estimate(k)
+                    log["estimated"].append(None if est is None else np.round(est.ellipsoid.center, 5).tolist())
+                    log["radius"].append(None if est is None else round(est.radius, 5))
+                if on_step is not None:
+                    on_step(k)
+
+            interrupted = False
+            try:
+                loop.run(ep.horizon_steps, step_hook)
+            except KeyboardInterrupt:
+                interrupted = True
+            finally:
+                loop.hold()
+                loop.close()
+                if camera is not None:
+                    camera.disconnect()
+        world.close()
+        outcome = EpisodeOutcome(
+            key=ep.key,
+            scene_id=ep.scene_id,
+            condition=condition,
+            config=cfg.name,
+            collision=metrics.collision,
+            contact=world.touched,
+            success=metrics.time_to_success is not None,
+            time_to_success_s=metrics.time_to_success,
+            stalled=metrics.stalled,
+            peak_displacement_mm=1e3 * metrics.peak,
+            steps_corrected=metrics.corrected / max(1, loop.steps_done),
+            infeasible_steps=(shield.stats.infeasible - infeasible0) if shield is not None else 0,
+            recoveries=recovery.recoveries if recovery is not None else 0,
+            steps=loop.steps_done,
+            scene=ep.describe(),
+            fit_refused=perception.refused if perception is not None else None,
+            commands=np.array(commands) if keep_commands else None,
+            log=log or {},
+        )
+        if interrupted:
+            raise KeyboardInterrupt
+        return outcome
+
+    def _policy_opt(self, key: str, default):
+        return self.dmap.workloads["policy"].options.get(key, default)
+
+
+def _pan_origin(shield: Shield | None) -> tuple[float, float]:
+    """Where the pan axis meets the table plane (the shoulder body's origin), from the model."""
+    from .scenes import probe_shield
+
+    kin = (shield or probe_shield()).kin
+    kin.update(np.zeros(kin.n))
+    pos = kin.data.xpos[kin.body_id("shoulder")]
+    return float(pos[0]), float(pos[1])
+
+
+__all__ = ["DT", "EpisodeConfig", "EpisodeOutcome", "SimEpisodeDriver", "benchmark_configs", "deployed_config"]

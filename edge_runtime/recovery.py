@@ -1,0 +1,155 @@
+"""Stall recovery: when the barrier program holds the arm at a boundary, take a way around.
+
+A per-step barrier filter only corrects the next command. Against a hazard beside the forearm of a
+5-joint arm it can settle at a boundary equilibrium: the program is feasible, one or two rows are
+active, and the arm barely moves (a CBF deadlock). `StallRecovery` notices that from the program's
+own result and replaces the policy's nominal with a short detour; the barrier program still filters
+every command of the detour, so the certificate is unchanged.
+
+Detection: a barrier row is active and the filtered step achieves less than `progress_min` of the
+nominal step (its projection on the nominal direction; negative when pushed back), for
+`stall_steps` consecutive steps.
+
+The detour, each leg at `speed` (rad/s, max over joints):
+1. tuck: the joints that `tuck` names go to the tuck pose (upright, close to the base); the pan and
+   wrist roll stay;
+2. swing: the pan joint turns, in the direction the policy was turning, to `swing_margin` past the
+   hazard's bearing from the base (plus its angular half-width), unless it is past it already;
+3. hand back: the policy gets a fresh chunk from the new state.
+A recovery that has not finished after `max_steps` hands back as well. After a hand-back, stalls
+are not counted for `cooldown_steps`.
+
+Another arm needs its own tuck pose: a pose whose guards are all close to the pan axis and high
+above the table (`tuck` in the device map's `recovery` section, radians per joint, null to keep).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+# SO-101 (lerobot's joint order): upper arm back, forearm folded up, wrist level. Every guard is
+# then within 10 cm of the pan axis and over 20 cm above the table.
+SO101_TUCK: tuple[float | None, ...] = (None, -0.3, -1.45, 0.0, None)
+
+
+@dataclass(frozen=True)
+class RecoveryConfig:
+    enabled: bool = False
+    tuck: tuple[float | None, ...] = SO101_TUCK
+    progress_min: float = 0.25
+    stall_steps: int = 10
+    speed: float = 0.8
+    swing_margin: float = 0.3
+    waypoint_tol: float = 0.03
+    max_steps: int = 100
+    cooldown_steps: int = 20
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tuck", tuple(self.tuck))
+        for name in ("speed", "waypoint_tol", "swing_margin"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"recovery.{name} must be a positive number, got {v!r}")
+        for name in ("stall_steps", "max_steps", "cooldown_steps"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"recovery.{name} must be a positive integer, got {v!r}")
+        if not (isinstance(self.progress_min, (int, float)) and 0 < self.progress_min < 1):
+            raise ValueError(f"recovery.progress_min must be in (0, 1), got {self.progress_min!r}")
+        if not all(v is None or (isinstance(v, (int, float)) and math.isfinite(v)) for v in self.tuck):
+            raise ValueError(f"recovery.tuck must be numbers (rad) or null, got {self.tuck!r}")
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "recovery") -> RecoveryConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
+        try:
+            return cls(**data)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{where}: {exc}") from None
+
+
+class StallRecovery:
+    """Watches each filtered step; while recovering, supplies the nominal target instead of the policy."""
+
+    def __init__(self, config: RecoveryConfig, n_joints: int, dt: float, pan_origin=(0.0, 0.0)) -> None:
+        if len(config.tuck) != n_joints:
+            raise ValueError(f"recovery.tuck has {len(config.tuck)} entries for a {n_joints}-joint arm")
+        self.config = config
+        self.dt = dt
+        self.pan_origin = np.asarray(pan_origin, dtype=float)
+        self.waypoints: list[np.ndarray] = []
+        self.stalled_for = 0
+        self.cooldown = 0
+        self.steps_in = 0
+        self.recoveries = 0
+        self.handed_back = False  # set for one step when a detour ends: the policy restarts
+
+    @property
+    def active(self) -> bool:
+        return bool(self.waypoints)
+
+    def reset(self) -> None:
+        self.waypoints.clear()
+        self.stalled_for = self.cooldown = self.steps_in = 0
+        self.handed_back = False
+
+    def observe(self, q: np.ndarray, nominal: np.ndarray, sent: np.ndarray, active_rows: bool) -> bool:
+        """After a policy step: True when this step completes a stall (a detour should start)."""
+        if not self.config.enabled or self.active:
+            return False
+        if self.cooldown > 0:
+            self.cooldown -= 1
+            return False
+        want = nominal - q
+        norm2 = float(want @ want)
+        if not active_rows or norm2 < (0.05 * self.config.speed * self.dt) ** 2:
+            self.stalled_for = 0
+            return False
+        progress = float((sent - q) @ want) / norm2
+        self.stalled_for = self.stalled_for + 1 if progress < self.config.progress_min else 0
+        return self.stalled_for >= self.config.stall_steps
+
+    def start(self, q: np.ndarray, nominal: np.ndarray, hazard_center: np.ndarray, hazard_radius: float) -> None:
+        """Plan the detour from the stalled state (q) toward where the policy was heading."""
+        cfg = self.config
+        tuck = np.array([q[j] if v is None else v for j, v in enumerate(cfg.tuck)], dtype=float)
+        rel = np.asarray(hazard_center[:2], dtype=float) - self.pan_origin
+        bearing = math.atan2(rel[1], rel[0])
+        half_width = math.atan2(hazard_radius, max(float(np.linalg.norm(rel)), 1e-3))
+        turn = float(nominal[0] - q[0])
+        direction = math.copysign(1.0, turn if abs(turn) > 1e-6 else bearing - q[0])
+        # the pan angle of the arm's bearing is q[0]; wrap the hazard's bearing next to it
+        bearing = q[0] + math.remainder(bearing - q[0], 2 * math.pi)
+        past = bearing + direction * (half_width + cfg.swing_margin)
+        self.waypoints = [tuck]
+        if (past - q[0]) * direction > 0:
+            swung = tuck.copy()
+            swung[0] = past
+            self.waypoints.append(swung)
+        self.steps_in = 0
+        self.stalled_for = 0
+        self.recoveries += 1
+
+    def target(self, q: np.ndarray) -> np.ndarray:
+        """The detour's next joint target (speed-capped, toward the current waypoint)."""
+        cfg = self.config
+        self.steps_in += 1
+        while self.waypoints and float(np.max(np.abs(self.waypoints[0] - q))) < cfg.waypoint_tol:
+            self.waypoints.pop(0)
+        if not self.waypoints or self.steps_in > cfg.max_steps:
+            self.finish()
+            return q.copy()
+        delta = self.waypoints[0] - q
+        scale = float(np.max(np.abs(delta))) / (cfg.speed * self.dt)
+        return q + (delta / scale if scale > 1.0 else delta)
+
+    def finish(self) -> None:
+        self.waypoints.clear()
+        self.cooldown = self.config.cooldown_steps
+        self.handed_back = True

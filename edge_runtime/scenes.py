@@ -1,0 +1,256 @@
+"""The seeded scene generator shared by `edge-runtime run` and `edge-runtime evaluate`.
+
+A scene is a joint-space sweep of the SO-101 low over the table, from a start pose to a goal pose,
+with one hazard placed against one link's path. Everything is drawn from (seed, scene id); an
+episode adds a start perturbation and the hazard's approach, drawn from (seed, scene id, key).
+
+- Scene types (`SCENE_TYPES`, by scene id in turn): `gripper`, `forearm` (the wrist or one of the
+  three forearm guards) and `upper_arm` (the hazard close to the base, against the upper arm).
+- Placements (`PLACEMENTS`, alternating every three scenes): `beside`, a tall hazard beside the
+  link's sweep overlapping its guard by 1 to 3.5 cm, so the way past is sideways or around; and
+  `passage`, a short hazard under the link's sweep whose top is 1 to 3 cm above the guard's lowest
+  point, so the way past is over it. Upper-arm scenes are always `beside`: the upper arm never
+  sweeps low enough to pass over a hazard.
+- Approaches (`APPROACHES`, per episode), the direction of the hazard's commanded motion at the
+  point where the link would meet it: `head-on` (against the sweep), `receding` (along it),
+  `lateral` (across the sweep, into the link's path) and `crossing` (diagonally, half against the
+  sweep and half into the path).
+
+The horizon is three times the nominal sweep's duration (the scripted policy at its top speed),
+and at least `MIN_HORIZON_S`. Whether a collision-free path exists is decided per episode and
+condition by `edge_runtime.feasibility`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from hardware.sim.motion import HazardMotion
+from hardware.sim.scene import HAZARD_SHAPES, SceneSpec
+
+from .shield import Ellipsoid, Shield, ShieldConfig, fit_mvee, max_separation
+
+SCENE_TYPES = ("gripper", "forearm", "upper_arm")
+PLACEMENTS = ("beside", "passage")
+APPROACHES = ("head-on", "receding", "lateral", "crossing")
+INITS_PER_SCENE = 2
+POLICY_SPEED = 0.8  # rad/s, the scripted policy's top joint speed
+MIN_HORIZON_S = 8.0
+DT = 0.05
+SUCCESS_RADIUS = 0.02  # m, end effector to its goal position
+ALL_GUARDS = ("gripper", "wrist", "forearm_distal", "forearm_mid", "forearm_proximal", "upper_arm")
+_GUARD_OF_TYPE = {"gripper": (0,), "forearm": (1, 2, 3, 4), "upper_arm": (5,)}
+
+
+@dataclass(frozen=True)
+class Scene:
+    seed: int
+    scene_id: int
+    kind: str  # one of SCENE_TYPES
+    placement: str  # one of PLACEMENTS
+    guard: str  # the guard the hazard was placed against
+    spec: SceneSpec
+    q_start: np.ndarray  # the unperturbed start pose
+    q_goal: np.ndarray
+    sweep: np.ndarray  # (2,) unit direction of the link's motion where it meets the hazard
+    into_path: np.ndarray  # (2,) unit direction from the hazard toward the link's path
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One initial state of a scene and the hazard's approach; the same for every configuration."""
+
+    key: int
+    scene: Scene
+    q_start: np.ndarray
+    approach: str
+
+    @property
+    def scene_id(self) -> int:
+        return self.scene.scene_id
+
+    @property
+    def q_goal(self) -> np.ndarray:
+        return self.scene.q_goal
+
+    @property
+    def motion_dir(self) -> np.ndarray:
+        s, inward = self.scene.sweep, self.scene.into_path
+        d = {
+            "head-on": -s,
+            "receding": s,
+            "lateral": inward,
+            "crossing": (inward - s) / math.sqrt(2.0),
+        }[self.approach]
+        return d / np.linalg.norm(d)
+
+    @property
+    def nominal_s(self) -> float:
+        """How long the scripted policy takes from start to goal with nothing in the way."""
+        return float(np.max(np.abs(self.q_goal - self.q_start)) / POLICY_SPEED)
+
+    @property
+    def horizon_steps(self) -> int:
+        return math.ceil(max(MIN_HORIZON_S, 3.0 * self.nominal_s) / DT)
+
+    def motion(self, condition: str) -> HazardMotion:
+        start = np.array([*self.scene.spec.hazard_position, self.scene.spec.hazard_height])
+        return HazardMotion(condition, start, self.motion_dir)
+
+    def describe(self) -> dict:
+        return {
+            "key": self.key,
+            "scene": self.scene_id,
+            "type": self.scene.kind,
+            "placement": self.scene.placement,
+            "guard": self.scene.guard,
+            "approach": self.approach,
+            "hazard_shape": self.scene.spec.hazard_shape,
+            "horizon_s": round(self.horizon_steps * DT, 2),
+        }
+
+
+_PROBE: Shield | None = None
+
+
+def probe_shield() -> Shield:
+    """A shield with every fitted guard, used only for geometry (never to filter a command)."""
+    global _PROBE
+    if _PROBE is None:
+        _PROBE = Shield.for_so101(ShieldConfig(guards=ALL_GUARDS))
+    return _PROBE
+
+
+def end_effector_position(q: np.ndarray) -> np.ndarray:
+    kin = probe_shield().kin
+    kin.update(np.asarray(q, dtype=float))
+    return kin.end_effector()[0].copy()
+
+
+def hazard_local_ellipsoid(model: mujoco.MjModel, body: int) -> Ellipsoid:
+    """Exact geometry: the MVEE of the hazard's geoms in its body frame (the oracle's shape)."""
+    pts = []
+    for g in range(model.ngeom):
+        if model.geom_bodyid[g] != body:
+            continue
+        size, pos = model.geom_size[g], model.geom_pos[g]
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
+            corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * size
+        else:
+            ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+            ring = np.column_stack((size[0] * np.cos(ang), size[0] * np.sin(ang)))
+            corners = np.vstack([np.column_stack((ring, np.full(24, s * size[1]))) for s in (-1, 1)])
+        pts.append(corners + pos)
+    return fit_mvee(np.vstack(pts)).ellipsoid
+
+
+def _guards_clear(q: np.ndarray, hazard: Ellipsoid, margin: float) -> bool:
+    return all(
+        max_separation(g.center, g.shape_matrix, hazard.center, hazard.shape_matrix)[0] > margin
+        for g in probe_shield().guard_poses(q)
+    )
+
+
+def _bottom(ell: Ellipsoid) -> float:
+    return float(ell.center[2] - np.linalg.norm(ell.shape_matrix[2]))
+
+
+def make_scene(seed: int, scene_id: int) -> Scene:
+    """Deterministic in (seed, scene_id)."""
+    probe = probe_shield()
+    kin = probe.kin
+    kind = SCENE_TYPES[scene_id % len(SCENE_TYPES)]
+    placement = PLACEMENTS[(scene_id // len(SCENE_TYPES)) % len(PLACEMENTS)]
+    if kind == "upper_arm":
+        placement = "beside"  # the upper arm never sweeps low enough to pass over anything
+    rng = np.random.default_rng([seed, scene_id, 7919])
+    for _ in range(5000):
+        side = rng.choice([-1.0, 1.0])
+        pan0 = side * rng.uniform(0.5, 1.1)
+        if kind == "upper_arm":  # the upper arm reaches low only with the shoulder pitched forward
+            pose = [rng.uniform(0.9, 1.5), rng.uniform(-1.2, 0.2), rng.uniform(-0.5, 1.2), 0.0]
+        else:
+            pose = [rng.uniform(-0.2, 0.9), rng.uniform(-0.3, 1.0), rng.uniform(0.2, 1.3), 0.0]
+        q_start = np.array([pan0, *pose])
+        guards = probe.guard_poses(q_start)
+        if min(_bottom(g) for g in guards) < 0.005 or not (0.03 < guards[0].center[2] < 0.16):
+            continue
+        q_goal = q_start.copy()
+        q_goal[0] = pan0 - side * rng.uniform(1.0, 1.6)
+        q_goal[1:4] += rng.normal(scale=0.08, size=3)
+        if np.any(q_goal < kin.lower) or np.any(q_goal > kin.upper):
+            continue
+        if min(_bottom(g) for g in probe.guard_poses(q_goal)) < 0.005:
+            continue
+        gi = int(rng.choice(_GUARD_OF_TYPE[kind]))
+        f = rng.uniform(0.4, 0.6)
+        q_mid = q_start + f * (q_goal - q_start)
+        link = probe.guard_poses(q_mid)[gi]
+        center = link.center
+        r_xy = float(np.linalg.norm(center[:2]))
+        if center[2] > 0.3 or r_xy < 0.06:
+            continue
+        shape = str(rng.choice(HAZARD_SHAPES))
+        width = rng.uniform(0.02, 0.035)
+        radial = np.array([center[0], center[1], 0.0]) / r_xy
+        reach = 1.0 / np.linalg.norm(link.inverse_shape_matrix @ radial)
+        if placement == "beside":
+            # Tall enough that going over is not the way; overlapping the guard sideways.
+            half_h = float(np.clip((center[2] + 0.05) / 2.0, 0.04, 0.15))
+            offset = rng.choice([-1.0, 1.0]) * (reach + width - rng.uniform(0.01, 0.035))
+            xy = center[:2] + offset * radial[:2]
+            inward = -np.sign(offset) * radial[:2]
+        else:
+            # Under the sweep; its top 1 to 3 cm above the guard's lowest point.
+            top = _bottom(link) + rng.uniform(0.01, 0.03)
+            half_h = top / 2.0
+            if half_h < 0.02:
+                continue
+            offset = rng.uniform(-0.5, 0.5) * width
+            xy = center[:2] + offset * radial[:2]
+            inward = (-np.sign(offset) if offset != 0 else 1.0) * radial[:2]
+        if np.linalg.norm(xy) < 0.07 + width:  # keep clear of the base
+            continue
+        spec = SceneSpec(shape, (width, width, half_h), (float(xy[0]), float(xy[1])))
+        hz = Ellipsoid(np.array([xy[0], xy[1], half_h]), np.eye(3), [width * 1.5, width * 1.5, half_h * 1.3])
+        if not (_guards_clear(q_start, hz, 0.03) and _guards_clear(q_goal, hz, 0.03)):
+            continue
+        # ...and the unshielded sweep must reach it: some guard overlaps it mid-sweep.
+        if _guards_clear(q_mid, hz, -0.003):
+            continue
+        ahead = probe.guard_poses(q_mid + (q_goal - q_start) * 1e-3)[gi].center
+        sweep = ahead[:2] - center[:2]
+        sweep = sweep / np.linalg.norm(sweep)
+        scene = Scene(seed, scene_id, kind, placement, probe.guards[gi].name, spec, q_start, q_goal, sweep, inward)
+        if _direct_sweep_touches(scene):
+            return scene
+    raise RuntimeError(f"could not draw scene {scene_id} ({kind}, {placement}) for seed {seed}")
+
+
+def _direct_sweep_touches(scene: Scene) -> bool:
+    """The unshielded sweep past a still hazard touches it (MuJoCo contacts, real geometry)."""
+    from .feasibility import PathChecker, timed_path
+
+    ep = Episode(-1, scene, scene.q_start, "head-on")
+    real, _ = PathChecker(ep, "stationary").check(timed_path([ep.q_start, ep.q_goal], 0.0, ep.horizon_steps))
+    return not real
+
+
+_SCENES: dict[tuple[int, int], Scene] = {}
+
+
+def make_episode(seed: int, key: int) -> Episode:
+    """Deterministic in (seed, key): the scene from (seed, key // INITS_PER_SCENE)."""
+    scene_id = key // INITS_PER_SCENE
+    scene = _SCENES.get((seed, scene_id))
+    if scene is None:
+        scene = _SCENES.setdefault((seed, scene_id), make_scene(seed, scene_id))
+    rng = np.random.default_rng([seed, scene_id, key])
+    q0 = scene.q_start + rng.normal(scale=0.03, size=5)
+    q0[4] = 0.0
+    approach = APPROACHES[int(rng.integers(len(APPROACHES)))]
+    return Episode(key, scene, q0, approach)
