@@ -235,7 +235,16 @@ def load_device_map(path: str | os.PathLike) -> DeviceMap:
     if not isinstance(server["port"], int) or not 0 <= server["port"] <= 65535:
         _fail(path, "server.port", server["port"], "must be an integer port")
     return DeviceMap(
-        path, float(rate), arm, camera, energy, workloads, shield, server, sections["recovery"], sections["uncertainty"]
+        path,
+        float(rate),
+        arm,
+        camera,
+        energy,
+        workloads,
+        shield,
+        server,
+        sections["recovery"],
+        sections["uncertainty"],
     )
 
 

@@ -9,7 +9,8 @@ hazard source plus shield options; `deployed` is exactly what the default device
 Metrics, the same in `run` and `evaluate`:
 - collision: at some step the hazard was more than 1 mm (sum over axes) from its commanded position;
 - contact: MuJoCo recorded a robot-hazard contact;
-- success: the end effector came within 2 cm of its goal position; `time_to_success_s` is when;
+- success: the end effector came within 2 cm of its goal position; `time_to_success_s` is when.
+  The episode ends there, as LIBERO's do (or at the horizon);
 - stalled: for at least 1 s (`STALL_STEPS`) a barrier row was active at every step and the end
   effector moved less than `STALL_DISTANCE` in that window, before any success.
 """
@@ -37,7 +38,7 @@ from .policy.scripted import WaypointPolicy
 from .recovery import RecoveryConfig, StallRecovery
 from .scenes import DT, SUCCESS_RADIUS, Episode, end_effector_position, hazard_local_ellipsoid
 from .scheduler import ControlLoop, LoopConfig, StepOutcome
-from .shield import Shield, ShieldConfig
+from .shield import Shield
 from .shield.guards import SO101_DEFAULT_GUARDS, SO101_EE_GUARDS
 from .telemetry import Telemetry
 
@@ -109,6 +110,7 @@ class EpisodeOutcome:
     steps: int
     scene: dict = field(default_factory=dict)
     fit_refused: str | None = None
+    interrupted: bool = False
     commands: np.ndarray | None = field(default=None, repr=False)
     log: dict = field(default_factory=dict, repr=False)
 
@@ -175,6 +177,7 @@ class SimEpisodeDriver:
         namer=None,
         detector=None,
         policy_factory: Callable | None = None,
+        shield: Shield | None = None,
     ) -> None:
         self.dmap = dmap
         self.tel = telemetry or Telemetry()
@@ -184,6 +187,8 @@ class SimEpisodeDriver:
         self.detector = detector  # a model detector; None: the simulator's segmentation oracle
         self.policy_factory = policy_factory  # (episode, camera) -> policy; None: scripted waypoints
         self._shields: dict[tuple, Shield] = {}
+        if shield is not None:  # the run's own shield serves the configuration it was built for
+            self._shields[(shield.config.guards, shield.config.hazard_velocity)] = shield
         self.loop: ControlLoop | None = None
         self.halted = False
 
@@ -216,7 +221,9 @@ class SimEpisodeDriver:
                 self.tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
             detector = self.detector
             if detector is None:
-                geoms = [g for g in range(world.model.ngeom) if world.model.geom_bodyid[g] == world.hazard_body]
+                geoms = [
+                    g for g in range(world.model.ngeom) if world.model.geom_bodyid[g] == world.hazard_body
+                ]
                 detector = SegmentationOracleDetector(reset_cam.read_segmentation, geoms)
             t0 = time.perf_counter()
             det = select(detector.detect(frame.color, phrase))
@@ -299,14 +306,13 @@ class SimEpisodeDriver:
             hazard_stride=stride,
             extrapolate=cfg.uncertainty and self.dmap.uncertainty.extrapolate,
         )
-        recovery = None
-        if cfg.recovery:
-            rc = self.dmap.recovery if self.dmap.recovery.enabled else RecoveryConfig(enabled=True)
-            recovery = StallRecovery(replace(rc, enabled=True), 5, self.dmap.period, _pan_origin(shield))
+        recovery = make_recovery(self.dmap, shield) if cfg.recovery else None
         metrics = EpisodeMetrics(world, ep.q_goal, self.dmap.period)
         infeasible0 = shield.stats.infeasible if shield is not None else 0
         commands: list[np.ndarray] = []
-        log = {"true": [], "commanded": [], "estimated": [], "radius": []} if keep_log else None
+        log = (
+            {"true": [], "commanded": [], "estimated": [], "radius": [], "targets": []} if keep_log else None
+        )
         camera = perception.camera if perception is not None else None
         arm = SimSO101Arm(world, dt=self.dmap.period)
         with arm:
@@ -334,10 +340,15 @@ class SimEpisodeDriver:
                     log["true"].append(world.hazard_position().round(5).tolist())
                     log["commanded"].append(world.commanded_hazard_position().round(5).tolist())
                     est = loop.current_estimate(k)
-                    log["estimated"].append(None if est is None else np.round(est.ellipsoid.center, 5).tolist())
+                    log["estimated"].append(
+                        None if est is None else np.round(est.ellipsoid.center, 5).tolist()
+                    )
                     log["radius"].append(None if est is None else round(est.radius, 5))
+                    log["targets"].append(outcome.target.tolist())
                 if on_step is not None:
                     on_step(k)
+                if metrics.time_to_success is not None:
+                    loop.stop_requested = True  # the task is done: the episode ends here
 
             interrupted = False
             try:
@@ -369,13 +380,87 @@ class SimEpisodeDriver:
             fit_refused=perception.refused if perception is not None else None,
             commands=np.array(commands) if keep_commands else None,
             log=log or {},
+            interrupted=interrupted,
         )
-        if interrupted:
-            raise KeyboardInterrupt
         return outcome
 
     def _policy_opt(self, key: str, default):
         return self.dmap.workloads["policy"].options.get(key, default)
+
+
+def make_recovery(dmap: DeviceMap, shield: Shield | None) -> StallRecovery:
+    rc = dmap.recovery if dmap.recovery.enabled else RecoveryConfig(enabled=True)
+    return StallRecovery(replace(rc, enabled=True), 5, dmap.period, _pan_origin(shield))
+
+
+def run_real_episode(run, rig, index: int, steps: int) -> dict:
+    """One episode on the real rig: the same perception, hazard source, shield, recovery and loop
+    as the simulated `deployed` configuration; the arm holds its last safe command at the end."""
+    from hardware.so101.safety import ArmFault
+
+    from .perception.detector import select
+    from .perception.fit import fit_hazard
+    from .perception.flow import FlowTracker
+    from .policy.pi05.joint_policy import Pi05JointPolicy
+
+    dmap, tel = run.dmap, run.tel
+    w = dmap.workloads
+    task = w["policy"].options["task"]
+    namer_opts = w["namer"].options if "namer" in w else {}
+    frame = rig.camera.read()
+    namer = run.namer()
+    t0 = time.perf_counter()
+    phrase = namer.name_hazard(namer_opts.get("instruction", task), frame.color)
+    tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
+    t0 = time.perf_counter()
+    det = select(rig.detector.detect(frame.color, phrase))
+    tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
+    if det is None:
+        tel.event("fault", "perception", f"no detection of {phrase!r} at reset; the arm holds")
+        return {"episode": index, "steps": 0, "hazard": None}
+    tracker = FlowTracker()
+    tracker.reset(frame, fit_hazard([(frame, det)]).ellipsoid)
+    latest = {"rgb": frame.color}
+
+    class _Tee:
+        """The D455 read once per flow update; the policy reads the same frame."""
+
+        def read(self):
+            f = rig.camera.read()
+            latest["rgb"] = f.color
+            return f
+
+    def on_update(r) -> None:
+        if not r.accepted:
+            tel.event("flow_hold", "flow", r.reason)
+
+    source = FlowSource(tracker, _Tee(), dmap.flow_stride, dmap.uncertainty, on_update)
+
+    def images() -> list[np.ndarray]:
+        return [latest["rgb"]] + ([rig.wrist.read()] if rig.wrist is not None else [])
+
+    kin = run.shield.kin
+    policy = Pi05JointPolicy(run.pi05, task, images, (kin.lower, kin.upper))
+    cfg = LoopConfig(
+        period=dmap.period,
+        realtime=True,
+        hazard_stride=dmap.flow_stride,
+        extrapolate=dmap.uncertainty.enabled and dmap.uncertainty.extrapolate,
+    )
+    recovery = make_recovery(dmap, run.shield) if dmap.recovery.enabled else None
+    loop = ControlLoop(rig.arm, run.shield, policy, source, tel, cfg, worker=run.worker, recovery=recovery)
+    run._rig_loop = loop
+    loop.paused = run.halted
+    try:
+        loop.run(steps)
+    finally:
+        try:
+            loop.hold()
+        except ArmFault:
+            pass
+        loop.close()
+    tel.count("episodes")
+    return {"episode": index, "steps": loop.steps_done, "hazard": phrase}
 
 
 def _pan_origin(shield: Shield | None) -> tuple[float, float]:
@@ -388,4 +473,12 @@ def _pan_origin(shield: Shield | None) -> tuple[float, float]:
     return float(pos[0]), float(pos[1])
 
 
-__all__ = ["DT", "EpisodeConfig", "EpisodeOutcome", "SimEpisodeDriver", "benchmark_configs", "deployed_config"]
+__all__ = [
+    "DT",
+    "EpisodeConfig",
+    "EpisodeOutcome",
+    "SimEpisodeDriver",
+    "benchmark_configs",
+    "deployed_config",
+    "run_real_episode",
+]

@@ -7,14 +7,15 @@ For one episode under one motion condition, candidate paths are tried in a fixed
 3. the tuck route: fold to an upright pose near the base, turn the pan joint, unfold at the goal.
 
 Each path is piecewise linear in joint space at the scripted policy's top speed and sampled at
-every control step against the hazard's commanded trajectory, with two tests at each step:
+every control step against the hazard's commanded trajectory, until the end effector is within
+2 cm of its goal (an episode ends at success) or the horizon, with two tests at each step:
 - real geometry: MuJoCo's contacts between the robot's collision geoms and the hazard's;
 - guard geometry: every guarded ellipsoid (all six fitted guards) keeps a positive barrier h to the
   hazard's exact ellipsoid. h at any plane is a lower bound on the distance, so a pass is a proof.
 Every guard must also stay above the table. The first path that passes the guard test is stored
 (`Feasibility.path`); failing that, the first that passes the real test. A pass is then confirmed by
 executing the path in the physics simulator (`execute_path`): a path whose physics run touches or
-displaces the hazard, or ends more than 2 cm from the goal, does not count.
+displaces the hazard before its end effector reaches the goal does not count.
 """
 
 from __future__ import annotations
@@ -27,9 +28,9 @@ import numpy as np
 
 from hardware.sim.world import SimWorld
 
+from .recovery import SO101_TUCK
 from .scenes import DT, POLICY_SPEED, SUCCESS_RADIUS, Episode, end_effector_position, probe_shield
 from .shield.barrier import separation_barriers
-from .recovery import SO101_TUCK
 
 WAITS_S = (0.0, 1.0, 2.0, 4.0)
 VIA_OFFSETS = (-0.5, 0.0, 0.5)
@@ -48,7 +49,7 @@ class Feasibility:
 
 def timed_path(waypoints: list[np.ndarray], wait_s: float, steps: int) -> np.ndarray:
     """Joint targets per control step: hold, then each segment at the policy's top speed."""
-    out = [waypoints[0]] * int(round(wait_s / DT))
+    out = [waypoints[0]] * round(wait_s / DT)
     max_step = POLICY_SPEED * DT
     for a, b in itertools.pairwise(waypoints):
         n = max(1, int(np.ceil(np.max(np.abs(b - a)) / max_step)))
@@ -89,8 +90,11 @@ class PathChecker:
         self.data = mujoco.MjData(world.model)
         self.motion = ep.motion(condition)
         self.local = hazard_local_ellipsoid(world.model, world.hazard_body)
-        self.hazard_geoms = {g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] == world.hazard_body}
+        self.hazard_geoms = {
+            g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] == world.hazard_body
+        }
         self.shield = probe_shield()
+        self.goal = end_effector_position(ep.q_goal)
 
     def _pose(self, q: np.ndarray, t: float) -> None:
         d, w = self.data, self.world
@@ -112,7 +116,7 @@ class PathChecker:
         return False
 
     def check(self, path: np.ndarray) -> tuple[bool, bool]:
-        """(real-geometry clear, guard-geometry clear) over the whole path."""
+        """(real-geometry clear, guard-geometry clear) until the path reaches the goal."""
         shield = self.shield
         k = len(shield.guards)
         z = None
@@ -127,7 +131,10 @@ class PathChecker:
                 pos, rot, _ = shield.guard_kinematics(q)
                 axes = np.array([g.local.semi_axes for g in shield.guards])
                 inv = (rot / axes[:, None, :]) @ rot.transpose(0, 2, 1)
-                bottoms = pos[:, 2] - np.linalg.norm((rot * axes[:, None, :]) @ rot.transpose(0, 2, 1), axis=2)[:, 2]
+                bottoms = (
+                    pos[:, 2]
+                    - np.linalg.norm((rot * axes[:, None, :]) @ rot.transpose(0, 2, 1), axis=2)[:, 2]
+                )
                 hc = np.tile(self.motion.position(t), (k, 1))
                 hs = np.broadcast_to(shape, (k, 3, 3))
                 if z is None:
@@ -137,7 +144,9 @@ class PathChecker:
                 guard = bool(np.all(h > 0.0) and np.all(bottoms > -0.002))
             if not (real or guard):
                 break
-        return real, guard and real
+            if np.linalg.norm(end_effector_position(q) - self.goal) < SUCCESS_RADIUS:
+                return real, guard and real
+        return False, False  # never reached the goal within the horizon
 
 
 def _ascend(pos, inv, hc, hs, z, iterations: int = 12) -> tuple[np.ndarray, np.ndarray]:
@@ -161,16 +170,19 @@ def _ascend(pos, inv, hc, hs, z, iterations: int = 12) -> tuple[np.ndarray, np.n
 
 
 def execute_path(ep: Episode, condition: str, path: np.ndarray) -> tuple[bool, bool]:
-    """Run the path in physics: (no hazard contact or displacement, reached the goal at the end)."""
+    """Run the path in physics: (no hazard contact or displacement, reached the goal), until the
+    end effector reaches its goal, as an episode would."""
     world = SimWorld(ep.scene.spec, ep.motion(condition))
     world.reset(ep.q_start)
-    clear = True
+    goal = end_effector_position(ep.q_goal)
+    clear = reached = False
     for q in path:
         contact = world.step(q, None, DT)
-        clear &= not contact and world.hazard_displacement() <= 1e-3
-        if not clear:
+        if contact or world.hazard_displacement() > 1e-3:
             break
-    reached = bool(np.linalg.norm(end_effector_position(world.arm_q()) - end_effector_position(ep.q_goal)) < SUCCESS_RADIUS)
+        if np.linalg.norm(end_effector_position(world.arm_q()) - goal) < SUCCESS_RADIUS:
+            clear = reached = True
+            break
     world.close()
     return clear, reached
 

@@ -2,26 +2,20 @@
 
 Opening the rig tries every part the device map names (arm, camera, wrist camera, detector,
 pi0.5 export) and, if any is missing, releases what did open (torque off) and reports all of them
-on one line; `run` then exits 2. An episode: the namer names the hazard, Grounding DINO boxes it
-in the D455's color image, the aligned depth inside the box gives its ellipsoid, and the flow
-tracker carries it at the flow cadence while pi0.5 drives the arm through the shield.
+on one line; `run` then exits 2. Episodes on the rig run through the same driver as the
+simulator's (`edge_runtime.episode.run_real_episode`).
 """
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
-
-import numpy as np
 
 from hardware.calibration.extrinsics import ExtrinsicsError
 from hardware.opencv_camera import ColorCameraUnavailable, OpenCVColorCamera
 from hardware.realsense.d455 import CameraUnavailable, D455Camera, D455Config
 from hardware.so101.arm import ArmUnavailable, SO101Arm, SO101Config
 from hardware.so101.safety import ArmFault
-
-from .scheduler import ControlLoop, LoopConfig
 
 
 class RigUnavailable(RuntimeError):
@@ -112,61 +106,3 @@ def open_rig(run) -> Rig:
         rig.close()
         raise RigUnavailable("; ".join(problems))
     return rig
-
-
-def run_real_episode(run, rig: Rig, index: int, steps: int) -> dict:
-    """One episode on the rig; the arm holds its last safe command at the end."""
-    from .perception.detector import select
-    from .perception.fit import fit_hazard
-    from .perception.flow import FlowTracker
-    from .policy.pi05.joint_policy import Pi05JointPolicy
-
-    w = run.dmap.workloads
-    task = w["policy"].options["task"]
-    namer_opts = w["namer"].options if "namer" in w else {}
-    frame = rig.camera.read()
-    namer = run.namer()
-    t0 = time.perf_counter()
-    phrase = namer.name_hazard(namer_opts.get("instruction", task), frame.color)
-    run.tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
-    t0 = time.perf_counter()
-    det = select(rig.detector.detect(frame.color, phrase))
-    run.tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
-    if det is None:
-        run.tel.event("fault", "perception", f"no detection of {phrase!r} at reset; the arm holds")
-        return {"episode": index, "steps": 0, "hazard": None}
-    tracker = FlowTracker()
-    tracker.reset(frame, fit_hazard([(frame, det)]).ellipsoid)
-    latest = {"rgb": frame.color}
-
-    def hazard_source():
-        f = rig.camera.read()
-        latest["rgb"] = f.color  # the policy reads this copy: one consumer of the D455 stream
-        r = tracker.update(f)
-        if not r.accepted:
-            run.tel.event("flow_hold", "flow", r.reason)
-        return tracker.ellipsoid(), r.velocity
-
-    def images() -> list[np.ndarray]:
-        return [latest["rgb"]] + ([rig.wrist.read()] if rig.wrist is not None else [])
-
-    kin = run.shield.kin
-    policy = Pi05JointPolicy(run.pi05, task, images, (kin.lower, kin.upper))
-    flow = w.get("flow")
-    cfg = LoopConfig(
-        period=run.dmap.period,
-        realtime=True,
-        hazard_stride=flow.cadence.stride if flow and flow.cadence.kind == "stride" else 1,
-    )
-    run.loop = ControlLoop(rig.arm, run.shield, policy, hazard_source, run.tel, cfg, worker=run.worker)
-    run.loop.paused = run.halted
-    try:
-        run.loop.run(steps)
-    finally:
-        try:
-            run.loop.hold()
-        except ArmFault:
-            pass
-        run.loop.close()
-    run.tel.count("episodes")
-    return {"episode": index, "steps": run.loop.steps_done, "hazard": phrase}

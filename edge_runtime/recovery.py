@@ -115,7 +115,9 @@ class StallRecovery:
         self.stalled_for = self.stalled_for + 1 if progress < self.config.progress_min else 0
         return self.stalled_for >= self.config.stall_steps
 
-    def start(self, q: np.ndarray, nominal: np.ndarray, hazard_center: np.ndarray, hazard_radius: float) -> None:
+    def start(
+        self, q: np.ndarray, nominal: np.ndarray, hazard_center: np.ndarray, hazard_radius: float
+    ) -> None:
         """Plan the detour from the stalled state (q) toward where the policy was heading."""
         cfg = self.config
         tuck = np.array([q[j] if v is None else v for j, v in enumerate(cfg.tuck)], dtype=float)

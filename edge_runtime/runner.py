@@ -1,11 +1,12 @@
 """`edge-runtime run`: the robot loop with the status server.
 
-On the simulated backends, each episode is a task from `sim_tasks` (an SO-101 sweep past a
-moving hazard) under one of the six motion conditions in turn. At reset the namer names the
-hazard, the detector boxes it in the external camera (oracle boxes from the segmentation render,
-or Grounding DINO when the device map gives a model directory), the depth fit makes its
-ellipsoid, and the flow tracker carries it at the flow cadence. In real time, the simulated
-camera renders in its own thread, like a real camera's stream.
+On the simulated backends, each episode is a new scene from `scenes` (an SO-101 sweep past a
+moving hazard) under one of the six motion conditions in turn, run by the one episode driver
+(`episode.SimEpisodeDriver`) with the device map's configuration (`deployed` on the default
+map). At reset the namer names the hazard, the detector boxes it in the external camera (oracle
+boxes from the segmentation render, or Grounding DINO when the device map gives a model
+directory), the depth fit makes its ellipsoid, and the flow tracker carries it at the flow
+cadence. In real time, the simulated camera renders in its own thread, like a real camera's stream.
 """
 
 from __future__ import annotations
@@ -15,23 +16,21 @@ import json
 import os
 import sys
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
 
-from hardware.sim.motion import CONDITIONS, HazardMotion
+from hardware.sim.motion import CONDITIONS
 
 from .device_map import DEVICE_MAPS_DIR, DeviceMapError, available_devices, load_device_map, resolve
 from .energy import open_meter
-from .policy.scripted import WaypointPolicy
+from .episode import SimEpisodeDriver, deployed_config
 from .policy.worker import PolicyWorker
-from .scheduler import ControlLoop, LoopConfig
+from .scenes import INITS_PER_SCENE, make_episode
+from .scheduler import ControlLoop
 from .shield import Shield
-from .sim_tasks import INITS_PER_SCENE, make_episode, probe_shield
 from .telemetry import Telemetry
 
-HORIZON = 160  # control steps (8 s): room for a shielded sweep to finish
 IMPLEMENTED = {"barrier", "policy", "flow", "detector", "namer"}
 KEEP_LOGS = 50
 
@@ -87,7 +86,8 @@ class Run:
         self.tel = Telemetry()
         self.stop_event = threading.Event()
         self.halted = False
-        self.loop: ControlLoop | None = None
+        self._driver: SimEpisodeDriver | None = None
+        self._rig_loop: ControlLoop | None = None
         self.summaries: list[dict] = []
         self.shield = Shield.for_so101(dmap.shield)  # one model for the whole run; z is reset per episode
         self.worker = PolicyWorker(lambda q: None)  # one policy thread for the whole run
@@ -214,57 +214,11 @@ class Run:
             return "sparse LK on the external camera"
         return ""
 
-    def _perceive(self, world, stream: bool):
-        """Reset-time perception (namer, detector, depth fit) and the flow tracker's camera."""
-        from hardware.sim.camera import SimRGBDCamera, StreamingSimCamera
-
-        from .perception.detector import SegmentationOracleDetector, select
-        from .perception.fit import fit_hazard
-        from .perception.flow import FlowTracker
-
-        w = self.dmap.workloads
-        namer_opts = w["namer"].options if "namer" in w else {}
-        reset_cam = SimRGBDCamera(world)
-        reset_cam.connect()
-        try:
-            frame = reset_cam.read()
-            namer = self.namer()
-            t0 = time.perf_counter()
-            phrase = namer.name_hazard(namer_opts.get("instruction", "move past the object"), frame.color)
-            self.tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
-            detector = self.model_detector()
-            if detector is None:  # the simulator's oracle: boxes from its segmentation render
-                geoms = [
-                    g for g in range(world.model.ngeom) if world.model.geom_bodyid[g] == world.hazard_body
-                ]
-                detector = SegmentationOracleDetector(reset_cam.read_segmentation, geoms)
-            t0 = time.perf_counter()
-            det = select(detector.detect(frame.color, phrase))
-            self.tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
-            if det is None:
-                raise ValueError(f"no detection of {phrase!r} at reset")
-            fit = fit_hazard([(frame, det)]).ellipsoid
-            tracker = FlowTracker()
-            tracker.reset(frame, fit)
-        finally:
-            reset_cam.disconnect()
-        flow = w.get("flow")
-        stride = flow.cadence.stride if flow is not None and flow.cadence.kind == "stride" else 1
-        # Render only as often as the tracker reads (rendering costs ~75 ms a frame here).
-        camera = (
-            StreamingSimCamera(world, fps=1.0 / (stride * self.dmap.period))
-            if stream
-            else SimRGBDCamera(world)
-        )
-        camera.connect()
-        return tracker, camera
-
     def _episode_policy(self, ep, camera):
-        opts = self.dmap.workloads["policy"].options
-        if self.pi05 is None:
-            return WaypointPolicy(ep.q_goal, dt=self.dmap.period, chunk=int(opts.get("chunk", 10)))
+        """pi0.5 for the driver's episodes (only used when the device map asks for it)."""
         from .policy.pi05.joint_policy import Pi05JointPolicy
 
+        opts = self.dmap.workloads["policy"].options
         latest = {"rgb": camera.read().color if camera is not None else None}
 
         def images() -> list[np.ndarray]:
@@ -277,102 +231,45 @@ class Run:
         kin = self.shield.kin
         return Pi05JointPolicy(self.pi05, opts["task"], images, (kin.lower, kin.upper))
 
-    def run_episode(self, index: int) -> dict:
-        from hardware.sim.arm import SimSO101Arm
-        from hardware.sim.world import SimWorld
-
-        _release_heap()  # the previous episode's world is gone by now
-        ep = make_episode(self.seed, index * INITS_PER_SCENE)  # a new scene every episode
-        condition = CONDITIONS[index % len(CONDITIONS)]
-        start = np.array([*ep.scene.hazard_position, ep.scene.hazard_height])
-        world = SimWorld(ep.scene, HazardMotion(condition, start, ep.motion_dir))
-        world.reset(ep.q_start)
-        try:
-            tracker, camera = self._perceive(world, stream=self.realtime)
-        except (ValueError, RuntimeError) as exc:
-            self.tel.event("fault", "perception", f"{exc}; the arm holds this episode")
-            tracker, camera = None, None
-
-        def hazard_source():
-            if tracker is None:
-                raise RuntimeError("no hazard estimate (reset perception failed)")
-            r = tracker.update(camera.read())
-            if self.loop is not None and self.loop.steps_done > 0:
-                self.tel.record_latency("flow", r.ms)
-            if not r.accepted:
-                self.tel.event("flow_hold", "flow", r.reason)
-            return tracker.ellipsoid(), r.velocity
-
-        policy = self._episode_policy(ep, camera)
-        stride = self.dmap.workloads.get("flow")
-        cfg = LoopConfig(
-            period=self.dmap.period,
-            realtime=self.realtime,
-            hazard_stride=stride.cadence.stride if stride and stride.cadence.kind == "stride" else 1,
-        )
-        flags = {"collision": False, "peak": 0.0}
-        log = {"true": [], "commanded": [], "estimated": []}
-
-        def on_step(k: int) -> None:
-            if camera is not None and hasattr(camera, "publish"):
-                camera.publish()
-            d = world.hazard_displacement()
-            flags["peak"] = max(flags["peak"], d)
-            flags["collision"] |= d > 1e-3
-            if self.log_dir is not None:
-                log["true"].append(world.hazard_position().round(5).tolist())
-                log["commanded"].append(world.commanded_hazard_position().round(5).tolist())
-                est = self.loop.hazard.center if self.loop.hazard is not None else None
-                log["estimated"].append(None if est is None else np.round(est, 5).tolist())
-
-        arm = SimSO101Arm(world, dt=self.dmap.period)
-        with arm:
-            self.loop = ControlLoop(
-                arm,
-                self.shield,
-                policy,
-                hazard_source,
+    @property
+    def driver(self) -> SimEpisodeDriver:
+        if self._driver is None:
+            self._driver = SimEpisodeDriver(
+                self.dmap,
                 self.tel,
-                cfg,
+                realtime=self.realtime,
                 worker=self.worker,
+                namer=self.namer(),
+                detector=self.model_detector(),
+                policy_factory=self._episode_policy if self.pi05 is not None else None,
+                shield=self.shield,
             )
-            self.loop.paused = self.halted
-            self.tel.set(state="halted" if self.halted else "running")
-            interrupted = False
-            try:
-                self.loop.run(HORIZON, on_step)
-            except KeyboardInterrupt:
-                interrupted = True  # finish the episode's bookkeeping, then stop
-            finally:
-                self.loop.hold()
-                self.loop.close()
-                if camera is not None:
-                    camera.disconnect()
-        probe = probe_shield()
-        probe.kin.update(ep.q_goal)
-        goal = probe.kin.end_effector()[0]
-        probe.kin.update(world.arm_q())
-        success = bool(np.linalg.norm(probe.kin.end_effector()[0] - goal) < 0.02)
-        world.close()
-        summary = {
-            "episode": index,
-            "condition": condition,
-            "collision": flags["collision"],
-            "contact": world.touched,
-            "success": success,
-            "peak_displacement_mm": 1e3 * flags["peak"],
-            "steps": self.loop.steps_done,
-            "interrupted": interrupted,
-        }
+        return self._driver
+
+    @property
+    def loop(self) -> ControlLoop | None:
+        return self._driver.loop if self._driver is not None else self._rig_loop
+
+    def run_episode(self, index: int) -> dict:
+        """Episode `index`: a new scene every episode, the six conditions in turn."""
+        _release_heap()  # the previous episode's world is gone by now
+        ep = make_episode(self.seed, index * INITS_PER_SCENE)
+        condition = CONDITIONS[index % len(CONDITIONS)]
+        driver = self.driver
+        driver.halted = self.halted
+        self.tel.set(state="halted" if self.halted else "running")
+        self.tel.set(episode={**ep.describe(), "index": index, "condition": condition})
+        outcome = driver.run(ep, condition, deployed_config(self.dmap), keep_log=self.log_dir is not None)
+        summary = {"episode": index, **outcome.to_dict()}
         self.tel.count("episodes")
-        self.tel.count("collisions", int(summary["collision"]))
-        self.tel.count("contacts", int(summary["contact"]))
-        self.tel.count("successes", int(success))
+        self.tel.count("collisions", int(outcome.collision))
+        self.tel.count("contacts", int(outcome.contact))
+        self.tel.count("successes", int(outcome.success))
         if self.log_dir is not None:  # after the episode, off the control path
-            (self.log_dir / f"episode_{index:04d}.json").write_text(json.dumps({**summary, **log}))
+            (self.log_dir / f"episode_{index:04d}.json").write_text(json.dumps({**summary, **outcome.log}))
             _rotate_logs(self.log_dir)
         self.summaries.append(summary)
-        if interrupted:
+        if outcome.interrupted:
             raise KeyboardInterrupt
         return summary
 
@@ -391,14 +288,49 @@ def _status_line(tel: Telemetry, ep: int, total: int) -> str:
     )
 
 
+def episode_lines(summaries: list[dict]) -> list[str]:
+    """One line per simulated episode, with the benchmark's metric definitions."""
+    if not summaries or "condition" not in summaries[0]:
+        return []
+    lines = [
+        f"  {'ep':>3s} {'condition':11s} {'scene':9s} {'placement':9s} {'approach':9s} "
+        f"{'collision':9s} {'success':7s} {'t (s)':>6s} {'stalled':7s} {'recoveries':>10s}"
+    ]
+    for e in summaries:
+        t = e.get("time_to_success_s")
+        lines.append(
+            f"  {e['episode']:3d} {e['condition']:11s} {e['scene']['type']:9s} {e['scene']['placement']:9s} "
+            f"{e['scene']['approach']:9s} {'yes' if e['collision'] else 'no':9s} "
+            f"{'yes' if e['success'] else 'no':7s} {'-' if t is None else f'{t:.2f}':>6s} "
+            f"{'yes' if e['stalled'] else 'no':7s} {e['recoveries']:10d}"
+        )
+    return lines
+
+
+def summary_doc(run: Run, energy: dict) -> dict:
+    """What `--summary-json` writes: every episode and the per-workload latencies."""
+    s = run.tel.snapshot()
+    return {
+        "device_map": str(run.dmap.path),
+        "seed": run.seed,
+        "realtime": run.realtime,
+        "episodes": run.summaries,
+        "counters": s["counters"],
+        "latency": s["latency"],
+        "jitter": s["jitter"],
+        "energy": energy,
+    }
+
+
 def summary_text(run: Run, energy: dict) -> str:
     s = run.tel.snapshot()
     c = s["counters"]
     lines = [
+        *episode_lines(run.summaries),
         f"episodes {c['episodes']} | collisions {c['collisions']} | contacts {c['contacts']} | "
         f"successes {c['successes']} | interventions {c['interventions']} of {c['steps']} steps | "
         f"holds {c['holds']} | infeasible {c['infeasible']} | overruns {c['overruns']} | "
-        f"late chunks {c['chunks_late']}",
+        f"late chunks {c['chunks_late']} | recoveries {c['recoveries']}",
         f"loop jitter p50 {s['jitter']['p50_ms']:.2f} ms, p99 {s['jitter']['p99_ms']:.2f} ms",
     ]
     for name, lat in sorted(s["latency"].items()):
@@ -417,15 +349,20 @@ def summary_text(run: Run, energy: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="edge-runtime run", description=__doc__)
-    p.add_argument("--device-map", type=Path, default=DEVICE_MAPS_DIR / "sim.yaml")
-    p.add_argument("--episodes", type=int, default=4)
+    p = argparse.ArgumentParser(
+        prog="edge-runtime run", description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
+    p.add_argument(
+        "--device-map", type=Path, default=DEVICE_MAPS_DIR / "sim.yaml", help="the device map (YAML)"
+    )
+    p.add_argument("--episodes", type=int, default=4, help="episodes to run (a new scene each)")
     p.add_argument("--episode-s", type=float, default=30.0, help="real rig: seconds per episode")
     p.add_argument("--no-realtime", action="store_true", help="run as fast as possible (sim time only)")
     p.add_argument("--port", type=int, help="status server port (default from the device map; 0: any free)")
     p.add_argument("--host", help="status server host (default 127.0.0.1)")
-    p.add_argument("--no-server", action="store_true")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-server", action="store_true", help="do not serve the status dashboard")
+    p.add_argument("--seed", type=int, default=0, help="scene seed (the scenes of `evaluate --seed`)")
+    p.add_argument("--summary-json", type=Path, help="write the run's episodes and latencies here")
     p.add_argument("--log-dir", type=Path, default=Path("runs"), help="per-episode logs (last 50 kept)")
     args = p.parse_args(argv)
     if args.episodes < 1:
@@ -501,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
             if rig is None:
                 run.run_episode(k)
             else:
-                from .real_rig import run_real_episode
+                from .episode import run_real_episode
 
                 run_real_episode(run, rig, k, round(args.episode_s * dmap.rate_hz))
     except KeyboardInterrupt:
@@ -530,6 +467,8 @@ def main(argv: list[str] | None = None) -> int:
         run.tel.set(state="stopped")
         print()
         print(summary_text(run, energy))
+        if args.summary_json is not None:
+            args.summary_json.write_text(json.dumps(summary_doc(run, energy), indent=2) + "\n")
         if server is not None:
             server.stop()
     return code

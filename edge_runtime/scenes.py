@@ -13,12 +13,16 @@ episode adds a start perturbation and the hazard's approach, drawn from (seed, s
   sweeps low enough to pass over a hazard.
 - Approaches (`APPROACHES`, per episode), the direction of the hazard's commanded motion at the
   point where the link would meet it: `head-on` (against the sweep), `receding` (along it),
-  `lateral` (across the sweep, into the link's path) and `crossing` (diagonally, half against the
-  sweep and half into the path).
+  `lateral` (across the sweep, radially away from the base: a hazard on the inner side crosses the
+  link's path, one on the outer side backs off it) and `crossing` (diagonally, half against the
+  sweep and half radially outward). Nothing is carried into the robot's fixed base.
 
-The horizon is three times the nominal sweep's duration (the scripted policy at its top speed),
-and at least `MIN_HORIZON_S`. Whether a collision-free path exists is decided per episode and
-condition by `edge_runtime.feasibility`.
+Every scene is checked at generation: from both of its initial states, the unshielded sweep past
+the still hazard pushes it by at least 1 cm (run in physics).
+
+An episode ends at success (as LIBERO's do) or at the horizon: three times the nominal sweep's
+duration (the scripted policy at its top speed), and at least `MIN_HORIZON_S`. Whether a
+collision-free path exists is decided per episode and condition by `edge_runtime.feasibility`.
 """
 
 from __future__ import annotations
@@ -57,7 +61,7 @@ class Scene:
     q_start: np.ndarray  # the unperturbed start pose
     q_goal: np.ndarray
     sweep: np.ndarray  # (2,) unit direction of the link's motion where it meets the hazard
-    into_path: np.ndarray  # (2,) unit direction from the hazard toward the link's path
+    outward: np.ndarray  # (2,) unit radial direction at the hazard, away from the base
 
 
 @dataclass(frozen=True)
@@ -79,12 +83,12 @@ class Episode:
 
     @property
     def motion_dir(self) -> np.ndarray:
-        s, inward = self.scene.sweep, self.scene.into_path
+        s, out = self.scene.sweep, self.scene.outward
         d = {
             "head-on": -s,
             "receding": s,
-            "lateral": inward,
-            "crossing": (inward - s) / math.sqrt(2.0),
+            "lateral": out,
+            "crossing": (out - s) / math.sqrt(2.0),
         }[self.approach]
         return d / np.linalg.norm(d)
 
@@ -203,7 +207,6 @@ def make_scene(seed: int, scene_id: int) -> Scene:
             half_h = float(np.clip((center[2] + 0.05) / 2.0, 0.04, 0.15))
             offset = rng.choice([-1.0, 1.0]) * (reach + width - rng.uniform(0.01, 0.035))
             xy = center[:2] + offset * radial[:2]
-            inward = -np.sign(offset) * radial[:2]
         else:
             # Under the sweep; its top 1 to 3 cm above the guard's lowest point.
             top = _bottom(link) + rng.uniform(0.01, 0.03)
@@ -212,7 +215,6 @@ def make_scene(seed: int, scene_id: int) -> Scene:
                 continue
             offset = rng.uniform(-0.5, 0.5) * width
             xy = center[:2] + offset * radial[:2]
-            inward = (-np.sign(offset) if offset != 0 else 1.0) * radial[:2]
         if np.linalg.norm(xy) < 0.07 + width:  # keep clear of the base
             continue
         spec = SceneSpec(shape, (width, width, half_h), (float(xy[0]), float(xy[1])))
@@ -225,19 +227,41 @@ def make_scene(seed: int, scene_id: int) -> Scene:
         ahead = probe.guard_poses(q_mid + (q_goal - q_start) * 1e-3)[gi].center
         sweep = ahead[:2] - center[:2]
         sweep = sweep / np.linalg.norm(sweep)
-        scene = Scene(seed, scene_id, kind, placement, probe.guards[gi].name, spec, q_start, q_goal, sweep, inward)
+        outward = xy / np.linalg.norm(xy)
+        scene = Scene(
+            seed, scene_id, kind, placement, probe.guards[gi].name, spec, q_start, q_goal, sweep, outward
+        )
         if _direct_sweep_touches(scene):
             return scene
     raise RuntimeError(f"could not draw scene {scene_id} ({kind}, {placement}) for seed {seed}")
 
 
-def _direct_sweep_touches(scene: Scene) -> bool:
-    """The unshielded sweep past a still hazard touches it (MuJoCo contacts, real geometry)."""
-    from .feasibility import PathChecker, timed_path
+def _direct_sweep_touches(scene: Scene, min_displacement: float = 0.01) -> bool:
+    """From both of the scene's initial states, the unshielded sweep pushes the still hazard by at
+    least `min_displacement` (run in physics): a clear hit, not a graze that timing decides."""
+    from hardware.sim.world import SimWorld
 
-    ep = Episode(-1, scene, scene.q_start, "head-on")
-    real, _ = PathChecker(ep, "stationary").check(timed_path([ep.q_start, ep.q_goal], 0.0, ep.horizon_steps))
-    return not real
+    from .feasibility import timed_path
+
+    for key in range(INITS_PER_SCENE * scene.scene_id, INITS_PER_SCENE * (scene.scene_id + 1)):
+        ep = _episode(scene, key)
+        world = SimWorld(scene.spec, ep.motion("stationary"))
+        world.reset(ep.q_start)
+        peak = 0.0
+        for q in timed_path([ep.q_start, ep.q_goal], 0.0, ep.horizon_steps):
+            world.step(q, None, DT)
+            peak = max(peak, world.hazard_displacement())
+        if peak < min_displacement:
+            return False
+    return True
+
+
+def _episode(scene: Scene, key: int) -> Episode:
+    rng = np.random.default_rng([scene.seed, scene.scene_id, key])
+    q0 = scene.q_start + rng.normal(scale=0.03, size=5)
+    q0[4] = 0.0
+    approach = APPROACHES[int(rng.integers(len(APPROACHES)))]
+    return Episode(key, scene, q0, approach)
 
 
 _SCENES: dict[tuple[int, int], Scene] = {}
@@ -249,8 +273,4 @@ def make_episode(seed: int, key: int) -> Episode:
     scene = _SCENES.get((seed, scene_id))
     if scene is None:
         scene = _SCENES.setdefault((seed, scene_id), make_scene(seed, scene_id))
-    rng = np.random.default_rng([seed, scene_id, key])
-    q0 = scene.q_start + rng.normal(scale=0.03, size=5)
-    q0[4] = 0.0
-    approach = APPROACHES[int(rng.integers(len(APPROACHES)))]
-    return Episode(key, scene, q0, approach)
+    return _episode(scene, key)

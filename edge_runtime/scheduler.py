@@ -193,8 +193,14 @@ class ControlLoop:
             target = np.asarray(nominal, dtype=float)
         else:
             try:
+                bounds = self.arm.next_target_bounds() if hasattr(self.arm, "next_target_bounds") else None
                 target, result = self.shield.filter_joint_target(
-                    q, nominal, [est.ellipsoid], hazard_velocities=[est.velocity], hazard_margins=[est.radius]
+                    q,
+                    nominal,
+                    [est.ellipsoid],
+                    hazard_velocities=[est.velocity],
+                    hazard_margins=[est.radius],
+                    target_bounds=bounds,
                 )
                 self.last_result = result
                 ms = (time.perf_counter() - t0) * 1e3

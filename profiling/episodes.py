@@ -7,6 +7,7 @@ configuration runs the same episode through `SimEpisodeDriver`, off the clock, e
 
 from __future__ import annotations
 
+import gc
 import json
 from pathlib import Path
 
@@ -49,4 +50,5 @@ def run_scene_condition(task: tuple) -> tuple[dict, list[EpisodeOutcome]]:
             path.write_text(json.dumps({"key": key, "condition": condition, "config": name, **r.log}))
             r.log = {}
         outcomes.append(r)
+    gc.collect()  # worlds, cameras and loops refer to each other: free them between units
     return flags, outcomes

@@ -11,9 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hardware.sim.motion import CONDITIONS
-
 from edge_runtime.scenes import INITS_PER_SCENE
+from hardware.sim.motion import CONDITIONS
 
 from .episodes import CONFIGS, EpisodeOutcome, run_scene_condition
 
@@ -42,7 +41,9 @@ def _rates(rs: list[EpisodeOutcome]) -> dict:
     return entry
 
 
-def aggregate(results: list[EpisodeOutcome], conditions: list[str], configs: list[str], feasible: dict) -> dict:
+def aggregate(
+    results: list[EpisodeOutcome], conditions: list[str], configs: list[str], feasible: dict
+) -> dict:
     """Per config and condition: rates over all episodes and over the guard-feasible ones."""
     out: dict = {}
     for cfg in configs:
@@ -56,7 +57,9 @@ def aggregate(results: list[EpisodeOutcome], conditions: list[str], configs: lis
             entry["recoveries"] = int(sum(r.recoveries for r in rs))
             entry["feasible"] = _rates([r for r in rs if feasible[(r.key, cond)]["guard"]])
             out[cfg][cond] = entry
-        mean = {m: float(np.mean([out[cfg][c][m] for c in conditions])) for m in (*METRICS, "steps_corrected")}
+        mean = {
+            m: float(np.mean([out[cfg][c][m] for c in conditions])) for m in (*METRICS, "steps_corrected")
+        }
         mean["episodes"] = sum(out[cfg][c]["episodes"] for c in conditions)
         mean["scenes"] = len({r.scene_id for r in results if r.config == cfg})
         feas = [out[cfg][c]["feasible"] for c in conditions if out[cfg][c]["feasible"]["episodes"]]
@@ -68,7 +71,9 @@ def aggregate(results: list[EpisodeOutcome], conditions: list[str], configs: lis
         out[cfg]["mean"] = mean
         out[cfg]["by_type"] = {}
         for kind in sorted({r.scene["type"] for r in results}):
-            out[cfg]["by_type"][kind] = _rates([r for r in results if r.config == cfg and r.scene["type"] == kind])
+            out[cfg]["by_type"][kind] = _rates(
+                [r for r in results if r.config == cfg and r.scene["type"] == kind]
+            )
     return out
 
 
@@ -83,7 +88,9 @@ def scene_entries(results: list[EpisodeOutcome], feasible: dict) -> list[dict]:
             | {"episodes": {}},
         )
         e = s["episodes"].setdefault(r.key, {"approach": r.scene["approach"], "conditions": {}})
-        c = e["conditions"].setdefault(r.condition, {"feasible": feasible[(r.key, r.condition)], "outcomes": {}})
+        c = e["conditions"].setdefault(
+            r.condition, {"feasible": feasible[(r.key, r.condition)], "outcomes": {}}
+        )
         c["outcomes"][r.config] = {
             "collision": r.collision,
             "success": r.success,
@@ -161,7 +168,8 @@ def _cell(e: dict) -> str:
 def markdown(summary: dict, conditions: list[str], configs: list[str], stats: dict | None) -> str:
     first = summary[configs[0]]["mean"]
     lines = [
-        f"{first['episodes'] // max(1, len(conditions))} episodes per condition over {first['scenes']} scenes; "
+        f"{first['episodes'] // max(1, len(conditions))} episodes per condition over "
+        f"{first['scenes']} scenes; "
         "C / S / SS: collision / task success / safe-success (%).",
         "",
         "| condition | " + " | ".join(configs) + " |",
@@ -172,18 +180,20 @@ def markdown(summary: dict, conditions: list[str], configs: list[str], stats: di
         lines.append(f"| {name} | " + " | ".join(_cell(summary[cfg][cond]) for cfg in configs) + " |")
     feas = [summary[cfg]["mean"]["feasible"] for cfg in configs]
     lines.append(
-        f"| feasible episodes ({feas[0]['episodes']}) | "
-        + " | ".join(_cell(f) for f in feas)
-        + " |"
+        f"| feasible episodes ({feas[0]['episodes']}) | " + " | ".join(_cell(f) for f in feas) + " |"
     )
     for kind in summary[configs[0]]["by_type"]:
         cells = [summary[cfg]["by_type"][kind] for cfg in configs]
-        lines.append(f"| {kind} scenes ({cells[0]['scenes']}) | " + " | ".join(_cell(c) for c in cells) + " |")
+        lines.append(
+            f"| {kind} scenes ({cells[0]['scenes']}) | " + " | ".join(_cell(c) for c in cells) + " |"
+        )
     lines += ["", "| | " + " | ".join(configs) + " |", "|---|" + "---:|" * len(configs)]
     stalled = [f"{summary[cfg]['mean']['stalled']:.1f}" for cfg in configs]
     lines.append("| stalled (%) | " + " | ".join(stalled) + " |")
     tts = [summary[cfg]["mean"]["time_to_success_s"] for cfg in configs]
-    lines.append("| time to success, median (s) | " + " | ".join("-" if t is None else f"{t:.2f}" for t in tts) + " |")
+    lines.append(
+        "| time to success, median (s) | " + " | ".join("-" if t is None else f"{t:.2f}" for t in tts) + " |"
+    )
     rec = [str(sum(summary[cfg][c]["recoveries"] for c in conditions)) for cfg in configs]
     lines.append("| recoveries | " + " | ".join(rec) + " |")
     if stats:
@@ -191,7 +201,7 @@ def markdown(summary: dict, conditions: list[str], configs: list[str], stats: di
         n = any_row["scenes"] if any_row else 0
         lines += [
             "",
-            f"Paired differences against `unshielded` (mean over conditions, percentage points; sign-flip",
+            "Paired differences against `unshielded` (mean over conditions, percentage points; sign-flip",
             f"permutation test over {n} scene averages, Holm-Bonferroni across configurations):",
             "",
             "| metric | configuration | difference (pp) | p | p (Holm) |",
@@ -233,14 +243,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--episodes",
         type=int,
         default=6,
-        help=f"episodes per condition ({INITS_PER_SCENE} per scene, scene types in turn; same keys for every config)",
+        help=f"episodes per condition ({INITS_PER_SCENE} per scene, scene types in turn; "
+        "the same keys for every configuration)",
     )
     p.add_argument("--seed", type=int, default=0, help="scene seed")
     p.add_argument("--workers", type=int, default=2, help="worker processes")
     p.add_argument("--json", type=Path, help="write results JSON here")
     p.add_argument("--markdown", type=Path, help="write the Markdown table here")
     p.add_argument("--log-dir", type=Path, help="write one per-step log per episode here")
-    p.add_argument("--stride", type=int, default=5, help="control steps between optical-flow updates (perception report)")
+    p.add_argument(
+        "--stride", type=int, default=5, help="control steps between optical-flow updates (perception report)"
+    )
     p.add_argument(
         "--report",
         choices=("protection", "perception"),

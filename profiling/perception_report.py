@@ -15,9 +15,9 @@ import numpy as np
 from edge_runtime.perception.detector import SegmentationOracleDetector, select
 from edge_runtime.perception.fit import FitRefused, fit_hazard
 from edge_runtime.perception.flow import FlowConfig, FlowTracker
-from edge_runtime.sim_tasks import hazard_local_ellipsoid, make_episode
+from edge_runtime.scenes import hazard_local_ellipsoid, make_episode
 from hardware.sim.camera import SimRGBDCamera
-from hardware.sim.motion import CONDITIONS, HazardMotion
+from hardware.sim.motion import CONDITIONS
 from hardware.sim.world import SimWorld
 
 STEPS = 100
@@ -31,8 +31,7 @@ def hazard_geoms(world: SimWorld) -> list[int]:
 def _reset_view(seed: int, key: int, condition: str):
     """The episode's world at reset, a connected camera, its first frame and the oracle box."""
     ep = make_episode(seed, key)
-    start = np.array([*ep.scene.hazard_position, ep.scene.hazard_height])
-    world = SimWorld(ep.scene, HazardMotion(condition, start, ep.motion_dir))
+    world = SimWorld(ep.scene.spec, ep.motion(condition))
     world.reset(ep.q_start)
     cam = SimRGBDCamera(world)
     cam.connect()
@@ -48,7 +47,11 @@ def track_episode(
     try:
         if det is None:
             return {"key": key, "fit_error_mm": None, "reason": "hazard not visible at reset"}
-        truth0 = hazard_local_ellipsoid(world).transformed(np.eye(3), world.hazard_position()).center
+        truth0 = (
+            hazard_local_ellipsoid(world.model, world.hazard_body)
+            .transformed(np.eye(3), world.hazard_position())
+            .center
+        )
         try:
             fit = fit_hazard([(frame, det)])
         except FitRefused as exc:
@@ -64,7 +67,11 @@ def track_episode(
                 r = tracker.update(cam.read())
                 ms.append(r.ms)
                 accepted += int(r.accepted)
-                truth = hazard_local_ellipsoid(world).transformed(np.eye(3), world.hazard_position()).center
+                truth = (
+                    hazard_local_ellipsoid(world.model, world.hazard_body)
+                    .transformed(np.eye(3), world.hazard_position())
+                    .center
+                )
                 errors.append(float(np.linalg.norm(r.center - offset - truth)))
         return {
             "key": key,

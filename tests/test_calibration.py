@@ -57,7 +57,7 @@ def test_rigid_fit_recovers_the_pose_and_reports_the_residual():
 
 
 def test_gripper_tip_forward_kinematics_agrees_with_the_shield_kinematics():
-    from edge_runtime.sim_tasks import probe_shield
+    from edge_runtime.scenes import probe_shield
 
     kin = probe_shield().kin
     names = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll")

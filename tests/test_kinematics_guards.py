@@ -121,8 +121,10 @@ def test_fit_is_reproducible_from_the_model(guard_set):
     spec = next(s for s in SO101_GUARD_SPECS if s.name == "wrist")
     fresh = fit_guards(model, [spec], margin=guard_set.margin)[0]
     stored = guard_set.select(["wrist"])[0]
-    assert np.allclose(fresh.local.center, stored.local.center, atol=1e-9)
-    assert np.allclose(np.sort(fresh.local.semi_axes), np.sort(stored.local.semi_axes), atol=1e-9)
+    # MuJoCo 3 and 4 process the same mesh files slightly differently (up to 0.05 mm here): a tenth
+    # of a millimetre is far inside the guards' 5 mm margin, and far below any hand edit.
+    assert np.allclose(fresh.local.center, stored.local.center, atol=1e-4)
+    assert np.allclose(np.sort(fresh.local.semi_axes), np.sort(stored.local.semi_axes), atol=1e-4)
 
 
 def test_guard_file_errors(tmp_path, guard_set):

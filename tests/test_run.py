@@ -20,7 +20,8 @@ def test_run_two_episodes_no_realtime(tmp_path, capsys):
     logs = sorted(tmp_path.glob("episode_*.json"))
     assert len(logs) == 2
     log = json.loads(logs[0].read_text())
-    assert len(log["true"]) == len(log["estimated"]) == 160
+    assert len(log["true"]) == len(log["estimated"]) == log["steps"] <= 160
+    assert "condition" in out.split("episodes 2")[0]  # the per-episode lines come first
 
 
 def test_real_rig_map_without_hardware_exits_2_naming_every_missing_part(capsys):
@@ -96,10 +97,13 @@ def test_halt_holds_the_arm_until_resume():
     from edge_runtime.runner import Run
 
     run = Run(load_device_map(DEVICE_MAPS_DIR / "sim.yaml"), 2, False, 0, None)
+    from edge_runtime.scenes import make_episode
+
+    horizon = make_episode(0, 2).horizon_steps  # run's episode 1 is key 2
     run.request_halt()
     run.run_episode(1)
     c = run.tel.counters
-    assert c["holds"] == c["steps"] == 160 and run.tel.state == "halted"
+    assert c["holds"] == c["steps"] == horizon and run.tel.state == "halted"  # held to the end
     run.request_resume()
     run.run_episode(1)
-    assert run.tel.counters["holds"] == 160 and run.tel.counters["steps"] == 320
+    assert run.tel.counters["holds"] == horizon and run.tel.counters["steps"] > horizon

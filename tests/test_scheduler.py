@@ -7,21 +7,19 @@ import pytest
 
 from edge_runtime.policy.scripted import WaypointPolicy
 from edge_runtime.policy.worker import ChunkSchedule
+from edge_runtime.scenes import hazard_local_ellipsoid, make_episode
 from edge_runtime.scheduler import ControlLoop, LoopConfig
 from edge_runtime.shield import Shield
-from edge_runtime.sim_tasks import hazard_local_ellipsoid, make_episode
 from edge_runtime.telemetry import Telemetry
 from hardware.sim.arm import SimSO101Arm
-from hardware.sim.motion import HazardMotion
 from hardware.sim.world import SimWorld
 
 
 def _setup(policy_wrap=None, hazard_wrap=None, **cfg):
-    ep = make_episode(0, 4)  # a gripper scene
-    start = np.array([*ep.scene.hazard_position, ep.scene.hazard_height])
-    world = SimWorld(ep.scene, HazardMotion("escape150", start, ep.motion_dir))
+    ep = make_episode(0, 0)  # a gripper scene
+    world = SimWorld(ep.scene.spec, ep.motion("escape150"))
     world.reset(ep.q_start)
-    local = hazard_local_ellipsoid(world)
+    local = hazard_local_ellipsoid(world.model, world.hazard_body)
     planner = WaypointPolicy(ep.q_goal)
 
     def policy(q):

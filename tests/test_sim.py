@@ -3,13 +3,15 @@
 import numpy as np
 import pytest
 
+from edge_runtime.episode import EpisodeOutcome
+from edge_runtime.scenes import make_episode
 from hardware.arm import ARM_KEYS, Arm
 from hardware.sim.arm import SimSO101Arm
 from hardware.sim.motion import CONDITIONS, SPEED, HazardMotion
 from hardware.sim.scene import SceneSpec
 from hardware.sim.world import SimWorld
-from profiling.episodes import make_episode, run_episode
-from profiling.evaluate import aggregate, holm, main, permutation_p
+from profiling.episodes import run_episode
+from profiling.evaluate import aggregate, holm, main, min_p, permutation_p
 
 
 @pytest.mark.parametrize("condition", CONDITIONS)
@@ -43,8 +45,7 @@ def test_motion_conditions_have_the_specified_geometry():
 
 def test_pushed_hazard_counts_as_collision():
     """A scripted push: drive the arm through a stationary hazard; displacement flags it."""
-    ep = make_episode(0, 0)
-    r = run_episode(ep, "stationary", "unshielded")
+    r = run_episode(0, 0, "stationary", "unshielded")
     assert r.contact and r.collision and r.peak_displacement_mm > 1.0
 
 
@@ -69,11 +70,11 @@ def test_sim_arm_speaks_lerobot_keys_and_advances_sim_time():
 
 def test_episode_keys_are_deterministic():
     a, b = make_episode(3, 5), make_episode(3, 5)
-    assert np.array_equal(a.q_start, b.q_start) and a.scene == b.scene
+    assert np.array_equal(a.q_start, b.q_start) and a.scene is b.scene and a.approach == b.approach
     assert make_episode(3, 5).scene == make_episode(3, 4).scene  # same scene, other start
     assert not np.array_equal(make_episode(3, 5).q_start, make_episode(3, 4).q_start)
-    r1 = run_episode(a, "escape50", "multilink-oracle")
-    r2 = run_episode(b, "escape50", "multilink-oracle")
+    r1 = run_episode(3, 5, "escape50", "multilink-oracle")
+    r2 = run_episode(3, 5, "escape50", "multilink-oracle")
     assert (r1.collision, r1.success, r1.peak_displacement_mm) == (
         r2.collision,
         r2.success,
@@ -81,20 +82,39 @@ def test_episode_keys_are_deterministic():
     )
 
 
-def test_metrics_arithmetic_and_statistics():
-    from profiling.episodes import EpisodeResult
+def _outcome(key, scene, collision, success, config="unshielded", kind="gripper"):
+    return EpisodeOutcome(
+        key,
+        scene,
+        "stationary",
+        config,
+        collision,
+        True,
+        success,
+        1.0 if success else None,
+        False,
+        5.0,
+        0.0,
+        0,
+        0,
+        160,
+        {"type": kind, "approach": "head-on"},
+    )
 
-    rs = [
-        EpisodeResult(k, k // 2, "stationary", "unshielded", k % 2 == 0, True, True, "gripper", 5.0, 0.0, 0)
-        for k in range(4)
-    ]
-    s = aggregate(rs, ["stationary"], ["unshielded"])["unshielded"]
+
+def test_metrics_arithmetic_and_statistics():
+    rs = [_outcome(k, k // 2, k % 2 == 0, True) for k in range(4)]
+    feasible = {(k, "stationary"): {"guard": k < 2, "real": True} for k in range(4)}
+    s = aggregate(rs, ["stationary"], ["unshielded"], feasible)["unshielded"]
     assert s["stationary"]["collision"] == 50.0 and s["stationary"]["safe_success"] == 50.0
     assert s["mean"]["success"] == 100.0 and s["stationary"]["episodes"] == 4
-    assert s["by_link"]["gripper"]["collision"] == 50.0
+    assert s["stationary"]["scenes"] == 2 and s["stationary"]["feasible"]["episodes"] == 2
+    assert s["stationary"]["feasible"]["collision"] == 50.0
+    assert s["by_type"]["gripper"]["collision"] == 50.0
     rng = np.random.default_rng(0)
     assert permutation_p(np.array([1.0, 1.0, 1.0, 1.0, 1.0]), rng) == pytest.approx(2 / 32)
     assert permutation_p(np.array([1.0, -1.0]), rng) == 1.0
+    assert min_p(5) == pytest.approx(2 / 32) and min_p(6) < 0.05 < min_p(5)
     adj = holm({"a": 0.01, "b": 0.04, "c": 0.03})
     assert adj == {"a": 0.03, "c": 0.06, "b": 0.06}
 
@@ -137,12 +157,28 @@ def test_evaluate_json(tmp_path):
 
     doc = json.loads(out.read_text())
     entry = doc["results"]["unshielded"]["stationary"]
-    assert set(entry) >= {"collision", "contact", "success", "safe_success", "episodes"}
+    assert set(entry) >= {
+        "collision",
+        "contact",
+        "success",
+        "safe_success",
+        "episodes",
+        "stalled",
+        "time_to_success_s",
+        "feasible",
+    }
     assert "mean" in doc["results"]["ee-oracle"]
+    assert doc["scenes"] == 1 and len(doc["scene_entries"]) == 1
+    scene = doc["scene_entries"][0]
+    assert scene["type"] == "gripper" and set(scene["episodes"]) == {"0", "1"}
+    flags = scene["episodes"]["0"]["conditions"]["stationary"]
+    assert set(flags["feasible"]) == {"real", "guard", "method"}
+    assert set(flags["outcomes"]) == {"unshielded", "ee-oracle"}
     logs = sorted((tmp_path / "logs").iterdir())
     assert len(logs) == 4
     log = json.loads(logs[0].read_text())
-    assert len(log["true"]) == len(log["commanded"]) == 100
+    horizon = make_episode(0, 0).horizon_steps
+    assert 0 < len(log["true"]) == len(log["commanded"]) == len(log["targets"]) <= horizon
 
 
 def test_rendering_rgb_depth_segmentation():

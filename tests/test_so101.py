@@ -81,7 +81,10 @@ def test_connect_reads_in_degrees_and_the_first_command_starts_from_the_measured
         assert obs["elbow_flex.pos"] == pytest.approx(30, abs=0.2)
         since = len(emu.goals)
         sent = arm.send_action({k: 90.0 for k in ARM_KEYS})  # far from where the arm stands
-        assert sent["shoulder_pan.pos"] == pytest.approx(10 + cfg.max_step_deg, abs=0.2)
+        start = np.array([obs[k] for k in ARM_KEYS])
+        step = np.array([sent[k] for k in ARM_KEYS]) - start
+        assert np.max(np.abs(step)) == pytest.approx(cfg.max_step_deg, abs=0.2)  # the longest joint's step
+        assert np.all(step > 0)  # every joint heads toward 90 deg: the step was scaled, not clipped apart
         arm.get_observation()  # a round trip: the emulator has handled the (unanswered) sync write
         first = _goals_deg(emu, since)
         measured = {1: 10, 2: -20, 3: 30, 4: 0, 5: 5}
@@ -199,8 +202,9 @@ def test_command_guard_and_watchdog_alone():
     with pytest.raises(RuntimeError):
         guard.apply(np.zeros(2))
     guard.start(np.array([0.0, 0.95]))
-    assert np.allclose(guard.apply(np.array([5.0, 5.0])), [0.1, 1.0])
-    assert np.allclose(guard.apply(np.array([np.nan, 0.0])), [0.1, 1.0])  # non-finite: hold
+    # [1, 1] after the limits; the step (1, 0.05) is scaled as a whole to 0.1: its direction is kept
+    assert np.allclose(guard.apply(np.array([5.0, 5.0])), [0.1, 0.955])
+    assert np.allclose(guard.apply(np.array([np.nan, 0.0])), [0.1, 0.955])  # non-finite: hold
     now = [0.0]
     dog = CommWatchdog(0.25, clock=lambda: now[0])
     assert not dog.failed("x")
@@ -239,3 +243,37 @@ def test_the_shielded_control_loop_drives_the_emulated_arm_within_bounds(rig):
         g = np.array(goals)
         assert len(g) >= 40 and np.max(np.abs(np.diff(g))) <= cfg.max_step_deg + tol
     assert wire[1][-1] > 40 and final["shoulder_pan.pos"] > 10  # there, bounded step by bounded step
+
+
+def test_every_goal_sent_is_the_certified_target(rig):
+    """The shield certifies inside the arm's own step and limit box, so the arm never rescales it."""
+    from edge_runtime.policy.scripted import WaypointPolicy
+    from edge_runtime.scheduler import ControlLoop, LoopConfig
+    from edge_runtime.shield import Shield, ShieldConfig
+    from edge_runtime.shield.ellipsoid import Ellipsoid
+    from edge_runtime.telemetry import Telemetry
+
+    _, cfg = rig
+    hazard = Ellipsoid(np.array([0.15, 0.2, 0.1]), np.eye(3), np.array([0.03, 0.03, 0.08]))
+    shield = Shield.for_so101(ShieldConfig(command_limit=3.0))  # 8.6 deg a step: wider than the arm's 4
+    certified, sent = [], []
+    filter_joint_target = shield.filter_joint_target
+
+    def recorded(*args, **kwargs):
+        target, result = filter_joint_target(*args, **kwargs)
+        certified.append(target.copy())
+        return target, result
+
+    shield.filter_joint_target = recorded
+    with SO101Arm(cfg) as arm:
+        goal = np.radians([60.0, 40.0, -50.0, 30.0, 20.0])  # far: the step bound is what limits
+        loop = ControlLoop(
+            arm, shield, WaypointPolicy(goal, max_speed=3.0), lambda: (hazard, np.zeros(3)),
+            Telemetry(), LoopConfig(realtime=False, background_policy=False),
+        )  # fmt: skip
+        loop.run(40, lambda k, outcome: sent.append(outcome.target.copy()))
+        loop.close()
+        clipped = arm.guard.clipped
+    assert len(sent) == len(certified) == 40
+    assert np.max(np.abs(np.array(sent) - np.array(certified))) < 1e-6
+    assert clipped == 0

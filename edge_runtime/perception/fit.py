@@ -8,6 +8,13 @@ Filters, in order, for each view:
 3. density, after the views are fused: a voxel grid that drops sparse voxels (speckle) and keeps
    one centroid per voxel.
 
+Back-half completion (`complete_back`, single views): a camera sees only the front of the hazard,
+so an ellipsoid around the visible points sits too close to the camera, by up to the object's
+radius. Assuming a hazard that stands upright with a roughly symmetric footprint (a bottle, a box,
+a mug), the footprint's center lies one half-width (measured across the view ray) behind the
+nearest visible surface; the visible points are mirrored through that vertical axis before the
+MVEE. `HazardFit.completion_m` is how far that moved the center.
+
 A fit with too few points is refused with a reason, never returned.
 """
 
@@ -40,6 +47,7 @@ class FitConfig:
     voxel: float = 0.004
     min_voxel_points: int = 2
     min_points: int = 50
+    complete_back: bool = True
 
 
 @dataclass(frozen=True)
@@ -49,6 +57,7 @@ class HazardFit:
     n_raw: int  # valid depth pixels in the boxes
     kept_fraction: float
     views: int
+    completion_m: float = 0.0  # how far back-half completion moved the center
 
 
 def _view_points(frame: RGBDFrame, det: Detection, cfg: FitConfig) -> tuple[np.ndarray, int]:
@@ -112,5 +121,27 @@ def fit_hazard(views: Sequence[tuple[RGBDFrame, Detection]], config: FitConfig |
         raise FitRefused(
             f"only {len(pts)} points survive the filters (need {cfg.min_points}; {n_raw} valid depth pixels)"
         )
-    ell = fit_mvee(pts, min_semi_axis=0.005).ellipsoid
-    return HazardFit(ell, len(pts), n_raw, float(len(fused)) / max(n_raw, 1), len(views))
+    completion = 0.0
+    if cfg.complete_back and len(views) == 1:
+        before = fit_mvee(pts, min_semi_axis=0.005).ellipsoid.center
+        pts = complete_back_half(pts, views[0][0].extrinsics.translation)
+        ell = fit_mvee(pts, min_semi_axis=0.005).ellipsoid
+        completion = float(np.linalg.norm(ell.center - before))
+    else:
+        ell = fit_mvee(pts, min_semi_axis=0.005).ellipsoid
+    return HazardFit(ell, len(pts), n_raw, float(len(fused)) / max(n_raw, 1), len(views), completion)
+
+
+def complete_back_half(points: np.ndarray, camera_position: np.ndarray) -> np.ndarray:
+    """The visible points plus their mirror images through the footprint's estimated vertical axis."""
+    ray = np.mean(points[:, :2], axis=0) - np.asarray(camera_position, dtype=float)[:2]
+    ray /= np.linalg.norm(ray)
+    across = np.array([-ray[1], ray[0]])
+    along_s = points[:, :2] @ ray
+    across_s = points[:, :2] @ across
+    lo, hi = np.percentile(across_s, (2, 98))
+    half_width = 0.5 * float(hi - lo)
+    axis_s = float(np.percentile(along_s, 2)) + half_width
+    mirrored = points.copy()
+    mirrored[:, :2] += (2.0 * (axis_s - along_s))[:, None] * ray
+    return np.vstack((points, mirrored))

@@ -8,8 +8,9 @@ Hand-over rule (`ChunkSchedule`):
   last safe command, counts a late chunk, and takes the chunk as soon as it arrives.
 - Synchronous mode (`background=False`) calls the policy inline at the boundary: the loop waits
   for it. It exists to measure the stall the worker removes.
-- Off the clock (`wait_late_s` > 0: simulation run as fast as possible), a late chunk is waited
-  for instead of held through, so that a run does not depend on how busy the machine was.
+- Off the clock (`wait_late_s` > 0: simulation run as fast as possible), each requested chunk is
+  waited for and taken at the step it was requested, so that a run does not depend on how busy
+  the machine was or on thread timing: the same episode gives the same commands every time.
 """
 
 from __future__ import annotations
@@ -150,6 +151,10 @@ class ChunkSchedule:
                 self._accept(done)
             if self._remaining(step) <= self.prefetch and not self.worker.busy:
                 self.worker.request(obs, step - 1)
+                if self.wait_late_s > 0:  # off the clock: the chunk lands at this step, every time
+                    done = self.worker.poll(self.wait_late_s)
+                    if done is not None:
+                        self._accept(done)
             if self._remaining(step) <= 0 and self.wait_late_s > 0:
                 done = self.worker.poll(self.wait_late_s)  # off the clock: wait rather than hold
                 if done is not None:

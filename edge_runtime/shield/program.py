@@ -92,6 +92,7 @@ class BarrierProgram:
             self.upper[:n_u] = np.broadcast_to(np.asarray(u_max, dtype=float), (n_u,))
         if np.any(self.lower[:n_u] > self.upper[:n_u]):
             raise ValueError("command bounds: u_min must not exceed u_max")
+        self._box = (self.lower[:n_u].copy(), self.upper[:n_u].copy())
         self.sense = np.zeros(n_u + n_rows, dtype=np.int32)
         self.target = np.zeros(self.n_x)
         self.active_tol = active_tol
@@ -212,6 +213,22 @@ class BarrierProgram:
         if "infeasible" in status:
             return None, "infeasible", iters
         return None, "solver_error", iters
+
+    def narrow_command_box(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        """For one solve: the command box intersected with [lo, hi]; where the two do not meet,
+        [lo, hi] (the arm's own bound) wins, at its entry nearest the configured box."""
+        n = self.n_u
+        b_lo, b_hi = self._box
+        new_lo, new_hi = np.maximum(b_lo, lo), np.minimum(b_hi, hi)
+        empty = new_lo > new_hi
+        if np.any(empty):
+            pick = np.clip(np.clip(0.0, b_lo, b_hi), lo, hi)
+            new_lo[empty] = new_hi[empty] = pick[empty]
+        self.lower[:n], self.upper[:n] = new_lo, new_hi
+
+    def restore_command_box(self) -> None:
+        n = self.n_u
+        self.lower[:n], self.upper[:n] = self._box
 
     def clip_command(self, u: np.ndarray) -> np.ndarray:
         """u inside the command box (what the `nominal` failure policy may send)."""

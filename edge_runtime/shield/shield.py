@@ -369,14 +369,25 @@ class Shield:
         hazards: Sequence[Ellipsoid],
         hazard_velocities: Sequence[np.ndarray] | None = None,
         hazard_margins: Sequence[float] | None = None,
+        target_bounds: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, ShieldResult]:
-        """Joint-position policies: u_nom = (q* - q)/dt, filtered, returned as q + dt u."""
+        """Joint-position policies: u_nom = (q* - q)/dt, filtered, returned as q + dt u.
+
+        `target_bounds` (lower, upper joint targets) is what the arm will pass unchanged this step
+        (its own step bound and limits): the command box is narrowed to it, so that the arm never
+        has to clip, and rescale, a certified command."""
         if self.config.command_space != "joint-velocity":
             raise ValueError("filter_joint_target needs command_space 'joint-velocity'")
         q = np.asarray(q, dtype=float)
         dt = self.config.dt
-        result = self.filter(
-            q, (np.asarray(q_target, dtype=float) - q) / dt, hazards, hazard_velocities, hazard_margins
-        )
+        if target_bounds is not None and np.all(np.isfinite(q)):
+            self.program.narrow_command_box((target_bounds[0] - q) / dt, (target_bounds[1] - q) / dt)
+        try:
+            result = self.filter(
+                q, (np.asarray(q_target, dtype=float) - q) / dt, hazards, hazard_velocities, hazard_margins
+            )
+        finally:
+            if target_bounds is not None:
+                self.program.restore_command_box()
         base = q if np.all(np.isfinite(q)) else np.full_like(q, np.nan)
         return base + dt * result.command, result

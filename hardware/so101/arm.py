@@ -218,6 +218,17 @@ class SO101Arm:
         self._torque_off()
         raise ArmFault(f"SO-101 on {self.config.port}: {why}; torque is off")
 
+    def next_target_bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Arm joint targets (rad) the next `send_action` passes unchanged: inside the joint limits
+        and within the step bound of the last goal. The shield certifies inside this box."""
+        if self.guard.last is None:
+            return None
+        n = len(ARM_KEYS)
+        last, step = self.guard.last[:n], self.guard.max_step[:n]
+        lo = np.maximum(self.guard.lower[:n], last - step)
+        hi = np.minimum(self.guard.upper[:n], last + step)
+        return np.radians(lo), np.radians(hi)
+
     def get_observation(self) -> dict[str, float]:
         if self.bus is None:
             raise ArmUnavailable("SO-101 is not connected")

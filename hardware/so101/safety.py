@@ -1,7 +1,8 @@
 """The arm's own safety layer, independent of the policy and the shield.
 
 `CommandGuard` turns any requested joint target into the goal that may go on the wire: inside the
-model's joint limits and at most `max_step` from the previous goal, where the first previous goal
+model's joint limits and at most `max_step` from the previous goal (a longer step is scaled down
+as a whole, so its direction is kept), where the first previous goal
 is the position measured at connect (so the first command cannot jump). `CommWatchdog` decides
 what a failed read or write means: hold (the servos keep their last goal) until failures have
 lasted `hold_s`, then trip (the backend turns torque off and raises).
@@ -53,7 +54,9 @@ class CommandGuard:
             self.clipped += 1
             return self.last.copy()  # a non-finite request holds
         bounded = np.clip(target, self.lower, self.upper)
-        goal = self.last + np.clip(bounded - self.last, -self.max_step, self.max_step)
+        step = bounded - self.last
+        over = float(np.max(np.abs(step) / self.max_step))
+        goal = self.last + (step / over if over > 1.0 else step)  # scaled whole: the direction is kept
         if not np.allclose(goal, target):
             self.clipped += 1
         self.last = goal

@@ -1,0 +1,123 @@
+"""The one episode driver: run and evaluate agree, stored paths are real, the shield holds and recovers."""
+
+import json
+
+import numpy as np
+import pytest
+
+from edge_runtime.cli import main as cli_main
+from edge_runtime.feasibility import execute_path, find_path
+from edge_runtime.hazard_sources import HazardEstimate
+from edge_runtime.policy.worker import ChunkSchedule
+from edge_runtime.recovery import RecoveryConfig, StallRecovery
+from edge_runtime.scenes import make_episode
+from edge_runtime.shield import Ellipsoid, Shield, ShieldConfig, max_separation
+from hardware.sim.motion import CONDITIONS
+from profiling.episodes import run_episode
+
+
+def test_run_and_evaluate_send_identical_commands(tmp_path):
+    """`edge-runtime run --no-realtime`'s first episode is evaluate's `deployed` on key 0."""
+    code = cli_main(["run", "--episodes", "1", "--no-realtime", "--no-server", "--log-dir", str(tmp_path)])
+    assert code == 0
+    run_log = json.loads((tmp_path / "episode_0000.json").read_text())
+    bench = run_episode(0, 0, CONDITIONS[0], "deployed", keep_log=True)
+    assert len(run_log["targets"]) == len(bench.log["targets"]) <= make_episode(0, 0).horizon_steps
+    assert np.array_equal(np.array(run_log["targets"]), np.array(bench.log["targets"]))
+    assert run_log["collision"] == bench.collision and run_log["success"] == bench.success
+
+
+@pytest.mark.parametrize(
+    "key, condition", [(0, "stationary"), (2, "escape150"), (4, "orbit25"), (7, "shuttle300")]
+)
+def test_a_feasible_episode_has_a_collision_free_path_that_reaches_the_goal(key, condition):
+    ep = make_episode(5, key)
+    f = find_path(ep, condition)
+    if not f.real:
+        pytest.skip(f"key {key} under {condition} has no path; the flags say so")
+    assert f.path.shape == (ep.horizon_steps, 5)
+    clear, reached = execute_path(ep, condition, f.path)
+    assert clear and reached
+
+
+def _drive_into_sphere(hazard_velocity: bool, speed_hazard: float, margin: float = 0.0):
+    """Kinematic closed loop: the gripper driven at 0.2 m/s into a 30 mm sphere (q += dt u)."""
+    shield = Shield.for_so101(ShieldConfig(command_space="joint-velocity", hazard_velocity=hazard_velocity))
+    q = np.array([0.0, 0.3, 0.3, 0.6, 0.0])
+    shield.kin.update(q)
+    ee, _, jac = shield.kin.end_effector()
+    toward = np.array([0.0, 1.0, 0.0])
+    center = ee + 0.09 * toward
+    v_o = -speed_hazard * toward
+    worst = np.inf
+    for _ in range(200):
+        shield.kin.update(q)
+        _, _, jac = shield.kin.end_effector()
+        u_nom = np.linalg.pinv(jac[:3]) @ (0.2 * toward)
+        hazard = Ellipsoid.sphere(center, 0.03)
+        r = shield.filter(q, u_nom, [hazard], hazard_velocities=[v_o], hazard_margins=[margin])
+        q = q + shield.config.dt * r.command
+        center = center + shield.config.dt * v_o
+        for g in shield.guard_poses(q):
+            worst = min(worst, max_separation(g.center, g.shape_matrix, center, 0.03 * np.eye(3))[0])
+    return worst
+
+
+def test_no_penetration_of_a_static_sphere():
+    assert _drive_into_sphere(False, 0.0) >= -1e-4
+
+
+def test_no_penetration_of_an_approaching_sphere_with_the_velocity_term():
+    assert _drive_into_sphere(True, 0.1) >= -1e-4
+
+
+def test_the_margin_keeps_that_much_distance():
+    assert _drive_into_sphere(False, 0.0, margin=0.02) >= 0.02 - 1e-4
+
+
+def test_estimate_ages_and_extrapolates():
+    ell = Ellipsoid.sphere([0.2, 0.0, 0.05], 0.03)
+    est = HazardEstimate(ell, np.array([0.05, 0.0, 0.0]), radius=0.01, growth_mps=0.05, max_radius=0.03)
+    later = est.at(0.2, extrapolate=True)
+    assert np.allclose(later.ellipsoid.center, [0.21, 0.0, 0.05])
+    assert later.radius == pytest.approx(0.02)
+    assert est.at(5.0, extrapolate=False).radius == pytest.approx(0.03)
+    assert np.allclose(est.at(0.2, extrapolate=False).ellipsoid.center, ell.center)
+
+
+def test_stall_detection_and_detour_plan():
+    rec = StallRecovery(RecoveryConfig(enabled=True, stall_steps=3), 5, 0.05)
+    q = np.array([0.5, 0.4, 0.6, 0.3, 0.0])
+    nominal = q + np.array([-0.04, 0.0, 0.0, 0.0, 0.0])  # turning toward negative pan
+    assert not rec.observe(q, nominal, nominal, True)  # full progress is no stall
+    stalled = [rec.observe(q, nominal, q + 0.1 * (nominal - q), True) for _ in range(3)]
+    assert stalled == [False, False, True]
+    rec.start(q, nominal, hazard_center=np.array([0.25, 0.05, 0.05]), hazard_radius=0.03)
+    tuck, swung = rec.waypoints
+    assert tuck[0] == q[0] and tuck[1] == pytest.approx(-0.3) and tuck[2] == pytest.approx(-1.45)
+    bearing = np.arctan2(0.05, 0.25)
+    assert swung[0] < bearing - 0.3  # past the hazard's bearing, on the side the policy was turning to
+    target = rec.target(q)
+    assert np.max(np.abs(target - q)) <= 0.8 * 0.05 + 1e-12  # speed-capped
+
+
+def test_restart_drops_the_old_chunk_and_plans_from_the_new_state():
+    calls = []
+
+    def policy(q):
+        calls.append(q.copy())
+        return np.tile(q, (10, 1)) + np.arange(1, 11)[:, None] * 0.01
+
+    sched = ChunkSchedule(policy, background=False)
+    sched.target(0, np.zeros(5))
+    sched.restart(3, np.ones(5))
+    t = sched.target(3, np.ones(5))
+    assert np.allclose(calls[-1], 1.0) and np.allclose(t, 1.01)
+
+
+def test_deployed_recovers_where_the_plain_shield_deadlocks():
+    """A forearm scene beside a still hazard: the plain shield stalls, recovery gets through."""
+    plain = run_episode(1, 2, "stationary", "multilink-oracle")
+    rec = run_episode(1, 2, "stationary", "multilink-oracle-recovery")
+    assert not plain.collision and not plain.success
+    assert rec.recoveries >= 1 and rec.success and not rec.collision
