@@ -18,7 +18,7 @@ shield:
   command_limit: 3.0
   hazard_velocity: true
   guards: [gripper, wrist, forearm_distal, forearm_mid, forearm_proximal, upper_arm]
-uncertainty: {}            # defaults: fit radius 15 mm, +50 mm/s of estimate age, at most 50 mm
+uncertainty: {}            # defaults: fit radius 10 mm, +20 mm/s of estimate age, at most 30 mm
 recovery: {}               # defaults: stall after 10 steps below 25 % progress; detour via the tuck pose
 server:
   host: 127.0.0.1

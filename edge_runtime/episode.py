@@ -36,7 +36,7 @@ from .hazard_sources import (
 )
 from .policy.scripted import WaypointPolicy
 from .recovery import RecoveryConfig, StallRecovery
-from .scenes import DT, SUCCESS_RADIUS, Episode, end_effector_position, hazard_local_ellipsoid
+from .scenes import DT, SUCCESS_RADIUS, Episode, end_effector_position, hazard_local_ellipsoid, probe_shield
 from .scheduler import ControlLoop, LoopConfig, StepOutcome
 from .shield import Shield
 from .shield.guards import SO101_DEFAULT_GUARDS, SO101_EE_GUARDS
@@ -390,7 +390,10 @@ class SimEpisodeDriver:
 
 def make_recovery(dmap: DeviceMap, shield: Shield | None) -> StallRecovery:
     rc = dmap.recovery if dmap.recovery.enabled else RecoveryConfig(enabled=True)
-    return StallRecovery(replace(rc, enabled=True), 5, dmap.period, _pan_origin(shield))
+    kin = (shield or probe_shield()).kin
+    return StallRecovery(
+        replace(rc, enabled=True), kin.n, dmap.period, *pan_frame(shield), limits=(kin.lower, kin.upper)
+    )
 
 
 def run_real_episode(run, rig, index: int, steps: int) -> dict:
@@ -463,14 +466,23 @@ def run_real_episode(run, rig, index: int, steps: int) -> dict:
     return {"episode": index, "steps": loop.steps_done, "hazard": phrase}
 
 
-def _pan_origin(shield: Shield | None) -> tuple[float, float]:
-    """Where the pan axis meets the table plane (the shoulder body's origin), from the model."""
-    from .scenes import probe_shield
-
+def pan_frame(shield: Shield | None) -> tuple[tuple[float, float], float, float]:
+    """From the model: where the pan axis stands (the shoulder body's origin), and how the arm's
+    world bearing about it follows the pan joint (bearing = offset + sign * pan)."""
     kin = (shield or probe_shield()).kin
     kin.update(np.zeros(kin.n))
-    pos = kin.data.xpos[kin.body_id("shoulder")]
-    return float(pos[0]), float(pos[1])
+    origin = kin.data.xpos[kin.body_id("shoulder")][:2].copy()
+
+    def bearing(pan: float) -> float:
+        q = np.zeros(kin.n)
+        q[0] = pan
+        kin.update(q)
+        rel = kin.end_effector()[0][:2] - origin
+        return float(np.arctan2(rel[1], rel[0]))
+
+    b0 = bearing(0.0)
+    sign = float(np.sign(np.remainder(bearing(0.1) - b0 + np.pi, 2 * np.pi) - np.pi))
+    return (float(origin[0]), float(origin[1])), sign, b0
 
 
 __all__ = [

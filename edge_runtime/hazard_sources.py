@@ -47,9 +47,9 @@ class HazardEstimate:
 @dataclass(frozen=True)
 class UncertaintyConfig:
     enabled: bool = True
-    fit_radius: float = 0.015  # m
-    growth_mps: float = 0.05  # m/s
-    max_radius: float = 0.05  # m
+    fit_radius: float = 0.01  # m
+    growth_mps: float = 0.02  # m/s
+    max_radius: float = 0.03  # m
     extrapolate: bool = True  # move the center along the velocity estimate between updates
 
     def __post_init__(self) -> None:

@@ -14,9 +14,12 @@ The detour, each leg at `speed` (rad/s, max over joints):
 1. tuck: the joints that `tuck` names go to the tuck pose (upright, close to the base); the pan and
    wrist roll stay;
 2. swing: the pan joint turns, in the direction the policy was turning, to `swing_margin` past the
-   hazard's bearing from the base (plus its angular half-width), unless it is past it already;
+   hazard's bearing from the base (plus its angular half-width), unless it is past it already; a
+   moving hazard is swung past where its velocity puts it at the end of the detour, if farther;
 3. hand back: the policy gets a fresh chunk from the new state.
-A recovery that has not finished after `max_steps` hands back as well. After a hand-back, stalls
+A waypoint the arm gets no closer to for 1 s (the barrier program holds it off) is skipped, and a
+recovery that has not finished after `max_steps` hands back as well. Waypoints stay 0.02 rad inside
+the joint limits. After a hand-back, stalls
 are not counted for `cooldown_steps`.
 
 Another arm needs its own tuck pose: a pose whose guards are all close to the pan axis and high
@@ -77,12 +80,27 @@ class RecoveryConfig:
 class StallRecovery:
     """Watches each filtered step; while recovering, supplies the nominal target instead of the policy."""
 
-    def __init__(self, config: RecoveryConfig, n_joints: int, dt: float, pan_origin=(0.0, 0.0)) -> None:
+    def __init__(
+        self,
+        config: RecoveryConfig,
+        n_joints: int,
+        dt: float,
+        pan_origin=(0.0, 0.0),
+        pan_sign: float = 1.0,
+        pan_offset: float = 0.0,
+        limits: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> None:
+        """`pan_origin` is where the pan axis meets the table; the arm's world bearing about it is
+        `pan_offset + pan_sign * q[0]` (the SO-101's pan turns clockwise seen from above)."""
         if len(config.tuck) != n_joints:
             raise ValueError(f"recovery.tuck has {len(config.tuck)} entries for a {n_joints}-joint arm")
         self.config = config
         self.dt = dt
         self.pan_origin = np.asarray(pan_origin, dtype=float)
+        self.pan_sign, self.pan_offset = math.copysign(1.0, pan_sign), float(pan_offset)
+        self.limits = None if limits is None else (np.asarray(limits[0]) + 0.02, np.asarray(limits[1]) - 0.02)
+        self._best = math.inf  # closest approach to the current waypoint
+        self._since_best = 0
         self.waypoints: list[np.ndarray] = []
         self.stalled_for = 0
         self.cooldown = 0
@@ -116,24 +134,42 @@ class StallRecovery:
         return self.stalled_for >= self.config.stall_steps
 
     def start(
-        self, q: np.ndarray, nominal: np.ndarray, hazard_center: np.ndarray, hazard_radius: float
+        self,
+        q: np.ndarray,
+        nominal: np.ndarray,
+        hazard_center: np.ndarray,
+        hazard_radius: float,
+        hazard_velocity: np.ndarray | None = None,
     ) -> None:
-        """Plan the detour from the stalled state (q) toward where the policy was heading."""
+        """Plan the detour from the stalled state (q) toward where the policy was heading. A moving
+        hazard is swung past where it will be when the detour ends, if that is farther along."""
         cfg = self.config
         tuck = np.array([q[j] if v is None else v for j, v in enumerate(cfg.tuck)], dtype=float)
-        rel = np.asarray(hazard_center[:2], dtype=float) - self.pan_origin
-        bearing = math.atan2(rel[1], rel[0])
-        half_width = math.atan2(hazard_radius, max(float(np.linalg.norm(rel)), 1e-3))
         turn = float(nominal[0] - q[0])
-        direction = math.copysign(1.0, turn if abs(turn) > 1e-6 else bearing - q[0])
-        # the pan angle of the arm's bearing is q[0]; wrap the hazard's bearing next to it
-        bearing = q[0] + math.remainder(bearing - q[0], 2 * math.pi)
-        past = bearing + direction * (half_width + cfg.swing_margin)
+        centers = [np.asarray(hazard_center[:2], dtype=float)]
+        if hazard_velocity is not None and np.any(hazard_velocity[:2]):
+            # the tuck, a swing of up to a quarter turn, and a second for the hand-back
+            duration = float(np.max(np.abs(tuck - q))) / cfg.speed + math.pi / 2 / cfg.speed + 1.0
+            centers.append(centers[0] + duration * np.asarray(hazard_velocity[:2], dtype=float))
+        bearings, half_widths = [], []
+        for c in centers:
+            rel = c - self.pan_origin
+            # the hazard's bearing as a pan angle, wrapped next to the arm's own (q[0])
+            pan = self.pan_sign * (math.atan2(rel[1], rel[0]) - self.pan_offset)
+            bearings.append(q[0] + math.remainder(pan - q[0], 2 * math.pi))
+            half_widths.append(math.atan2(hazard_radius, max(float(np.linalg.norm(rel)), 1e-3)))
+        direction = math.copysign(1.0, turn if abs(turn) > 1e-6 else bearings[0] - q[0])
+        past = direction * max(
+            direction * b + w + cfg.swing_margin for b, w in zip(bearings, half_widths, strict=True)
+        )
         self.waypoints = [tuck]
         if (past - q[0]) * direction > 0:
             swung = tuck.copy()
             swung[0] = past
             self.waypoints.append(swung)
+        if self.limits is not None:  # a waypoint past a joint limit would never be reached
+            self.waypoints = [np.clip(w, *self.limits) for w in self.waypoints]
+        self._best, self._since_best = math.inf, 0
         self.steps_in = 0
         self.stalled_for = 0
         self.recoveries += 1
@@ -142,8 +178,17 @@ class StallRecovery:
         """The detour's next joint target (speed-capped, toward the current waypoint)."""
         cfg = self.config
         self.steps_in += 1
-        while self.waypoints and float(np.max(np.abs(self.waypoints[0] - q))) < cfg.waypoint_tol:
+        while self.waypoints:
+            gap = float(np.max(np.abs(self.waypoints[0] - q)))
+            if gap < self._best - 1e-3:
+                self._best, self._since_best = gap, 0
+            else:
+                self._since_best += 1
+            # reached, or no closer for a second (the barrier program holds it off): move on
+            if gap >= cfg.waypoint_tol and self._since_best < 20:
+                break
             self.waypoints.pop(0)
+            self._best, self._since_best = math.inf, 0
         if not self.waypoints or self.steps_in > cfg.max_steps:
             self.finish()
             return q.copy()

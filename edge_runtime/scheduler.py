@@ -227,7 +227,7 @@ class ControlLoop:
         if rec is not None and not held and not recovering and est is not None:
             if rec.observe(q, np.asarray(nominal, dtype=float), self.last_safe, active):
                 radius = float(np.max(est.ellipsoid.semi_axes[:2])) + est.radius
-                rec.start(q, np.asarray(nominal, dtype=float), est.ellipsoid.center, radius)
+                rec.start(q, np.asarray(nominal, dtype=float), est.ellipsoid.center, radius, est.velocity)
                 tel.count("recoveries")
                 tel.event("recovery", "barrier", f"stalled at step {step}; detour via the tuck pose")
         center = est.ellipsoid.center if est is not None else (math.nan,) * 3

@@ -99,6 +99,24 @@ def test_stall_detection_and_detour_plan():
     assert swung[0] < bearing - 0.3  # past the hazard's bearing, on the side the policy was turning to
     target = rec.target(q)
     assert np.max(np.abs(target - q)) <= 0.8 * 0.05 + 1e-12  # speed-capped
+    # a hazard moving the way the arm swings is swung past where it will be
+    rec.start(q, nominal, np.array([0.25, 0.05, 0.05]), 0.03, hazard_velocity=np.array([0.0, -0.05, 0.0]))
+    assert rec.waypoints[1][0] < swung[0] - 0.1
+
+
+def test_the_so101_pan_turns_clockwise_and_recovery_knows_it():
+    from edge_runtime.episode import pan_frame
+    from edge_runtime.scenes import end_effector_position
+
+    origin, sign, offset = pan_frame(None)
+    assert sign == -1.0 and abs(offset) < 1e-3  # pan 0 points along +x
+    ee = end_effector_position(np.array([0.5, 0.0, 0.0, 0.0, 0.0]))
+    assert np.arctan2(ee[1] - origin[1], ee[0] - origin[0]) == pytest.approx(offset + sign * 0.5, abs=1e-6)
+    rec = StallRecovery(RecoveryConfig(enabled=True), 5, 0.05, origin, sign, offset)
+    q = np.array([0.9, 0.4, 0.6, 0.3, 0.0])
+    hazard = end_effector_position(np.array([0.6, 0.4, 0.6, 0.3, 0.0]))  # where the arm heads, at pan 0.6
+    rec.start(q, q - np.array([0.04, 0, 0, 0, 0]), hazard, 0.03)
+    assert rec.waypoints[-1][0] < 0.6 - 0.3  # swung past it, in pan coordinates
 
 
 def test_restart_drops_the_old_chunk_and_plans_from_the_new_state():

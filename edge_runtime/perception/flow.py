@@ -13,7 +13,8 @@ agrees with the depth at uv0 becomes the seeds. Every measurement then:
 Two gates guard step 5: a bound on the center's motion per measurement, and the normalized
 correlation of the patch at the new pixel against the reset appearance. When either fires, the
 last accepted center is held and a bounded template search around it runs; a match above the
-correlation threshold re-seeds the tracker there. The center's velocity (smoothed finite
+correlation threshold, whose depth is where the hazard's surface would be (not in front of it,
+as an occluding arm is), re-seeds the tracker there. The center's velocity (smoothed finite
 differences of accepted centers) feeds the shield's optional hazard-velocity term.
 """
 
@@ -98,6 +99,9 @@ class FlowTracker:
         n = self._seed(frame.depth, self.uv0)
         if n < cfg.min_points:
             raise ValueError(f"only {n} seed pixels agree with the center depth (need {cfg.min_points})")
+        # How much nearer the camera the visible surface is than the center: a re-seed must find
+        # the surface there, not something in front of it (the arm, when it occludes the hazard).
+        self.surface_offset = float(np.median(self.depths)) - float(z[0])
         self.prev = gray
         self.center = self.p0.copy()
         self.last_uv = self.uv0.copy()
@@ -199,7 +203,7 @@ class FlowTracker:
         if found is not None:
             uv, score = found
             center = self.p0 + (ray_plane(uv, self.intr, self.ext, self.p0[2]) - self.c0)
-            if np.linalg.norm(center - self.center) <= gate:
+            if np.linalg.norm(center - self.center) <= gate and self._surface_at(frame.depth, uv, center):
                 n = self._seed(frame.depth, uv)
                 if n >= cfg.min_points:
                     return self._accept(
@@ -217,6 +221,14 @@ class FlowTracker:
         return TrackResult(
             center.copy(), True, reason, self.velocity.copy(), n, (time.perf_counter() - t0) * 1e3
         )
+
+    def _surface_at(self, depth: np.ndarray, uv: np.ndarray, center: np.ndarray) -> bool:
+        """The depth at a template match is where the hazard's surface would be for that center."""
+        x, y = round(uv[0]), round(uv[1])
+        if not (0 <= x < depth.shape[1] and 0 <= y < depth.shape[0]):
+            return False
+        expected = float(project(center, self.intr, self.ext)[1][0]) + self.surface_offset
+        return bool(depth[y, x] > 0 and abs(float(depth[y, x]) - expected) <= self.config.depth_jump)
 
     def _search(self, gray: np.ndarray) -> tuple[np.ndarray, float] | None:
         """Best match of the reset template within search_half pixels of the last accepted pixel."""
