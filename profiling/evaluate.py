@@ -102,15 +102,17 @@ def scene_entries(results: list[EpisodeOutcome], feasible: dict) -> list[dict]:
 
 
 def permutation_p(diffs: np.ndarray, rng: np.random.Generator, n_perm: int = 20000) -> float:
-    """Two-sided paired sign-flip test on per-scene mean differences (exact when small)."""
+    """Two-sided paired sign-flip test on per-scene mean differences: exact up to 16 scenes, else
+    `n_perm` random flips with p = (k + 1) / (n_perm + 1), which is never 0 (Phipson and Smyth)."""
     n = diffs.size
     observed = abs(diffs.mean())
     if n <= 16:
         signs = np.array(list(itertools.product((-1.0, 1.0), repeat=n)))
-    else:
-        signs = rng.choice((-1.0, 1.0), size=(n_perm, n))
+        null = np.abs((signs * diffs).mean(axis=1))
+        return float(np.mean(null >= observed - 1e-12))
+    signs = rng.choice((-1.0, 1.0), size=(n_perm, n))
     null = np.abs((signs * diffs).mean(axis=1))
-    return float(np.mean(null >= observed - 1e-12))
+    return float((np.sum(null >= observed - 1e-12) + 1) / (n_perm + 1))
 
 
 def holm(pvalues: dict[str, float]) -> dict[str, float]:
@@ -165,6 +167,10 @@ def _cell(e: dict) -> str:
     return f"{e['collision']:.1f} / {e['success']:.1f} / {e['safe_success']:.1f}"
 
 
+def _p(p: float) -> str:
+    return "< 0.0001" if p < 1e-4 else f"{p:.4f}"
+
+
 def markdown(summary: dict, conditions: list[str], configs: list[str], stats: dict | None) -> str:
     first = summary[configs[0]]["mean"]
     lines = [
@@ -210,7 +216,7 @@ def markdown(summary: dict, conditions: list[str], configs: list[str], stats: di
         for metric, rows in stats.items():
             for cfg, v in rows.items():
                 if v["testable"]:
-                    p = f"{v['p']:.4f} | {v['p_holm']:.4f}"
+                    p = f"{_p(v['p'])} | {_p(v['p_holm'])}"
                 else:
                     p = f"n/a: {v['scenes']} scenes cannot reach p < 0.05 | n/a"
                 lines.append(f"| {metric} | {cfg} | {v['difference_pp']:+.1f} | {p} |")

@@ -15,7 +15,7 @@ import numpy as np
 from edge_runtime.perception.detector import SegmentationOracleDetector, select
 from edge_runtime.perception.fit import FitRefused, fit_hazard
 from edge_runtime.perception.flow import FlowConfig, FlowTracker
-from edge_runtime.scenes import hazard_local_ellipsoid, make_episode
+from edge_runtime.scenes import INITS_PER_SCENE, hazard_local_ellipsoid, make_episode
 from hardware.sim.camera import SimRGBDCamera
 from hardware.sim.motion import CONDITIONS
 from hardware.sim.world import SimWorld
@@ -141,7 +141,7 @@ def report(seed: int, episodes: int, conditions: list[str], stride: int = 5, wor
 def markdown(rep: dict) -> str:
     lines = [
         f"Reset fit (oracle boxes, external camera), {rep['episodes']} static episodes "
-        f"({max(1, rep['episodes'] // 4)} scenes): median center error "
+        f"({max(1, rep['episodes'] // INITS_PER_SCENE)} scenes): median center error "
         f"{rep['fit_center_error_median_mm']:.1f} mm, p90 {rep['fit_center_error_p90_mm']:.1f} mm"
         f" ({len(rep['fits_refused'])} refused).",
         "",

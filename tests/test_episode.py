@@ -27,17 +27,38 @@ def test_run_and_evaluate_send_identical_commands(tmp_path):
     assert run_log["collision"] == bench.collision and run_log["success"] == bench.success
 
 
-@pytest.mark.parametrize(
-    "key, condition", [(0, "stationary"), (2, "escape150"), (4, "orbit25"), (7, "shuttle300")]
-)
-def test_a_feasible_episode_has_a_collision_free_path_that_reaches_the_goal(key, condition):
-    ep = make_episode(5, key)
-    f = find_path(ep, condition)
-    if not f.real:
-        pytest.skip(f"key {key} under {condition} has no path; the flags say so")
-    assert f.path.shape == (ep.horizon_steps, 5)
-    clear, reached = execute_path(ep, condition, f.path)
-    assert clear and reached
+@pytest.mark.parametrize("condition", ["stationary", "orbit25", "escape300"])
+def test_every_feasible_episode_has_a_stored_path_that_is_clear_and_reaches_the_goal(condition):
+    """Every scene type and both placements (keys 0-10 of seed 5): re-execute each stored path."""
+    flags = []
+    for key in range(0, 12, 2):
+        ep = make_episode(5, key)
+        f = find_path(ep, condition)
+        flags.append(f.guard)
+        assert f.guard <= f.real  # guard-feasible implies feasible for the robot's own geometry
+        if f.real:
+            assert f.path.shape == (ep.horizon_steps, 5)
+            clear, reached = execute_path(ep, condition, f.path)
+            assert clear and reached, (key, f.method)
+        else:
+            assert f.path is None and f.method == "none"
+    assert any(flags)
+
+
+def test_scenes_cover_every_type_placement_and_approach_and_move_nothing_into_the_base():
+    from edge_runtime.scenes import APPROACHES, PLACEMENTS, SCENE_TYPES
+
+    eps = [make_episode(5, key) for key in range(0, 24, 2)]
+    assert [e.scene.kind for e in eps[:3]] == list(SCENE_TYPES)
+    assert {e.scene.placement for e in eps} == set(PLACEMENTS)
+    assert all(e.scene.placement == "beside" for e in eps if e.scene.kind == "upper_arm")
+    assert {e.approach for e in eps} <= set(APPROACHES) and len({e.approach for e in eps}) >= 3
+    for e in eps:
+        start = np.array(e.scene.spec.hazard_position)
+        d = e.motion_dir
+        assert abs(np.linalg.norm(d) - 1.0) < 1e-9
+        if e.approach in ("lateral", "crossing"):
+            assert d @ start > 0  # radially outward: never carried into the base
 
 
 def _drive_into_sphere(hazard_velocity: bool, speed_hazard: float, margin: float = 0.0):

@@ -114,6 +114,7 @@ def test_metrics_arithmetic_and_statistics():
     rng = np.random.default_rng(0)
     assert permutation_p(np.array([1.0, 1.0, 1.0, 1.0, 1.0]), rng) == pytest.approx(2 / 32)
     assert permutation_p(np.array([1.0, -1.0]), rng) == 1.0
+    assert permutation_p(np.ones(20), rng) == pytest.approx(1 / 20001)  # random flips: never 0
     assert min_p(5) == pytest.approx(2 / 32) and min_p(6) < 0.05 < min_p(5)
     adj = holm({"a": 0.01, "b": 0.04, "c": 0.03})
     assert adj == {"a": 0.03, "c": 0.06, "b": 0.06}
