@@ -245,8 +245,9 @@ def test_the_shielded_control_loop_drives_the_emulated_arm_within_bounds(rig):
     assert wire[1][-1] > 40 and final["shoulder_pan.pos"] > 10  # there, bounded step by bounded step
 
 
-def test_every_goal_sent_is_the_certified_target(rig):
-    """The shield certifies inside the arm's own step and limit box, so the arm never rescales it."""
+def test_every_goal_the_shielded_loop_sends_is_the_certified_target(rig):
+    """The shield certifies inside the arm's own step and limit box, so the arm never rescales it.
+    Needs the whole runtime (DAQP), so CI's lerobot-0.6 pass skips it by its name ("shielded")."""
     from edge_runtime.policy.scripted import WaypointPolicy
     from edge_runtime.scheduler import ControlLoop, LoopConfig
     from edge_runtime.shield import Shield, ShieldConfig
