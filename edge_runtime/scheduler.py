@@ -210,7 +210,9 @@ class ControlLoop:
                 if result.status != "optimal":
                     tel.count("infeasible")
                     tel.event("infeasible", "barrier", f"{result.status}; applied {result.fallback}")
-                if ms > self.config.barrier_deadline_ms:
+                # Off the clock simulated time stands still: a slow step on a busy machine is no
+                # deadline miss there, and must not change what the episode does.
+                if self.config.realtime and ms > self.config.barrier_deadline_ms:
                     raise TimeoutError(f"barrier took {ms:.1f} ms > {self.config.barrier_deadline_ms} ms")
                 if not np.all(np.isfinite(target)):
                     raise ValueError("non-finite filtered target")

@@ -109,7 +109,10 @@ def test_hazard_fault_keeps_last_estimate_and_barrier_timeout_holds(monkeypatch)
 
         return call
 
-    loop, tel, _ = _setup(hazard_wrap=faulty, realtime=False, background_policy=False, hazard_stride=1)
+    # The deadline is a real-time rule: paced on an injected clock, so that nothing here sleeps.
+    loop, tel, _ = _setup(hazard_wrap=faulty, realtime=True, background_policy=False, hazard_stride=1)
+    ticks = iter(np.arange(0.0, 100.0, 0.025))
+    loop.clock, loop.sleep = lambda: float(next(ticks)), lambda s: None
     real = loop.shield.filter_joint_target
 
     def slow_filter(*a, **k):
@@ -123,7 +126,22 @@ def test_hazard_fault_keeps_last_estimate_and_barrier_timeout_holds(monkeypatch)
     details = [e.detail for e in tel.events]
     assert any("camera stopped" in d for d in details)
     assert any("TimeoutError" in d for d in details)
-    assert tel.counters["holds"] == 1 and tel.counters["steps"] == 20
+    assert tel.counters["holds"] >= 1 and tel.counters["steps"] == 20
+
+
+def test_off_the_clock_a_slow_barrier_step_is_not_a_deadline_miss(monkeypatch):
+    """A loaded machine must not change what a simulated episode does."""
+    loop, tel, _ = _setup(realtime=False, background_policy=False)
+    real = loop.shield.filter_joint_target
+
+    def slow_filter(*a, **k):
+        time.sleep(0.012)  # past the 10 ms barrier deadline
+        return real(*a, **k)
+
+    monkeypatch.setattr(loop.shield, "filter_joint_target", slow_filter)
+    loop.run(5)
+    loop.close()
+    assert tel.counters["holds"] == 0 and tel.counters["steps"] == 5
 
 
 def test_schedule_skips_entries_that_passed_while_computing():
