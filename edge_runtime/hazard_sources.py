@@ -17,10 +17,11 @@ Uncertainty (`UncertaintyConfig`): an accepted flow measurement (or the fit, at 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
+from .configuration import dataclass_from_dict
 from .shield import Ellipsoid
 
 
@@ -60,14 +61,7 @@ class UncertaintyConfig:
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "uncertainty") -> UncertaintyConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
-        try:
-            return cls(**data)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{where}: {exc}") from None
+        return dataclass_from_dict(cls, data, where)
 
 
 class OracleSource:

@@ -29,9 +29,11 @@ above the table (`tuck` in the device map's `recovery` section, radians per join
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
+
+from .configuration import dataclass_from_dict
 
 # SO-101 (lerobot's joint order): upper arm back, forearm folded up, wrist level. Every guard is
 # then within 10 cm of the pan axis and over 20 cm above the table.
@@ -67,14 +69,7 @@ class RecoveryConfig:
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "recovery") -> RecoveryConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
-        try:
-            return cls(**data)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{where}: {exc}") from None
+        return dataclass_from_dict(cls, data, where)
 
 
 class StallRecovery:

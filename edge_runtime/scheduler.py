@@ -77,6 +77,7 @@ class ControlLoop:
         self.sleep = sleep
         self.recovery = recovery
         self.keys = tuple(joint_keys)
+        self._arm_bounds = getattr(arm, "next_target_bounds", None)  # looked up once, not per step
         self.schedule = ChunkSchedule(
             policy,
             background=self.config.background_policy,
@@ -193,7 +194,7 @@ class ControlLoop:
             target = np.asarray(nominal, dtype=float)
         else:
             try:
-                bounds = self.arm.next_target_bounds() if hasattr(self.arm, "next_target_bounds") else None
+                bounds = self._arm_bounds() if self._arm_bounds is not None else None
                 target, result = self.shield.filter_joint_target(
                     q,
                     nominal,

@@ -6,11 +6,12 @@ import math
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ..configuration import dataclass_from_dict
 from .barrier import max_separation, separation_barriers
 from .command_space import EndEffectorTwistSpace, JointVelocitySpace
 from .ellipsoid import Ellipsoid
@@ -66,14 +67,7 @@ class ShieldConfig:
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "shield") -> ShieldConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
-        try:
-            return cls(**data)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{where}: {exc}") from None
+        return dataclass_from_dict(cls, data, where)
 
 
 @dataclass(frozen=True)
