@@ -14,8 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +30,7 @@ from .energy import open_meter
 from .episode import SimEpisodeDriver, deployed_config
 from .policy.worker import PolicyWorker
 from .scenes import INITS_PER_SCENE, make_episode
-from .scheduler import ControlLoop
+from .scheduler import FATAL_FAULTS, ControlLoop
 from .shield import Shield
 from .telemetry import Telemetry
 
@@ -274,6 +277,29 @@ class Run:
         return summary
 
 
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+
+
+@contextmanager
+def stop_signals_interrupt() -> Iterator[dict]:
+    """SIGTERM (`docker stop`, systemd) and SIGHUP (a closed terminal) end the run as Ctrl-C does:
+    the arm holds, torque goes off, the summary is written. Yields {"signum": ...} once one came."""
+    got: dict = {}
+
+    def interrupt(signum, frame) -> None:
+        if "signum" in got:
+            return  # one is enough: a second must not break into the clean-up
+        got["signum"] = signum
+        raise KeyboardInterrupt
+
+    previous = {sig: signal.signal(sig, interrupt) for sig in STOP_SIGNALS}
+    try:
+        yield got
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def _status_line(tel: Telemetry, ep: int, total: int) -> str:
     s = tel.snapshot()
     b = s["latency"].get("barrier", {})
@@ -430,47 +456,51 @@ def main(argv: list[str] | None = None) -> int:
     reporter = threading.Thread(target=report, daemon=True)
     reporter.start()
     code = 0
-    try:
-        for k in range(args.episodes):
-            if run.stop_event.is_set():
-                break
-            current["ep"] = k + 1
-            if rig is None:
-                run.run_episode(k)
-            else:
-                from .episode import run_real_episode
+    with stop_signals_interrupt() as got_signal:
+        try:
+            for k in range(args.episodes):
+                if run.stop_event.is_set():
+                    break
+                current["ep"] = k + 1
+                if rig is None:
+                    run.run_episode(k)
+                else:
+                    from .episode import run_real_episode
 
-                run_real_episode(run, rig, k, round(args.episode_s * dmap.rate_hz))
-    except KeyboardInterrupt:
-        run.request_exit()
-        code = 130
-    except Exception as exc:  # an arm fault (torque is already off) or a camera that stopped
-        if rig is None:
-            raise
-        print(f"\nedge-runtime run: {type(exc).__name__}: {exc}", file=sys.stderr)
-        code = 1
-    finally:
-        if rig is not None:
-            rig.close()
-        done.set()
-        reporter.join(timeout=1.0)
-        if meter is not None:
-            reading = meter.between(e0, meter.sample())
-            energy = {
-                "available": True,
-                "energy_j": reading.joules - meter.idle_w * reading.seconds,
-                "idle_w": meter.idle_w,
-                "seconds": reading.seconds,
-                "power_w": reading.watts - meter.idle_w,
-            }
-            run.tel.set(energy=energy)
-        run.tel.set(state="stopped")
-        print()
-        print(summary_text(run, energy))
-        if args.summary_json is not None:
-            args.summary_json.write_text(json.dumps(summary_doc(run, energy), indent=2) + "\n")
-        if server is not None:
-            server.stop()
+                    run_real_episode(run, rig, k, round(args.episode_s * dmap.rate_hz))
+        except KeyboardInterrupt:
+            run.request_exit()
+            code = 128 + got_signal["signum"] if "signum" in got_signal else 130
+        except FATAL_FAULTS as exc:  # the loop held the arm; torque goes off below
+            print(f"\nedge-runtime run: {type(exc).__name__}: {exc}", file=sys.stderr)
+            code = 1
+        except Exception as exc:  # a bus write that failed, on the rig: the same clean end
+            if rig is None:
+                raise
+            print(f"\nedge-runtime run: {type(exc).__name__}: {exc}", file=sys.stderr)
+            code = 1
+        finally:
+            if rig is not None:
+                rig.close()
+            done.set()
+            reporter.join(timeout=1.0)
+            if meter is not None:
+                reading = meter.between(e0, meter.sample())
+                energy = {
+                    "available": True,
+                    "energy_j": reading.joules - meter.idle_w * reading.seconds,
+                    "idle_w": meter.idle_w,
+                    "seconds": reading.seconds,
+                    "power_w": reading.watts - meter.idle_w,
+                }
+                run.tel.set(energy=energy)
+            run.tel.set(state="stopped")
+            print()
+            print(summary_text(run, energy))
+            if args.summary_json is not None:
+                args.summary_json.write_text(json.dumps(summary_doc(run, energy), indent=2) + "\n")
+            if server is not None:
+                server.stop()
     return code
 
 

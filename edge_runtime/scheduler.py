@@ -3,7 +3,9 @@
 Pacing uses the monotonic clock: step k is due at t0 + k * period. A step that starts late
 counts as jitter; one that ends past its deadline is an overrun. Any workload that raises,
 returns non-finite numbers or misses its deadline makes the arm hold its last safe command, and
-the event is recorded. Nothing on the step path writes to a file or a log.
+the event is recorded. Two faults end the loop instead (`FATAL_FAULTS`): an arm that cannot be
+controlled, and a camera that stopped (the hazard estimate would go stale while the arm moves).
+Nothing on the step path writes to a file or a log.
 """
 
 from __future__ import annotations
@@ -15,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hardware.arm import ARM_KEYS
+from hardware.arm import ARM_KEYS, ArmFault
+from hardware.camera import CameraStopped
 
 from .hazard_sources import HazardEstimate
 from .policy.worker import ChunkResult, ChunkSchedule, PolicyWorker
@@ -23,6 +26,8 @@ from .recovery import StallRecovery
 from .shield import Ellipsoid, Shield
 from .shield.shield import ShieldResult
 from .telemetry import Telemetry
+
+FATAL_FAULTS = (ArmFault, CameraStopped)
 
 
 @dataclass(frozen=True)
@@ -143,6 +148,9 @@ class ControlLoop:
                 and math.isfinite(est.radius)
             ):
                 raise ValueError("non-finite hazard estimate")
+        except FATAL_FAULTS as exc:
+            self.telemetry.event("fault", "hazard", f"{type(exc).__name__}: {exc}; the loop ends")
+            raise
         except Exception as exc:
             self.telemetry.event("fault", "hazard", f"{type(exc).__name__}: {exc}; kept last estimate")
             return
@@ -217,6 +225,8 @@ class ControlLoop:
                     raise TimeoutError(f"barrier took {ms:.1f} ms > {self.config.barrier_deadline_ms} ms")
                 if not np.all(np.isfinite(target)):
                     raise ValueError("non-finite filtered target")
+            except FATAL_FAULTS:
+                raise
             except Exception as exc:
                 tel.event("hold", "barrier", f"{type(exc).__name__}: {exc}")
                 held, target = True, self.last_safe

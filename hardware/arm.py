@@ -12,6 +12,10 @@ ARM_KEYS = tuple(f"{j}.pos" for j in SO101_ARM_JOINTS)
 GRIPPER_KEY = f"{SO101_GRIPPER_JOINT}.pos"
 
 
+class ArmFault(RuntimeError):
+    """The arm cannot be controlled safely; its backend has turned torque off. The loop ends."""
+
+
 @runtime_checkable
 class Arm(Protocol):
     name: str

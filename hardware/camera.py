@@ -8,6 +8,11 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 
+class CameraStopped(RuntimeError):
+    """Frames stopped arriving for longer than the camera's hold bound. The loop ends: the hazard
+    estimate can no longer be kept current."""
+
+
 @dataclass(frozen=True)
 class Intrinsics:
     """Pinhole intrinsics of the color stream (depth is registered to it), OpenCV convention."""

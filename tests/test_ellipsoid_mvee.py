@@ -6,16 +6,27 @@ from edge_runtime.shield import Ellipsoid, fit_mvee
 
 
 def test_ellipsoid_rejects_bad_parameters():
-    with pytest.raises(ValueError, match="semi_axes must be positive"):
-        Ellipsoid(np.zeros(3), np.eye(3), [0.1, 0.0, 0.1])
-    with pytest.raises(ValueError, match="semi_axes must be positive"):
-        Ellipsoid(np.zeros(3), np.eye(3), [0.1, -0.2, 0.1])
+    for axes in ([0.1, 0.0, 0.1], [0.1, -0.2, 0.1], [0.1, 1e-300, 0.1], [0.1, 1e3, 0.1]):
+        with pytest.raises(ValueError, match="semi_axes must lie in"):
+            Ellipsoid(np.zeros(3), np.eye(3), axes)
+    with pytest.raises(ValueError, match="is beyond"):
+        Ellipsoid([1e200, 0, 0], np.eye(3), [0.1, 0.1, 0.1])
     with pytest.raises(ValueError, match="center must be finite"):
         Ellipsoid([0, np.nan, 0], np.eye(3), [0.1, 0.1, 0.1])
     with pytest.raises(ValueError, match="proper rotation"):
         Ellipsoid(np.zeros(3), np.diag([1.0, 1.0, -1.0]), [0.1, 0.1, 0.1])
     with pytest.raises(ValueError, match="shape"):
         Ellipsoid(np.zeros(2), np.eye(3), [0.1, 0.1, 0.1])
+
+
+def test_an_ellipsoid_is_immutable_after_validation():
+    center = np.array([0.1, 0.2, 0.3])
+    e = Ellipsoid(center, np.eye(3), [0.1, 0.1, 0.1])
+    center[0] = np.nan  # the caller's array is not the ellipsoid's
+    assert np.all(np.isfinite(e.center))
+    for arr in (e.center, e.rotation, e.semi_axes):
+        with pytest.raises(ValueError, match="read-only"):
+            arr[0] = np.nan
 
 
 def test_shape_matrices_and_transform(rng):

@@ -139,7 +139,7 @@ def test_guard_file_errors(tmp_path, guard_set):
         GuardSet.load(bad)
     text = guard_set.to_yaml().replace("semi_axes: [", "semi_axes: [-", 1)
     bad.write_text(text)
-    with pytest.raises(ValueError, match=r"guards\[0\].*semi_axes must be positive"):
+    with pytest.raises(ValueError, match=r"guards\[0\].*semi_axes must lie in"):
         GuardSet.load(bad)
     with pytest.raises(ValueError, match="unknown guard"):
         guard_set.select(["elbow_of_nowhere"])

@@ -8,7 +8,10 @@ nothing in particular; its own tests are in test_grounding_dino.py.
 
 from __future__ import annotations
 
+import os
+import signal
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -56,53 +59,17 @@ def _scene():
 
 def test_a_real_rig_episode_runs_perception_pi05_and_the_shield_on_the_emulated_arm(tmp_path):
     start = {1: deg_to_raw(0), 2: deg_to_raw(-30), 3: deg_to_raw(40), 4: deg_to_raw(10), 5: 2000, 6: 2000}
-    pose = Extrinsics(np.diag([1.0, -1.0, -1.0]), np.array([0.3, 0.0, 0.5]))  # z down, x along base x
-    save_extrinsics(tmp_path / "ext.yaml", "123", pose, "test", 0.0, 0)
-    model = random_model("tiny", seed=1)
-    tokenizer = train_tokenizer(tmp_path / "tokenizer.model")
-    export(model, tmp_path / "pi05", ServingShape(2, 64, model.spec.chunk_size), "f32", {}, tokenizer)
-
     with FeetechEmulator(start=start) as emu:
-        cal = write_calibration(tmp_path / "cal")
-        policy = f"{{kind: pi05, export: {tmp_path / 'pi05'}, task: pick, steps: 2}}"
-        (tmp_path / "rig.yaml").write_text(
-            f"arm: {{backend: so101, port: {emu.port}, id: test_arm, calibration_dir: {cal}}}\n"
-            f"camera: {{backend: d455, serial: '123', extrinsics: {tmp_path / 'ext.yaml'}}}\n"
-            "workloads:\n"
-            f"  policy: {{device: CPU, cadence: chunk, options: {policy}}}\n"
-            "  namer: {device: CPU, cadence: reset, options: {phrase: box}}\n"
-            "  barrier: {device: CPU, cadence: step}\n  flow: {device: CPU, cadence: stride 5}\n"
-        )
-        dmap = load_device_map(tmp_path / "rig.yaml")
-        run = Run(dmap, episodes=1, realtime=True, seed=0, log_dir=None)
-        run.load_policy()
-        sw = SoftwareD455(baseline=0.0, width=SIZE[0], height=SIZE[1], fx=FX)
-        depth, color = _scene()
-        stop = threading.Event()
-
-        def stream():
-            while not stop.wait(1 / 30):
-                sw.push(depth, color)
-
-        pusher = threading.Thread(target=stream, daemon=True)
-        pusher.start()
-        cam = D455Camera(camera_config(dmap))
-        cam.attach(
-            sw.sync.try_wait_for_frames,
-            0.001,
-            intrinsics_from_rs(_intr(FX, *SIZE)),
-            load_extrinsics(cam.config.extrinsics),
-        )
-        arm = SO101Arm(arm_config(dmap))
-        arm.connect()
-        rig = Rig(arm=arm, camera=cam, detector=FixedBox())
+        bench = _RigOnTheBench(tmp_path, emu)
+        run = Run(load_device_map(bench.path), episodes=1, realtime=True, seed=0, log_dir=None)
+        rig = bench.open_rig(run)
+        arm = rig.arm
         since = len(emu.goals)
         try:
             summary = run_real_episode(run, rig, 0, steps=30)
             hazard = run.loop.hazard
         finally:
-            stop.set()
-            pusher.join(timeout=1)
+            bench.close()
             rig.close()
         wire = [g for g in emu.goals[since:] if g.servo_id == 1]
     assert summary == {"episode": 0, "steps": 30, "hazard": "box"}
@@ -115,3 +82,111 @@ def test_a_real_rig_episode_runs_perception_pi05_and_the_shield_on_the_emulated_
     goals = np.array([raw_to_deg(g.raw) for g in wire])
     assert len(goals) >= 30 and np.max(np.abs(np.diff(goals))) <= arm.config.max_step_deg + 0.1
     assert emu.torque(1) == 0  # the rig closed: torque off
+
+
+class _RigOnTheBench:
+    """The rig of the test above, for `edge-runtime run` itself: `open_rig` is swapped for one that
+    connects the emulated arm and the software D455 (nothing else of `run` is replaced)."""
+
+    def __init__(self, tmp_path, emu) -> None:
+        pose = Extrinsics(np.diag([1.0, -1.0, -1.0]), np.array([0.3, 0.0, 0.5]))
+        save_extrinsics(tmp_path / "ext.yaml", "123", pose, "test", 0.0, 0)
+        export(
+            random_model("tiny", seed=1),
+            tmp_path / "pi05",
+            ServingShape(2, 64, random_model("tiny", seed=1).spec.chunk_size),
+            "f32",
+            {},
+            train_tokenizer(tmp_path / "tokenizer.model"),
+        )
+        cal = write_calibration(tmp_path / "cal")
+        policy = f"{{kind: pi05, export: {tmp_path / 'pi05'}, task: pick, steps: 2}}"
+        self.path = tmp_path / "rig.yaml"
+        self.path.write_text(
+            f"arm: {{backend: so101, port: {emu.port}, id: test_arm, calibration_dir: {cal}}}\n"
+            f"camera: {{backend: d455, serial: '123', extrinsics: {tmp_path / 'ext.yaml'}}}\n"
+            "workloads:\n"
+            f"  policy: {{device: CPU, cadence: chunk, options: {policy}}}\n"
+            "  namer: {device: CPU, cadence: reset, options: {phrase: box}}\n"
+            "  barrier: {device: CPU, cadence: step}\n  flow: {device: CPU, cadence: stride 5}\n"
+        )
+        self.streaming = threading.Event()
+        self.streaming.set()
+        self.frames = 0
+        self._stop = threading.Event()
+        self._pusher: threading.Thread | None = None
+
+    def open_rig(self, run) -> Rig:
+        run.load_policy()
+        sw = SoftwareD455(baseline=0.0, width=SIZE[0], height=SIZE[1], fx=FX)
+        depth, color = _scene()
+
+        def stream():
+            while not self._stop.wait(1 / 30):
+                if self.streaming.is_set():
+                    sw.push(depth, color)
+                    self.frames += 1
+
+        self._pusher = threading.Thread(target=stream, daemon=True)
+        self._pusher.start()
+        cam = D455Camera(camera_config(run.dmap))
+        cam.attach(
+            sw.sync.try_wait_for_frames,
+            0.001,
+            intrinsics_from_rs(_intr(FX, *SIZE)),
+            load_extrinsics(cam.config.extrinsics),
+        )
+        arm = SO101Arm(arm_config(run.dmap))
+        arm.connect()
+        return Rig(arm=arm, camera=cam, detector=FixedBox())
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._pusher is not None:
+            self._pusher.join(timeout=1)
+
+
+def _run_on_the_bench(tmp_path, monkeypatch, during):
+    """`edge-runtime run` on the bench rig; `during(bench)` runs on a thread once the arm moves."""
+    import edge_runtime.real_rig as real_rig
+    from edge_runtime import runner
+
+    with FeetechEmulator(start={2: deg_to_raw(-30), 3: deg_to_raw(40), 5: 2000, 6: 2000}) as emu:
+        bench = _RigOnTheBench(tmp_path, emu)
+        monkeypatch.setattr(real_rig, "open_rig", bench.open_rig)
+
+        def watch():
+            t_end = time.monotonic() + 120
+            while len(emu.goals) < 20 and time.monotonic() < t_end:  # the loop is driving the arm
+                time.sleep(0.02)
+            during(bench)
+
+        watcher = threading.Thread(target=watch, daemon=True)
+        watcher.start()
+        try:
+            code = runner.main(["--device-map", str(bench.path), "--no-server", "--episode-s", "60"])
+        finally:
+            bench.close()
+            watcher.join(timeout=5)
+        torque = [emu.torque(i) for i in range(1, 7)]
+        # on the wire, after the end: nothing more was sent once torque went off
+        last_off = max(t for t, _, value in emu.torque_log if value == 0)
+        late_goals = [g for g in emu.goals if g.t > last_off]
+    return code, torque, late_goals
+
+
+def test_sigterm_ends_the_run_with_torque_off_on_the_wire(tmp_path, monkeypatch, capsys):
+    code, torque, late = _run_on_the_bench(
+        tmp_path, monkeypatch, lambda bench: os.kill(os.getpid(), signal.SIGTERM)
+    )
+    assert code == 128 + signal.SIGTERM
+    assert torque == [0] * 6 and late == []
+    assert "episodes" in capsys.readouterr().out  # the summary was still written
+
+
+def test_a_camera_that_stops_ends_the_run_with_one_line_and_torque_off(tmp_path, monkeypatch, capsys):
+    code, torque, late = _run_on_the_bench(tmp_path, monkeypatch, lambda bench: bench.streaming.clear())
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1
+    assert torque == [0] * 6 and late == []
+    assert len(err) == 1 and "CameraStopped" in err[0] and "no frame for" in err[0]

@@ -19,6 +19,7 @@ from hardware.so101.arm import MOTOR_NAMES, ArmUnavailable, SO101Arm, SO101Confi
 from hardware.so101.emulator import ERROR_OVERLOAD, FeetechEmulator, checksum, packet
 from hardware.so101.safety import ArmFault, CommandGuard, CommWatchdog
 
+IO_TIMEOUT_MS = 100  # the loop's bus timeout here: headroom for the emulator's thread on a loaded machine
 RANGE = (500, 3500)  # calibrated encoder range of every joint in the test calibration
 MID = sum(RANGE) / 2
 
@@ -53,8 +54,24 @@ def rig(tmp_path):
         6: 2000,
     }
     with FeetechEmulator(start=start) as emu:
-        cfg = SO101Config(port=emu.port, id="test_arm", calibration_dir=write_calibration(tmp_path / "cal"))
+        cfg = SO101Config(
+            port=emu.port,
+            id="test_arm",
+            calibration_dir=write_calibration(tmp_path / "cal"),
+            io_timeout_ms=IO_TIMEOUT_MS,
+        )
         yield emu, cfg
+
+
+def _eventually(condition, within_s: float = 5.0) -> bool:
+    """Whether `condition()` holds before `within_s` runs out: the emulator serves the wire on its own
+    thread and may still be working through writes the arm sent without waiting for an answer."""
+    t_end = time.monotonic() + within_s
+    while not condition():
+        if time.monotonic() > t_end:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 def _goals_deg(emu, since=0):
@@ -109,22 +126,28 @@ def test_goals_on_the_wire_stay_inside_limits_and_the_step_bound(rig):
     with SO101Arm(cfg) as arm:
         lo, hi = arm.guard.lower[:5], arm.guard.upper[:5]
         since = len(emu.goals)
+        held = 0  # a read that timed out on a loaded machine makes the arm hold: that goal is not sent
         for k in range(80):  # wild requests, far outside the joints' range: first one way, then random
             target = np.full(5, 400.0 if k < 40 else -400.0) if k < 60 else rng.uniform(-400, 400, 5)
+            held += arm.watchdog.holding
             arm.send_action(dict(zip(ARM_KEYS, target, strict=True)))
             arm.get_observation()
         wire = _goals_deg(emu, since)
         assert arm.guard.clipped > 0
+    assert held < 10
     tol = 360 / 4095  # one encoder count
     for i, goals in wire.items():
         g = np.array(goals)
-        assert len(g) == 80
+        assert len(g) == 80 - held
         assert g.min() >= lo[i - 1] - tol and g.max() <= hi[i - 1] + tol
         assert np.max(np.abs(np.diff(g))) <= cfg.max_step_deg + tol
         assert g.max() > hi[i - 1] - 1  # the limit was actually reached
 
 
-@pytest.mark.parametrize("fault", [{"no_reply": True}, {"bad_checksum": True}, {"delay_s": 0.06}])
+SILENT_FAULTS = [{"no_reply": True}, {"bad_checksum": True}, {"delay_s": 3 * IO_TIMEOUT_MS / 1000}]
+
+
+@pytest.mark.parametrize("fault", SILENT_FAULTS)
 def test_a_silent_servo_leads_to_a_hold_then_torque_off(rig, fault):
     emu, cfg = rig
     arm = SO101Arm(cfg)
@@ -144,7 +167,7 @@ def test_a_silent_servo_leads_to_a_hold_then_torque_off(rig, fault):
             arm.get_observation()
             time.sleep(0.01)
     emu.clear_faults()
-    assert [emu.torque(i) for i in (1, 2, 4, 5, 6)] == [0] * 5
+    assert _eventually(lambda: [emu.torque(i) for i in (1, 2, 4, 5, 6)] == [0] * 5)
     with pytest.raises(ArmFault, match="faulted earlier"):
         arm.send_action({k: 0.0 for k in ARM_KEYS})
     arm.disconnect()

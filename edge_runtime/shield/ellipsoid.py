@@ -6,9 +6,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# What an ellipsoid near a tabletop arm can be: anything past these is a broken estimate, and
+# would overflow the barrier's arithmetic (a centre at 1e200 m makes h = inf - inf = NaN).
+MAX_EXTENT_M = 100.0  # |centre coordinate| and semi-axis
+MIN_SEMI_AXIS_M = 1e-6
+
+
+def _frozen(arr: np.ndarray) -> np.ndarray:
+    arr.flags.writeable = False
+    return arr
+
 
 def _as_vector3(value, what: str) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
+    arr = np.array(value, dtype=float)  # a copy: the caller's array stays the caller's
     if arr.shape != (3,):
         raise ValueError(f"{what} must have shape (3,), got {arr.shape}")
     if not np.all(np.isfinite(arr)):
@@ -17,7 +27,7 @@ def _as_vector3(value, what: str) -> np.ndarray:
 
 
 def _as_rotation(value, what: str) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
+    arr = np.array(value, dtype=float)
     if arr.shape != (3, 3):
         raise ValueError(f"{what} must have shape (3, 3), got {arr.shape}")
     if not np.all(np.isfinite(arr)):
@@ -29,19 +39,27 @@ def _as_rotation(value, what: str) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Ellipsoid:
-    """An ellipsoid by center, rotation (columns are the principal axes) and semi-axes."""
+    """An ellipsoid by center, rotation (columns are the principal axes) and semi-axes.
+
+    Validated once, then immutable: the arrays are read-only copies, so nothing written later
+    (a NaN from a broken estimate) can bypass the checks."""
 
     center: np.ndarray
     rotation: np.ndarray
     semi_axes: np.ndarray
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "center", _as_vector3(self.center, "ellipsoid center"))
-        object.__setattr__(self, "rotation", _as_rotation(self.rotation, "ellipsoid rotation"))
+        center = _as_vector3(self.center, "ellipsoid center")
+        if np.any(np.abs(center) > MAX_EXTENT_M):
+            raise ValueError(f"ellipsoid center {center.tolist()} is beyond {MAX_EXTENT_M} m")
         axes = _as_vector3(self.semi_axes, "ellipsoid semi_axes")
-        if np.any(axes <= 0.0):
-            raise ValueError(f"ellipsoid semi_axes must be positive, got {axes.tolist()}")
-        object.__setattr__(self, "semi_axes", axes)
+        if np.any(axes < MIN_SEMI_AXIS_M) or np.any(axes > MAX_EXTENT_M):
+            raise ValueError(
+                f"ellipsoid semi_axes must lie in [{MIN_SEMI_AXIS_M}, {MAX_EXTENT_M}] m, got {axes.tolist()}"
+            )
+        object.__setattr__(self, "center", _frozen(center))
+        object.__setattr__(self, "rotation", _frozen(_as_rotation(self.rotation, "ellipsoid rotation")))
+        object.__setattr__(self, "semi_axes", _frozen(axes))
 
     @classmethod
     def sphere(cls, center, radius: float) -> Ellipsoid:
@@ -106,11 +124,6 @@ class Ellipsoid:
             return cls(data["center"], data["rotation"], data["semi_axes"])
         except ValueError as exc:
             raise ValueError(f"{where}: {exc}") from None
-
-
-def skew(v: np.ndarray) -> np.ndarray:
-    """[v]x, so that skew(v) @ w == cross(v, w)."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def proper_rotation(basis: np.ndarray) -> np.ndarray:

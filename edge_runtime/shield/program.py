@@ -7,6 +7,11 @@
 Rows arrive through `BarrierRow` (what each guarded ellipsoid contributes); the program
 stacks them into persistent buffers and solves with DAQP (exact dual active set) or a
 persistent OSQP workspace (warm-started ADMM). The Hessian is diagonal.
+
+No solution is taken on a solver's word: it must be finite and meet the box and every row
+(to `feasibility_tol`), or the solve counts as a solver error. An OSQP "solved inaccurate"
+passes only that way, and a failed OSQP solve drops the workspace, so that a bad warm start
+cannot carry into the next step.
 """
 
 from __future__ import annotations
@@ -70,6 +75,7 @@ class BarrierProgram:
         u_max: np.ndarray | None = None,
         solver: str = "daqp",
         active_tol: float = 1e-7,
+        feasibility_tol: float = 1e-6,
     ) -> None:
         if solver not in SOLVERS:
             raise ValueError(f"unknown barrier solver {solver!r}; choose one of {SOLVERS}")
@@ -96,11 +102,11 @@ class BarrierProgram:
         self.sense = np.zeros(n_u + n_rows, dtype=np.int32)
         self.target = np.zeros(self.n_x)
         self.active_tol = active_tol
+        self.feasibility_tol = feasibility_tol
         # Row i's z-rate block sits at A[i, n + 3i : n + 3i + 3].
         rows_idx = np.arange(n_rows)[:, None]
         self._a_z_index = (rows_idx, n_u + 3 * rows_idx + np.arange(3)[None, :])
         self._osqp = None
-        self._prev_x: np.ndarray | None = None
 
     def load(
         self, u_nom: np.ndarray, zdot_nom: np.ndarray, a_u: np.ndarray, a_z: np.ndarray, bias: np.ndarray
@@ -136,12 +142,28 @@ class BarrierProgram:
             x, status, iters = self._solve_daqp()
         else:
             x, status, iters = self._solve_osqp()
+        if x is not None and not self._meets_constraints(self.A, x):
+            x, status = None, "solver_error"
+        if x is None and self.solver == "osqp":
+            self._osqp = None  # the next solve starts from a fresh workspace
         solve_ms = (time.perf_counter() - t0) * 1e3
         n = self.n_u
         if x is None:
             x = self.target.copy()
         active = (self.A @ x - self.lower[n:]) <= self.active_tol
         return QPSolution(x[:n].copy(), x[n:].reshape(-1, 3).copy(), status, active, solve_ms, iters)
+
+    def _meets_constraints(self, a: np.ndarray, x: np.ndarray) -> bool:
+        """x is finite, inside the command box and on the right side of every row `a`."""
+        n, tol = self.n_u, self.feasibility_tol
+        if not (np.all(np.isfinite(x)) and self.command_in_box(x[:n])):
+            return False
+        rows = a @ x[: a.shape[1]]
+        return bool(np.all(rows >= self.lower[n:] - tol * (1.0 + np.abs(self.lower[n:]))))
+
+    def reset(self) -> None:
+        """Forget warm starts (a new episode, or state that went bad)."""
+        self._osqp = None
 
     def _solve_daqp(self):
         import daqp
@@ -230,6 +252,12 @@ class BarrierProgram:
         n = self.n_u
         self.lower[:n], self.upper[:n] = self._box
 
+    def command_in_box(self, u: np.ndarray) -> bool:
+        n, tol = self.n_u, self.feasibility_tol
+        return bool(
+            np.all(np.isfinite(u)) and np.all(u >= self.lower[:n] - tol) and np.all(u <= self.upper[:n] + tol)
+        )
+
     def clip_command(self, u: np.ndarray) -> np.ndarray:
         """u inside the command box (what the `nominal` failure policy may send)."""
         n = self.n_u
@@ -247,7 +275,7 @@ class BarrierProgram:
         # Slacks need no bound: a negative one would only tighten its row and add cost.
         x, _, flag, info = daqp.solve(np.diag(hdiag), f, a, self.upper, self.lower, self.sense)
         solve_ms = (time.perf_counter() - t0) * 1e3
-        if flag not in (1, 2):
+        if flag not in (1, 2) or not self._meets_constraints(a, np.asarray(x)):
             return QPSolution(
                 self.target[:n].copy(),
                 np.zeros((p, 3)),

@@ -20,6 +20,12 @@ from .kinematics import ArmKinematics, FramePoint
 from .program import FAILURE_POLICIES, SOLVERS, BarrierProgram, QPSolution
 
 COMMAND_SPACES = ("joint-velocity", "ee-twist")
+STATUSES = ("optimal", "infeasible", "solver_error", "invalid_input")
+# Inputs past these are broken numbers, not commands: they get a hold, not a solve.
+MAX_JOINT_RAD = 100.0
+MAX_COMMAND = 1e6  # rad/s or m/s
+MAX_HAZARD_SPEED = 100.0  # m/s
+MAX_HAZARD_MARGIN = 10.0  # m
 
 
 @dataclass(frozen=True)
@@ -161,6 +167,7 @@ class Shield:
         self._hz_vel = np.zeros((n_rows, 3))
         self._margin = np.zeros(n_rows)
         self._guard_of_row = np.tile(np.arange(k), n_hazards)
+        self._loaded_finite = True
         self.stats = ShieldStats()
 
     @classmethod
@@ -208,6 +215,7 @@ class Shield:
     def reset(self, q: np.ndarray, hazards: Sequence[Ellipsoid]) -> None:
         """Start every z at the best separating plane for the current state."""
         hazards = self._check_hazards(hazards)
+        self.program.reset()
         worlds = self.guard_poses(q)
         i = 0
         for hz in hazards:
@@ -221,6 +229,8 @@ class Shield:
             hazards = (hazards,)
         if len(hazards) != self.n_hazards:
             raise ValueError(f"shield built for {self.n_hazards} hazard(s), got {len(hazards)}")
+        if not all(isinstance(h, Ellipsoid) for h in hazards):
+            raise TypeError("hazards must be Ellipsoid instances (validated at construction)")
         return hazards
 
     # -- the step -----------------------------------------------------------------
@@ -240,27 +250,32 @@ class Shield:
         keep their planes that much farther from the hazard, on top of `config.margin`."""
         t0 = time.perf_counter()
         hazards = self._check_hazards(hazards)
-        q = np.asarray(q, dtype=float)
-        u_nom = np.asarray(u_nom, dtype=float)
+        q = _as_floats(q)
+        u_nom = _as_floats(u_nom)
         n = self.space.n
-        if (
-            q.shape != (self.kin.n,)
-            or u_nom.shape != (n,)
-            or not math.isfinite(float(q.sum()) + float(u_nom.sum()))
-            or (hazard_velocities is not None and not np.all(np.isfinite(hazard_velocities)))
-            or (hazard_margins is not None and not np.all(np.isfinite(hazard_margins)))
+        if not (
+            q is not None
+            and u_nom is not None
+            and q.shape == (self.kin.n,)
+            and u_nom.shape == (n,)
+            and np.all(np.abs(q) < MAX_JOINT_RAD)
+            and np.all(np.abs(u_nom) < MAX_COMMAND)
+            and _finite_rows(hazard_velocities, (self.n_hazards, 3), MAX_HAZARD_SPEED)
+            and _finite_rows(hazard_margins, (self.n_hazards,), MAX_HAZARD_MARGIN)
         ):
-            return self._finish(
-                QPSolution(
-                    np.zeros(n), self._zdot_nom, "invalid_input", np.zeros(len(self.row_names), bool), 0.0, 0
-                ),
-                u_nom if u_nom.shape == (n,) else np.full(n, np.nan),
-                "hold",
-                t0,
-                integrate=False,
-            )
+            return self._hold(u_nom, "invalid_input", t0)
         self.assemble(q, u_nom, hazards, hazard_velocities, hazard_margins)
+        if not self._loaded_finite:
+            self._z_ready = False  # start again from the best planes at the next step
+            return self._hold(u_nom, "solver_error", t0)
         return self.solve_loaded(u_nom, t0)
+
+    def _hold(self, u_nom: np.ndarray | None, status: str, t0: float) -> ShieldResult:
+        """A zero command: what the shield sends when it cannot certify anything."""
+        n = self.space.n
+        nominal = u_nom if u_nom is not None and u_nom.shape == (n,) else np.full(n, np.nan)
+        sol = QPSolution(np.zeros(n), self._zdot_nom, status, np.zeros(len(self.row_names), bool), 0.0, 0)
+        return self._finish(sol, nominal, "hold", t0, integrate=False)
 
     def assemble(
         self,
@@ -306,6 +321,7 @@ class Shield:
         z_rate = c.z_rate - np.vecdot(c.z_rate, self.z)[:, None] * self.z
         np.multiply(z_rate, cfg.z_gain, out=self._zdot_nom)
         self._h[:] = c.h
+        self._loaded_finite = bool(np.isfinite(a_u.sum() + z_rate.sum() + bias.sum() + self._zdot_nom.sum()))
         self.program.load(u_nom, self._zdot_nom, a_u, z_rate, bias)
 
     def solve_loaded(self, u_nom: np.ndarray, t0: float) -> ShieldResult:
@@ -331,6 +347,9 @@ class Shield:
             elif fallback != "least-violation":
                 u = self.program.clip_command(u_nom) if fallback == "nominal" else np.zeros(n)
                 sol = QPSolution(u, self._zdot_nom, sol.status, sol.active, sol.solve_ms, sol.iterations)
+        if not self.program.command_in_box(sol.u):  # the last word: nothing leaves outside the box
+            sol = QPSolution(np.zeros(n), self._zdot_nom, "solver_error", sol.active, sol.solve_ms, 0)
+            fallback = "hold"
         return self._finish(sol, u_nom, fallback, t0, integrate=True)
 
     def _finish(self, sol: QPSolution, u_nom, fallback, t0, integrate: bool) -> ShieldResult:
@@ -339,6 +358,8 @@ class Shield:
             zdot = sol.zdot
             z += dt * (zdot - np.vecdot(zdot, z)[:, None] * z)
             z /= np.sqrt(np.vecdot(z, z))[:, None]
+            if not np.all(np.isfinite(z)):
+                self._z_ready = False  # reset from the best planes at the next step
         corrected = not bool(np.max(np.abs(sol.u - u_nom)) <= 1e-6)  # NaN nominal: corrected
         result = ShieldResult(
             command=sol.u,
@@ -372,16 +393,48 @@ class Shield:
         has to clip, and rescale, a certified command."""
         if self.config.command_space != "joint-velocity":
             raise ValueError("filter_joint_target needs command_space 'joint-velocity'")
-        q = np.asarray(q, dtype=float)
-        dt = self.config.dt
+        n, dt = self.kin.n, self.config.dt
+        q, q_target = _as_floats(q), _as_floats(q_target)
+        if q is None or q_target is None or q.shape != (n,) or q_target.shape != (n,):
+            # Never broadcast: a (1,) target is not "every joint to this angle".
+            result = self._hold(None, "invalid_input", time.perf_counter())
+            base = q if q is not None and q.shape == (n,) else np.full(n, np.nan)
+            return base + dt * result.command, result
+        narrowed = False
         if target_bounds is not None and np.all(np.isfinite(q)):
-            self.program.narrow_command_box((target_bounds[0] - q) / dt, (target_bounds[1] - q) / dt)
+            lo, hi = _as_floats(target_bounds[0]), _as_floats(target_bounds[1])
+            if (
+                lo is not None
+                and hi is not None
+                and lo.shape == hi.shape == (n,)
+                and np.all(np.abs(lo) < MAX_JOINT_RAD)
+                and np.all(np.abs(hi) < MAX_JOINT_RAD)
+                and np.all(lo <= hi)
+            ):  # bounds that make no sense are the arm's to enforce; the shield keeps its own box
+                self.program.narrow_command_box((lo - q) / dt, (hi - q) / dt)
+                narrowed = True
         try:
-            result = self.filter(
-                q, (np.asarray(q_target, dtype=float) - q) / dt, hazards, hazard_velocities, hazard_margins
-            )
+            with np.errstate(invalid="ignore", over="ignore"):
+                u_nom = (q_target - q) / dt
+            result = self.filter(q, u_nom, hazards, hazard_velocities, hazard_margins)
         finally:
-            if target_bounds is not None:
+            if narrowed:
                 self.program.restore_command_box()
         base = q if np.all(np.isfinite(q)) else np.full_like(q, np.nan)
         return base + dt * result.command, result
+
+
+def _as_floats(value) -> np.ndarray | None:
+    """A float array, or None where the value is not numeric at all (strings, ragged lists)."""
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return None
+
+
+def _finite_rows(values, shape: tuple[int, ...], bound: float) -> bool:
+    """An optional per-hazard input: absent, or of `shape`, finite and below `bound` in size."""
+    if values is None:
+        return True
+    arr = _as_floats(values)
+    return arr is not None and arr.shape == shape and bool(np.all(np.abs(arr) < bound))

@@ -8,7 +8,7 @@
 - Extrinsics (camera pose in the robot base) come from a calibration file (`extrinsics.py`).
 - Timestamps are the device's frame timestamps, in seconds.
 - Frame timeout: a read waits `timeout_ms`; a missed frame returns the last one (stale) for up to
-  `hold_s`, then `CameraStopped` is raised. The loop then keeps its last hazard estimate.
+  `hold_s`, then `CameraStopped` is raised, and the loop ends: the arm holds, torque goes off.
 """
 
 from __future__ import annotations
@@ -20,15 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from hardware.calibration.extrinsics import ExtrinsicsError, load_extrinsics
-from hardware.camera import Extrinsics, Intrinsics, RGBDFrame
+from hardware.camera import CameraStopped, Extrinsics, Intrinsics, RGBDFrame
 
 
 class CameraUnavailable(RuntimeError):
     """The camera cannot be opened (SDK missing, device not connected, bad configuration)."""
-
-
-class CameraStopped(RuntimeError):
-    """Frames stopped arriving for longer than the hold bound."""
 
 
 @dataclass(frozen=True)

@@ -9,9 +9,11 @@ for the gripper. Calibration is lerobot's JSON file for this arm's id, in lerobo
 Around the bus sits our own safety layer (`safety.py`), whatever the policy and the shield do:
 - every goal is inside the model's joint limits (less a margin) and within `max_step_deg` of the
   previous goal; the first is anchored at the position measured at connect;
-- the bus timeout is short (`io_timeout_ms`). A read that fails returns the last good observation
-  and the arm holds (no new goal is sent; the servos keep their last one) until failures last
-  `hold_s`; then torque goes off on every servo that answers and `ArmFault` is raised;
+- in the loop the bus timeout is short (`io_timeout_ms`); setup and torque-off run at a patient
+  timeout, since neither is on the 20 Hz path and both must not fail on a slow reply. A read that
+  fails returns the last good observation and the arm holds (no new goal is sent; the servos
+  keep their last one) until failures last `hold_s`; then torque goes off on every servo that
+  answers and `ArmFault` is raised;
 - every `status_every` reads the servos' Status registers are read; an error bit (voltage, sensor,
   temperature, current, overload) turns torque off and raises `ArmFault`;
 - torque goes off on disconnect, also when the context manager exits on an exception.
@@ -35,6 +37,8 @@ from .safety import ArmFault, CommandGuard, CommWatchdog
 log = logging.getLogger(__name__)
 MOTOR_NAMES = (*SO101_ARM_JOINTS, SO101_GRIPPER_JOINT)
 STATUS_BITS = {0: "voltage", 1: "sensor", 2: "temperature", 3: "current", 5: "overload"}
+PATIENT_TIMEOUT_MS = 250  # setup and torque-off: a healthy STS3215 answers in about 1 ms
+TORQUE_OFF_RETRIES = 2
 
 
 class ArmUnavailable(RuntimeError):
@@ -170,7 +174,7 @@ class SO101Arm:
             ) from None
         self.bus = bus
         try:
-            bus.set_timeout(self.config.io_timeout_ms)
+            bus.set_timeout(max(PATIENT_TIMEOUT_MS, self.config.io_timeout_ms))
             if not bus.is_calibrated:
                 bus.write_calibration(calibration)  # the file is the reference, as lerobot's follower does
             # Not lerobot's `torque_disabled()`: it turns torque back on with whatever goal the servos
@@ -191,6 +195,7 @@ class SO101Arm:
                 self.guard.start(np.array([present[m] for m in MOTOR_NAMES]))
                 bus.sync_write("Goal_Position", present)  # hold where it stands when torque comes on
                 bus.enable_torque()
+            bus.set_timeout(self.config.io_timeout_ms)
         except ArmFault:
             self._torque_off()
             raise
@@ -205,13 +210,24 @@ class SO101Arm:
         return {f"{m}.pos": float(values[m]) for m in MOTOR_NAMES}
 
     def _torque_off(self) -> None:
+        """Torque off servo by servo, so a dead one cannot keep the others powered: one quick pass
+        over all six, then retries for those that did not confirm."""
         if self.bus is None:
             return
-        for motor in MOTOR_NAMES:  # one by one: a dead servo must not keep the others powered
-            try:
-                self.bus.write("Torque_Enable", motor, 0)
-            except Exception as exc:
-                log.warning("torque off failed on %s: %s", motor, exc)
+        try:
+            self.bus.set_timeout(max(PATIENT_TIMEOUT_MS, self.config.io_timeout_ms))
+        except Exception as exc:
+            log.warning("torque off: cannot set the bus timeout: %s", exc)
+        failed: dict[str, Exception] = {}
+        for retries, motors in ((0, MOTOR_NAMES), (TORQUE_OFF_RETRIES, None)):
+            for motor in motors if motors is not None else tuple(failed):
+                try:
+                    self.bus.write("Torque_Enable", motor, 0, num_retry=retries)
+                    failed.pop(motor, None)
+                except Exception as exc:
+                    failed[motor] = exc
+        for motor, exc in failed.items():
+            log.warning("torque off failed on %s: %s", motor, exc)
 
     def _trip(self, why: str) -> None:
         self.faulted = why

@@ -15,9 +15,9 @@ from collections.abc import Callable
 
 import numpy as np
 
+from hardware.arm import ArmFault
 
-class ArmFault(RuntimeError):
-    """The arm cannot be controlled safely; torque has been turned off."""
+__all__ = ["ArmFault", "CommWatchdog", "CommandGuard"]
 
 
 class CommandGuard:
