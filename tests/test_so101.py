@@ -19,7 +19,6 @@ from hardware.so101.arm import MOTOR_NAMES, ArmUnavailable, SO101Arm, SO101Confi
 from hardware.so101.emulator import ERROR_OVERLOAD, FeetechEmulator, checksum, packet
 from hardware.so101.safety import ArmFault, CommandGuard, CommWatchdog
 
-IO_TIMEOUT_MS = 100  # the loop's bus timeout here: headroom for the emulator's thread on a loaded machine
 RANGE = (500, 3500)  # calibrated encoder range of every joint in the test calibration
 MID = sum(RANGE) / 2
 
@@ -54,12 +53,7 @@ def rig(tmp_path):
         6: 2000,
     }
     with FeetechEmulator(start=start) as emu:
-        cfg = SO101Config(
-            port=emu.port,
-            id="test_arm",
-            calibration_dir=write_calibration(tmp_path / "cal"),
-            io_timeout_ms=IO_TIMEOUT_MS,
-        )
+        cfg = SO101Config(port=emu.port, id="test_arm", calibration_dir=write_calibration(tmp_path / "cal"))
         yield emu, cfg
 
 
@@ -144,7 +138,7 @@ def test_goals_on_the_wire_stay_inside_limits_and_the_step_bound(rig):
         assert g.max() > hi[i - 1] - 1  # the limit was actually reached
 
 
-SILENT_FAULTS = [{"no_reply": True}, {"bad_checksum": True}, {"delay_s": 3 * IO_TIMEOUT_MS / 1000}]
+SILENT_FAULTS = [{"no_reply": True}, {"bad_checksum": True}, {"delay_s": 0.1}]  # the SDK waits ~34 ms
 
 
 @pytest.mark.parametrize("fault", SILENT_FAULTS)

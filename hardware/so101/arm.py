@@ -9,11 +9,11 @@ for the gripper. Calibration is lerobot's JSON file for this arm's id, in lerobo
 Around the bus sits our own safety layer (`safety.py`), whatever the policy and the shield do:
 - every goal is inside the model's joint limits (less a margin) and within `max_step_deg` of the
   previous goal; the first is anchored at the position measured at connect;
-- in the loop the bus timeout is short (`io_timeout_ms`); setup and torque-off run at a patient
-  timeout, since neither is on the 20 Hz path and both must not fail on a slow reply. A read that
-  fails returns the last good observation and the arm holds (no new goal is sent; the servos
-  keep their last one) until failures last `hold_s`; then torque goes off on every servo that
-  answers and `ArmFault` is raised;
+- a read waits for its status packet as long as the Feetech SDK allows (it times every packet
+  itself: about 34 ms, two 16 ms USB latency timers and 2 ms; `io_timeout_ms` bounds the rest of
+  the bus's waits). A read that fails returns the last good observation and the arm holds (no
+  new goal is sent; the servos keep their last one) until failures last `hold_s`; then torque
+  goes off on every servo that answers and `ArmFault` is raised;
 - every `status_every` reads the servos' Status registers are read; an error bit (voltage, sensor,
   temperature, current, overload) turns torque off and raises `ArmFault`;
 - torque goes off on disconnect, also when the context manager exits on an exception.
@@ -37,8 +37,7 @@ from .safety import ArmFault, CommandGuard, CommWatchdog
 log = logging.getLogger(__name__)
 MOTOR_NAMES = (*SO101_ARM_JOINTS, SO101_GRIPPER_JOINT)
 STATUS_BITS = {0: "voltage", 1: "sensor", 2: "temperature", 3: "current", 5: "overload"}
-PATIENT_TIMEOUT_MS = 250  # setup and torque-off: a healthy STS3215 answers in about 1 ms
-TORQUE_OFF_RETRIES = 2
+TORQUE_OFF_RETRIES = 2  # a dropped status packet must not leave a servo powered
 
 
 class ArmUnavailable(RuntimeError):
@@ -174,7 +173,7 @@ class SO101Arm:
             ) from None
         self.bus = bus
         try:
-            bus.set_timeout(max(PATIENT_TIMEOUT_MS, self.config.io_timeout_ms))
+            bus.set_timeout(self.config.io_timeout_ms)
             if not bus.is_calibrated:
                 bus.write_calibration(calibration)  # the file is the reference, as lerobot's follower does
             # Not lerobot's `torque_disabled()`: it turns torque back on with whatever goal the servos
@@ -195,7 +194,6 @@ class SO101Arm:
                 self.guard.start(np.array([present[m] for m in MOTOR_NAMES]))
                 bus.sync_write("Goal_Position", present)  # hold where it stands when torque comes on
                 bus.enable_torque()
-            bus.set_timeout(self.config.io_timeout_ms)
         except ArmFault:
             self._torque_off()
             raise
@@ -214,10 +212,6 @@ class SO101Arm:
         over all six, then retries for those that did not confirm."""
         if self.bus is None:
             return
-        try:
-            self.bus.set_timeout(max(PATIENT_TIMEOUT_MS, self.config.io_timeout_ms))
-        except Exception as exc:
-            log.warning("torque off: cannot set the bus timeout: %s", exc)
         failed: dict[str, Exception] = {}
         for retries, motors in ((0, MOTOR_NAMES), (TORQUE_OFF_RETRIES, None)):
             for motor in motors if motors is not None else tuple(failed):

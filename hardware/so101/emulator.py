@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 import pty
 import select
+import sys
 import threading
 import time
 import tty
@@ -130,6 +131,7 @@ class FeetechEmulator:
         tty.setraw(self._slave)
         self.port = os.ttyname(self._slave)
         self._stop = threading.Event()
+        self._switch_interval: float | None = None
         self._thread = threading.Thread(target=self._serve, name="feetech-emulator", daemon=True)
 
     def __enter__(self) -> FeetechEmulator:
@@ -140,11 +142,20 @@ class FeetechEmulator:
         self.close()
 
     def start(self) -> None:
+        # A real servo answers within a millisecond, and the SDK waits only ~34 ms for a status
+        # packet. The host's receive loop spins in Python; at the default 5 ms GIL switch interval
+        # each system call of this thread can wait that long for the GIL, and a few of them miss
+        # the SDK's window. A short interval keeps the emulated bus as prompt as a real one.
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(1e-4)
         self._thread.start()
 
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
+        if self._switch_interval is not None:
+            sys.setswitchinterval(self._switch_interval)
+            self._switch_interval = None
         for fd in (self._master, self._slave):
             try:
                 os.close(fd)
