@@ -35,4 +35,6 @@ COPY device_maps ./device_maps
 RUN pip install -e ".[openvino,robot]"
 
 ENTRYPOINT ["edge-runtime"]
-CMD ["run", "--device-map", "device_maps/sim.yaml", "--host", "0.0.0.0"]
+# The status server binds 127.0.0.1, as everywhere: publish it on purpose, with
+# `docker run --network host ...`, or `... run --host 0.0.0.0` behind a firewall and a token.
+CMD ["run", "--device-map", "device_maps/sim.yaml"]

@@ -229,11 +229,21 @@ def load_device_map(path: str | os.PathLike) -> DeviceMap:
         except ValueError as exc:
             raise DeviceMapError(str(exc)) from None
 
-    server = _mapping(path, "server", doc.get("server"), {"host", "port", "token_env"})
+    server = _mapping(path, "server", doc.get("server"), {"host", "port", "token_env", "max_streams", "docs"})
     server.setdefault("host", "127.0.0.1")
     server.setdefault("port", 8000)
-    if not isinstance(server["port"], int) or not 0 <= server["port"] <= 65535:
+    server.setdefault("max_streams", 8)
+    server.setdefault("docs", False)
+    if type(server["port"]) is not int or not 0 <= server["port"] <= 65535:
         _fail(path, "server.port", server["port"], "must be an integer port")
+    if type(server["max_streams"]) is not int or not 1 <= server["max_streams"] <= 1000:
+        _fail(path, "server.max_streams", server["max_streams"], "must be an integer from 1 to 1000")
+    if type(server["docs"]) is not bool:
+        _fail(path, "server.docs", server["docs"], "must be true or false")
+    if not isinstance(server["host"], str):
+        _fail(path, "server.host", server["host"], "must be a host name or address")
+    if "token_env" in server and not isinstance(server["token_env"], str):
+        _fail(path, "server.token_env", server["token_env"], "must be the name of an environment variable")
     return DeviceMap(
         path,
         float(rate),

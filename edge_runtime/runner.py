@@ -29,13 +29,13 @@ from .device_map import DEVICE_MAPS_DIR, DeviceMapError, available_devices, load
 from .energy import open_meter
 from .episode import SimEpisodeDriver, deployed_config
 from .policy.worker import PolicyWorker
+from .run_log import RunLog, write_atomic
 from .scenes import INITS_PER_SCENE, make_episode
 from .scheduler import FATAL_FAULTS, ControlLoop
 from .shield import Shield
 from .telemetry import Telemetry
 
 IMPLEMENTED = {"barrier", "policy", "flow", "detector", "namer"}
-KEEP_LOGS = 50
 
 
 class HardwareUnavailable(RuntimeError):
@@ -73,19 +73,13 @@ def _limit_arenas() -> None:
         pass
 
 
-def _rotate_logs(log_dir: Path) -> None:
-    files = sorted(log_dir.glob("episode_*.json"))
-    for old in files[:-KEEP_LOGS]:
-        old.unlink(missing_ok=True)
-
-
 class Run:
-    def __init__(self, dmap, episodes: int, realtime: bool, seed: int, log_dir: Path | None) -> None:
+    def __init__(self, dmap, episodes: int, realtime: bool, seed: int, run_log: RunLog | None) -> None:
         self.dmap = dmap
         self.episodes = episodes
         self.realtime = realtime
         self.seed = seed
-        self.log_dir = log_dir
+        self.run_log = run_log if run_log is not None and run_log.enabled else None
         self.tel = Telemetry()
         self.stop_event = threading.Event()
         self.halted = False
@@ -262,15 +256,14 @@ class Run:
         driver.halted = self.halted
         self.tel.set(state="halted" if self.halted else "running")
         self.tel.set(episode={**ep.describe(), "index": index, "condition": condition})
-        outcome = driver.run(ep, condition, deployed_config(self.dmap), keep_log=self.log_dir is not None)
+        outcome = driver.run(ep, condition, deployed_config(self.dmap), keep_log=self.run_log is not None)
         summary = {"episode": index, **outcome.to_dict()}
         self.tel.count("episodes")
         self.tel.count("collisions", int(outcome.collision))
         self.tel.count("contacts", int(outcome.contact))
         self.tel.count("successes", int(outcome.success))
-        if self.log_dir is not None:  # after the episode, off the control path
-            (self.log_dir / f"episode_{index:04d}.json").write_text(json.dumps({**summary, **outcome.log}))
-            _rotate_logs(self.log_dir)
+        if self.run_log is not None:  # after the episode, off the control path
+            self.run_log.write_episode(index, {**summary, **outcome.log})
         self.summaries.append(summary)
         if outcome.interrupted:
             raise KeyboardInterrupt
@@ -389,7 +382,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-server", action="store_true", help="do not serve the status dashboard")
     p.add_argument("--seed", type=int, default=0, help="scene seed (the scenes of `evaluate --seed`)")
     p.add_argument("--summary-json", type=Path, help="write the run's episodes and latencies here")
-    p.add_argument("--log-dir", type=Path, default=Path("runs"), help="per-episode logs (last 50 kept)")
+    p.add_argument(
+        "--log-dir",
+        type=Path,
+        default=Path("runs"),
+        help="per-episode logs go to LOG_DIR/<run-id>/ (the newest 20 runs and 50 episodes a run are kept)",
+    )
     args = p.parse_args(argv)
     if args.episodes < 1:
         print(f"edge-runtime run: --episodes must be at least 1, got {args.episodes}", file=sys.stderr)
@@ -399,8 +397,7 @@ def main(argv: list[str] | None = None) -> int:
     except DeviceMapError as exc:
         print(f"edge-runtime run: {exc}", file=sys.stderr)
         return 2
-    args.log_dir.mkdir(parents=True, exist_ok=True)
-    run = Run(dmap, args.episodes, not args.no_realtime, args.seed, args.log_dir)
+    run = Run(dmap, args.episodes, not args.no_realtime, args.seed, RunLog(args.log_dir))
     rig = None
     try:
         lines = run.describe_devices()
@@ -431,7 +428,14 @@ def main(argv: list[str] | None = None) -> int:
         from .server.app import StatusServer, create_app
 
         token = os.environ.get(dmap.server.get("token_env", ""), "") or None
-        app = create_app(run.tel, token, run.request_halt, run.request_resume)
+        app = create_app(
+            run.tel,
+            token,
+            run.request_halt,
+            run.request_resume,
+            max_streams=dmap.server["max_streams"],
+            docs=dmap.server["docs"],
+        )
         host = args.host or dmap.server["host"]
         port = dmap.server["port"] if args.port is None else args.port
         server = StatusServer(app, host, port)
@@ -498,7 +502,12 @@ def main(argv: list[str] | None = None) -> int:
             print()
             print(summary_text(run, energy))
             if args.summary_json is not None:
-                args.summary_json.write_text(json.dumps(summary_doc(run, energy), indent=2) + "\n")
+                try:
+                    write_atomic(args.summary_json, json.dumps(summary_doc(run, energy), indent=2) + "\n")
+                except OSError as exc:
+                    print(
+                        f"edge-runtime run: warning: {args.summary_json} not written: {exc}", file=sys.stderr
+                    )
             if server is not None:
                 server.stop()
     return code

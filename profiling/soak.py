@@ -27,6 +27,7 @@ from pathlib import Path
 import psutil
 
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
+from edge_runtime.run_log import RunLog
 from edge_runtime.runner import Run
 from edge_runtime.server.app import StatusServer, create_app
 
@@ -41,7 +42,8 @@ def main(argv: list[str] | None = None) -> int:
 
     dmap = load_device_map(DEVICE_MAPS_DIR / "sim.yaml")
     log_dir = Path(tempfile.mkdtemp(prefix="soak-logs-"))
-    run = Run(dmap, episodes=10**9, realtime=True, seed=0, log_dir=log_dir)
+    run_log = RunLog(log_dir)
+    run = Run(dmap, episodes=10**9, realtime=True, seed=0, run_log=run_log)
     run.describe_devices()
     server = StatusServer(create_app(run.tel, None, run.request_halt, run.request_resume), "127.0.0.1", 0)
     server.start()
@@ -88,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         "jitter_p99_ms": s["jitter"]["p99_ms"],
         "barrier": s["latency"].get("barrier"),
         "overruns": s["counters"]["overruns"],
-        "log_files_kept": len(list(log_dir.glob("episode_*.json"))),
+        "log_files_kept": len(run_log.episodes()),
         "between_episodes": [[round(t, 1), rss] for t, rss in between],
         "samples": [[round(t, 1), rss] for t, rss in samples],
     }

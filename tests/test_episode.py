@@ -20,7 +20,8 @@ def test_run_and_evaluate_send_identical_commands(tmp_path):
     """`edge-runtime run --no-realtime`'s first episode is evaluate's `deployed` on key 0."""
     code = cli_main(["run", "--episodes", "1", "--no-realtime", "--no-server", "--log-dir", str(tmp_path)])
     assert code == 0
-    run_log = json.loads((tmp_path / "episode_0000.json").read_text())
+    (run_dir,) = tmp_path.iterdir()  # runs/<run-id>/
+    run_log = json.loads((run_dir / "episode_0000.json").read_text())
     bench = run_episode(0, 0, CONDITIONS[0], "deployed", keep_log=True)
     assert len(run_log["targets"]) == len(bench.log["targets"]) <= make_episode(0, 0).horizon_steps
     assert np.array_equal(np.array(run_log["targets"]), np.array(bench.log["targets"]))

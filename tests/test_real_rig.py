@@ -61,7 +61,7 @@ def test_a_real_rig_episode_runs_perception_pi05_and_the_shield_on_the_emulated_
     start = {1: deg_to_raw(0), 2: deg_to_raw(-30), 3: deg_to_raw(40), 4: deg_to_raw(10), 5: 2000, 6: 2000}
     with FeetechEmulator(start=start) as emu:
         bench = _RigOnTheBench(tmp_path, emu)
-        run = Run(load_device_map(bench.path), episodes=1, realtime=True, seed=0, log_dir=None)
+        run = Run(load_device_map(bench.path), episodes=1, realtime=True, seed=0, run_log=None)
         rig = bench.open_rig(run)
         arm = rig.arm
         since = len(emu.goals)

@@ -2,15 +2,17 @@
 
 import json
 import shutil
+import socket
 import threading
 import time
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from hypothesis import given
 from prometheus_client.parser import text_string_to_metric_families
 
-from edge_runtime.server.app import StatusServer, create_app
+from edge_runtime.server.app import SharedSnapshot, StatusServer, bearer_token, create_app
 from edge_runtime.telemetry import Telemetry
 
 
@@ -138,3 +140,113 @@ def test_dashboard_updates_in_headless_chromium():
         driver.quit()
         stop.set()
         server.stop()
+
+
+def test_only_a_well_formed_bearer_header_is_accepted(client):
+    c, flags = client
+    for header in (
+        "s3cret",  # no scheme
+        "Basic s3cret",
+        "Bearer",
+        "Bearer  s3cret",
+        "Bearer s3cret ",
+        "Bearer s3cretX",
+        "Bearer s3cr\u00e9t",
+    ):
+        r = c.post("/control/stop", headers={"Authorization": header.encode("utf-8")})
+        assert r.status_code == 401, header
+    r = c.post("/control/stop", headers={"Authorization": b"Bearer \xff\xfe"})  # not UTF-8 either
+    assert r.status_code == 401 and flags["stop"] == 0
+    assert bearer_token("bearer s3cret") == b"s3cret"  # the scheme is case-insensitive (RFC 7235)
+
+
+def test_api_docs_are_off_unless_asked_for():
+    off = TestClient(create_app(Telemetry(), None, lambda: None, lambda: None))
+    assert off.get("/docs").status_code == 404 and off.get("/openapi.json").status_code == 404
+    on = TestClient(create_app(Telemetry(), None, lambda: None, lambda: None, docs=True))
+    assert on.get("/docs").status_code == 200 and "/control/stop" in on.get("/openapi.json").json()["paths"]
+
+
+def test_one_snapshot_serves_every_reader_in_its_window():
+    now = [0.0]
+    built = []
+    shared = SharedSnapshot(lambda: str(len(built.append(1) or built)), 0.25, clock=lambda: now[0])
+    texts = {shared.get() for _ in range(1000)}
+    assert texts == {"1"} and shared.builds == 1
+    now[0] = 0.3
+    assert shared.get() == "2" and shared.builds == 2
+
+
+def _raw_request(port: int, text: str) -> socket.socket:
+    sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+    sock.sendall(text.encode())
+    return sock
+
+
+def test_the_stop_wins_over_a_thousand_stream_clients():
+    """1000 clients open /events at once; a stop is answered within 0.5 s and takes effect."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft < 2500:  # both ends of every connection live in this process
+        resource.setrlimit(resource.RLIMIT_NOFILE, (min(4096, hard), hard))
+    halted = threading.Event()
+    app = create_app(_telemetry(), "s3cret", halted.set, lambda: None, interval=0.5, max_streams=8)
+    server = StatusServer(app, "127.0.0.1", 0)
+    server.start()
+    clients: list[socket.socket] = []
+    try:
+        for _ in range(1000):
+            clients.append(_raw_request(server.port, "GET /events HTTP/1.1\r\nHost: x\r\n\r\n"))
+        t0 = time.monotonic()
+        stop = _raw_request(
+            server.port,
+            "POST /control/stop HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer s3cret\r\n"
+            "Content-Length: 0\r\nConnection: close\r\n\r\n",
+        )
+        answer = stop.recv(4096)
+        answered_s = time.monotonic() - t0
+        stop.close()
+        assert answer.startswith(b"HTTP/1.1 200") and halted.is_set()
+        assert answered_s < 0.5, f"the stop took {answered_s:.2f} s"
+        codes = []
+        for sock in clients:
+            sock.settimeout(10)
+            codes.append(sock.recv(12)[9:12])
+        assert codes.count(b"200") == 8 and codes.count(b"503") == 992
+    finally:
+        for sock in clients:
+            sock.close()
+        slots = app.state.stream_slots
+        t_end = time.monotonic() + 10
+        while slots.open and time.monotonic() < t_end:  # every closed stream gives its slot back
+            time.sleep(0.05)
+        server.stop()
+    assert slots.open == 0
+
+
+def test_no_request_the_schema_allows_gets_a_server_error():
+    import schemathesis
+    from hypothesis import HealthCheck, settings
+    from schemathesis.checks import not_a_server_error
+
+    app = create_app(_telemetry(), "s3cret", lambda: None, lambda: None, interval=0.01, docs=True)
+    schema = schemathesis.openapi.from_asgi("/openapi.json", app)
+    tried = 0
+    for result in schema.get_all_operations():
+        operation = result.ok()
+        if operation.path == "/events":
+            continue  # an endless stream by default; its parameters are covered below
+        strategy = operation.as_strategy()
+
+        @settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
+        @given(case=strategy)
+        def call(case):
+            case.call_and_validate(checks=[not_a_server_error])
+
+        call()
+        tried += 1
+    assert tried >= 5
+    c = TestClient(app)
+    for limit in ("-1", "x", "1e9", "99999999999999999999"):
+        assert c.get(f"/events?limit={limit}").status_code == 422

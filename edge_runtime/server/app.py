@@ -6,6 +6,13 @@ GET /events   server-sent events: one snapshot every `interval` seconds
 GET /         the dashboard page
 POST /control/stop (the arm halts, holding its last safe command) and /control/resume
       need `Authorization: Bearer <token>`
+
+Control comes before telemetry. The control endpoints run on the event loop itself (never queued
+behind telemetry requests in the thread pool) and only set flags the loop reads at its next step.
+A snapshot is built at most once per `interval` and shared by every reader, so the loop's
+telemetry lock is taken at the same rate whatever the number of clients; stream clients are
+capped (`max_streams`, 503 past it). The OpenAPI pages (/docs, /openapi.json) are off unless
+`docs=True`.
 """
 
 from __future__ import annotations
@@ -15,11 +22,12 @@ import hmac
 import json
 import math
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
-from fastapi import FastAPI, Header, HTTPException
-from fastapi.responses import FileResponse, PlainTextResponse, StreamingResponse
+from fastapi import FastAPI, Header, HTTPException, Query
+from fastapi.responses import FileResponse, PlainTextResponse, Response, StreamingResponse
 
 from ..telemetry import BUCKETS_MS, Telemetry
 
@@ -70,53 +78,138 @@ def prometheus_text(tel: Telemetry) -> str:
     return "\n".join(lines) + "\n"
 
 
+class SharedSnapshot:
+    """`build()` at most once per `max_age_s`, whatever the number of readers: every client of
+    /status, /events and /metrics gets the same text."""
+
+    def __init__(
+        self, build: Callable[[], str], max_age_s: float, clock: Callable[[], float] = time.monotonic
+    ):
+        self._build, self.max_age_s, self._clock = build, max_age_s, clock
+        self._text, self._at = "", -math.inf
+        self._lock = threading.Lock()
+        self.builds = 0
+
+    def get(self) -> str:
+        with self._lock:
+            now = self._clock()
+            if now - self._at >= self.max_age_s:
+                self._text, self._at = self._build(), now
+                self.builds += 1
+            return self._text
+
+
+class StreamSlots:
+    """At most `capacity` open event streams (taken and released on the event loop's thread)."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity, self.open = capacity, 0
+
+    def take(self) -> bool:
+        if self.open >= self.capacity:
+            return False
+        self.open += 1
+        return True
+
+    def release(self) -> None:
+        self.open -= 1
+
+
+class _CountedStream(StreamingResponse):
+    """A stream that gives its slot back however it ends (done, client gone, server stopping)."""
+
+    def __init__(self, body, release: Callable[[], None]) -> None:
+        super().__init__(body, media_type="text/event-stream")
+        self._release = release
+
+    async def __call__(self, scope, receive, send) -> None:
+        try:
+            await super().__call__(scope, receive, send)
+        finally:
+            self._release()
+
+
+def bearer_token(authorization: str | None) -> bytes | None:
+    """The token of an `Authorization: Bearer <token>` header, or None for anything else (no
+    header, another scheme, no token, non-ASCII bytes)."""
+    if authorization is None:
+        return None
+    scheme, _, given = authorization.partition(" ")
+    if scheme.lower() != "bearer" or not given or given != given.strip():  # RFC 7235: any case
+        return None
+    try:
+        return given.encode("ascii")
+    except UnicodeEncodeError:
+        return None
+
+
 def create_app(
     tel: Telemetry,
     token: str | None,
     on_stop: Callable[[], None],
     on_resume: Callable[[], None],
     interval: float = 0.5,
+    max_streams: int = 8,
+    docs: bool = False,
 ) -> FastAPI:
-    app = FastAPI(title="edge-runtime", docs_url="/docs")
+    app = FastAPI(
+        title="edge-runtime",
+        docs_url="/docs" if docs else None,
+        redoc_url=None,
+        openapi_url="/openapi.json" if docs else None,
+    )
+    expected = token.encode() if token else None
+    status_text = SharedSnapshot(lambda: json.dumps(_clean(tel.snapshot())), interval / 2)
+    metrics_text = SharedSnapshot(lambda: prometheus_text(tel), interval / 2)
+    slots = StreamSlots(max_streams)
+    app.state.stream_slots = slots
+    app.state.status_snapshot = status_text
 
     def _authorize(authorization: str | None) -> None:
-        if not token:
+        if expected is None:
             raise HTTPException(403, "control endpoints are disabled: no token configured (server.token_env)")
-        given = (authorization or "").removeprefix("Bearer ").strip()
-        if not hmac.compare_digest(given, token):
+        given = bearer_token(authorization)
+        if given is None or not hmac.compare_digest(given, expected):
             raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
 
     @app.get("/status")
-    def status() -> dict:
-        return _clean(tel.snapshot())
+    async def status() -> Response:
+        return Response(status_text.get(), media_type="application/json")
 
     @app.get("/metrics", response_class=PlainTextResponse)
-    def metrics() -> str:
-        return prometheus_text(tel)
+    async def metrics() -> str:
+        return metrics_text.get()
 
     @app.get("/events")
-    async def events(limit: int = 0) -> StreamingResponse:
+    async def events(limit: int = Query(0, ge=0, le=1_000_000)) -> StreamingResponse:
+        if not slots.take():
+            raise HTTPException(
+                503,
+                f"{max_streams} event streams are open (server.max_streams)",
+                headers={"Retry-After": "5"},
+            )
+
         async def stream():
             sent = 0
             while limit <= 0 or sent < limit:
-                yield f"data: {json.dumps(_clean(tel.snapshot()))}\n\n"
+                yield f"data: {status_text.get()}\n\n"
                 sent += 1
                 await asyncio.sleep(interval)
 
-        return StreamingResponse(stream(), media_type="text/event-stream")
+        return _CountedStream(stream(), slots.release)
 
     @app.get("/")
-    def dashboard() -> FileResponse:
+    async def dashboard() -> FileResponse:
         return FileResponse(STATIC / "index.html", media_type="text/html")
 
     @app.post("/control/stop")
-    def stop(authorization: str | None = Header(default=None)) -> dict:
+    async def stop(authorization: str | None = Header(default=None)) -> dict:
         _authorize(authorization)
         on_stop()
         return {"ok": True, "state": "halted"}
 
     @app.post("/control/resume")
-    def resume(authorization: str | None = Header(default=None)) -> dict:
+    async def resume(authorization: str | None = Header(default=None)) -> dict:
         _authorize(authorization)
         on_resume()
         return {"ok": True, "state": "running"}
