@@ -141,12 +141,12 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     from .real_rig import RigUnavailable, arm_config, camera_config
 
     try:
-        dmap = load_device_map(Path(args.device_map))
+        dmap = load_device_map(Path(args.device_map), check_models=False)
         cam_cfg = camera_config(dmap)
     except (DeviceMapError, RigUnavailable) as exc:
         print(f"edge-runtime calibrate: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else Path(dmap.camera["extrinsics"])
+    out = Path(args.out) if args.out else Path(dmap.camera.extrinsics)
     if args.from_pairs:
         pairs = proc.load_pairs(Path(args.from_pairs))
     else:

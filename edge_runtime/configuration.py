@@ -1,20 +1,53 @@
-"""Configuration dataclasses from plain mappings (YAML sections), validated once at the edge."""
+"""Configuration dataclasses from plain mappings (YAML sections), validated once at the edge.
+
+Each dataclass declares its bounds on its fields (`Annotated[float, Field(...)]`); pydantic checks
+a mapping against them here, strictly (a `true` is no number, a string no float). Code that
+builds a configuration directly gets the dataclass's own `__post_init__` checks only.
+"""
 
 from __future__ import annotations
 
 from dataclasses import fields
-from typing import TypeVar
+from functools import cache
+from typing import Annotated, TypeVar
+
+from pydantic import Field, TypeAdapter, ValidationError
+
+from .bounded_yaml import clip, short
 
 T = TypeVar("T")
 
 
+def bounded(lo: float | None = None, hi: float | None = None, *, open_lo: bool = False):
+    """A strict finite float in [lo, hi] (or (lo, hi] with `open_lo`)."""
+    low = {"gt": lo} if open_lo else {"ge": lo}
+    return Annotated[float, Field(**(low if lo is not None else {}), le=hi, strict=True, allow_inf_nan=False)]
+
+
+def count(lo: int, hi: int):
+    """A strict integer in [lo, hi]."""
+    return Annotated[int, Field(ge=lo, le=hi, strict=True)]
+
+
+@cache
+def _adapter(cls: type) -> TypeAdapter:
+    return TypeAdapter(cls)
+
+
 def dataclass_from_dict(cls: type[T], data: dict, where: str) -> T:
-    """`cls(**data)`, with unknown keys and invalid values reported as `where: ...`."""
+    """`cls(**data)`, validated against its field bounds; unknown keys and invalid values are
+    reported as `where: key: value: why`."""
     known = {f.name for f in fields(cls)}
-    unknown = sorted(set(data) - known)
+    unknown = sorted(str(k) for k in set(data) - known)
     if unknown:
         raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
     try:
-        return cls(**data)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: {exc}") from None
+        return _adapter(cls).validate_python(data)
+    except ValidationError as exc:
+        err = exc.errors(include_url=False)[0]
+        if not err["loc"]:  # the dataclass's own cross-field checks
+            raise ValueError(f"{where}: {str(err['msg']).removeprefix('Value error, ')}") from None
+        key = ".".join(str(p) for p in err["loc"])
+        raise ValueError(f"{where}.{key}: {short(err['input'])}: {err['msg']}") from None
+    except (TypeError, ValueError) as exc:  # the dataclass's own checks (__post_init__)
+        raise ValueError(f"{where}: {clip(str(exc), 300)}") from None

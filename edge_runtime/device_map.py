@@ -1,7 +1,10 @@
 """Device maps: which device runs each workload, at which cadence, on which arm and camera.
 
-Validated once at load; every error names the file, the key and the value. Devices are then
-resolved against what OpenVINO reports on this machine, applying each workload's fallbacks.
+One typed schema (pydantic), validated once at load: every number has bounds, every section and
+workload its own fields, and the first error is one line naming the file, the key and the value
+(cut to 80 characters). The file itself is read within bounds (`bounded_yaml`). Paths are
+resolved against the project root, and model directories must exist. Devices are then resolved
+against what OpenVINO reports on this machine, applying each workload's fallbacks.
 """
 
 from __future__ import annotations
@@ -11,35 +14,119 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Literal
 
-import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from hardware.descriptions import SO101_GUARDS_FILE
+
+from .bounded_yaml import YamlInputError, clip, read_yaml, short
 from .hazard_sources import UncertaintyConfig
 from .recovery import RecoveryConfig
 from .shield import ShieldConfig
+from .shield.guards import GuardSet
 
 WORKLOADS = ("policy", "detector", "namer", "barrier", "flow")
+REQUIRED_WORKLOADS = ("policy", "barrier")
 ARM_BACKENDS = ("sim", "so101")
 CAMERA_BACKENDS = ("sim", "d455")
 ENERGY_SOURCES = ("rapl-psys", "none")
-_DEVICE = re.compile(r"^(CPU|GPU(\.\d+)?|NPU|AUTO)$")
+_DEVICE = r"^(CPU|GPU(\.\d+)?|NPU|AUTO|cpu|gpu(\.\d+)?|npu|auto)$"
 _STRIDE = re.compile(r"^stride\s+(\d+)$")
+MAX_STRIDE = 100  # at 20 Hz, one update every 5 s: anything rarer means the hazard is never tracked
 TOP_KEYS = {"control", "arm", "camera", "energy", "workloads", "shield", "server", "recovery", "uncertainty"}
 DEVICE_MAPS_DIR = Path(__file__).resolve().parents[1] / "device_maps"
 
-
-PATH_OPTIONS = {"model_dir", "export", "cache_dir"}  # workload options that name files
-
-
-def _resolve(path: Path, value) -> str:
-    """A path in a device map: absolute, or relative to the project root (the folder that holds
-    device_maps/), so that a map means the same files from any working directory."""
-    p = Path(str(value)).expanduser()
-    return str(p if p.is_absolute() else path.resolve().parent.parent / p)
+PATTERN_HELP = {
+    "device": "device must be CPU, GPU, GPU.<n>, NPU or AUTO",
+    "fallback": "device must be CPU, GPU, GPU.<n>, NPU or AUTO",
+    "token_env": "must be the name of an environment variable",
+}
+Text = Annotated[str, Field(min_length=1, max_length=4096)]
 
 
 class DeviceMapError(ValueError):
     """A device map is malformed; the message names file, key and value."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class ControlSection(_Section):
+    rate_hz: Annotated[float, Field(ge=1, le=1000, allow_inf_nan=False)] = 20.0
+
+
+class ArmSection(_Section):
+    backend: Literal["sim", "so101"] = "sim"
+    port: Text | None = None
+    calibration_dir: Text | None = None
+    id: Text | None = None
+    max_step_deg: Annotated[float, Field(gt=0, le=30, allow_inf_nan=False)] | None = None
+    hold_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] | None = None
+    io_timeout_ms: Annotated[int, Field(ge=1, le=10_000)] | None = None
+
+
+class CameraSection(_Section):
+    backend: Literal["sim", "d455"] = "sim"
+    serial: Text | None = None
+    extrinsics: Text | None = None
+    width: Annotated[int, Field(ge=16, le=4096)] | None = None
+    height: Annotated[int, Field(ge=16, le=4096)] | None = None
+    fps: Annotated[int, Field(ge=1, le=300)] | None = None
+    timeout_ms: Annotated[int, Field(ge=1, le=10_000)] | None = None
+    hold_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] | None = None
+    wrist: Text | Annotated[int, Field(ge=0, le=255)] | None = None
+
+
+class ServerSection(_Section):
+    host: Text = "127.0.0.1"
+    port: Annotated[int, Field(ge=0, le=65535)] = 8000
+    token_env: Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]{0,127}$")] | None = None
+    max_streams: Annotated[int, Field(ge=1, le=1000)] = 8
+    docs: bool = False
+
+
+class PolicyOptions(_Section):
+    kind: Literal["scripted", "pi05"] = "scripted"
+    chunk: Annotated[int, Field(ge=1, le=1000)] = 10
+    export: Text | None = None
+    task: Text | None = None
+    steps: Annotated[int, Field(ge=1, le=100)] = 5
+    cache_dir: Text | None = None
+    config: Text | None = None  # which export configuration a profile compares (informational)
+
+
+class DetectorOptions(_Section):
+    model_dir: Text | None = None
+
+
+class NamerOptions(_Section):
+    model_dir: Text | None = None
+    phrase: Text = "hazard"
+    candidates: Annotated[list[Text], Field(max_length=100)] | None = None
+    instruction: Text | None = None
+
+
+class NoOptions(_Section):
+    pass
+
+
+OPTIONS = {
+    "policy": PolicyOptions,
+    "detector": DetectorOptions,
+    "namer": NamerOptions,
+    "barrier": NoOptions,
+    "flow": NoOptions,
+}
+PATH_OPTIONS = {"model_dir": "model directory", "export": "export directory", "cache_dir": None}
+
+
+class WorkloadSection(_Section):
+    device: Annotated[str, Field(pattern=_DEVICE)]
+    cadence: Annotated[str, Field(max_length=64)]
+    fallback: Annotated[list[Annotated[str, Field(pattern=_DEVICE)]], Field(max_length=8)] = []
+    options: dict = {}
 
 
 @dataclass(frozen=True)
@@ -57,19 +144,19 @@ class WorkloadSpec:
     device: str
     cadence: Cadence
     fallback: tuple[str, ...] = ()
-    options: dict = field(default_factory=dict)
+    options: dict = field(default_factory=dict)  # the workload's options model, dumped
 
 
 @dataclass(frozen=True)
 class DeviceMap:
     path: Path
     rate_hz: float
-    arm: dict
-    camera: dict
+    arm: ArmSection
+    camera: CameraSection
     energy: str
     workloads: dict[str, WorkloadSpec]
     shield: ShieldConfig
-    server: dict
+    server: ServerSection
     recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
     uncertainty: UncertaintyConfig = field(default_factory=lambda: UncertaintyConfig(enabled=False))
 
@@ -84,114 +171,105 @@ class DeviceMap:
 
 
 def _fail(path: Path, key: str, value, why: str):
-    raise DeviceMapError(f"{path}: {key}: {value!r}: {why}")
+    raise DeviceMapError(f"{path}: {key}: {short(value)}: {why}")
 
 
-def _mapping(path: Path, key: str, value, allowed: set[str]) -> dict:
-    if value is None:
-        return {}
-    if not isinstance(value, dict):
-        _fail(path, key, value, "expected a mapping")
-    unknown = sorted(set(value) - allowed)
-    if unknown:
-        _fail(path, f"{key}.{unknown[0]}", value[unknown[0]], f"unknown key; known: {sorted(allowed)}")
-    return value
+def _section(path: Path, model: type[_Section], key: str, raw):
+    """`model` from `raw`; the first validation error as one DeviceMapError line."""
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        _fail(path, key, raw, "expected a mapping")
+    try:
+        return model.model_validate(raw)
+    except ValidationError as exc:
+        err = exc.errors(include_url=False)[0]
+        loc = ".".join(str(p) for p in (key, *err["loc"]) if not str(p).startswith("function-"))
+        if err["type"] == "extra_forbidden":
+            known = sorted(model.model_fields)
+            _fail(path, loc, err["input"], f"unknown key; known: {known}")
+        if err["type"] == "string_pattern_mismatch":
+            field_name = next(str(p) for p in err["loc"] if isinstance(p, str))
+            _fail(path, loc, err["input"], PATTERN_HELP.get(field_name, err["msg"]))
+        _fail(path, loc, err["input"], err["msg"])
 
 
-def _device(path: Path, key: str, value) -> str:
-    if not isinstance(value, str) or not _DEVICE.match(value.upper()):
-        _fail(path, key, value, "device must be CPU, GPU, GPU.<n>, NPU or AUTO")
-    return value.upper()
+def _resolve(path: Path, value: str) -> str:
+    """A path in a device map: absolute, or relative to the project root (the folder that holds
+    device_maps/), so that a map means the same files from any working directory."""
+    p = Path(value).expanduser()
+    return str(p if p.is_absolute() else path.resolve().parent.parent / p)
 
 
-def _cadence(path: Path, key: str, value) -> Cadence:
-    text = str(value).strip().lower()
+def _cadence(path: Path, key: str, value: str) -> Cadence:
+    text = value.strip().lower()
     if text in ("step", "chunk", "reset"):
         return Cadence(text)
     m = _STRIDE.match(text)
-    if m and int(m.group(1)) >= 1:
+    if m and 1 <= int(m.group(1)) <= MAX_STRIDE:
         return Cadence("stride", int(m.group(1)))
-    _fail(path, key, value, "cadence must be step, chunk, reset or 'stride N' (N >= 1)")
+    _fail(path, key, value, f"cadence must be step, chunk, reset or 'stride N' (1 <= N <= {MAX_STRIDE})")
     raise AssertionError  # unreachable
 
 
-def load_device_map(path: str | os.PathLike) -> DeviceMap:
+def _workload(path: Path, name: str, raw, check_models: bool) -> WorkloadSpec:
+    key = f"workloads.{name}"
+    if name not in WORKLOADS:
+        _fail(path, key, raw, f"unknown workload; known: {WORKLOADS}")
+    spec = _section(path, WorkloadSection, key, raw)
+    opts = _section(path, OPTIONS[name], f"{key}.options", spec.options).model_dump(exclude_none=True)
+    for opt, what in PATH_OPTIONS.items():
+        if opt in opts:
+            opts[opt] = _resolve(path, opts[opt])
+            if check_models and what is not None and not Path(opts[opt]).is_dir():
+                _fail(path, f"{key}.options.{opt}", opts[opt], f"no such {what}")
+    return WorkloadSpec(
+        name,
+        spec.device.upper(),
+        _cadence(path, f"{key}.cadence", spec.cadence),
+        tuple(d.upper() for d in spec.fallback),
+        opts,
+    )
+
+
+def load_device_map(path: str | os.PathLike, check_models: bool = True) -> DeviceMap:
+    """The validated map. `check_models=False` skips the model-directory checks, for commands
+    that use only the arm and camera (calibration happens before any export)."""
     path = Path(path)
     if not path.is_file():
         raise DeviceMapError(f"{path}: device map file not found")
     try:
-        doc = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise DeviceMapError(f"{path}: not valid YAML: {exc}") from None
+        doc = read_yaml(path)
+    except YamlInputError as exc:
+        raise DeviceMapError(str(exc)) from None
     if not isinstance(doc, dict):
-        raise DeviceMapError(f"{path}: expected a mapping at the top level")
+        raise DeviceMapError(f"{path}: expected a mapping at the top level, got {short(doc)}")
     unknown = sorted(set(doc) - TOP_KEYS)
     if unknown:
         _fail(path, unknown[0], doc[unknown[0]], f"unknown key; known: {sorted(TOP_KEYS)}")
 
-    control = _mapping(path, "control", doc.get("control"), {"rate_hz"})
-    rate = control.get("rate_hz", 20)
-    if not isinstance(rate, (int, float)) or not 1 <= rate <= 1000:
-        _fail(path, "control.rate_hz", rate, "must be a number between 1 and 1000")
-
-    arm = _mapping(
-        path,
-        "arm",
-        doc.get("arm"),
-        {"backend", "port", "calibration_dir", "id", "max_step_deg", "hold_s", "io_timeout_ms"},
-    )
-    arm.setdefault("backend", "sim")
-    if arm["backend"] not in ARM_BACKENDS:
-        _fail(path, "arm.backend", arm["backend"], f"must be one of {ARM_BACKENDS}")
-    camera = _mapping(
-        path,
-        "camera",
-        doc.get("camera"),
-        {"backend", "serial", "extrinsics", "width", "height", "fps", "timeout_ms", "hold_s", "wrist"},
-    )
-    camera.setdefault("backend", "sim")
-    if camera["backend"] not in CAMERA_BACKENDS:
-        _fail(path, "camera.backend", camera["backend"], f"must be one of {CAMERA_BACKENDS}")
-    for section, key in ((arm, "calibration_dir"), (camera, "extrinsics")):
-        if key in section:
-            section[key] = _resolve(path, section[key])
-    if "calibration_dir" in arm and not Path(arm["calibration_dir"]).is_dir():
-        _fail(path, "arm.calibration_dir", arm["calibration_dir"], "directory not found")
-    for key in ("max_step_deg", "hold_s"):
-        if key in arm and (not isinstance(arm[key], (int, float)) or arm[key] <= 0):
-            _fail(path, f"arm.{key}", arm[key], "must be a positive number")
+    rate = _section(path, ControlSection, "control", doc.get("control")).rate_hz
+    arm = _section(path, ArmSection, "arm", doc.get("arm"))
+    camera = _section(path, CameraSection, "camera", doc.get("camera"))
+    if arm.calibration_dir is not None:
+        arm = arm.model_copy(update={"calibration_dir": _resolve(path, arm.calibration_dir)})
+        if not Path(arm.calibration_dir).is_dir():
+            _fail(path, "arm.calibration_dir", arm.calibration_dir, "directory not found")
     # camera.extrinsics is checked when the camera connects: a missing file there is one of the
     # things `run` lists as missing (it comes from calibration), not a malformed map.
+    if camera.extrinsics is not None:
+        camera = camera.model_copy(update={"extrinsics": _resolve(path, camera.extrinsics)})
 
     energy = doc.get("energy", "rapl-psys")
     if energy not in ENERGY_SOURCES:
         _fail(path, "energy", energy, f"must be one of {ENERGY_SOURCES}")
 
     raw = doc.get("workloads")
-    if not isinstance(raw, dict) or "barrier" not in raw:
-        _fail(path, "workloads", raw, "a mapping with at least 'barrier' is required")
-    workloads = {}
-    for name, spec in raw.items():
-        key = f"workloads.{name}"
-        if name not in WORKLOADS:
-            _fail(path, key, spec, f"unknown workload; known: {WORKLOADS}")
-        spec = _mapping(path, key, spec, {"device", "cadence", "fallback", "options"})
-        if "device" not in spec or "cadence" not in spec:
-            _fail(path, key, spec, "needs 'device' and 'cadence'")
-        fallback = spec.get("fallback", [])
-        if not isinstance(fallback, list):
-            _fail(path, f"{key}.fallback", fallback, "must be a list of devices")
-        options = spec.get("options", {}) or {}
-        if not isinstance(options, dict):
-            _fail(path, f"{key}.options", options, "must be a mapping")
-        options = {k: _resolve(path, v) if k in PATH_OPTIONS else v for k, v in options.items()}
-        workloads[name] = WorkloadSpec(
-            name,
-            _device(path, f"{key}.device", spec["device"]),
-            _cadence(path, f"{key}.cadence", spec["cadence"]),
-            tuple(_device(path, f"{key}.fallback[{i}]", d) for i, d in enumerate(fallback)),
-            options,
+    if not isinstance(raw, dict) or any(w not in raw for w in REQUIRED_WORKLOADS):
+        _fail(
+            path, "workloads", raw, f"a mapping with at least {' and '.join(REQUIRED_WORKLOADS)} is required"
         )
+    workloads = {name: _workload(path, name, spec, check_models) for name, spec in raw.items()}
     if workloads["barrier"].cadence.kind != "step":
         _fail(
             path,
@@ -203,20 +281,25 @@ def load_device_map(path: str | os.PathLike) -> DeviceMap:
     shield_raw = doc.get("shield") or {}
     if not isinstance(shield_raw, dict):
         _fail(path, "shield", shield_raw, "expected a mapping")
+    if "dt" in shield_raw:
+        _fail(
+            path, "shield.dt", shield_raw["dt"], "the shield's step is 1 / control.rate_hz; set that instead"
+        )
     shield_raw = {"dt": 1.0 / rate, **shield_raw}
-    if arm["backend"] == "so101":
+    if arm.backend == "so101":
         # The command box is the arm's own step bound, so that what the shield certifies is what
         # the arm's step guard lets through (it never has to clip a certified command).
-        step = arm.get("max_step_deg", 4.0)
-        if not (isinstance(step, (int, float)) and 0 < step <= 30):
-            _fail(path, "arm.max_step_deg", step, "must be a number of degrees in (0, 30]")
-        box = math.radians(step) * rate
+        box = math.radians(arm.max_step_deg or 4.0) * rate
         limit = shield_raw.get("command_limit")
-        shield_raw["command_limit"] = box if not isinstance(limit, (int, float)) else min(limit, box)
+        shield_raw["command_limit"] = box if type(limit) not in (int, float) else min(limit, box)
     try:
         shield = ShieldConfig.from_dict(shield_raw, where=f"{path}: shield")
     except ValueError as exc:
-        raise DeviceMapError(str(exc)) from None
+        raise DeviceMapError(clip(str(exc), 400)) from None
+    try:
+        GuardSet.load(SO101_GUARDS_FILE).select(shield.guards)
+    except ValueError as exc:
+        _fail(path, "shield.guards", list(shield.guards), clip(str(exc), 300))
     sections = {}
     for key, cls in (("recovery", RecoveryConfig), ("uncertainty", UncertaintyConfig)):
         raw = doc.get(key)
@@ -227,23 +310,8 @@ def load_device_map(path: str | os.PathLike) -> DeviceMap:
                 {"enabled": True, **raw} if raw is not None else {"enabled": False}, where=f"{path}: {key}"
             )
         except ValueError as exc:
-            raise DeviceMapError(str(exc)) from None
-
-    server = _mapping(path, "server", doc.get("server"), {"host", "port", "token_env", "max_streams", "docs"})
-    server.setdefault("host", "127.0.0.1")
-    server.setdefault("port", 8000)
-    server.setdefault("max_streams", 8)
-    server.setdefault("docs", False)
-    if type(server["port"]) is not int or not 0 <= server["port"] <= 65535:
-        _fail(path, "server.port", server["port"], "must be an integer port")
-    if type(server["max_streams"]) is not int or not 1 <= server["max_streams"] <= 1000:
-        _fail(path, "server.max_streams", server["max_streams"], "must be an integer from 1 to 1000")
-    if type(server["docs"]) is not bool:
-        _fail(path, "server.docs", server["docs"], "must be true or false")
-    if not isinstance(server["host"], str):
-        _fail(path, "server.host", server["host"], "must be a host name or address")
-    if "token_env" in server and not isinstance(server["token_env"], str):
-        _fail(path, "server.token_env", server["token_env"], "must be the name of an environment variable")
+            raise DeviceMapError(clip(str(exc), 400)) from None
+    server = _section(path, ServerSection, "server", doc.get("server"))
     return DeviceMap(
         path,
         float(rate),

@@ -18,10 +18,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
+from pydantic import Strict
 
-from .configuration import dataclass_from_dict
+from .configuration import bounded, dataclass_from_dict
 from .shield import Ellipsoid
 
 
@@ -47,11 +49,13 @@ class HazardEstimate:
 
 @dataclass(frozen=True)
 class UncertaintyConfig:
-    enabled: bool = True
-    fit_radius: float = 0.01  # m
-    growth_mps: float = 0.02  # m/s
-    max_radius: float = 0.03  # m
-    extrapolate: bool = True  # move the center along the velocity estimate between updates
+    enabled: Annotated[bool, Strict()] = True
+    fit_radius: bounded(0, 0.5) = 0.01  # m
+    growth_mps: bounded(0, 1) = 0.02  # m/s
+    max_radius: bounded(0, 0.5) = 0.03  # m
+    extrapolate: Annotated[bool, Strict()] = (
+        True  # move the center along the velocity estimate between updates
+    )
 
     def __post_init__(self) -> None:
         for name in ("fit_radius", "growth_mps", "max_radius"):

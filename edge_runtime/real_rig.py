@@ -24,21 +24,27 @@ class RigUnavailable(RuntimeError):
 
 def arm_config(dmap) -> SO101Config:
     a = dmap.arm
-    kwargs = {k: a[k] for k in ("max_step_deg", "hold_s", "io_timeout_ms") if k in a}
+    tuning = {
+        k: getattr(a, k) for k in ("max_step_deg", "hold_s", "io_timeout_ms") if getattr(a, k) is not None
+    }
     return SO101Config(
-        port=str(a.get("port", "/dev/ttyACM0")),
-        id=str(a.get("id", "my_so101_follower")),
-        calibration_dir=Path(a["calibration_dir"]) if a.get("calibration_dir") else None,
-        **kwargs,
+        port=a.port or "/dev/ttyACM0",
+        id=a.id or "my_so101_follower",
+        calibration_dir=Path(a.calibration_dir) if a.calibration_dir else None,
+        **tuning,
     )
 
 
 def camera_config(dmap) -> D455Config:
     c = dmap.camera
-    if not c.get("serial") or not c.get("extrinsics"):
+    if not c.serial or not c.extrinsics:
         raise RigUnavailable(f"{dmap.path}: camera.serial and camera.extrinsics are required for the D455")
-    kwargs = {k: c[k] for k in ("width", "height", "fps", "timeout_ms", "hold_s") if k in c}
-    return D455Config(serial=str(c["serial"]), extrinsics=Path(c["extrinsics"]), **kwargs)
+    stream = {
+        k: getattr(c, k)
+        for k in ("width", "height", "fps", "timeout_ms", "hold_s")
+        if getattr(c, k) is not None
+    }
+    return D455Config(serial=c.serial, extrinsics=Path(c.extrinsics), **stream)
 
 
 @dataclass
@@ -62,7 +68,7 @@ def open_rig(run) -> Rig:
     from .perception.grounding_dino import DetectorUnavailable
 
     dmap, rig, problems = run.dmap, Rig(), []
-    if dmap.arm["backend"] != "so101" or dmap.camera["backend"] != "d455":
+    if dmap.arm.backend != "so101" or dmap.camera.backend != "d455":
         raise RigUnavailable("the real rig needs arm.backend: so101 and camera.backend: d455 together")
     try:
         arm = SO101Arm(arm_config(dmap))
@@ -76,9 +82,9 @@ def open_rig(run) -> Rig:
         rig.camera = cam
     except (CameraUnavailable, ExtrinsicsError, RigUnavailable) as exc:
         problems.append(f"camera: {exc}")
-    if dmap.camera.get("wrist") is not None:
+    if dmap.camera.wrist is not None:
         try:
-            wrist = OpenCVColorCamera(dmap.camera["wrist"])
+            wrist = OpenCVColorCamera(dmap.camera.wrist)
             wrist.connect()
             rig.wrist = wrist
         except ColorCameraUnavailable as exc:

@@ -30,10 +30,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
+from pydantic import Field, Strict
 
-from .configuration import dataclass_from_dict
+from .configuration import bounded, count, dataclass_from_dict
 
 # SO-101 (lerobot's joint order): upper arm back, forearm folded up, wrist level. Every guard is
 # then within 10 cm of the pan axis and over 20 cm above the table.
@@ -42,15 +44,15 @@ SO101_TUCK: tuple[float | None, ...] = (None, -0.3, -1.45, 0.0, None)
 
 @dataclass(frozen=True)
 class RecoveryConfig:
-    enabled: bool = False
-    tuck: tuple[float | None, ...] = SO101_TUCK
-    progress_min: float = 0.25
-    stall_steps: int = 10
-    speed: float = 0.8
-    swing_margin: float = 0.3
-    waypoint_tol: float = 0.03
-    max_steps: int = 100
-    cooldown_steps: int = 20
+    enabled: Annotated[bool, Strict()] = False
+    tuck: Annotated[tuple[bounded(-10, 10) | None, ...], Field(min_length=1, max_length=16)] = SO101_TUCK
+    progress_min: bounded(0, 1, open_lo=True) = 0.25
+    stall_steps: count(1, 10_000) = 10
+    speed: bounded(0, 10, open_lo=True) = 0.8
+    swing_margin: bounded(0, 3.2, open_lo=True) = 0.3
+    waypoint_tol: bounded(0, 1, open_lo=True) = 0.03
+    max_steps: count(1, 100_000) = 100
+    cooldown_steps: count(1, 100_000) = 20
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tuck", tuple(self.tuck))

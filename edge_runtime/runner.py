@@ -43,7 +43,7 @@ class HardwareUnavailable(RuntimeError):
 
 
 def _is_real(dmap) -> bool:
-    return dmap.arm["backend"] != "sim" or dmap.camera["backend"] != "sim"
+    return dmap.arm.backend != "sim" or dmap.camera.backend != "sim"
 
 
 def _release_heap() -> None:
@@ -427,17 +427,17 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_server:
         from .server.app import StatusServer, create_app
 
-        token = os.environ.get(dmap.server.get("token_env", ""), "") or None
+        token = os.environ.get(dmap.server.token_env, "") or None if dmap.server.token_env else None
         app = create_app(
             run.tel,
             token,
             run.request_halt,
             run.request_resume,
-            max_streams=dmap.server["max_streams"],
-            docs=dmap.server["docs"],
+            max_streams=dmap.server.max_streams,
+            docs=dmap.server.docs,
         )
-        host = args.host or dmap.server["host"]
-        port = dmap.server["port"] if args.port is None else args.port
+        host = args.host or dmap.server.host
+        port = dmap.server.port if args.port is None else args.port
         server = StatusServer(app, host, port)
         try:
             server.start()

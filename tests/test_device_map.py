@@ -67,11 +67,21 @@ def test_missing_and_unparsable_files(tmp_path):
         load_device_map(bad)
 
 
+def _rig_map(tmp_path):
+    """The shipped rig map with its model directories present (they come from `export`)."""
+    text = (DEVICE_MAPS_DIR / "so101-d455.yaml").read_text()
+    for rel in ("exports/pi05-deployed", "exports/grounding-dino"):
+        (tmp_path / rel).mkdir(parents=True)
+        text = text.replace(rel, str(tmp_path / rel))
+    return text
+
+
 def test_real_rig_keys_are_validated(tmp_path):
-    rig = load_device_map(DEVICE_MAPS_DIR / "so101-d455.yaml")
-    assert rig.arm["max_step_deg"] == 4.0 and rig.camera["wrist"] == "/dev/video4"
-    text = (DEVICE_MAPS_DIR / "so101-d455.yaml").read_text().replace("max_step_deg: 4.0", "max_step_deg: -1")
+    text = _rig_map(tmp_path)
     path = tmp_path / "rig.yaml"
     path.write_text(text)
-    with pytest.raises(DeviceMapError, match=r"arm.max_step_deg.*positive"):
+    rig = load_device_map(path)
+    assert rig.arm.max_step_deg == 4.0 and rig.camera.wrist == "/dev/video4"
+    path.write_text(text.replace("max_step_deg: 4.0", "max_step_deg: -1"))
+    with pytest.raises(DeviceMapError, match=r"arm.max_step_deg: -1: Input should be greater than 0"):
         load_device_map(path)

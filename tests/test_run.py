@@ -7,6 +7,9 @@ import subprocess
 import sys
 import time
 import urllib.request
+from pathlib import Path
+
+import pytest
 
 from edge_runtime.cli import main
 
@@ -17,15 +20,28 @@ def test_run_two_episodes_no_realtime(tmp_path, capsys):
     assert code == 0
     assert "episodes 2" in out and "barrier  p50" in out and "energy: unavailable" in out
     assert "oracle boxes from the simulator" in out and "flow     p50" in out
-    logs = sorted(tmp_path.glob("episode_*.json"))
+    logs = sorted(tmp_path.glob("*/episode_*.json"))  # runs/<run-id>/
     assert len(logs) == 2
     log = json.loads(logs[0].read_text())
     assert len(log["true"]) == len(log["estimated"]) == log["steps"] <= 160
     assert "condition" in out.split("episodes 2")[0]  # the per-episode lines come first
 
 
-def test_real_rig_map_without_hardware_exits_2_naming_every_missing_part(capsys):
-    assert main(["run", "--device-map", "device_maps/so101-d455.yaml", "--no-server"]) == 2
+def test_real_rig_map_without_hardware_exits_2_naming_every_missing_part(tmp_path, capsys):
+    shipped = Path("device_maps/so101-d455.yaml")
+    assert main(["run", "--device-map", str(shipped), "--no-server"]) == 2  # no exports: refused at load
+    err = capsys.readouterr().err.strip().splitlines()
+    assert (
+        len(err) == 1 and "workloads.policy.options.export" in err[0] and "no such export directory" in err[0]
+    )
+    text = shipped.read_text()
+    for rel in ("exports/pi05-deployed", "exports/grounding-dino"):  # empty: not a usable export
+        (tmp_path / rel).mkdir(parents=True)
+        text = text.replace(rel, str(tmp_path / rel))
+    (tmp_path / "device_maps").mkdir()
+    rig_map = tmp_path / "device_maps" / "so101-d455.yaml"
+    rig_map.write_text(text)
+    assert main(["run", "--device-map", str(rig_map), "--no-server"]) == 2
     captured = capsys.readouterr()
     err = captured.err.strip().splitlines()
     assert len(err) == 1 and "Traceback" not in captured.err
@@ -45,50 +61,43 @@ def test_calibrate_without_hardware_exits_2(capsys):
 def test_bad_arguments_exit_2(tmp_path, capsys):
     assert main(["run", "--episodes", "0"]) == 2
     bad = tmp_path / "m.yaml"
-    bad.write_text("workloads: {barrier: {device: TPU, cadence: step}}\n")
+    bad.write_text(
+        "workloads: {policy: {device: CPU, cadence: chunk}, barrier: {device: TPU, cadence: step}}\n"
+    )
     assert main(["run", "--device-map", str(bad)]) == 2
     assert "workloads.barrier.device" in capsys.readouterr().err
 
 
-def test_ctrl_c_stops_cleanly_with_summary(tmp_path):
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_ctrl_c_and_sigterm_stop_cleanly_with_summary(tmp_path, sig, code):
     env = {**os.environ, "EDGE_RUNTIME_TOKEN": "t0k"}
+    cmd = [sys.executable, "-m", "edge_runtime.cli", "run", "--episodes", "50", "--port", "0"]
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "edge_runtime.cli",
-            "run",
-            "--episodes",
-            "50",
-            "--port",
-            "0",
-            "--log-dir",
-            str(tmp_path),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
+        [*cmd, "--log-dir", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
     )
-    url = None
-    t0 = time.time()
-    while url is None and time.time() - t0 < 60:
-        line = proc.stdout.readline()
-        if line.startswith("status: "):
-            url = line.split()[1]
-    assert url, "the status server must come up"
-    deadline = time.time() + 30
-    while time.time() < deadline:
-        status = json.loads(urllib.request.urlopen(url + "status").read())
-        if status["counters"]["steps"] > 20:
-            break
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=30)
-    assert proc.returncode == 130, err
+    try:
+        url = None
+        t0 = time.time()
+        while url is None and time.time() - t0 < 60:
+            line = proc.stdout.readline()
+            if line.startswith("status: "):
+                url = line.split()[1]
+        assert url, "the status server must come up"
+        deadline = time.time() + 30
+        while time.time() < deadline:
+            status = json.loads(urllib.request.urlopen(url + "status").read())
+            if status["counters"]["steps"] > 20:
+                break
+            time.sleep(0.2)
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == code, err
     assert "episodes 1" in out and "barrier" in out  # summary printed, the cut episode counted
     assert "Traceback" not in err
-    log = json.loads(next(tmp_path.glob("episode_*.json")).read_text())
+    log = json.loads(next(tmp_path.glob("*/episode_*.json")).read_text())
     assert log["interrupted"] and 20 < log["steps"] < 160
 
 

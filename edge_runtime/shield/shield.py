@@ -8,10 +8,12 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
+from pydantic import Strict
 
-from ..configuration import dataclass_from_dict
+from ..configuration import bounded, dataclass_from_dict
 from .barrier import max_separation, separation_barriers
 from .command_space import EndEffectorTwistSpace, JointVelocitySpace
 from .ellipsoid import Ellipsoid
@@ -28,23 +30,28 @@ MAX_HAZARD_SPEED = 100.0  # m/s
 MAX_HAZARD_MARGIN = 10.0  # m
 
 
+_Rate = bounded(0, 1000, open_lo=True)
+_Weight = bounded(0, 1e6, open_lo=True)
+
+
 @dataclass(frozen=True)
 class ShieldConfig:
-    """Barrier parameters; defaults are the paper's (W = I/25, Wz = I, alpha = 10, gain 10)."""
+    """Barrier parameters; defaults are the paper's (W = I/25, Wz = I, alpha = 10, gain 10).
+    The field bounds apply to configuration files (`from_dict`)."""
 
-    alpha: float = 10.0
-    command_weight: float = 1.0 / 25.0
-    z_weight: float = 1.0
-    z_gain: float = 10.0
-    dt: float = 0.05
-    command_limit: float | None = None  # |u_i| <= limit (rad/s or m/s, rad/s)
-    margin: float = 0.0  # every row keeps its plane this far (m) from the hazard, on top of h >= 0
-    failure_policy: str = "least-violation"
-    hazard_velocity: bool = False
-    solver: str = "daqp"
-    command_space: str = "joint-velocity"
+    alpha: _Rate = 10.0
+    command_weight: _Weight = 1.0 / 25.0
+    z_weight: _Weight = 1.0
+    z_gain: bounded(0, 1000) = 10.0
+    dt: bounded(0, 1, open_lo=True) = 0.05
+    command_limit: bounded(0, 1000, open_lo=True) | None = None  # |u_i| <= limit (rad/s or m/s, rad/s)
+    margin: bounded(0, 0.5) = 0.0  # every row keeps its plane this far (m) from the hazard, on top of h >= 0
+    failure_policy: Literal["nominal", "hold", "least-violation"] = "least-violation"
+    hazard_velocity: Annotated[bool, Strict()] = False
+    solver: Literal["daqp", "osqp"] = "daqp"
+    command_space: Literal["joint-velocity", "ee-twist"] = "joint-velocity"
     guards: tuple[str, ...] = SO101_DEFAULT_GUARDS
-    pinv_damping: float = 1e-3
+    pinv_damping: bounded(0, 1) = 1e-3
 
     def __post_init__(self) -> None:
         for name in ("alpha", "command_weight", "z_weight", "dt"):
@@ -68,6 +75,11 @@ class ShieldConfig:
         if self.command_space not in COMMAND_SPACES:
             raise ValueError(
                 f"shield.command_space {self.command_space!r} unknown; choose one of {COMMAND_SPACES}"
+            )
+        if self.alpha * self.dt > 1.0:  # h_(k+1) >= (1 - alpha dt) h_k: past 1 the bound means nothing
+            raise ValueError(
+                f"shield.alpha {self.alpha!r} times the step {self.dt!r} s must be at most 1 "
+                f"(alpha <= {1.0 / self.dt:g} at this rate)"
             )
         object.__setattr__(self, "guards", tuple(self.guards))
 
