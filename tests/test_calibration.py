@@ -107,7 +107,7 @@ def test_touch_session_then_cli_solve_writes_extrinsics(tmp_path, capsys):
     dmap.write_text(
         "arm: {backend: so101, port: /dev/ttyX}\n"
         f"camera: {{backend: d455, serial: '42', extrinsics: {tmp_path / 'ext.yaml'}}}\n"
-        "workloads: {barrier: {device: CPU, cadence: step}}\n"
+        "workloads: {policy: {device: CPU, cadence: chunk}, barrier: {device: CPU, cadence: step}}\n"
     )
     assert main(["calibrate", "extrinsics", "--device-map", str(dmap), "--from-pairs", str(pairs_file)]) == 0
     assert "RMS residual" in capsys.readouterr().out
