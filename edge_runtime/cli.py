@@ -1,9 +1,32 @@
-"""`edge-runtime` command line: one subcommand per use."""
+"""`edge-runtime` command line: one subcommand per use.
+
+`run` is this package's; `guards`, `export` and `calibrate` are defined here. Other packages
+register their own subcommands under the entry-point group `edge_runtime.commands` (the
+`profiling` harnesses add `evaluate` and `profile` that way), so this package imports none of
+them: each is loaded only when it is called.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
+from importlib.metadata import EntryPoint, entry_points
+
+COMMAND_GROUP = "edge_runtime.commands"
+
+
+def registered_commands() -> dict[str, EntryPoint]:
+    """Subcommands other packages registered (name -> entry point of a `main(argv) -> int`)."""
+    return {ep.name: ep for ep in entry_points(group=COMMAND_GROUP)}
+
+
+def _summary(ep: EntryPoint) -> str:
+    """A registered command's help: the first line of its module's docstring."""
+    try:
+        doc = sys.modules.get(ep.module) or __import__(ep.module, fromlist=["_"])
+        return (doc.__doc__ or ep.value).strip().splitlines()[0]
+    except Exception as exc:  # a broken plugin must not break --help
+        return f"(cannot load {ep.value}: {type(exc).__name__})"
 
 
 def _cmd_guards(args: argparse.Namespace) -> int:
@@ -237,25 +260,21 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=_cmd_calibrate)
 
     sub.add_parser("run", help="the robot loop with the status server (default: simulated SO-101)")
-    sub.add_parser("evaluate", help="protection on the simulated moving-hazard benchmark")
-
-    p = sub.add_parser(
-        "profile", help="characterize workloads on a device (same as `profile`)", add_help=False
-    )
-    p.add_argument("args", nargs=argparse.REMAINDER)
-    p.set_defaults(func=lambda a: __import__("profiling.profile", fromlist=["main"]).main(a.args))
+    for name, ep in sorted(registered_commands().items()):
+        if name not in sub.choices:
+            sub.add_parser(name, help=_summary(ep))
     return parser
-
-
-_DELEGATED = {"evaluate": "profiling.evaluate", "profile": "profiling.profile", "run": "edge_runtime.runner"}
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if argv and argv[0] in _DELEGATED:  # the harnesses parse their own arguments
-        import importlib
+    if argv and argv[0] == "run":  # parses its own arguments
+        from . import runner
 
-        return int(importlib.import_module(_DELEGATED[argv[0]]).main(argv[1:]) or 0)
+        return int(runner.main(argv[1:]) or 0)
+    plugins = registered_commands()
+    if argv and argv[0] in plugins:
+        return int(plugins[argv[0]].load()(argv[1:]) or 0)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -340,7 +340,7 @@ def available_devices() -> tuple[dict[str, str], str]:
     try:
         import openvino as ov
     except ImportError:
-        return {"CPU": _cpu_name()}, "OpenVINO is not installed; only CPU is known"
+        return {"CPU": cpu_name()}, "OpenVINO is not installed; only CPU is known"
     core = ov.Core()
     out = {}
     for d in core.available_devices:
@@ -351,7 +351,7 @@ def available_devices() -> tuple[dict[str, str], str]:
     return out, ""
 
 
-def _cpu_name() -> str:
+def cpu_name() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):

@@ -20,6 +20,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -41,6 +42,10 @@ from .scheduler import ControlLoop, LoopConfig, StepOutcome
 from .shield import Shield
 from .shield.guards import SO101_DEFAULT_GUARDS, SO101_EE_GUARDS
 from .telemetry import Telemetry
+
+if TYPE_CHECKING:
+    from .real_rig import Rig
+    from .session import Session
 
 HAZARD_SOURCES = ("oracle", "frozen", "fit", "flow")
 STALL_STEPS = 20
@@ -396,7 +401,7 @@ def make_recovery(dmap: DeviceMap, shield: Shield | None) -> StallRecovery:
     )
 
 
-def run_real_episode(run, rig, index: int, steps: int) -> dict:
+def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     """One episode on the real rig: the same perception, hazard source, shield, recovery and loop
     as the simulated `deployed` configuration; the arm holds its last safe command at the end."""
     from hardware.so101.safety import ArmFault
@@ -452,8 +457,7 @@ def run_real_episode(run, rig, index: int, steps: int) -> dict:
     )
     recovery = make_recovery(dmap, run.shield) if dmap.recovery.enabled else None
     loop = ControlLoop(rig.arm, run.shield, policy, source, tel, cfg, worker=run.worker, recovery=recovery)
-    run._rig_loop = loop
-    loop.paused = run.halted
+    run.attach_loop(loop)
     try:
         loop.run(steps)
     finally:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hardware.arm import ARM_KEYS, ArmFault
+from hardware.arm import Arm, ArmFault
 from hardware.camera import CameraStopped
 
 from .hazard_sources import HazardEstimate
@@ -61,7 +61,7 @@ class ControlLoop:
 
     def __init__(
         self,
-        arm,
+        arm: Arm,
         shield: Shield | None,
         policy: Callable[[np.ndarray], np.ndarray],
         hazard_source: Callable[[], HazardEstimate | tuple[Ellipsoid, np.ndarray]],
@@ -71,7 +71,6 @@ class ControlLoop:
         sleep: Callable[[float], None] = time.sleep,
         worker: PolicyWorker | None = None,
         recovery: StallRecovery | None = None,
-        joint_keys: tuple[str, ...] = ARM_KEYS,
     ) -> None:
         self.arm = arm
         self.shield = shield
@@ -81,7 +80,7 @@ class ControlLoop:
         self.clock = clock
         self.sleep = sleep
         self.recovery = recovery
-        self.keys = tuple(joint_keys)
+        self.keys = tuple(arm.joint_keys)  # the arm says which joints it takes
         self._arm_bounds = getattr(arm, "next_target_bounds", None)  # looked up once, not per step
         self.schedule = ChunkSchedule(
             policy,

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from abc import abstractmethod
 
 from hardware.descriptions import SO101_ARM_JOINTS, SO101_GRIPPER_JOINT
+from hardware.device import Device
 
 # lerobot's SO-101 observation/action keys: "<motor>.pos", degrees for the arm joints,
 # 0..100 for the gripper.
@@ -16,17 +17,15 @@ class ArmFault(RuntimeError):
     """The arm cannot be controlled safely; its backend has turned torque off. The loop ends."""
 
 
-@runtime_checkable
-class Arm(Protocol):
-    name: str
+class Arm(Device):
+    """Observations and actions are lerobot's: "<motor>.pos" keys. `joint_keys` are the keys of the
+    joints a controller commands (the gripper is not one); the loop takes them from the arm."""
 
-    @property
-    def is_connected(self) -> bool: ...
+    joint_keys: tuple[str, ...] = ARM_KEYS
 
-    def connect(self) -> None: ...
-
+    @abstractmethod
     def get_observation(self) -> dict[str, float]: ...
 
-    def send_action(self, action: dict[str, float]) -> dict[str, float]: ...
-
-    def disconnect(self) -> None: ...
+    @abstractmethod
+    def send_action(self, action: dict[str, float]) -> dict[str, float]:
+        """Send joint targets; returns what was actually sent (after the backend's own limits)."""

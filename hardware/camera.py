@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from abc import abstractmethod
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+from hardware.device import Device
 
 
 class CameraStopped(RuntimeError):
@@ -47,15 +49,8 @@ class RGBDFrame:
     extrinsics: Extrinsics
 
 
-@runtime_checkable
-class RGBDCamera(Protocol):
-    name: str
+class RGBDCamera(Device):
+    """Color with depth registered to it, and the camera's pose in the robot base."""
 
-    @property
-    def is_connected(self) -> bool: ...
-
-    def connect(self) -> None: ...
-
+    @abstractmethod
     def read(self) -> RGBDFrame: ...
-
-    def disconnect(self) -> None: ...

@@ -9,12 +9,16 @@ import glob
 
 import numpy as np
 
+from hardware.device import Device
+
 
 class ColorCameraUnavailable(RuntimeError):
     pass
 
 
-class OpenCVColorCamera:
+class OpenCVColorCamera(Device):
+    """A color-only UVC camera (the wrist camera the policy reads)."""
+
     def __init__(self, source: int | str, width: int = 640, height: int = 480) -> None:
         self.source, self.width, self.height = source, width, height
         self.name = f"opencv-{source}"
@@ -23,13 +27,6 @@ class OpenCVColorCamera:
     @property
     def is_connected(self) -> bool:
         return self._cap is not None
-
-    def __enter__(self) -> OpenCVColorCamera:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.disconnect()
 
     def connect(self) -> None:
         import os

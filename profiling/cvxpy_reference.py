@@ -6,13 +6,12 @@ It is the speed reference in `profile --workload barrier` and the oracle in the 
 
 from __future__ import annotations
 
-import contextlib
 import time
 
 import cvxpy as cp
 import numpy as np
 
-from edge_runtime.shield.program import _DISCARD, BarrierProgram
+from edge_runtime.shield.program import BarrierProgram, quiet_stdout
 
 
 class CvxpyBarrierQP:
@@ -46,10 +45,10 @@ class CvxpyBarrierQP:
         self.u_nom.value = program.target[:n]
         self.zd_nom.value = program.target[n:].reshape(self.p, 3)
         self.a_u.value = program.A[:, :n]
-        self.a_z.value = program.A[program._a_z_index]
+        self.a_z.value = program.row_z_rates
         self.bias.value = -program.lower[n:]
         t0 = time.perf_counter()
-        with contextlib.redirect_stdout(_DISCARD):
+        with quiet_stdout():
             self.problem.solve(solver=cp.OSQP, warm_start=True, **self.settings)
         ms = (time.perf_counter() - t0) * 1e3
         u = self.u.value if self.u.value is not None else np.full(n, np.nan)

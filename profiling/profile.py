@@ -27,9 +27,9 @@ CPU_ONLY = {
     "policy": "the scripted policy is plain numpy (pi0.5 runs on any device: --policy-config)",
     "flow": "sparse LK on a few dozen points is shorter than an accelerator dispatch",
 }
-NOT_IN_BUILD = {
-    "detector": "open-vocabulary detector not in this build",
-    "namer": "hazard namer not in this build",
+ELSEWHERE = {  # reset-time workloads: measured where they run, not by this harness
+    "detector": "Grounding DINO runs once per episode; `edge-runtime run` reports its p50/p99 (detector)",
+    "namer": "the namer runs once per episode; `edge-runtime run` reports its p50/p99 (namer)",
 }
 
 
@@ -43,9 +43,9 @@ def available_devices() -> tuple[list[str], str]:
 
 
 def machine() -> dict:
-    from edge_runtime.device_map import _cpu_name
+    from edge_runtime.device_map import cpu_name
 
-    return {"cpu": _cpu_name(), "python": platform.python_version(), "numpy": np.__version__}
+    return {"cpu": cpu_name(), "python": platform.python_version(), "numpy": np.__version__}
 
 
 def _progress(i: int, n: int, label: str) -> None:
@@ -203,8 +203,8 @@ def main(argv: list[str] | None = None) -> int:
 
     requested = list(WORKLOADS) if args.workload == "all" else [w.strip() for w in args.workload.split(",")]
     for w in requested:
-        if w in NOT_IN_BUILD:
-            print(f"profile: workload {w!r}: {NOT_IN_BUILD[w]}", file=sys.stderr)
+        if w in ELSEWHERE:
+            print(f"profile: workload {w!r} is not profiled here: {ELSEWHERE[w]}", file=sys.stderr)
             return 2
         if w not in WORKLOADS:
             print(f"profile: unknown workload {w!r}; available: {', '.join(WORKLOADS)}", file=sys.stderr)

@@ -28,8 +28,8 @@ import psutil
 
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
 from edge_runtime.run_log import RunLog
-from edge_runtime.runner import Run
 from edge_runtime.server.app import StatusServer, create_app
+from edge_runtime.session import Session
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     dmap = load_device_map(DEVICE_MAPS_DIR / "sim.yaml")
     log_dir = Path(tempfile.mkdtemp(prefix="soak-logs-"))
     run_log = RunLog(log_dir)
-    run = Run(dmap, episodes=10**9, realtime=True, seed=0, run_log=run_log)
+    run = Session(dmap, realtime=True, seed=0, run_log=run_log)
     run.describe_devices()
     server = StatusServer(create_app(run.tel, None, run.request_halt, run.request_resume), "127.0.0.1", 0)
     server.start()
@@ -62,13 +62,13 @@ def main(argv: list[str] | None = None) -> int:
 
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
-    from edge_runtime.runner import _release_heap
+    from edge_runtime.memory import release_heap
 
     between: list[tuple[float, int]] = []
     k = 0
     while not run.stop_event.is_set():
         run.run_episode(k)
-        _release_heap()
+        release_heap()
         between.append((time.monotonic() - t0, proc.memory_info().rss))
         k += 1
     stop.set()

@@ -5,8 +5,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless software rendering; before
 import numpy as np
 import pytest
 
-from profiling.barrier_bench import random_rotation  # noqa: F401  (shared with the benchmark)
-
 
 @pytest.fixture
 def rng():

@@ -37,7 +37,7 @@ def test_profile_missing_device_exits_2(capsys):
     assert profile_main(["--device", "npu"]) == 2
     assert profile_main(["--workload", "teleport"]) == 2
     assert profile_main(["--workload", "detector"]) == 2
-    assert "not in this build" in capsys.readouterr().err
+    assert "is not profiled here" in capsys.readouterr().err
 
 
 def test_profile_all_on_cpu_writes_json_markdown_and_plot(tmp_path, capsys):

@@ -30,7 +30,7 @@ from edge_runtime.perception.detector import Detection  # noqa: E402
 from edge_runtime.policy.pi05.config import ServingShape  # noqa: E402
 from edge_runtime.policy.pi05.export import export, random_model  # noqa: E402
 from edge_runtime.real_rig import Rig, arm_config, camera_config  # noqa: E402
-from edge_runtime.runner import Run  # noqa: E402
+from edge_runtime.session import Session  # noqa: E402
 from hardware.calibration.extrinsics import load_extrinsics, save_extrinsics  # noqa: E402
 from hardware.camera import Extrinsics  # noqa: E402
 from hardware.realsense.d455 import D455Camera, intrinsics_from_rs  # noqa: E402
@@ -61,7 +61,7 @@ def test_a_real_rig_episode_runs_perception_pi05_and_the_shield_on_the_emulated_
     start = {1: deg_to_raw(0), 2: deg_to_raw(-30), 3: deg_to_raw(40), 4: deg_to_raw(10), 5: 2000, 6: 2000}
     with FeetechEmulator(start=start) as emu:
         bench = _RigOnTheBench(tmp_path, emu)
-        run = Run(load_device_map(bench.path), episodes=1, realtime=True, seed=0, run_log=None)
+        run = Session(load_device_map(bench.path), realtime=True, seed=0, run_log=None)
         rig = bench.open_rig(run)
         arm = rig.arm
         since = len(emu.goals)

@@ -103,9 +103,9 @@ def test_ctrl_c_and_sigterm_stop_cleanly_with_summary(tmp_path, sig, code):
 
 def test_halt_holds_the_arm_until_resume():
     from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-    from edge_runtime.runner import Run
+    from edge_runtime.session import Session
 
-    run = Run(load_device_map(DEVICE_MAPS_DIR / "sim.yaml"), 2, False, 0, None)
+    run = Session(load_device_map(DEVICE_MAPS_DIR / "sim.yaml"), False, 0, None)
     from edge_runtime.scenes import make_episode
 
     horizon = make_episode(0, 2).horizon_steps  # run's episode 1 is key 2

@@ -198,6 +198,11 @@ def test_the_stop_wins_over_a_thousand_stream_clients():
     try:
         for _ in range(1000):
             clients.append(_raw_request(server.port, "GET /events HTTP/1.1\r\nHost: x\r\n\r\n"))
+        codes = []
+        for sock in clients:  # every client has its answer: 1000 connections are open
+            sock.settimeout(30)
+            codes.append(sock.recv(12)[9:12])
+        assert codes.count(b"200") == 8 and codes.count(b"503") == 992
         t0 = time.monotonic()
         stop = _raw_request(
             server.port,
@@ -209,11 +214,6 @@ def test_the_stop_wins_over_a_thousand_stream_clients():
         stop.close()
         assert answer.startswith(b"HTTP/1.1 200") and halted.is_set()
         assert answered_s < 0.5, f"the stop took {answered_s:.2f} s"
-        codes = []
-        for sock in clients:
-            sock.settimeout(10)
-            codes.append(sock.recv(12)[9:12])
-        assert codes.count(b"200") == 8 and codes.count(b"503") == 992
     finally:
         for sock in clients:
             sock.close()

@@ -1,8 +1,8 @@
 """Open-vocabulary detector interface: image + phrase -> scored boxes.
 
-Backends in this build: `SegmentationOracleDetector`, for the simulator only: boxes from the
-segmentation render of the hazard's geoms, labelled as oracle boxes so that no figure passes
-them off as a detector's. The Grounding DINO backend (OpenVINO) is not part of this build.
+Backends: Grounding DINO on OpenVINO (`grounding_dino.py`), and `SegmentationOracleDetector`, for
+the simulator only: boxes from the segmentation render of the hazard's geoms, labelled as oracle
+boxes so that no figure passes them off as a detector's.
 """
 
 from __future__ import annotations

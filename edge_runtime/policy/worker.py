@@ -49,10 +49,10 @@ def _call(policy: Callable, obs, step: int) -> ChunkResult:
 
 
 class PolicyWorker:
-    """One background thread; at most one request in flight."""
+    """One background thread; at most one request in flight. Each request names its policy, so
+    one worker (one thread for a whole run) serves every episode's policy in turn."""
 
-    def __init__(self, policy: Callable) -> None:
-        self.policy = policy
+    def __init__(self) -> None:
         self._requests: queue.Queue = queue.Queue(maxsize=1)
         self._results: queue.Queue = queue.Queue(maxsize=1)
         self._busy = False
@@ -64,18 +64,18 @@ class PolicyWorker:
             item = self._requests.get()
             if item is None:
                 return
-            obs, step = item
-            self._results.put(_call(self.policy, obs, step))
+            policy, obs, step = item
+            self._results.put(_call(policy, obs, step))
 
     @property
     def busy(self) -> bool:
         return self._busy
 
-    def request(self, obs: np.ndarray, step: int) -> bool:
+    def request(self, policy: Callable, obs: np.ndarray, step: int) -> bool:
         if self._busy:
             return False
         self._busy = True
-        self._requests.put((np.array(obs, dtype=float), step))
+        self._requests.put((policy, np.array(obs, dtype=float), step))
         return True
 
     def poll(self, wait: float = 0.0) -> ChunkResult | None:
@@ -109,9 +109,7 @@ class ChunkSchedule:
         self.prefetch = prefetch
         self.wait_late_s = wait_late_s
         self._owns_worker = worker is None
-        if background and worker is not None:
-            worker.policy = policy  # a long-lived worker (one thread per run) serves this episode
-        self.worker = (worker or PolicyWorker(policy)) if background else None
+        self.worker = (worker or PolicyWorker()) if background else None
         self.on_chunk = on_chunk
         self.current: ChunkResult | None = None
         self.late = False
@@ -133,7 +131,7 @@ class ChunkSchedule:
             if self.worker.busy:
                 self.worker.poll(self.wait_late_s)  # a stale one in flight: let it land, then drop it
             if not self.worker.busy:
-                self.worker.request(obs, step - 1)
+                self.worker.request(self.policy, obs, step - 1)
 
     def _remaining(self, step: int) -> int:
         if self.current is None:
@@ -150,7 +148,7 @@ class ChunkSchedule:
             if done is not None:
                 self._accept(done)
             if self._remaining(step) <= self.prefetch and not self.worker.busy:
-                self.worker.request(obs, step - 1)
+                self.worker.request(self.policy, obs, step - 1)
                 if self.wait_late_s > 0:  # off the clock: the chunk lands at this step, every time
                     done = self.worker.poll(self.wait_late_s)
                     if done is not None:
@@ -169,7 +167,7 @@ class ChunkSchedule:
         """Before the loop starts: wait for the first chunk (an episode has no command to hold yet)."""
         if self.worker is None:
             return self.target(step, obs) is not None
-        self.worker.request(obs, step - 1)
+        self.worker.request(self.policy, obs, step - 1)
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
             done = self.worker.poll()

@@ -105,14 +105,36 @@ class StreamSlots:
     def __init__(self, capacity: int) -> None:
         self.capacity, self.open = capacity, 0
 
+    @property
+    def full(self) -> bool:
+        return self.open >= self.capacity
+
     def take(self) -> bool:
-        if self.open >= self.capacity:
+        if self.full:
             return False
         self.open += 1
         return True
 
     def release(self) -> None:
         self.open -= 1
+
+
+class StreamGate:
+    """ASGI middleware: a stream request past the cap gets its 503 here, before routing, request
+    models and exception handlers, so a crowd of them costs the server as little as possible."""
+
+    BODY = b'{"detail":"event streams are at their cap (server.max_streams)"}'
+
+    def __init__(self, app, slots: StreamSlots) -> None:
+        self.app, self.slots = app, slots
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] == "http" and scope["path"] == "/events" and self.slots.full:
+            headers = [(b"content-type", b"application/json"), (b"retry-after", b"5")]
+            await send({"type": "http.response.start", "status": 503, "headers": headers})
+            await send({"type": "http.response.body", "body": self.BODY})
+            return
+        await self.app(scope, receive, send)
 
 
 class _CountedStream(StreamingResponse):
@@ -163,6 +185,7 @@ def create_app(
     metrics_text = SharedSnapshot(lambda: prometheus_text(tel), interval / 2)
     slots = StreamSlots(max_streams)
     app.state.stream_slots = slots
+    app.add_middleware(StreamGate, slots=slots)
     app.state.status_snapshot = status_text
 
     def _authorize(authorization: str | None) -> None:

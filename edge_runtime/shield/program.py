@@ -37,6 +37,11 @@ class _Discard(io.TextIOBase):
 _DISCARD = _Discard()
 
 
+def quiet_stdout() -> contextlib.AbstractContextManager:
+    """Python-level stdout discarded (OSQP prints through it), without allocating per call."""
+    return contextlib.redirect_stdout(_DISCARD)
+
+
 @dataclass
 class BarrierRow:
     """One constraint row a_u . u + a_z . zdot + bias >= 0, with bias = alpha h (+ hazard term)."""
@@ -107,6 +112,11 @@ class BarrierProgram:
         rows_idx = np.arange(n_rows)[:, None]
         self._a_z_index = (rows_idx, n_u + 3 * rows_idx + np.arange(3)[None, :])
         self._osqp = None
+
+    @property
+    def row_z_rates(self) -> np.ndarray:
+        """The loaded rows' z-rate coefficients (P, 3): each row's own block of A."""
+        return self.A[self._a_z_index]
 
     def load(
         self, u_nom: np.ndarray, zdot_nom: np.ndarray, a_u: np.ndarray, a_z: np.ndarray, bias: np.ndarray
@@ -190,7 +200,7 @@ class BarrierProgram:
         order = np.lexsort((rows, cols))  # CSC order: by column, then row
         self._osqp_rows, self._osqp_cols = rows[order], cols[order]
         solver = osqp.OSQP()
-        with contextlib.redirect_stdout(_DISCARD):
+        with quiet_stdout():
             solver.setup(
                 P=sparse.diags(self.hdiag, format="csc"),
                 q=-self.hdiag * self.target,
@@ -220,7 +230,7 @@ class BarrierProgram:
         self._a_full[: self.n_rows] = self.A
         lo, hi = self._osqp_bounds(self.lower), self._osqp_bounds(self.upper)
         # OSQP prints "Polishing not needed" through Python's sys.stdout: keep it off the loop's.
-        with contextlib.redirect_stdout(_DISCARD):
+        with quiet_stdout():
             self._osqp.update(
                 q=-self.hdiag * self.target,
                 Ax=self._a_full[self._osqp_rows, self._osqp_cols],

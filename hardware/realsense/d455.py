@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from hardware.calibration.extrinsics import ExtrinsicsError, load_extrinsics
-from hardware.camera import CameraStopped, Extrinsics, Intrinsics, RGBDFrame
+from hardware.camera import CameraStopped, Extrinsics, Intrinsics, RGBDCamera, RGBDFrame
 
 
 class CameraUnavailable(RuntimeError):
@@ -87,7 +87,7 @@ class StaleFramePolicy:
         return self.last
 
 
-class D455Camera:
+class D455Camera(RGBDCamera):
     """lerobot-shaped camera: connect, read, disconnect; a context manager."""
 
     def __init__(self, config: D455Config) -> None:
@@ -100,13 +100,6 @@ class D455Camera:
         self._pipeline = None
         self._wait = None  # (timeout_ms) -> (ok, frameset): the pipeline's, or any frame source
         self._align = None
-
-    def __enter__(self) -> D455Camera:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.disconnect()
 
     def connect(self, require_extrinsics: bool = True) -> None:
         """Open the streams; `require_extrinsics=False` is for calibrating them."""

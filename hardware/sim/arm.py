@@ -6,12 +6,12 @@ import math
 
 import numpy as np
 
-from hardware.arm import ARM_KEYS, GRIPPER_KEY
+from hardware.arm import ARM_KEYS, GRIPPER_KEY, Arm
 
 from .world import SimWorld
 
 
-class SimSO101Arm:
+class SimSO101Arm(Arm):
     """Each `send_action` holds the targets for one control period `dt` of sim time."""
 
     name = "sim-so101"
@@ -34,13 +34,6 @@ class SimSO101Arm:
 
     def disconnect(self) -> None:
         self._connected = False
-
-    def __enter__(self) -> SimSO101Arm:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.disconnect()
 
     def _require(self) -> None:
         if not self._connected:

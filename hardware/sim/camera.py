@@ -11,14 +11,14 @@ import math
 import mujoco
 import numpy as np
 
-from hardware.camera import Extrinsics, Intrinsics, RGBDFrame
+from hardware.camera import Extrinsics, Intrinsics, RGBDCamera, RGBDFrame
 
 from .world import SimWorld
 
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0])  # MuJoCo cameras look along -z with y up
 
 
-class SimRGBDCamera:
+class SimRGBDCamera(RGBDCamera):
     def __init__(self, world: SimWorld, camera: str = "external") -> None:
         self.world = world
         self.camera = camera
@@ -44,13 +44,6 @@ class SimRGBDCamera:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-
-    def __enter__(self) -> SimRGBDCamera:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.disconnect()
 
     def extrinsics(self) -> Extrinsics:
         d = self.world.data
@@ -89,7 +82,7 @@ class SimRGBDCamera:
         return self._render(segmentation=True)[..., 0].copy()
 
 
-class StreamingSimCamera:
+class StreamingSimCamera(RGBDCamera):
     """A simulated camera with its own frame rate, like a real one: a thread renders the latest
     published sim state into frames while the control loop steps physics. The loop calls
     `publish()` after each step and `read()` returns the newest frame (it never waits on a render,

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hardware.arm import ARM_KEYS, GRIPPER_KEY
+from hardware.arm import ARM_KEYS, GRIPPER_KEY, Arm
 from hardware.descriptions import SO101_ARM_JOINTS, SO101_GRIPPER_JOINT, so101_mjcf
 
 from .safety import ArmFault, CommandGuard, CommWatchdog
@@ -104,7 +104,7 @@ def model_limits_deg(margin: float) -> tuple[np.ndarray, np.ndarray]:
     return np.degrees(rng[:, 0]) + margin, np.degrees(rng[:, 1]) - margin
 
 
-class SO101Arm:
+class SO101Arm(Arm):
     """lerobot-shaped arm: connect, get_observation, send_action, disconnect; a context manager."""
 
     name = "so101"
@@ -129,13 +129,6 @@ class SO101Arm:
     @property
     def is_connected(self) -> bool:
         return self.bus is not None
-
-    def __enter__(self) -> SO101Arm:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.disconnect()
 
     def connect(self, torque: bool = True) -> None:
         """Open the bus and take control; `torque=False` only reads (calibration by hand)."""

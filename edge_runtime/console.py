@@ -1,0 +1,86 @@
+"""What `edge-runtime run` prints: the live status line, one line per episode, the summary."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .telemetry import Telemetry
+
+if TYPE_CHECKING:
+    from .session import Session
+
+
+def status_line(tel: Telemetry, ep: int, total: int) -> str:
+    s = tel.snapshot()
+    b = s["latency"].get("barrier", {})
+    c = s["counters"]
+    h = s["hazard"].get("min_h_m")
+    hmm = f"{1e3 * h:6.1f} mm" if h is not None and np.isfinite(h) else "   -   "
+    nan = float("nan")
+    return (
+        f"[{s['state']}] episode {ep}/{total} step {c['steps']:6d} | barrier p50 {b.get('p50_ms', nan):.3f}"
+        f" p99 {b.get('p99_ms', nan):.3f} ms | jitter p99 {s['jitter']['p99_ms']:.2f} ms"
+        f" | interventions {c['interventions']} holds {c['holds']} | min h {hmm}"
+    )
+
+
+def episode_lines(summaries: list[dict]) -> list[str]:
+    """One line per simulated episode, with the benchmark's metric definitions."""
+    if not summaries or "condition" not in summaries[0]:
+        return []
+    lines = [
+        f"  {'ep':>3s} {'condition':11s} {'scene':9s} {'placement':9s} {'approach':9s} "
+        f"{'collision':9s} {'success':7s} {'t (s)':>6s} {'stalled':7s} {'recoveries':>10s}"
+    ]
+    for e in summaries:
+        t = e.get("time_to_success_s")
+        lines.append(
+            f"  {e['episode']:3d} {e['condition']:11s} {e['scene']['type']:9s} {e['scene']['placement']:9s} "
+            f"{e['scene']['approach']:9s} {'yes' if e['collision'] else 'no':9s} "
+            f"{'yes' if e['success'] else 'no':7s} {'-' if t is None else f'{t:.2f}':>6s} "
+            f"{'yes' if e['stalled'] else 'no':7s} {e['recoveries']:10d}"
+        )
+    return lines
+
+
+def summary_doc(run: Session, energy: dict) -> dict:
+    """What `--summary-json` writes: every episode and the per-workload latencies."""
+    s = run.tel.snapshot()
+    return {
+        "device_map": str(run.dmap.path),
+        "seed": run.seed,
+        "realtime": run.realtime,
+        "episodes": run.summaries,
+        "counters": s["counters"],
+        "latency": s["latency"],
+        "jitter": s["jitter"],
+        "energy": energy,
+    }
+
+
+def summary_text(run: Session, energy: dict) -> str:
+    s = run.tel.snapshot()
+    c = s["counters"]
+    lines = [
+        *episode_lines(run.summaries),
+        f"episodes {c['episodes']} | collisions {c['collisions']} | contacts {c['contacts']} | "
+        f"successes {c['successes']} | interventions {c['interventions']} of {c['steps']} steps | "
+        f"holds {c['holds']} | infeasible {c['infeasible']} | overruns {c['overruns']} | "
+        f"late chunks {c['chunks_late']} | recoveries {c['recoveries']}",
+        f"loop jitter p50 {s['jitter']['p50_ms']:.2f} ms, p99 {s['jitter']['p99_ms']:.2f} ms",
+    ]
+    for name, lat in sorted(s["latency"].items()):
+        lines.append(
+            f"  {name:8s} p50 {lat['p50_ms']:8.3f} ms  p99 {lat['p99_ms']:8.3f} ms  ({lat['count']} calls)"
+        )
+    if energy.get("available"):
+        lines.append(
+            f"energy: {energy['energy_j']:.1f} J above the {energy['idle_w']:.1f} W idle floor "
+            f"over {energy['seconds']:.1f} s"
+        )
+    else:
+        lines.append(f"energy: unavailable ({energy['reason']})")
+    lines.append(f"resident memory {s['memory']['rss_bytes'] / 2**20:.1f} MiB")
+    return "\n".join(lines)

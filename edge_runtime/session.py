@@ -1,0 +1,234 @@
+"""A run's state, shared by its episodes: the shield, the policy thread, the telemetry, the models
+built once (namer, detector, pi0.5), halt and resume. The simulated driver (`episode.SimEpisodeDriver`)
+and the real rig's (`episode.run_real_episode`) both work from a `Session`.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from hardware.sim.motion import CONDITIONS
+
+from .device_map import DeviceMap, available_devices, resolve
+from .episode import SimEpisodeDriver, deployed_config
+from .memory import limit_arenas, release_heap
+from .policy.worker import PolicyWorker
+from .run_log import RunLog
+from .scenes import INITS_PER_SCENE, make_episode
+from .scheduler import ControlLoop
+from .shield import Shield
+from .telemetry import Telemetry
+
+IMPLEMENTED = {"barrier", "policy", "flow", "detector", "namer"}
+
+
+class HardwareUnavailable(RuntimeError):
+    """A backend named in the device map cannot be used on this machine."""
+
+
+def is_real_rig(dmap: DeviceMap) -> bool:
+    return dmap.arm.backend != "sim" or dmap.camera.backend != "sim"
+
+
+class Session:
+    def __init__(self, dmap: DeviceMap, realtime: bool, seed: int, run_log: RunLog | None) -> None:
+        self.dmap = dmap
+        self.realtime = realtime
+        self.seed = seed
+        self.run_log = run_log if run_log is not None and run_log.enabled else None
+        self.tel = Telemetry()
+        self.stop_event = threading.Event()
+        self.halted = False
+        self._driver: SimEpisodeDriver | None = None
+        self._rig_loop: ControlLoop | None = None
+        self.summaries: list[dict] = []
+        self.shield = Shield.for_so101(dmap.shield)  # one model for the whole run; z is reset per episode
+        self.worker = PolicyWorker()  # one policy thread for the whole run
+        self.pi05 = None  # Pi05Runtime when the device map's policy is pi0.5 (compiled once per run)
+        self._namer = None
+        self._detector = None
+        limit_arenas()
+
+    def namer(self):
+        """The hazard namer, built once per run (a VLM takes seconds to compile)."""
+        from .perception.namer import ConfiguredNamer, VlmNamer
+
+        if self._namer is None:
+            w = self.dmap.workloads
+            opts = w["namer"].options if "namer" in w else {}
+            if opts.get("model_dir"):
+                self._namer = VlmNamer(opts["model_dir"], w["namer"].device, opts.get("candidates"))
+            else:
+                self._namer = ConfiguredNamer(opts.get("phrase", "hazard"), opts.get("candidates"))
+        return self._namer
+
+    def model_detector(self):
+        """Grounding DINO when the device map names an export (built once per run), else None."""
+        from .perception.grounding_dino import GroundingDinoDetector
+
+        w = self.dmap.workloads
+        opts = w["detector"].options if "detector" in w else {}
+        if self._detector is None and opts.get("model_dir"):
+            self._detector = GroundingDinoDetector(opts["model_dir"], w["detector"].device)
+        return self._detector
+
+    def load_policy(self) -> None:
+        """Compile pi0.5 when the device map asks for it; HardwareUnavailable says what is missing."""
+        opts = self.dmap.workloads["policy"].options
+        kind = opts.get("kind", "scripted")
+        if kind == "scripted":
+            return
+        if kind != "pi05":
+            raise HardwareUnavailable(
+                f"{self.dmap.path}: workloads.policy.options.kind {kind!r} (scripted, pi05)"
+            )
+        for key in ("export", "task"):
+            if not opts.get(key):
+                raise HardwareUnavailable(
+                    f"{self.dmap.path}: workloads.policy.options.{key} is required for pi05"
+                )
+        from .policy.pi05.runtime import Pi05Runtime, Pi05RuntimeError
+
+        devices, _ = available_devices()
+        device = resolve(self.dmap, devices)["policy"].device
+        try:
+            self.pi05 = Pi05Runtime(
+                Path(opts["export"]),
+                device=device,
+                steps=int(opts.get("steps", 5)),
+                cache_dir=opts.get("cache_dir"),
+            )
+        except (Pi05RuntimeError, OSError, ValueError) as exc:
+            raise HardwareUnavailable(f"pi0.5 policy: {exc}") from None
+
+    # control endpoints: stop halts the arm (it holds its last safe command) until resume
+    def request_halt(self) -> None:
+        self.halted = True
+        if self.loop is not None:
+            self.loop.paused = True
+        self.tel.set(state="halted")
+
+    def request_resume(self) -> None:
+        self.halted = False
+        if self.loop is not None:
+            self.loop.paused = False
+        self.tel.set(state="running")
+
+    def request_exit(self) -> None:
+        """End the run after the current step (Ctrl-C, a soak's deadline)."""
+        self.stop_event.set()
+        if self.loop is not None:
+            self.loop.stop_requested = True
+        self.tel.set(state="stopping")
+
+    def describe_devices(self) -> list[str]:
+        devices, why = available_devices()
+        resolved = resolve(self.dmap, devices)
+        table, lines = {}, []
+        for name, r in resolved.items():
+            note = r.note or self._backend_note(name)
+            table[name] = {
+                "requested": r.requested,
+                "device": r.device,
+                "full_name": r.full_name,
+                "note": note,
+            }
+            target = f"{r.device} ({r.full_name})" if r.device else "unavailable"
+            lines.append(f"  {name:9s} -> {target}{'  [' + note + ']' if note else ''}")
+        if why:
+            lines.append(f"  ({why})")
+        self.tel.set(devices=table)
+        unresolved = [n for n, r in resolved.items() if r.device is None and n in IMPLEMENTED]
+        if unresolved:
+            raise HardwareUnavailable(
+                "no device for " + ", ".join(f"{n} ({resolved[n].note})" for n in unresolved)
+            )
+        return lines
+
+    def _backend_note(self, name: str) -> str:
+        opts = self.dmap.workloads[name].options if name in self.dmap.workloads else {}
+        if name == "detector":
+            return (
+                "Grounding DINO (OpenVINO)"
+                if opts.get("model_dir")
+                else "oracle boxes from the simulator's segmentation"
+            )
+        if name == "namer":
+            return (
+                "VLM (OpenVINO GenAI)"
+                if opts.get("model_dir")
+                else f"configured phrase {opts.get('phrase', 'hazard')!r}"
+            )
+        if name == "policy":
+            if opts.get("kind") == "pi05":
+                return f"pi0.5 on OpenVINO ({opts.get('export')}, {opts.get('steps', 5)} flow steps)"
+            return "scripted waypoint policy"
+        if name == "flow":
+            return "sparse LK on the external camera"
+        return ""
+
+    def _episode_policy(self, ep, camera):
+        """pi0.5 for the driver's episodes (only used when the device map asks for it)."""
+        from .policy.pi05.joint_policy import Pi05JointPolicy
+
+        opts = self.dmap.workloads["policy"].options
+        latest = {"rgb": camera.read().color if camera is not None else None}
+
+        def images() -> list[np.ndarray]:
+            if latest["rgb"] is None:
+                raise RuntimeError("no camera frame for pi0.5 (reset perception failed)")
+            if camera is not None and hasattr(camera, "publish"):
+                latest["rgb"] = camera.read().color  # the streaming camera is read off the loop thread
+            return [latest["rgb"]]
+
+        kin = self.shield.kin
+        return Pi05JointPolicy(self.pi05, opts["task"], images, (kin.lower, kin.upper))
+
+    @property
+    def driver(self) -> SimEpisodeDriver:
+        if self._driver is None:
+            self._driver = SimEpisodeDriver(
+                self.dmap,
+                self.tel,
+                realtime=self.realtime,
+                worker=self.worker,
+                namer=self.namer(),
+                detector=self.model_detector(),
+                policy_factory=self._episode_policy if self.pi05 is not None else None,
+                shield=self.shield,
+            )
+        return self._driver
+
+    @property
+    def loop(self) -> ControlLoop | None:
+        return self._driver.loop if self._driver is not None else self._rig_loop
+
+    def attach_loop(self, loop: ControlLoop) -> None:
+        """The real rig's episode loop, so that halt, resume and exit reach it."""
+        self._rig_loop = loop
+        loop.paused = self.halted
+
+    def run_episode(self, index: int) -> dict:
+        """Episode `index`: a new scene every episode, the six conditions in turn."""
+        release_heap()  # the previous episode's world is gone by now
+        ep = make_episode(self.seed, index * INITS_PER_SCENE)
+        condition = CONDITIONS[index % len(CONDITIONS)]
+        driver = self.driver
+        driver.halted = self.halted
+        self.tel.set(state="halted" if self.halted else "running")
+        self.tel.set(episode={**ep.describe(), "index": index, "condition": condition})
+        outcome = driver.run(ep, condition, deployed_config(self.dmap), keep_log=self.run_log is not None)
+        summary = {"episode": index, **outcome.to_dict()}
+        self.tel.count("episodes")
+        self.tel.count("collisions", int(outcome.collision))
+        self.tel.count("contacts", int(outcome.contact))
+        self.tel.count("successes", int(outcome.success))
+        if self.run_log is not None:  # after the episode, off the control path
+            self.run_log.write_episode(index, {**summary, **outcome.log})
+        self.summaries.append(summary)
+        if outcome.interrupted:
+            raise KeyboardInterrupt
+        return summary
