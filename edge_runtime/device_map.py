@@ -119,6 +119,15 @@ OPTIONS = {
     "barrier": NoOptions,
     "flow": NoOptions,
 }
+# What each workload's cadence can be: the runtime runs the barrier every step, the policy per
+# chunk, the detector and namer at reset, and the flow tracker every step or every N steps.
+CADENCES = {
+    "barrier": ("step",),
+    "policy": ("chunk",),
+    "detector": ("reset",),
+    "namer": ("reset",),
+    "flow": ("step", "stride"),
+}
 PATH_OPTIONS = {"model_dir": "model directory", "export": "export directory", "cache_dir": None}
 
 
@@ -144,7 +153,7 @@ class WorkloadSpec:
     device: str
     cadence: Cadence
     fallback: tuple[str, ...] = ()
-    options: dict = field(default_factory=dict)  # the workload's options model, dumped
+    options: _Section = field(default_factory=lambda: NoOptions())  # the workload's options model
 
 
 @dataclass(frozen=True)
@@ -159,6 +168,20 @@ class DeviceMap:
     server: ServerSection
     recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
     uncertainty: UncertaintyConfig = field(default_factory=lambda: UncertaintyConfig(enabled=False))
+
+    @property
+    def policy_options(self) -> PolicyOptions:
+        return self.workloads["policy"].options
+
+    @property
+    def detector_options(self) -> DetectorOptions:
+        w = self.workloads.get("detector")
+        return w.options if w is not None else DetectorOptions()
+
+    @property
+    def namer_options(self) -> NamerOptions:
+        w = self.workloads.get("namer")
+        return w.options if w is not None else NamerOptions()
 
     @property
     def flow_stride(self) -> int:
@@ -217,16 +240,21 @@ def _workload(path: Path, name: str, raw, check_models: bool) -> WorkloadSpec:
     if name not in WORKLOADS:
         _fail(path, key, raw, f"unknown workload; known: {WORKLOADS}")
     spec = _section(path, WorkloadSection, key, raw)
-    opts = _section(path, OPTIONS[name], f"{key}.options", spec.options).model_dump(exclude_none=True)
+    opts = _section(path, OPTIONS[name], f"{key}.options", spec.options)
     for opt, what in PATH_OPTIONS.items():
-        if opt in opts:
-            opts[opt] = _resolve(path, opts[opt])
-            if check_models and what is not None and not Path(opts[opt]).is_dir():
-                _fail(path, f"{key}.options.{opt}", opts[opt], f"no such {what}")
+        value = getattr(opts, opt, None)
+        if value is not None:
+            opts = opts.model_copy(update={opt: _resolve(path, value)})
+            if check_models and what is not None and not Path(getattr(opts, opt)).is_dir():
+                _fail(path, f"{key}.options.{opt}", getattr(opts, opt), f"no such {what}")
+    cadence = _cadence(path, f"{key}.cadence", spec.cadence)
+    if cadence.kind not in CADENCES[name]:
+        allowed = " or ".join("'stride N'" if c == "stride" else c for c in CADENCES[name])
+        _fail(path, f"{key}.cadence", spec.cadence, f"the {name} runs at {allowed}")
     return WorkloadSpec(
         name,
         spec.device.upper(),
-        _cadence(path, f"{key}.cadence", spec.cadence),
+        cadence,
         tuple(d.upper() for d in spec.fallback),
         opts,
     )
@@ -270,13 +298,6 @@ def load_device_map(path: str | os.PathLike, check_models: bool = True) -> Devic
             path, "workloads", raw, f"a mapping with at least {' and '.join(REQUIRED_WORKLOADS)} is required"
         )
     workloads = {name: _workload(path, name, spec, check_models) for name, spec in raw.items()}
-    if workloads["barrier"].cadence.kind != "step":
-        _fail(
-            path,
-            "workloads.barrier.cadence",
-            str(workloads["barrier"].cadence),
-            "the barrier runs every step",
-        )
 
     shield_raw = doc.get("shield") or {}
     if not isinstance(shield_raw, dict):

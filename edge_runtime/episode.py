@@ -214,7 +214,7 @@ class SimEpisodeDriver:
         from .perception.fit import fit_hazard
         from .perception.flow import FlowTracker
 
-        opts = self.dmap.workloads["namer"].options if "namer" in self.dmap.workloads else {}
+        instruction = self.dmap.namer_options.instruction or "move past the object"
         reset_cam = SimRGBDCamera(world)
         reset_cam.connect()
         try:
@@ -222,7 +222,7 @@ class SimEpisodeDriver:
             phrase = "hazard"
             if self.namer is not None:
                 t0 = time.perf_counter()
-                phrase = self.namer.name_hazard(opts.get("instruction", "move past the object"), frame.color)
+                phrase = self.namer.name_hazard(instruction, frame.color)
                 self.tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
             detector = self.detector
             if detector is None:
@@ -298,7 +298,7 @@ class SimEpisodeDriver:
         policy = (
             self.policy_factory(ep, perception.camera if perception else None)
             if self.policy_factory is not None
-            else WaypointPolicy(ep.q_goal, dt=self.dmap.period, chunk=int(self._policy_opt("chunk", 10)))
+            else WaypointPolicy(ep.q_goal, dt=self.dmap.period, chunk=self.dmap.policy_options.chunk)
         )
 
         def no_estimate():
@@ -389,9 +389,6 @@ class SimEpisodeDriver:
         )
         return outcome
 
-    def _policy_opt(self, key: str, default):
-        return self.dmap.workloads["policy"].options.get(key, default)
-
 
 def make_recovery(dmap: DeviceMap, shield: Shield | None) -> StallRecovery:
     rc = dmap.recovery if dmap.recovery.enabled else RecoveryConfig(enabled=True)
@@ -412,13 +409,11 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     from .policy.pi05.joint_policy import Pi05JointPolicy
 
     dmap, tel = run.dmap, run.tel
-    w = dmap.workloads
-    task = w["policy"].options["task"]
-    namer_opts = w["namer"].options if "namer" in w else {}
+    task = dmap.policy_options.task
     frame = rig.camera.read()
     namer = run.namer()
     t0 = time.perf_counter()
-    phrase = namer.name_hazard(namer_opts.get("instruction", task), frame.color)
+    phrase = namer.name_hazard(dmap.namer_options.instruction or task, frame.color)
     tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
     t0 = time.perf_counter()
     det = select(rig.detector.detect(frame.color, phrase))

@@ -89,8 +89,7 @@ def open_rig(run) -> Rig:
             rig.wrist = wrist
         except ColorCameraUnavailable as exc:
             problems.append(str(exc))
-    det = dmap.workloads.get("detector")
-    if det is None or not det.options.get("model_dir"):
+    if dmap.detector_options.model_dir is None:
         problems.append(
             "detector: the real rig needs workloads.detector.options.model_dir (a Grounding DINO export)"
         )
@@ -99,7 +98,7 @@ def open_rig(run) -> Rig:
             rig.detector = run.model_detector()
         except DetectorUnavailable as exc:
             problems.append(str(exc))
-    if dmap.workloads["policy"].options.get("kind", "scripted") != "pi05":
+    if dmap.policy_options.kind != "pi05":
         problems.append(
             "policy: the scripted policy only runs in simulation; set workloads.policy.options.kind: pi05"
         )

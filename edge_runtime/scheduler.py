@@ -44,10 +44,17 @@ class LoopConfig:
 
 @dataclass
 class StepOutcome:
+    """What one step did: the target sent and what telemetry records of it."""
+
     target: np.ndarray
     held: bool
     active: bool = False  # a barrier row was active
     recovering: bool = False
+    barrier_ms: float = math.nan
+    min_h: float = math.nan
+    hazard_center: tuple | np.ndarray = (math.nan,) * 3
+    corrected: bool = False
+    radius: float = 0.0
 
 
 class ControlLoop:
@@ -98,7 +105,6 @@ class ControlLoop:
         self.periods_ms: list[float] = []
         self.steps_done = 0
         self.last_result: ShieldResult | None = None
-        self._last: tuple = (math.nan, math.nan, (math.nan,) * 3, False, 0.0)
 
     @property
     def hazard(self) -> Ellipsoid | None:
@@ -242,9 +248,17 @@ class ControlLoop:
                 rec.start(q, np.asarray(nominal, dtype=float), est.ellipsoid.center, radius, est.velocity)
                 tel.count("recoveries")
                 tel.event("recovery", "barrier", f"stalled at step {step}; detour via the tuck pose")
-        center = est.ellipsoid.center if est is not None else (math.nan,) * 3
-        self._last = (barrier_ms, min_h, center, corrected, 0.0 if est is None else est.radius)
-        return StepOutcome(self.last_safe, held, active, recovering)
+        return StepOutcome(
+            self.last_safe,
+            held,
+            active,
+            recovering,
+            barrier_ms,
+            min_h,
+            est.ellipsoid.center if est is not None else (math.nan,) * 3,
+            corrected,
+            0.0 if est is None else est.radius,
+        )
 
     def run(self, steps: int, on_step: Callable[[int, StepOutcome], None] | None = None) -> None:
         """Run `steps` paced steps (or as fast as possible when not realtime)."""
@@ -281,8 +295,8 @@ class ControlLoop:
                 tel.event(
                     "overrun", "loop", f"step {k} ended {1e3 * (self.clock() - due):.1f} ms after it was due"
                 )
-            barrier_ms, min_h, center, corrected, radius = self._last
-            tel.step(jitter_ms, barrier_ms, min_h, center, corrected, radius)
+            o = outcome
+            tel.step(jitter_ms, o.barrier_ms, o.min_h, o.hazard_center, o.corrected, o.radius)
             self.steps_done = k + 1
             if on_step is not None:
                 on_step(k, outcome)

@@ -58,11 +58,11 @@ class Session:
 
         if self._namer is None:
             w = self.dmap.workloads
-            opts = w["namer"].options if "namer" in w else {}
-            if opts.get("model_dir"):
-                self._namer = VlmNamer(opts["model_dir"], w["namer"].device, opts.get("candidates"))
+            opts = self.dmap.namer_options
+            if opts.model_dir:
+                self._namer = VlmNamer(opts.model_dir, w["namer"].device, opts.candidates)
             else:
-                self._namer = ConfiguredNamer(opts.get("phrase", "hazard"), opts.get("candidates"))
+                self._namer = ConfiguredNamer(opts.phrase, opts.candidates)
         return self._namer
 
     def model_detector(self):
@@ -70,23 +70,18 @@ class Session:
         from .perception.grounding_dino import GroundingDinoDetector
 
         w = self.dmap.workloads
-        opts = w["detector"].options if "detector" in w else {}
-        if self._detector is None and opts.get("model_dir"):
-            self._detector = GroundingDinoDetector(opts["model_dir"], w["detector"].device)
+        model_dir = self.dmap.detector_options.model_dir
+        if self._detector is None and model_dir:
+            self._detector = GroundingDinoDetector(model_dir, w["detector"].device)
         return self._detector
 
     def load_policy(self) -> None:
         """Compile pi0.5 when the device map asks for it; HardwareUnavailable says what is missing."""
-        opts = self.dmap.workloads["policy"].options
-        kind = opts.get("kind", "scripted")
-        if kind == "scripted":
+        opts = self.dmap.policy_options
+        if opts.kind == "scripted":
             return
-        if kind != "pi05":
-            raise HardwareUnavailable(
-                f"{self.dmap.path}: workloads.policy.options.kind {kind!r} (scripted, pi05)"
-            )
         for key in ("export", "task"):
-            if not opts.get(key):
+            if getattr(opts, key) is None:
                 raise HardwareUnavailable(
                     f"{self.dmap.path}: workloads.policy.options.{key} is required for pi05"
                 )
@@ -96,10 +91,10 @@ class Session:
         device = resolve(self.dmap, devices)["policy"].device
         try:
             self.pi05 = Pi05Runtime(
-                Path(opts["export"]),
+                Path(opts.export),
                 device=device,
-                steps=int(opts.get("steps", 5)),
-                cache_dir=opts.get("cache_dir"),
+                steps=opts.steps,
+                cache_dir=opts.cache_dir,
             )
         except (Pi05RuntimeError, OSError, ValueError) as exc:
             raise HardwareUnavailable(f"pi0.5 policy: {exc}") from None
@@ -149,22 +144,20 @@ class Session:
         return lines
 
     def _backend_note(self, name: str) -> str:
-        opts = self.dmap.workloads[name].options if name in self.dmap.workloads else {}
+        dmap = self.dmap
         if name == "detector":
             return (
                 "Grounding DINO (OpenVINO)"
-                if opts.get("model_dir")
+                if dmap.detector_options.model_dir
                 else "oracle boxes from the simulator's segmentation"
             )
         if name == "namer":
-            return (
-                "VLM (OpenVINO GenAI)"
-                if opts.get("model_dir")
-                else f"configured phrase {opts.get('phrase', 'hazard')!r}"
-            )
+            namer = dmap.namer_options
+            return "VLM (OpenVINO GenAI)" if namer.model_dir else f"configured phrase {namer.phrase!r}"
         if name == "policy":
-            if opts.get("kind") == "pi05":
-                return f"pi0.5 on OpenVINO ({opts.get('export')}, {opts.get('steps', 5)} flow steps)"
+            policy = dmap.policy_options
+            if policy.kind == "pi05":
+                return f"pi0.5 on OpenVINO ({policy.export}, {policy.steps} flow steps)"
             return "scripted waypoint policy"
         if name == "flow":
             return "sparse LK on the external camera"
@@ -174,7 +167,7 @@ class Session:
         """pi0.5 for the driver's episodes (only used when the device map asks for it)."""
         from .policy.pi05.joint_policy import Pi05JointPolicy
 
-        opts = self.dmap.workloads["policy"].options
+        task = self.dmap.policy_options.task
         latest = {"rgb": camera.read().color if camera is not None else None}
 
         def images() -> list[np.ndarray]:
@@ -185,7 +178,7 @@ class Session:
             return [latest["rgb"]]
 
         kin = self.shield.kin
-        return Pi05JointPolicy(self.pi05, opts["task"], images, (kin.lower, kin.upper))
+        return Pi05JointPolicy(self.pi05, task, images, (kin.lower, kin.upper))
 
     @property
     def driver(self) -> SimEpisodeDriver:

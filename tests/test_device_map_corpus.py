@@ -82,8 +82,13 @@ CORPUS: dict[str, tuple[bytes | str, str]] = {
     "no cadence": (edit("{device: CPU, cadence: step}", "{device: CPU}"), "workloads.barrier.cadence"),
     "barrier per chunk": (
         edit("device: CPU, cadence: step", "device: CPU, cadence: chunk"),
-        "runs every step",
+        "the barrier runs at step",
     ),
+    "detector per step": (
+        edit("{device: CPU, cadence: reset}", "{device: CPU, cadence: step}"),
+        "the detector runs at reset",
+    ),
+    "policy at reset": (edit("cadence: chunk", "cadence: reset"), "the policy runs at chunk"),
     "stride 0": (edit("cadence: stride 5", "cadence: stride 0"), "workloads.flow.cadence"),
     "stride 1e9": (edit("cadence: stride 5", "cadence: stride 1000000000"), "workloads.flow.cadence"),
     "cadence: sometimes": (edit("cadence: stride 5", "cadence: sometimes"), "workloads.flow.cadence"),
@@ -179,4 +184,4 @@ def test_every_malformed_map_is_one_line_and_exit_2(tmp_path, capsys, name):
 
 
 def test_the_corpus_is_large():
-    assert len(CORPUS) >= 74
+    assert len(CORPUS) >= 82

@@ -99,12 +99,9 @@ class ArmKinematics:
             raise ValueError(f"body {name!r} not found in the MuJoCo model")
         return bid
 
-    def update(self, q: np.ndarray, extra: dict[int, float] | None = None) -> None:
-        """Set the commanded joints (and optionally other qpos addresses) and run FK."""
+    def update(self, q: np.ndarray) -> None:
+        """Set the commanded joints and run forward kinematics."""
         self.data.qpos[self._qpos_adr] = q
-        if extra:
-            for adr, val in extra.items():
-                self.data.qpos[adr] = val
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_comPos(self.model, self.data)
 
