@@ -221,7 +221,7 @@ class ControlLoop:
                 min_h, corrected, active = result.min_h, result.corrected, bool(result.active.any())
                 if result.status == "invalid_input":
                     raise ValueError("non-finite or misshapen policy target")
-                if result.status != "optimal":
+                if result.fallback is not None:  # no certified solution: the failure policy acted
                     tel.count("infeasible")
                     tel.event("infeasible", "barrier", f"{result.status}; applied {result.fallback}")
                 # Off the clock simulated time stands still: a slow step on a busy machine is no

@@ -1,9 +1,33 @@
 import os
+import subprocess
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless software rendering; before mujoco loads
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A uniformly random proper rotation matrix."""
+    return Rotation.random(random_state=rng).as_matrix()
+
+
+@pytest.fixture
+def spawn():
+    """`subprocess.Popen` whose children are killed when the test ends, passed or failed."""
+    children: list[subprocess.Popen] = []
+
+    def start(*args, **kwargs) -> subprocess.Popen:
+        child = subprocess.Popen(*args, **kwargs)
+        children.append(child)
+        return child
+
+    yield start
+    for child in children:
+        if child.poll() is None:
+            child.kill()
+        child.wait(timeout=30)
 
 
 @pytest.fixture

@@ -69,31 +69,27 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-def test_ctrl_c_and_sigterm_stop_cleanly_with_summary(tmp_path, sig, code):
+def test_ctrl_c_and_sigterm_stop_cleanly_with_summary(tmp_path, spawn, sig, code):
     env = {**os.environ, "EDGE_RUNTIME_TOKEN": "t0k"}
     cmd = [sys.executable, "-m", "edge_runtime.cli", "run", "--episodes", "50", "--port", "0"]
-    proc = subprocess.Popen(
+    proc = spawn(
         [*cmd, "--log-dir", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
     )
-    try:
-        url = None
-        t0 = time.time()
-        while url is None and time.time() - t0 < 60:
-            line = proc.stdout.readline()
-            if line.startswith("status: "):
-                url = line.split()[1]
-        assert url, "the status server must come up"
-        deadline = time.time() + 30
-        while time.time() < deadline:
-            status = json.loads(urllib.request.urlopen(url + "status").read())
-            if status["counters"]["steps"] > 20:
-                break
-            time.sleep(0.2)
-        proc.send_signal(sig)
-        out, err = proc.communicate(timeout=30)
-    finally:
-        proc.kill()
-        proc.wait()
+    url = None
+    t0 = time.time()
+    while url is None and time.time() - t0 < 60:
+        line = proc.stdout.readline()
+        if line.startswith("status: "):
+            url = line.split()[1]
+    assert url, "the status server must come up"
+    deadline = time.time() + 30
+    while time.time() < deadline:
+        status = json.loads(urllib.request.urlopen(url + "status").read())
+        if status["counters"]["steps"] > 20:
+            break
+        time.sleep(0.2)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=30)
     assert proc.returncode == code, err
     assert "episodes 1" in out and "barrier" in out  # summary printed, the cut episode counted
     assert "Traceback" not in err

@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from edge_runtime.shield import Ellipsoid, Shield, ShieldConfig
-from edge_runtime.shield.program import QPSolution
+from edge_runtime.shield.program import QPSolution, SolveStatus
 from edge_runtime.shield.shield import STATUSES
 
 LIMIT = 3.0
@@ -143,8 +143,8 @@ def test_no_failure_policy_sends_outside_the_box(monkeypatch, policy):
     def failed(status):
         return lambda: QPSolution(np.full(5, 1e16), np.zeros((rows, 3)), status, np.zeros(rows, bool), 0.0, 0)
 
-    monkeypatch.setattr(shield.program, "solve", failed("infeasible"))
-    monkeypatch.setattr(shield.program, "solve_least_violation", failed("solver_error"))
+    monkeypatch.setattr(shield.program, "solve", failed(SolveStatus.INFEASIBLE))
+    monkeypatch.setattr(shield.program, "solve_least_violation", failed(SolveStatus.SOLVER_ERROR))
     result = shield.filter(Q0, np.full(5, 1e5), [HAZARD])
     assert np.all(np.abs(result.command) <= LIMIT)
     assert result.fallback == ("nominal" if policy == "nominal" else "hold")

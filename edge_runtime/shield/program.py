@@ -5,41 +5,34 @@
          u_min <= u <= u_max
 
 Rows arrive through `BarrierRow` (what each guarded ellipsoid contributes); the program
-stacks them into persistent buffers and solves with DAQP (exact dual active set) or a
-persistent OSQP workspace (warm-started ADMM). The Hessian is diagonal.
+stacks them into persistent buffers and solves through one adapter per backend (`backends/`):
+DAQP (exact dual active set) or a persistent OSQP workspace (warm-started ADMM). The Hessian is
+diagonal.
 
 No solution is taken on a solver's word: it must be finite and meet the box and every row
 (to `feasibility_tol`), or the solve counts as a solver error. An OSQP "solved inaccurate"
-passes only that way, and a failed OSQP solve drops the workspace, so that a bad warm start
-cannot carry into the next step.
+(`SolveStatus.INACCURATE`) is used only when it passes that check, and a failed OSQP solve drops
+the workspace, so that a bad warm start cannot carry into the next step.
 """
 
 from __future__ import annotations
 
-import contextlib
-import io
 import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from .backends import SolveStatus
+from .backends.daqp_backend import DaqpBackend, solve_dense
+from .backends.osqp_backend import OsqpBackend, quiet_stdout
+
 SOLVERS = ("daqp", "osqp")
 FAILURE_POLICIES = ("nominal", "hold", "least-violation")
+BACKENDS = {"daqp": DaqpBackend, "osqp": OsqpBackend}
 _INF = 1e30
 
-
-class _Discard(io.TextIOBase):
-    def write(self, text: str) -> int:
-        return len(text)
-
-
-_DISCARD = _Discard()
-
-
-def quiet_stdout() -> contextlib.AbstractContextManager:
-    """Python-level stdout discarded (OSQP prints through it), without allocating per call."""
-    return contextlib.redirect_stdout(_DISCARD)
+__all__ = ["BarrierProgram", "BarrierRow", "QPSolution", "SolveStatus", "quiet_stdout"]
 
 
 @dataclass
@@ -57,14 +50,18 @@ class QPSolution:
 
     u: np.ndarray
     zdot: np.ndarray  # (P, 3)
-    status: str  # "optimal", "infeasible", "solver_error"
+    status: SolveStatus
     active: np.ndarray  # (P,) bool: rows at their bound
     solve_ms: float
     iterations: int
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "status", SolveStatus(self.status))  # "optimal" -> OPTIMAL
+
     @property
     def found(self) -> bool:
-        return self.status == "optimal"
+        """A solution that passed the residual check (its status is then OPTIMAL or INACCURATE)."""
+        return self.status.has_solution
 
 
 class BarrierProgram:
@@ -111,7 +108,7 @@ class BarrierProgram:
         # Row i's z-rate block sits at A[i, n + 3i : n + 3i + 3].
         rows_idx = np.arange(n_rows)[:, None]
         self._a_z_index = (rows_idx, n_u + 3 * rows_idx + np.arange(3)[None, :])
-        self._osqp = None
+        self.backend = BACKENDS[solver]()
 
     @property
     def row_z_rates(self) -> np.ndarray:
@@ -148,14 +145,10 @@ class BarrierProgram:
 
     def solve(self) -> QPSolution:
         t0 = time.perf_counter()
-        if self.solver == "daqp":
-            x, status, iters = self._solve_daqp()
-        else:
-            x, status, iters = self._solve_osqp()
+        x, status, iters = self.backend.solve(self)
         if x is not None and not self._meets_constraints(self.A, x):
-            x, status = None, "solver_error"
-        if x is None and self.solver == "osqp":
-            self._osqp = None  # the next solve starts from a fresh workspace
+            x, status = None, SolveStatus.SOLVER_ERROR
+            self.backend.reset()
         solve_ms = (time.perf_counter() - t0) * 1e3
         n = self.n_u
         if x is None:
@@ -173,78 +166,7 @@ class BarrierProgram:
 
     def reset(self) -> None:
         """Forget warm starts (a new episode, or state that went bad)."""
-        self._osqp = None
-
-    def _solve_daqp(self):
-        import daqp
-
-        f = -self.hdiag * self.target
-        x, _, flag, info = daqp.solve(self.H, f, self.A, self.upper, self.lower, self.sense)
-        if flag in (1, 2):
-            return np.asarray(x), "optimal", int(info["iterations"])
-        return None, ("infeasible" if flag == -1 else "solver_error"), int(info.get("iterations", 0))
-
-    def _setup_osqp(self):
-        import osqp
-        from scipy import sparse
-
-        n = self.n_u
-        # Rows then the box on u; the box block never changes, the rows are copied in per solve.
-        self._a_full = np.vstack((self.A, np.hstack((np.eye(n), np.zeros((n, self.n_x - n))))))
-        mask = self._a_full != 0
-        mask[: self.n_rows, :n] = True
-        for i in range(self.n_rows):
-            mask[i, n + 3 * i : n + 3 * i + 3] = True
-        pattern = sparse.csc_matrix(mask.astype(float))
-        rows, cols = pattern.nonzero()
-        order = np.lexsort((rows, cols))  # CSC order: by column, then row
-        self._osqp_rows, self._osqp_cols = rows[order], cols[order]
-        solver = osqp.OSQP()
-        with quiet_stdout():
-            solver.setup(
-                P=sparse.diags(self.hdiag, format="csc"),
-                q=-self.hdiag * self.target,
-                A=pattern.tocsc(),
-                l=self._osqp_bounds(self.lower),
-                u=self._osqp_bounds(self.upper),
-                verbose=False,
-                eps_abs=1e-8,
-                eps_rel=1e-8,
-                polishing=True,
-                warm_starting=True,
-                max_iter=4000,
-            )
-        self._osqp = solver
-
-    def _osqp_bounds(self, b: np.ndarray) -> np.ndarray:
-        """OSQP's constraint order is [rows; box], with infinite bounds as +-inf."""
-        n = self.n_u
-        out = np.concatenate((b[n:], b[:n]))
-        out[out <= -_INF] = -np.inf
-        out[out >= _INF] = np.inf
-        return out
-
-    def _solve_osqp(self):
-        if self._osqp is None:
-            self._setup_osqp()
-        self._a_full[: self.n_rows] = self.A
-        lo, hi = self._osqp_bounds(self.lower), self._osqp_bounds(self.upper)
-        # OSQP prints "Polishing not needed" through Python's sys.stdout: keep it off the loop's.
-        with quiet_stdout():
-            self._osqp.update(
-                q=-self.hdiag * self.target,
-                Ax=self._a_full[self._osqp_rows, self._osqp_cols],
-                l=lo,
-                u=hi,
-            )
-            res = self._osqp.solve(raise_error=False)
-        status = res.info.status
-        iters = int(res.info.iter)
-        if status in ("solved", "solved inaccurate"):
-            return np.asarray(res.x), "optimal", iters
-        if "infeasible" in status:
-            return None, "infeasible", iters
-        return None, "solver_error", iters
+        self.backend.reset()
 
     def narrow_command_box(self, lo: np.ndarray, hi: np.ndarray) -> None:
         """For one solve: the command box intersected with [lo, hi]; where the two do not meet,
@@ -275,32 +197,21 @@ class BarrierProgram:
 
     def solve_least_violation(self, penalty: float = 1e6) -> QPSolution:
         """Re-solve with one slack per row (quadratic penalty): always feasible within bounds."""
-        import daqp
-
         t0 = time.perf_counter()
         n, p = self.n_u, self.n_rows
         hdiag = np.concatenate((self.hdiag, np.full(p, 2.0 * penalty)))
         a = np.hstack((self.A, np.eye(p)))
-        f = -hdiag * np.concatenate((self.target, np.zeros(p)))
+        target = np.concatenate((self.target, np.zeros(p)))
         # Slacks need no bound: a negative one would only tighten its row and add cost.
-        x, _, flag, info = daqp.solve(np.diag(hdiag), f, a, self.upper, self.lower, self.sense)
+        x, status, iters = solve_dense(hdiag, target, a, self.upper, self.lower, self.sense)
+        if x is not None and not self._meets_constraints(a, x):
+            x, status = None, SolveStatus.SOLVER_ERROR
         solve_ms = (time.perf_counter() - t0) * 1e3
-        if flag not in (1, 2) or not self._meets_constraints(a, np.asarray(x)):
+        if x is None:
             return QPSolution(
-                self.target[:n].copy(),
-                np.zeros((p, 3)),
-                "solver_error",
-                np.zeros(p, dtype=bool),
-                solve_ms,
-                int(info.get("iterations", 0)),
+                self.target[:n].copy(), np.zeros((p, 3)), status, np.zeros(p, dtype=bool), solve_ms, iters
             )
-        x = np.asarray(x)
         active = (a @ x - self.lower[n:]) <= self.active_tol
         return QPSolution(
-            x[:n].copy(),
-            x[n : n + 3 * p].reshape(-1, 3).copy(),
-            "optimal",
-            active,
-            solve_ms,
-            int(info["iterations"]),
+            x[:n].copy(), x[n : n + 3 * p].reshape(-1, 3).copy(), status, active, solve_ms, iters
         )

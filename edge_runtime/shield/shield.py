@@ -19,10 +19,10 @@ from .command_space import EndEffectorTwistSpace, JointVelocitySpace
 from .ellipsoid import Ellipsoid
 from .guards import SO101_DEFAULT_GUARDS, GuardedEllipsoid, GuardSet
 from .kinematics import ArmKinematics, FramePoint
-from .program import FAILURE_POLICIES, SOLVERS, BarrierProgram, QPSolution
+from .program import FAILURE_POLICIES, SOLVERS, BarrierProgram, QPSolution, SolveStatus
 
 COMMAND_SPACES = ("joint-velocity", "ee-twist")
-STATUSES = ("optimal", "infeasible", "solver_error", "invalid_input")
+STATUSES = tuple(s.value for s in SolveStatus)
 # Inputs past these are broken numbers, not commands: they get a hold, not a solve.
 MAX_JOINT_RAD = 100.0
 MAX_COMMAND = 1e6  # rad/s or m/s
@@ -94,7 +94,7 @@ class ShieldResult:
 
     command: np.ndarray
     nominal: np.ndarray
-    status: str  # "optimal", "infeasible", "solver_error", "invalid_input"
+    status: SolveStatus  # a str enum: compares equal to "optimal", "infeasible", ...
     fallback: str | None  # the failure policy applied, if any
     h: np.ndarray
     active: np.ndarray
@@ -275,14 +275,14 @@ class Shield:
             and _finite_rows(hazard_velocities, (self.n_hazards, 3), MAX_HAZARD_SPEED)
             and _finite_rows(hazard_margins, (self.n_hazards,), MAX_HAZARD_MARGIN)
         ):
-            return self._hold(u_nom, "invalid_input", t0)
+            return self._hold(u_nom, SolveStatus.INVALID_INPUT, t0)
         self.assemble(q, u_nom, hazards, hazard_velocities, hazard_margins)
         if not self._loaded_finite:
             self._z_ready = False  # start again from the best planes at the next step
-            return self._hold(u_nom, "solver_error", t0)
+            return self._hold(u_nom, SolveStatus.SOLVER_ERROR, t0)
         return self.solve_loaded(u_nom, t0)
 
-    def _hold(self, u_nom: np.ndarray | None, status: str, t0: float) -> ShieldResult:
+    def _hold(self, u_nom: np.ndarray | None, status: SolveStatus, t0: float) -> ShieldResult:
         """A zero command: what the shield sends when it cannot certify anything."""
         n = self.space.n
         nominal = u_nom if u_nom is not None and u_nom.shape == (n,) else np.full(n, np.nan)
@@ -360,7 +360,9 @@ class Shield:
                 u = self.program.clip_command(u_nom) if fallback == "nominal" else np.zeros(n)
                 sol = QPSolution(u, self._zdot_nom, sol.status, sol.active, sol.solve_ms, sol.iterations)
         if not self.program.command_in_box(sol.u):  # the last word: nothing leaves outside the box
-            sol = QPSolution(np.zeros(n), self._zdot_nom, "solver_error", sol.active, sol.solve_ms, 0)
+            sol = QPSolution(
+                np.zeros(n), self._zdot_nom, SolveStatus.SOLVER_ERROR, sol.active, sol.solve_ms, 0
+            )
             fallback = "hold"
         return self._finish(sol, u_nom, fallback, t0, integrate=True)
 
@@ -409,7 +411,7 @@ class Shield:
         q, q_target = _as_floats(q), _as_floats(q_target)
         if q is None or q_target is None or q.shape != (n,) or q_target.shape != (n,):
             # Never broadcast: a (1,) target is not "every joint to this angle".
-            result = self._hold(None, "invalid_input", time.perf_counter())
+            result = self._hold(None, SolveStatus.INVALID_INPUT, time.perf_counter())
             base = q if q is not None and q.shape == (n,) else np.full(n, np.nan)
             return base + dt * result.command, result
         narrowed = False
