@@ -2,11 +2,14 @@
 
 import json
 
+import pytest
+
 from edge_runtime.cli import main as edge_main
 from edge_runtime.shield import GuardSet
 from profiling.profile import main as profile_main
 
 
+@pytest.mark.slow
 def test_guards_command_writes_a_loadable_file(tmp_path, capsys):
     out = tmp_path / "guards.yaml"
     assert edge_main(["guards", "so101", "--write", "--out", str(out)]) == 0
@@ -21,6 +24,7 @@ def test_guards_command_errors(tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_profile_barrier_json(capsys):
     assert profile_main(["--workload", "barrier", "-n", "30", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
@@ -40,6 +44,7 @@ def test_profile_missing_device_exits_2(capsys):
     assert "is not profiled here" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_profile_all_on_cpu_writes_json_markdown_and_plot(tmp_path, capsys):
     assert profile_main(["-n", "20", "--json", "--out", str(tmp_path)]) == 0
     doc = json.loads(capsys.readouterr().out)

@@ -15,6 +15,8 @@ from edge_runtime.shield import Ellipsoid, Shield, ShieldConfig, max_separation
 from hardware.sim.motion import CONDITIONS
 from profiling.episodes import run_episode
 
+pytestmark = pytest.mark.slow  # minutes of export, install or real-time runs
+
 
 def test_run_and_evaluate_send_identical_commands(tmp_path):
     """`edge-runtime run --no-realtime`'s first episode is evaluate's `deployed` on key 0."""

@@ -12,6 +12,8 @@ from edge_runtime.cli import main  # noqa: E402
 from edge_runtime.perception.grounding_dino import DetectorUnavailable, GroundingDinoDetector, decode  # noqa: E402
 from edge_runtime.perception.grounding_dino_export import _masks_and_positions  # noqa: E402
 
+pytestmark = pytest.mark.slow  # minutes of export, install or real-time runs
+
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):

@@ -113,6 +113,7 @@ def test_namers(tmp_path):
         VlmNamer(tmp_path / "no-model")
 
 
+@pytest.mark.slow
 def test_tracker_follows_known_motion_on_rendered_frames():
     r = track_episode(0, 4, "escape150")
     assert r["fit_error_mm"] < 40

@@ -22,6 +22,8 @@ from edge_runtime.policy.pi05.model import Pi05Model  # noqa: E402
 from edge_runtime.policy.pi05.prompt import PromptTooLong, discretize_state, format_prompt  # noqa: E402
 from edge_runtime.policy.pi05.runtime import Pi05Observation, Pi05Runtime, Pi05RuntimeError  # noqa: E402
 
+pytestmark = pytest.mark.slow  # minutes of export, install or real-time runs
+
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "tests" / "fixtures" / "pi05_lerobot_params.json"
 TINY = NAMED_SPECS["tiny"]

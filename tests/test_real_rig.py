@@ -38,6 +38,8 @@ from hardware.so101.arm import SO101Arm  # noqa: E402
 from hardware.so101.emulator import FeetechEmulator  # noqa: E402
 
 SIZE, FX = (320, 240), 300.0  # the software camera: 1.3 mm per pixel at the box's top
+pytestmark = pytest.mark.slow  # minutes of export, install or real-time runs
+
 BOX = (130, 90, 190, 150)  # pixels of the box's top in the camera image
 
 

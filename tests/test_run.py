@@ -13,6 +13,8 @@ import pytest
 
 from edge_runtime.cli import main
 
+pytestmark = pytest.mark.slow  # minutes of export, install or real-time runs
+
 
 def test_run_two_episodes_no_realtime(tmp_path, capsys):
     code = main(["run", "--episodes", "2", "--no-realtime", "--port", "0", "--log-dir", str(tmp_path)])

@@ -52,6 +52,7 @@ def test_a_full_disk_is_a_warning_and_leaves_no_partial_file(tmp_path, capsys):
     assert [p.name for p in log.episodes()] == ["episode_0000.json", "episode_0002.json"]
 
 
+@pytest.mark.slow
 def test_a_log_dir_that_is_a_file_is_a_warning_and_the_run_goes_on(tmp_path, capsys):
     not_a_dir = tmp_path / "runs"
     not_a_dir.write_text("")

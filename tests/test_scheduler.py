@@ -50,6 +50,7 @@ def _slow(policy, seconds=0.15):
     return call
 
 
+@pytest.mark.slow
 def test_period_is_held_across_chunk_boundaries_with_the_worker_and_stalls_without():
     periods = {}
     for background in (True, False):
@@ -64,6 +65,7 @@ def test_period_is_held_across_chunk_boundaries_with_the_worker_and_stalls_witho
     assert np.sum(synchronous > 120) >= 3  # one stall per 10-action chunk
 
 
+@pytest.mark.slow
 def test_late_chunk_holds_and_is_counted():
     loop, tel, _ = _setup(policy_wrap=lambda p: _slow(p, 0.3), realtime=True, prefetch=1)
     loop.run(25)

@@ -82,6 +82,7 @@ def test_control_endpoints_need_the_token(client):
     assert no_token.post("/control/stop", headers={"Authorization": "Bearer x"}).status_code == 403
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("chromedriver") is None, reason="Debian chromium-driver not installed")
 def test_dashboard_updates_in_headless_chromium():
     from selenium import webdriver

@@ -89,6 +89,7 @@ def _assert_not_poisoned(shield: Shield, fresh: Shield) -> None:
     np.testing.assert_allclose(got, want, atol=1e-7)
 
 
+@pytest.mark.slow
 @FUZZ
 @given(q=vectors(5), u=vectors(5), hazard=hazards, velocity=vectors(3), margin=wild)
 def test_filter_survives_any_numbers(shields, q, u, hazard, velocity, margin):
@@ -101,6 +102,7 @@ def test_filter_survives_any_numbers(shields, q, u, hazard, velocity, margin):
     _assert_not_poisoned(shield, fresh)
 
 
+@pytest.mark.slow
 @FUZZ
 @given(q=vectors(5), target=vectors(5), hazard=hazards, lo=vectors(5), hi=vectors(5))
 def test_filter_joint_target_survives_any_numbers(shields, q, target, hazard, lo, hi):

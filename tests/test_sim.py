@@ -133,6 +133,7 @@ def test_evaluate_bad_arguments(args, message, capsys):
     assert message in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_evaluate_json(tmp_path):
     out = tmp_path / "r.json"
     assert (
