@@ -13,7 +13,7 @@ from typing import Annotated, TypeVar
 
 from pydantic import Field, TypeAdapter, ValidationError
 
-from .bounded_yaml import clip, short
+from hardware.bounded_yaml import clip, short
 
 T = TypeVar("T")
 

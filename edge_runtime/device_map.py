@@ -18,9 +18,9 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from hardware.bounded_yaml import YamlInputError, clip, read_yaml, short
 from hardware.descriptions import SO101_GUARDS_FILE
 
-from .bounded_yaml import YamlInputError, clip, read_yaml, short
 from .hazard_sources import UncertaintyConfig
 from .recovery import RecoveryConfig
 from .shield import ShieldConfig

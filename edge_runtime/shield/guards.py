@@ -17,6 +17,8 @@ import numpy as np
 import yaml
 from scipy.spatial import ConvexHull, QhullError
 
+from hardware.bounded_yaml import read_yaml_mapping
+
 from .ellipsoid import Ellipsoid
 from .mvee import fit_mvee
 
@@ -110,15 +112,7 @@ class GuardSet:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"guard file not found: {path}")
-        try:
-            doc = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as exc:
-            raise ValueError(f"{path}: not valid YAML: {exc}") from None
-        if not isinstance(doc, dict):
-            raise ValueError(f"{path}: expected a mapping at the top level")
-        for key in ("version", "robot", "guards"):
-            if key not in doc:
-                raise ValueError(f"{path}: missing key {key!r}")
+        doc = read_yaml_mapping(path, ("version", "robot", "guards"))  # a YamlInputError is a ValueError
         if doc["version"] != GUARD_FILE_VERSION:
             raise ValueError(f"{path}: version {doc['version']!r} unsupported (want 1)")
         if not isinstance(doc["guards"], list) or not doc["guards"]:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from hardware.bounded_yaml import YamlInputError, read_yaml_mapping
 from hardware.camera import Extrinsics
 
 
@@ -35,14 +36,9 @@ def load_extrinsics(path: Path, expect_camera: str | None = None) -> Extrinsics:
             f"{path}: no camera extrinsics; calibrate first (README, Real robot: `edge-runtime calibrate`)"
         )
     try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ExtrinsicsError(f"{path}: not YAML ({exc})") from None
-    if not isinstance(data, dict):
-        raise ExtrinsicsError(f"{path}: expected a mapping")
-    for key in ("camera", "rotation", "translation"):
-        if key not in data:
-            raise ExtrinsicsError(f"{path}: key '{key}' missing")
+        data = read_yaml_mapping(path, ("camera", "rotation", "translation"))
+    except YamlInputError as exc:
+        raise ExtrinsicsError(str(exc)) from None
     if expect_camera is not None and str(data["camera"]) != str(expect_camera):
         raise ExtrinsicsError(
             f"{path}: camera: {data['camera']!r} is not the configured serial {expect_camera!r}"

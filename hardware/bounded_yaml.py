@@ -121,3 +121,14 @@ def _check_tree(path: Path, doc, max_nodes: int) -> None:
                 stack.append((value, f"{where}.{key}" if where else key))
         elif isinstance(node, list):
             stack.extend((v, f"{where}[{i}]") for i, v in enumerate(node))
+
+
+def read_yaml_mapping(path: Path, required: tuple[str, ...] = ()) -> dict:
+    """`read_yaml` of a file whose top level must be a mapping holding the `required` keys."""
+    doc = read_yaml(path)
+    if not isinstance(doc, dict):
+        raise YamlInputError(f"{path}: expected a mapping at the top level, got {short(doc)}")
+    missing = [k for k in required if k not in doc]
+    if missing:
+        raise YamlInputError(f"{path}: missing key {missing[0]!r}")
+    return doc
