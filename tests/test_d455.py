@@ -164,7 +164,7 @@ def test_extrinsics_file_round_trip_and_errors(tmp_path):
         load_extrinsics(path, expect_camera="999")
     text = path.read_text()
     path.write_text(text.replace("camera:", "kamera:"))
-    with pytest.raises(ExtrinsicsError, match="key 'camera' missing"):
+    with pytest.raises(ExtrinsicsError, match="missing key 'camera'"):
         load_extrinsics(path)
     bad = tmp_path / "bad.yaml"
     bad.write_text("camera: '1'\nrotation: [[1, 0, 0], [0, 1, 0], [0, 0, -1]]\ntranslation: [0, 0, 0]\n")
