@@ -10,7 +10,7 @@ pytest.importorskip("openvino")
 
 from edge_runtime.cli import main  # noqa: E402
 from edge_runtime.perception.grounding_dino import DetectorUnavailable, GroundingDinoDetector, decode  # noqa: E402
-from edge_runtime.perception.grounding_dino_export import _masks_and_positions  # noqa: E402
+from edge_runtime.perception.grounding_dino_export import masks_and_positions  # noqa: E402
 
 pytestmark = pytest.mark.slow  # minutes of export, install or real-time runs
 
@@ -50,7 +50,7 @@ def test_replacement_masks_match_transformers():
     ):
         ids = torch.tensor(ids)
         ref = gd.generate_masks_with_special_tokens_and_transfer_map(ids, special)
-        ours = _masks_and_positions(ids, special)
+        ours = masks_and_positions(ids, special)
         assert torch.equal(ref[0], ours[0]) and torch.equal(ref[1], ours[1])
 
 

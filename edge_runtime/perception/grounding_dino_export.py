@@ -25,7 +25,7 @@ IMAGE_STD = (0.229, 0.224, 0.225)
 SPECIAL_TOKENS = (101, 102, 1012, 1029)  # BERT's [CLS], [SEP], "." and "?": what the model splits on
 
 
-def _masks_and_positions(input_ids, special_tokens):
+def masks_and_positions(input_ids, special_tokens):
     """Same result as transformers' generate_masks_with_special_tokens_and_transfer_map, written with
     comparisons and reductions only (no isin/cummax/cummin)."""
     import torch
@@ -62,7 +62,7 @@ def exportable_ops():
     import transformers.models.grounding_dino.modeling_grounding_dino as gd
 
     saved = (gd.generate_masks_with_special_tokens_and_transfer_map, torch.special.logit)
-    gd.generate_masks_with_special_tokens_and_transfer_map = _masks_and_positions
+    gd.generate_masks_with_special_tokens_and_transfer_map = masks_and_positions
     torch.special.logit = _logit
     try:
         yield
