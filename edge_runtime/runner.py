@@ -111,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_server:
         from .server.app import StatusServer, create_app
 
-        token = os.environ.get(dmap.server.token_env, "") or None if dmap.server.token_env else None
+        token_env = dmap.server.token_env
+        token = (os.environ.get(token_env) or None) if token_env else None
         app = create_app(
             run.tel,
             token,
