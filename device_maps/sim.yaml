@@ -11,7 +11,7 @@ energy: rapl-psys          # reported as unavailable (with the reason) where RAP
 workloads:
   policy:   {device: CPU, cadence: chunk, options: {kind: scripted, chunk: 10}}
   barrier:  {device: CPU, cadence: step}
-  flow:     {device: CPU, cadence: stride 5}
+  flow:     {device: CPU, cadence: stride 5, options: {threads: 1}}   # OpenCV threads in the loop process
   detector: {device: CPU, cadence: reset}
   namer:    {device: CPU, cadence: reset}
 shield:

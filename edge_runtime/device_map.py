@@ -87,7 +87,35 @@ class ServerSection(_Section):
     docs: bool = False
 
 
-class PolicyOptions(_Section):
+class InferenceOptions(_Section):
+    """How OpenVINO runs one model: its inference threads (CPU), streams and precision. Unset
+    keys keep OpenVINO's defaults, except the policy's threads on the CPU (`policy_threads`)."""
+
+    threads: Annotated[int, Field(ge=1, le=1024)] | None = None
+    streams: Annotated[int, Field(ge=1, le=64)] | None = None
+    precision: Literal["f32", "bf16", "f16"] | None = None
+
+    def openvino_properties(self, device: str, default_threads: int | None = None) -> dict[str, object]:
+        """compile_model's configuration for `device` (threads apply to the CPU plugin only)."""
+        props: dict[str, object] = {"PERFORMANCE_HINT": "LATENCY"}
+        threads = self.threads if self.threads is not None else default_threads
+        if threads is not None and device.upper().startswith("CPU"):
+            props["INFERENCE_NUM_THREADS"] = int(threads)
+        if self.streams is not None:
+            props["NUM_STREAMS"] = int(self.streams)
+        if self.precision is not None:
+            props["INFERENCE_PRECISION_HINT"] = self.precision
+        return props
+
+
+def policy_threads(cores: int | None = None) -> int:
+    """The policy's default CPU threads: every core but one, which the control loop and the flow
+    tracker keep (a policy call on all cores preempts the 20 Hz step)."""
+    cores = cores if cores is not None else (os.cpu_count() or 1)
+    return max(1, cores - 1)
+
+
+class PolicyOptions(InferenceOptions):
     kind: Literal["scripted", "pi05"] = "scripted"
     chunk: Annotated[int, Field(ge=1, le=1000)] = 10
     export: Text | None = None
@@ -97,8 +125,22 @@ class PolicyOptions(_Section):
     config: Text | None = None  # which export configuration a profile compares (informational)
 
 
-class DetectorOptions(_Section):
+class DetectorOptions(InferenceOptions):
     model_dir: Text | None = None
+
+
+class FlowOptions(_Section):
+    """OpenCV's worker threads in the loop process (null: OpenCV's default, one per core). One
+    keeps sparse LK, a few dozen points, off the cores that the renderer and the policy need."""
+
+    threads: Annotated[int, Field(ge=1, le=256)] | None = 1
+
+    def apply(self) -> int:
+        """Set OpenCV's thread count for this process; returns what OpenCV then reports."""
+        import cv2
+
+        cv2.setNumThreads(-1 if self.threads is None else self.threads)
+        return int(cv2.getNumThreads())
 
 
 class NamerOptions(_Section):
@@ -117,7 +159,7 @@ OPTIONS = {
     "detector": DetectorOptions,
     "namer": NamerOptions,
     "barrier": NoOptions,
-    "flow": NoOptions,
+    "flow": FlowOptions,
 }
 # What each workload's cadence can be: the runtime runs the barrier every step, the policy per
 # chunk, the detector and namer at reset, and the flow tracker every step or every N steps.
@@ -182,6 +224,11 @@ class DeviceMap:
     def namer_options(self) -> NamerOptions:
         w = self.workloads.get("namer")
         return w.options if w is not None else NamerOptions()
+
+    @property
+    def flow_options(self) -> FlowOptions:
+        w = self.workloads.get("flow")
+        return w.options if w is not None else FlowOptions()
 
     @property
     def flow_stride(self) -> int:

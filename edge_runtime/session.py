@@ -12,7 +12,7 @@ import numpy as np
 
 from hardware.sim.motion import CONDITIONS
 
-from .device_map import DeviceMap, available_devices, resolve
+from .device_map import DeviceMap, available_devices, policy_threads, resolve
 from .episode import SimEpisodeDriver, deployed_config
 from .memory import limit_arenas, release_heap
 from .policy.worker import PolicyWorker
@@ -46,6 +46,7 @@ class Session:
         self._rig_loop: ControlLoop | None = None
         self.summaries: list[dict] = []
         self.shield = Shield.for_so101(dmap.shield)  # one model for the whole run; z is reset per episode
+        self.flow_threads = dmap.flow_options.apply()  # OpenCV's pool is per process: set it once
         self.worker = PolicyWorker()  # one policy thread for the whole run
         self.pi05 = None  # Pi05Runtime when the device map's policy is pi0.5 (compiled once per run)
         self._namer = None
@@ -72,7 +73,9 @@ class Session:
         w = self.dmap.workloads
         model_dir = self.dmap.detector_options.model_dir
         if self._detector is None and model_dir:
-            self._detector = GroundingDinoDetector(model_dir, w["detector"].device)
+            device = w["detector"].device
+            props = self.dmap.detector_options.openvino_properties(device)
+            self._detector = GroundingDinoDetector(model_dir, device, properties=props)
         return self._detector
 
     def load_policy(self) -> None:
@@ -95,6 +98,7 @@ class Session:
                 device=device,
                 steps=opts.steps,
                 cache_dir=opts.cache_dir,
+                properties=opts.openvino_properties(device, default_threads=policy_threads()),
             )
         except (Pi05RuntimeError, OSError, ValueError) as exc:
             raise HardwareUnavailable(f"pi0.5 policy: {exc}") from None
@@ -157,10 +161,13 @@ class Session:
         if name == "policy":
             policy = dmap.policy_options
             if policy.kind == "pi05":
-                return f"pi0.5 on OpenVINO ({policy.export}, {policy.steps} flow steps)"
+                props = policy.openvino_properties(self.dmap.workloads["policy"].device, policy_threads())
+                knobs = ", ".join(f"{k}={v}" for k, v in props.items() if k != "PERFORMANCE_HINT")
+                return f"pi0.5 on OpenVINO ({policy.export}, {policy.steps} flow steps; {knobs})"
             return "scripted waypoint policy"
         if name == "flow":
-            return "sparse LK on the external camera"
+            threads = dmap.flow_options.threads
+            return f"sparse LK on the external camera, {threads or 'default'} OpenCV thread(s)"
         return ""
 
     def _episode_policy(self, ep, camera):

@@ -6,6 +6,11 @@ centimetres from one guard, and a nominal joint velocity that drives that guard 
 so that many rows are active. For each sample all implementations start from the same z
 and solve the same QP; the timed span is the whole barrier step (kinematics, coefficients,
 solve) for every implementation.
+
+Two timings of the runtime's step: back to back (each call right after the last, caches warm),
+and paced (a 50 ms sleep before each call, as the 20 Hz loop leaves between steps: what a step
+costs once the cache holds other work's data). The loop's own figure is `edge-runtime run
+--summary-json`'s barrier p50/p99.
 """
 
 from __future__ import annotations
@@ -79,13 +84,16 @@ def run(
     seed: int = 0,
     warmup: int = 50,
     progress: Callable[[int, int, str], None] | None = None,
+    paced_n: int = 300,
+    pace_s: float = 0.05,
 ) -> dict:
     from .cvxpy_reference import CvxpyBarrierQP
 
     config = ShieldConfig(command_limit=3.0, solver="daqp")
     ours = Shield.for_so101(config)
+    numpy_path = Shield.for_so101(ShieldConfig(command_limit=3.0, solver="daqp", step="numpy"))
     osqp = Shield.for_so101(ShieldConfig(command_limit=3.0, solver="osqp"))
-    ref_shield = Shield.for_so101(config)
+    ref_shield = Shield.for_so101(ShieldConfig(command_limit=3.0, solver="daqp", step="numpy"))
     reference = CvxpyBarrierQP(ref_shield.program)
     samples = sample_states(ours, n + warmup, seed)
 
@@ -96,10 +104,13 @@ def run(
         ours.reset(s.q, [s.hazard])
         z_start.append(ours.z.copy())
 
-    def timed_pass(step: Callable[[BarrierSample], np.ndarray], shield: Shield, label: str):
+    def timed_pass(step: Callable[[BarrierSample], np.ndarray], shield: Shield, label: str, pace: float = 0):
         times, commands = [], []
-        for i, (s, z0) in enumerate(zip(samples, z_start, strict=True)):
+        chosen = samples if pace == 0.0 else samples[: warmup + paced_n]
+        for i, (s, z0) in enumerate(zip(chosen, z_start, strict=False)):
             shield.set_z(z0)
+            if pace:
+                time.sleep(pace)
             t0 = time.perf_counter()
             u = step(s)
             dt_ms = (time.perf_counter() - t0) * 1e3
@@ -107,7 +118,7 @@ def run(
                 times.append(dt_ms)
                 commands.append(u)
             if progress is not None:
-                progress(i + 1, len(samples), label)
+                progress(i + 1, len(chosen), label)
         return times, np.array(commands)
 
     results = []
@@ -120,6 +131,9 @@ def run(
     def step_osqp(s: BarrierSample) -> np.ndarray:
         return osqp.filter(s.q, s.u_nom, [s.hazard]).command
 
+    def step_numpy(s: BarrierSample) -> np.ndarray:
+        return numpy_path.filter(s.q, s.u_nom, [s.hazard]).command
+
     statuses: dict[str, int] = {}
 
     def step_ref(s: BarrierSample) -> np.ndarray:
@@ -128,23 +142,32 @@ def run(
         statuses[status] = statuses.get(status, 0) + 1
         return u
 
-    t_ours, u_ours = timed_pass(step_ours, ours, "runtime (DAQP)")
+    t_ours, u_ours = timed_pass(step_ours, ours, "runtime (compiled)")
+    results = results[warmup:]
+    t_numpy, u_numpy = timed_pass(step_numpy, numpy_path, "runtime (numpy)")
     t_osqp, u_osqp = timed_pass(step_osqp, osqp, "runtime (OSQP)")
     t_ref, u_ref = timed_pass(step_ref, ref_shield, "reference (CVXPY)")
+    paced = {}
+    if paced_n > 0:
+        for name, step, shield in (("compiled", step_ours, ours), ("numpy", step_numpy, numpy_path)):
+            times, _ = timed_pass(step, shield, f"paced ({name})", pace_s)
+            p50_, p99_ = _percentiles(times)
+            paced[name] = {"p50_ms": p50_, "p99_ms": p99_, "n": len(times)}
     d_ours = np.max(np.abs(u_ours - u_ref), axis=1)
+    d_numpy = np.max(np.abs(u_numpy - u_ref), axis=1)
     d_osqp = np.max(np.abs(u_osqp - u_ref), axis=1)
-    results = results[warmup:]
     active = [int(r.active.sum()) for r in results]
     corrected = [r.corrected for r in results]
 
     p50, p99 = _percentiles(t_ours)
     r50, r99 = _percentiles(t_ref)
     o50, o99 = _percentiles(t_osqp)
+    n50, n99 = _percentiles(t_numpy)
     act = np.asarray(active)
     return {
         "workload": "barrier",
         "device": "CPU",
-        "implementation": "DAQP (dual active set), batched numpy coefficients",
+        "implementation": "DAQP (dual active set), compiled step (numba)",
         "guards": list(ours.row_names),
         "n": len(t_ours),
         "seed": seed,
@@ -160,7 +183,9 @@ def run(
         "speedup_p50": r50 / p50,
         "speedup_p99": r99 / p99,
         "max_abs_diff": float(d_ours.max()),
+        "paced": {"pace_ms": 1e3 * pace_s, **paced},
         "variants": {
+            "numpy-step": {"p50_ms": n50, "p99_ms": n99, "max_abs_diff": float(d_numpy.max())},
             "osqp-workspace": {"p50_ms": o50, "p99_ms": o99, "max_abs_diff": float(d_osqp.max())},
         },
         "active_rows_mean": float(act.mean()),
@@ -173,6 +198,8 @@ def run(
 def markdown(result: dict) -> str:
     ref = result["reference"]
     osqp = result["variants"]["osqp-workspace"]
+    nump = result["variants"]["numpy-step"]
+    paced = result.get("paced", {})
     lines = [
         f"Barrier step, {len(result['guards'])} guarded ellipsoids, n = {result['n']} states "
         f"(seed {result['seed']}); {100 * result['steps_with_active_row']:.0f}% of steps with an "
@@ -180,12 +207,23 @@ def markdown(result: dict) -> str:
         "",
         "| implementation | p50 (ms) | p99 (ms) | max abs diff vs reference |",
         "|---|---:|---:|---:|",
-        f"| runtime: DAQP | {result['p50_ms']:.3f} | {result['p99_ms']:.3f} | {result['max_abs_diff']:.2e} |",
+        f"| runtime: compiled step + DAQP | {result['p50_ms']:.3f} | {result['p99_ms']:.3f} "
+        f"| {result['max_abs_diff']:.2e} |",
+        f"| runtime: numpy step + DAQP (the reference path) | {nump['p50_ms']:.3f} | {nump['p99_ms']:.3f} "
+        f"| {nump['max_abs_diff']:.2e} |",
         f"| runtime: persistent OSQP workspace | {osqp['p50_ms']:.3f} | {osqp['p99_ms']:.3f} "
         f"| {osqp['max_abs_diff']:.2e} |",
         f"| reference: {ref['name']} | {ref['p50_ms']:.3f} | {ref['p99_ms']:.3f} | - |",
         "",
-        f"Speedup of the runtime (DAQP) over the reference: {result['speedup_p50']:.1f}x at p50, "
+        f"Speedup of the runtime (compiled step) over the reference: {result['speedup_p50']:.1f}x at p50, "
         f"{result['speedup_p99']:.1f}x at p99.",
     ]
+    if "compiled" in paced:
+        c, p = paced["compiled"], paced["numpy"]
+        lines += [
+            "",
+            f"Paced ({paced['pace_ms']:.0f} ms sleep before each call, n = {c['n']}): compiled "
+            f"{c['p50_ms']:.3f} / {c['p99_ms']:.3f} ms, numpy {p['p50_ms']:.3f} / {p['p99_ms']:.3f} ms "
+            "(p50 / p99). Back to back, the same steps: the table above.",
+        ]
     return "\n".join(lines)

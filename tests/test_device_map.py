@@ -85,3 +85,64 @@ def test_real_rig_keys_are_validated(tmp_path):
     path.write_text(text.replace("max_step_deg: 4.0", "max_step_deg: -1"))
     with pytest.raises(DeviceMapError, match=r"arm.max_step_deg: -1: Input should be greater than 0"):
         load_device_map(path)
+
+
+def test_inference_options_become_openvino_properties(tmp_path):
+    from edge_runtime.device_map import policy_threads
+
+    path = _write(
+        tmp_path,
+        "workloads:\n"
+        "  policy: {device: GPU, cadence: chunk, options: {threads: 3, streams: 2, precision: f16}}\n"
+        "  barrier: {device: CPU, cadence: step}\n"
+        "  detector: {device: CPU, cadence: reset, options: {precision: bf16}}\n"
+        "  flow: {device: CPU, cadence: stride 5, options: {threads: 2}}\n",
+    )
+    dmap = load_device_map(path)
+    gpu = dmap.policy_options.openvino_properties("GPU")
+    assert gpu == {"PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 2, "INFERENCE_PRECISION_HINT": "f16"}
+    cpu = dmap.policy_options.openvino_properties("CPU")
+    assert cpu["INFERENCE_NUM_THREADS"] == 3  # threads are the CPU plugin's key only
+    assert dmap.detector_options.openvino_properties("CPU", default_threads=5) == {
+        "PERFORMANCE_HINT": "LATENCY",
+        "INFERENCE_NUM_THREADS": 5,
+        "INFERENCE_PRECISION_HINT": "bf16",
+    }
+    assert dmap.flow_options.threads == 2
+    assert policy_threads(8) == 7 and policy_threads(1) == 1
+
+
+def test_the_default_map_runs_flow_on_one_opencv_thread():
+    import cv2
+
+    dmap = load_device_map(DEVICE_MAPS_DIR / "sim.yaml")
+    before = cv2.getNumThreads()
+    try:
+        assert dmap.flow_options.apply() == 1
+    finally:
+        cv2.setNumThreads(before)
+
+
+@pytest.mark.parametrize(
+    "options, key",
+    [
+        ("{precision: fp8}", "workloads.policy.options.precision"),
+        ("{threads: 0}", "workloads.policy.options.threads"),
+        ("{streams: 100}", "workloads.policy.options.streams"),
+        ("{threads: two}", "workloads.policy.options.threads"),
+    ],
+)
+def test_bad_inference_options_name_their_key(tmp_path, options, key):
+    path = _write(
+        tmp_path,
+        f"workloads:\n  policy: {{device: CPU, cadence: chunk, options: {options}}}\n"
+        "  barrier: {device: CPU, cadence: step}\n",
+    )
+    with pytest.raises(DeviceMapError, match=key.replace(".", r"\.")):
+        load_device_map(path)
+
+
+def _write(tmp_path, text: str):
+    path = tmp_path / "map.yaml"
+    path.write_text(text)
+    return path

@@ -346,3 +346,15 @@ def test_the_runtime_side_never_imports_torch(exports):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip() == "False"
+
+
+def test_device_map_threads_and_precision_reach_openvinos_compiled_model(exports):
+    """The device map's inference options, through Pi05Runtime, as OpenVINO's CPU plugin reports them."""
+    from edge_runtime.device_map import PolicyOptions
+
+    opts = PolicyOptions(kind="pi05", threads=1, streams=1, precision="f32")
+    rt = Pi05Runtime(exports["deployed"], properties=opts.openvino_properties("CPU"))
+    for compiled in rt._compiled.values():
+        assert int(compiled.get_property("INFERENCE_NUM_THREADS")) == 1
+        assert int(compiled.get_property("NUM_STREAMS")) == 1
+        assert str(compiled.get_property("INFERENCE_PRECISION_HINT")) in ("f32", "<Type: 'float32'>")

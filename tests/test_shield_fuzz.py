@@ -135,10 +135,11 @@ def test_a_nan_in_the_program_resets_z_and_holds():
     assert result.status == "optimal" and np.all(np.isfinite(shield.z))
 
 
+@pytest.mark.parametrize("step", ["compiled", "numpy"])
 @pytest.mark.parametrize("policy", ["least-violation", "nominal", "hold"])
-def test_no_failure_policy_sends_outside_the_box(monkeypatch, policy):
+def test_no_failure_policy_sends_outside_the_box(monkeypatch, policy, step):
     """Every solve fails, the relaxed one too, and the nominal is 1e16: nothing leaves the box."""
-    shield = Shield.for_so101(ShieldConfig(command_limit=LIMIT, failure_policy=policy))
+    shield = Shield.for_so101(ShieldConfig(command_limit=LIMIT, failure_policy=policy, step=step))
     shield.reset(Q0, [HAZARD])
     rows = len(shield.row_names)
 
@@ -147,6 +148,7 @@ def test_no_failure_policy_sends_outside_the_box(monkeypatch, policy):
 
     monkeypatch.setattr(shield.program, "solve", failed(SolveStatus.INFEASIBLE))
     monkeypatch.setattr(shield.program, "solve_least_violation", failed(SolveStatus.SOLVER_ERROR))
+    monkeypatch.setattr(shield.program.backend, "solve", lambda *_: (None, SolveStatus.INFEASIBLE, 0))
     result = shield.filter(Q0, np.full(5, 1e5), [HAZARD])
     assert np.all(np.abs(result.command) <= LIMIT)
     assert result.fallback == ("nominal" if policy == "nominal" else "hold")

@@ -32,7 +32,9 @@ class GroundingDinoDetector:
         device: str = "CPU",
         box_threshold: float = 0.3,
         precision: str | None = None,
+        properties: dict[str, object] | None = None,
     ) -> None:
+        """`properties`: OpenVINO's compile configuration (the device map's detector options)."""
         path = Path(model_dir).expanduser()
         if not (path / "manifest.json").is_file() or not (path / "detector.xml").is_file():
             raise DetectorUnavailable(
@@ -51,7 +53,9 @@ class GroundingDinoDetector:
             raise DetectorUnavailable(
                 f"detector: device {device} not available; available: {', '.join(available)}"
             )
-        config = {"INFERENCE_PRECISION_HINT": precision} if precision else {}
+        config = dict(properties or {})
+        if precision:
+            config["INFERENCE_PRECISION_HINT"] = precision
         self.compiled = core.compile_model(core.read_model(path / "detector.xml"), device, config)
         self.device = device
         self.tokenizer = Tokenizer.from_file(str(path / "tokenizer.json"))

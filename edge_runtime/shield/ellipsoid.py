@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -65,14 +66,14 @@ class Ellipsoid:
     def sphere(cls, center, radius: float) -> Ellipsoid:
         return cls(center, np.eye(3), np.full(3, float(radius)))
 
-    @property
+    @cached_property
     def shape_matrix(self) -> np.ndarray:
-        """A = R diag(q) R^T (symmetric positive definite)."""
-        return (self.rotation * self.semi_axes) @ self.rotation.T
+        """A = R diag(q) R^T (symmetric positive definite); computed once, read-only."""
+        return _frozen((self.rotation * self.semi_axes) @ self.rotation.T)
 
-    @property
+    @cached_property
     def inverse_shape_matrix(self) -> np.ndarray:
-        return (self.rotation / self.semi_axes) @ self.rotation.T
+        return _frozen((self.rotation / self.semi_axes) @ self.rotation.T)
 
     @property
     def volume(self) -> float:

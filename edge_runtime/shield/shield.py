@@ -22,6 +22,7 @@ from .kinematics import ArmKinematics, FramePoint
 from .program import FAILURE_POLICIES, SOLVERS, BarrierProgram, QPSolution, SolveStatus
 
 COMMAND_SPACES = ("joint-velocity", "ee-twist")
+STEPS = ("compiled", "numpy")
 STATUSES = tuple(s.value for s in SolveStatus)
 # Inputs past these are broken numbers, not commands: they get a hold, not a solve.
 MAX_JOINT_RAD = 100.0
@@ -52,6 +53,9 @@ class ShieldConfig:
     command_space: Literal["joint-velocity", "ee-twist"] = "joint-velocity"
     guards: tuple[str, ...] = SO101_DEFAULT_GUARDS
     pinv_damping: bounded(0, 1) = 1e-3
+    # "compiled": the step in one numba pass (step_kernel), joint-velocity command space only;
+    # "numpy": the reference path it is tested against (and what ee-twist always runs).
+    step: Literal["compiled", "numpy"] = "compiled"
 
     def __post_init__(self) -> None:
         for name in ("alpha", "command_weight", "z_weight", "dt"):
@@ -76,6 +80,8 @@ class ShieldConfig:
             raise ValueError(
                 f"shield.command_space {self.command_space!r} unknown; choose one of {COMMAND_SPACES}"
             )
+        if self.step not in STEPS:
+            raise ValueError(f"shield.step {self.step!r} unknown; choose one of {STEPS}")
         if self.alpha * self.dt > 1.0:  # h_(k+1) >= (1 - alpha dt) h_k: past 1 the bound means nothing
             raise ValueError(
                 f"shield.alpha {self.alpha!r} times the step {self.dt!r} s must be at most 1 "
@@ -88,9 +94,9 @@ class ShieldConfig:
         return dataclass_from_dict(cls, data, where)
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class ShieldResult:
-    """The outcome of one filtered command."""
+    """The outcome of one filtered command (its arrays are its own: nothing later writes them)."""
 
     command: np.ndarray
     nominal: np.ndarray
@@ -120,7 +126,9 @@ class ShieldStats:
 
     def record(self, result: ShieldResult) -> None:
         self.steps += 1
-        self.corrected += int(result.corrected)
+        self.corrected += result.corrected
+        if result.fallback is None and result.status is SolveStatus.OPTIMAL:
+            return  # the usual step: nothing else to count
         self.infeasible += int(result.status == "infeasible")
         self.solver_errors += int(result.status == "solver_error")
         self.invalid_inputs += int(result.status == "invalid_input")
@@ -181,6 +189,12 @@ class Shield:
         self._guard_of_row = np.tile(np.arange(k), n_hazards)
         self._loaded_finite = True
         self.stats = ShieldStats()
+        self.implementation = (
+            "compiled" if cfg.step == "compiled" and cfg.command_space == "joint-velocity" else "numpy"
+        )
+        self._kernel: _CompiledStep | None = None
+        if self.implementation == "compiled":
+            self._kernel = _CompiledStep(self)
 
     @classmethod
     def for_so101(
@@ -262,6 +276,8 @@ class Shield:
         keep their planes that much farther from the hazard, on top of `config.margin`."""
         t0 = time.perf_counter()
         hazards = self._check_hazards(hazards)
+        if self._kernel is not None:
+            return self._kernel.step(q, u_nom, False, hazards, hazard_velocities, hazard_margins, None, t0)
         q = _as_floats(q)
         u_nom = _as_floats(u_nom)
         n = self.space.n
@@ -367,6 +383,7 @@ class Shield:
         return self._finish(sol, u_nom, fallback, t0, integrate=True)
 
     def _finish(self, sol: QPSolution, u_nom, fallback, t0, integrate: bool) -> ShieldResult:
+        command = self.program.clip_command(sol.u)  # inside the box exactly, not just within tolerance
         if integrate:
             z, dt = self.z, self.config.dt
             zdot = sol.zdot
@@ -374,9 +391,9 @@ class Shield:
             z /= np.sqrt(np.vecdot(z, z))[:, None]
             if not np.all(np.isfinite(z)):
                 self._z_ready = False  # reset from the best planes at the next step
-        corrected = not bool(np.max(np.abs(sol.u - u_nom)) <= 1e-6)  # NaN nominal: corrected
+        corrected = not bool(np.max(np.abs(command - u_nom)) <= 1e-6)  # NaN nominal: corrected
         result = ShieldResult(
-            command=sol.u,
+            command=command,
             nominal=np.array(u_nom, dtype=float),
             status=sol.status,
             fallback=fallback,
@@ -408,6 +425,13 @@ class Shield:
         if self.config.command_space != "joint-velocity":
             raise ValueError("filter_joint_target needs command_space 'joint-velocity'")
         n, dt = self.kin.n, self.config.dt
+        if self._kernel is not None:
+            t0 = time.perf_counter()
+            result = self._kernel.step(
+                q, q_target, True, self._check_hazards(hazards), hazard_velocities, hazard_margins,
+                target_bounds, t0,
+            )  # fmt: skip
+            return self._kernel.sent_target(result), result
         q, q_target = _as_floats(q), _as_floats(q_target)
         if q is None or q_target is None or q.shape != (n,) or q_target.shape != (n,):
             # Never broadcast: a (1,) target is not "every joint to this angle".
@@ -452,3 +476,212 @@ def _finite_rows(values, shape: tuple[int, ...], bound: float) -> bool:
         return True
     arr = _as_floats(values)
     return arr is not None and arr.shape == shape and bool(np.all(np.abs(arr) < bound))
+
+
+class _CompiledStep:
+    """The shield's step through `step_kernel`: the shield's buffers and static geometry, packed
+    once for the kernels, and the DAQP workspace set up at construction (never on the first
+    loop step). Same inputs, outputs and failure handling as the numpy path."""
+
+    def __init__(self, shield: Shield) -> None:
+        import mujoco
+
+        from . import step_kernel
+
+        self.kernel = step_kernel
+        self._mj_kinematics = mujoco.mj_kinematics
+        self.shield = shield
+        cfg = shield.config
+        kin = shield.kin
+        model, data = kin.model, kin.data
+        k, n, h_n = len(shield.guards), kin.n, shield.n_hazards
+        n_rows, n_x = len(shield.row_names), shield.program.n_x
+        self.n, self.n_rows, self.dt = n, n_rows, cfg.dt
+        self.guard_body = np.array([kin.body_id(g.body) for g in shield.guards], dtype=np.int64)
+        self.guard_geom = np.array(
+            [np.concatenate((g.local.center, g.local.inverse_shape_matrix.ravel())) for g in shield.guards]
+        )
+        self.jac_map = np.zeros((k, n), dtype=np.int64)
+        for g, body in enumerate(self.guard_body):
+            chain, b = set(), int(body)
+            while b > 0:
+                chain.add(b)
+                b = int(model.body_parentid[b])
+            for i, name in enumerate(kin.joint_names):
+                j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+                if int(model.jnt_bodyid[j]) in chain:
+                    slide = int(model.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_SLIDE)
+                    self.jac_map[g, i] = -(j + 1) if slide else j + 1
+        values = {
+            "dt": cfg.dt,
+            "max_joint": MAX_JOINT_RAD,
+            "max_command": MAX_COMMAND,
+            "max_speed": MAX_HAZARD_SPEED,
+            "max_margin": MAX_HAZARD_MARGIN,
+            "alpha": cfg.alpha,
+            "z_gain": cfg.z_gain,
+            "margin": cfg.margin,
+        }
+        self.params = np.array([values[name] for name in step_kernel.PARAMS])
+        self.mode = np.zeros(4, dtype=np.int64)
+        self.bounds = np.zeros((2, n))
+        self.hazards = np.zeros((h_n, step_kernel.HAZARD_WIDTH))
+        self._hz_center = [self.hazards[j, 0:3] for j in range(h_n)]
+        self._hz_shape = [self.hazards[j, 3:12].reshape(3, 3) for j in range(h_n)]
+        self._hz_vel = [self.hazards[j, 12:15] for j in range(h_n)]
+        self.box = np.array(shield.program._box)
+        self.f = np.zeros(n_x)
+        self.zdot = np.zeros((n_rows, 3))
+        self.out = np.zeros(step_kernel.out_size(n, n_rows))
+        self.u_nom, self.command = self.out[:n], self.out[n : 2 * n]
+        self.active = np.zeros(n_rows, dtype=np.bool_)
+        shield._h = self.out[2 * n : 2 * n + n_rows]  # the kernel writes h where the shield keeps it
+        self.scratch = np.zeros(step_kernel.scratch_size(n, k, n_x))
+        # MjData's arrays are views of its buffers: take them once, not per step.
+        self.mj = (data.xpos, data.xmat, data.xanchor, data.xaxis)
+        self.qpos = data.qpos
+        self.use_velocity = bool(cfg.hazard_velocity)
+        self.warm()
+
+    def warm(self) -> None:
+        """Compile (or load from the cache) and run both kernels and the solver once."""
+        shield = self.shield
+        program = shield.program
+        z = shield.z.copy()
+        q = np.clip(np.zeros(shield.kin.n), shield.kin.lower, shield.kin.upper)
+        hazard = Ellipsoid.sphere((0.0, 0.0, -1.0), 0.05)
+        self.step(q, q, True, (hazard,) * shield.n_hazards, None, None, None, time.perf_counter())
+        program.backend.solve(program, self.f)
+        self.kernel.accept_solution(
+            program.target, program.A, program.lower, program.upper, self.box, self.n, program.active_tol,
+            z.copy(), self.dt, self.zdot, self.out.copy(), self.active.copy(),
+        )  # fmt: skip
+        program.reset()
+        shield.z[:] = z
+        shield._z_ready = False
+        shield.stats = ShieldStats()
+
+    def sent_target(self, result: ShieldResult) -> np.ndarray:
+        """q + dt u, from the q this step checked (NaN where it was not a valid joint state)."""
+        return self.q_sent + self.dt * result.command
+
+    def step(self, q, cmd, from_target, hazards, velocities, margins, bounds, t0) -> ShieldResult:
+        shield = self.shield
+        kin = shield.kin
+        n = self.n
+        program = shield.program
+        q = _as_floats(q)
+        cmd = _as_floats(cmd)
+        q_ok = q is not None and q.shape == (n,)
+        self.q_sent = q if q_ok else np.full(n, np.nan)
+        if not (q_ok and cmd is not None and cmd.shape == (n,)):
+            return shield._hold(None if from_target else cmd, SolveStatus.INVALID_INPUT, t0)
+        mode = self.mode
+        mode[0] = from_target
+        mode[2] = self.use_velocity and velocities is not None
+        mode[3] = velocities is not None
+        hz = self.hazards
+        h_n = shield.n_hazards
+        if velocities is not None:
+            if len(velocities) != h_n:
+                return self._invalid(q, cmd, from_target, t0)
+            for j in range(h_n):
+                v = _as_floats(velocities[j])
+                if v is None or v.shape != (3,):
+                    return self._invalid(q, cmd, from_target, t0)
+                self._hz_vel[j][:] = v
+        if margins is not None:
+            if len(margins) != h_n:
+                return self._invalid(q, cmd, from_target, t0)
+            for j in range(h_n):
+                m = margins[j]
+                if type(m) is not float:
+                    m = _as_floats(m)
+                    if m is None or m.shape != ():
+                        return self._invalid(q, cmd, from_target, t0)
+                hz[j, 15] = m
+        else:
+            hz[:, 15] = 0.0
+        mode[1] = 0
+        if bounds is not None and from_target:
+            lo, hi = _as_floats(bounds[0]), _as_floats(bounds[1])
+            if lo is not None and hi is not None and lo.shape == hi.shape == (n,):
+                self.bounds[0], self.bounds[1] = lo, hi
+                mode[1] = 1
+        for j, ell in enumerate(hazards):
+            self._hz_center[j][:] = ell.center
+            self._hz_shape[j][:] = ell.shape_matrix
+        if not shield._z_ready and self._valid(q, cmd, from_target):
+            shield.reset(q, hazards)  # as the numpy path does: only from a state that will be solved
+        self.qpos[kin._qpos_adr] = q
+        self._mj_kinematics(kin.model, kin.data)
+        xpos, xmat, xanchor, xaxis = self.mj
+        k = self.kernel
+        code = k.prepare_step(
+            q, cmd, self.params, mode, self.bounds, hz, xpos, xmat, xanchor, xaxis, self.guard_body,
+            self.jac_map, self.guard_geom, self.box, program.hdiag, shield.z, program.A, program.lower,
+            program.upper, program.target, self.f, shield._zdot_nom, self.out, self.active, self.scratch,
+        )  # fmt: skip
+        if code == k.SCREENED:
+            return self._result(SolveStatus.OPTIMAL, 0.0, 0, t0)
+        if code != k.NEEDS_SOLVE:  # invalid or non-finite: the step's box is not needed any more
+            program.lower[:n], program.upper[:n] = self.box
+            if code == k.INVALID_INPUT:
+                return self._invalid(q, cmd, from_target, t0)
+            shield._z_ready = False  # non-finite rows: start again from the best planes next step
+            return shield._hold(self.u_nom.copy(), SolveStatus.SOLVER_ERROR, t0)
+        try:
+            s0 = time.perf_counter()
+            x, status, iters = program.backend.solve(program, self.f)
+            accepted = 0
+            if x is not None:
+                accepted = k.accept_solution(
+                    x, program.A, program.lower, program.upper, self.box, n, program.active_tol, shield.z,
+                    self.dt, self.zdot, self.out, self.active,
+                )  # fmt: skip
+            solve_ms = (time.perf_counter() - s0) * 1e3
+        except BaseException:
+            program.lower[:n], program.upper[:n] = self.box
+            raise
+        if accepted == 0:  # no certified solution: the failure policy, on the loaded program
+            if x is not None:
+                program.reset()
+            try:
+                return shield.solve_loaded(self.u_nom.copy(), t0)
+            finally:
+                program.lower[:n], program.upper[:n] = self.box
+        if accepted < 0:
+            shield._z_ready = False  # reset from the best planes at the next step
+        return self._result(status, solve_ms, iters, t0)
+
+    def _nominal(self, q, cmd, from_target) -> np.ndarray:
+        if not from_target:
+            return cmd
+        with np.errstate(invalid="ignore", over="ignore"):
+            return (cmd - q) / self.dt
+
+    def _valid(self, q, cmd, from_target) -> bool:
+        """The kernel's own input checks, in numpy (for the rare step that starts from a reset)."""
+        u = self._nominal(q, cmd, from_target)
+        return bool(np.all(np.abs(q) < MAX_JOINT_RAD) and np.all(np.abs(u) < MAX_COMMAND))
+
+    def _invalid(self, q, cmd, from_target, t0) -> ShieldResult:
+        return self.shield._hold(self._nominal(q, cmd, from_target), SolveStatus.INVALID_INPUT, t0)
+
+    def _result(self, status: SolveStatus, solve_ms: float, iters: int, t0: float) -> ShieldResult:
+        shield = self.shield
+        result = ShieldResult(
+            command=self.command.copy(),
+            nominal=self.u_nom.copy(),
+            status=status,
+            fallback=None,
+            h=shield._h.copy(),
+            active=self.active.copy(),
+            row_names=shield.row_names,
+            corrected=bool(self.out[-1]),
+            solve_ms=solve_ms,
+            step_ms=(time.perf_counter() - t0) * 1e3,
+            iterations=iters,
+        )
+        shield.stats.record(result)
+        return result

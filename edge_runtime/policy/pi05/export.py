@@ -11,10 +11,12 @@ per channel); activations stay in the device's inference precision.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
@@ -117,8 +119,12 @@ def export(
     source: dict | None = None,
     tokenizer: Path | None = None,
     normalization: dict | None = None,
+    around_graph: Callable[[str], contextlib.AbstractContextManager] | None = None,
 ) -> dict:
-    """Write encode/cache/denoise graphs and manifest.json into `out`; returns the manifest."""
+    """Write encode/cache/denoise graphs and manifest.json into `out`; returns the manifest.
+
+    `around_graph(name)`, when given, is entered around each graph's conversion: the full-size
+    export uses it to hold only that graph's weights in memory."""
     import openvino as ov
 
     if weights not in WEIGHT_FORMATS:
@@ -133,13 +139,15 @@ def export(
     graphs = {}
     t0 = time.perf_counter()
     for which in GRAPHS:
-        ov_model = _convert(model, which, examples[which])
-        if weights == "int8":
-            import nncf
+        with around_graph(which) if around_graph is not None else contextlib.nullcontext():
+            ov_model = _convert(model, which, examples[which])
+            if weights == "int8":
+                import nncf
 
-            ov_model = nncf.compress_weights(ov_model, mode=nncf.CompressWeightsMode.INT8_ASYM)
-        xml = out / f"{which}.xml"
-        ov.save_model(ov_model, xml, compress_to_fp16=weights == "f16")
+                ov_model = nncf.compress_weights(ov_model, mode=nncf.CompressWeightsMode.INT8_ASYM)
+            xml = out / f"{which}.xml"
+            ov.save_model(ov_model, xml, compress_to_fp16=weights == "f16")
+            del ov_model
         graphs[which] = {
             "xml": xml.name,
             "bin_bytes": xml.with_suffix(".bin").stat().st_size,

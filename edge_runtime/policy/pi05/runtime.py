@@ -80,7 +80,11 @@ class Pi05Runtime:
         cache_dir: Path | None = None,
         precision: str | None = None,
         seed: int = 0,
+        properties: dict[str, object] | None = None,
     ) -> None:
+        """`properties` is OpenVINO's compile configuration (threads, streams, precision: the
+        device map's `InferenceOptions.openvino_properties`); `precision` is a shortcut for its
+        INFERENCE_PRECISION_HINT."""
         import openvino as ov
 
         self.directory = Path(directory)
@@ -96,9 +100,10 @@ class Pi05Runtime:
         if cache_dir is not None:
             Path(cache_dir).mkdir(parents=True, exist_ok=True)
             core.set_property({"CACHE_DIR": str(cache_dir)})
-        config = {"PERFORMANCE_HINT": "LATENCY"}
+        config: dict[str, object] = {"PERFORMANCE_HINT": "LATENCY", **(properties or {})}
         if precision is not None:
             config["INFERENCE_PRECISION_HINT"] = precision
+        self.properties = dict(config)
         t0 = time.perf_counter()
         self._compiled = {
             name: core.compile_model(str(self.directory / g["xml"]), device, config)

@@ -1,4 +1,4 @@
-"""DAQP (dual active set, exact): every solve from the problem's dense buffers."""
+"""DAQP (dual active set, exact): one persistent workspace per program, updated every solve."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ _FLAGS = {1: SolveStatus.OPTIMAL, 2: SolveStatus.OPTIMAL, -1: SolveStatus.INFEAS
 
 
 def solve_dense(hdiag, target, a, upper, lower, sense) -> tuple[np.ndarray | None, SolveStatus, int]:
-    """min 1/2 x' diag(hdiag) x - (hdiag * target)' x  s.t.  lower <= [x_box; a x] <= upper."""
+    """min 1/2 x' diag(hdiag) x - (hdiag * target)' x  s.t.  lower <= [x_box; a x] <= upper
+    (a one-off problem: the least-violation re-solve, whose shape differs from the program's)."""
     import daqp
 
     x, _, flag, info = daqp.solve(np.diag(hdiag), -hdiag * target, a, upper, lower, sense)
@@ -20,10 +21,56 @@ def solve_dense(hdiag, target, a, upper, lower, sense) -> tuple[np.ndarray | Non
 
 
 class DaqpBackend:
+    """A `daqp.Model` set up once for the program's shape; each solve updates its data (the
+    Hessian never changes) and starts from the previous active set, which DAQP keeps."""
+
     name = "daqp"
 
-    def solve(self, p) -> tuple[np.ndarray | None, SolveStatus, int]:
-        return solve_dense(p.hdiag, p.target, p.A, p.upper, p.lower, p.sense)
+    def __init__(self) -> None:
+        self._model = None
+        self._f: np.ndarray | None = None
+        self._cold = True
+        self._sense: np.ndarray | None = None
+
+    def solve(self, p, f: np.ndarray | None = None) -> tuple[np.ndarray | None, SolveStatus, int]:
+        """Solve the program `p`; `f` (= -hdiag * target) when the caller has it already."""
+        if f is None:
+            if self._f is None or self._f.shape != p.target.shape:
+                self._f = np.empty_like(p.target)
+            f = np.multiply(p.hdiag, p.target, out=self._f)
+            np.negative(f, out=f)
+        if self._model is None:
+            import daqp
+
+            self._sense = np.zeros_like(p.sense)
+            model = daqp.Model()
+            flag = model.setup(p.H, f, p.A, p.upper, p.lower, self._sense)
+            flag = flag[0] if isinstance(flag, tuple) else flag
+            if int(flag) < 0:
+                return None, SolveStatus.SOLVER_ERROR, 0
+            self._model = model
+        else:
+            if self._cold:  # an explicit all-inactive sense overrides the kept working set
+                self._sense[:] = 0
+                flag = self._model.update(f=f, A=p.A, bupper=p.upper, blower=p.lower, sense=self._sense)
+            else:
+                flag = self._model.update(f=f, A=p.A, bupper=p.upper, blower=p.lower)
+            if int(flag) < 0:
+                self._model = None
+                return None, SolveStatus.SOLVER_ERROR, 0
+        self._cold = False
+        x, _, flag, info = self._model.solve()
+        status = _FLAGS.get(int(flag), SolveStatus.SOLVER_ERROR)
+        if not status.has_solution:
+            self._cold = True  # a failed solve's working set is not a warm start
+        return (x if status.has_solution else None), status, int(info["iterations"])
+
+    def warm(self, p) -> None:
+        """Set the workspace up now (start-up), not on the first solve of the loop."""
+        if self._model is None:
+            self.solve(p)
+        self._cold = True
 
     def reset(self) -> None:
-        """DAQP keeps no state between solves."""
+        """Forget the active set (a new episode, or state that went bad); the workspace stays."""
+        self._cold = True

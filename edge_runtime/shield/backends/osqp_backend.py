@@ -74,7 +74,8 @@ class OsqpBackend:
             )
         self._solver = solver
 
-    def solve(self, p) -> tuple[np.ndarray | None, SolveStatus, int]:
+    def solve(self, p, f: np.ndarray | None = None) -> tuple[np.ndarray | None, SolveStatus, int]:
+        """Solve the program `p`; `f` (= -hdiag * target) when the caller has it already."""
         if self._solver is None:
             self._setup(p)
         self._a_full[: p.n_rows] = p.A
@@ -82,7 +83,7 @@ class OsqpBackend:
         # OSQP prints "Polishing not needed" through Python's sys.stdout: keep it off the loop's.
         with quiet_stdout():
             self._solver.update(
-                q=-p.hdiag * p.target,
+                q=-p.hdiag * p.target if f is None else f,
                 Ax=self._a_full[self._rows, self._cols],
                 l=_bounds(p.lower, n),
                 u=_bounds(p.upper, n),
