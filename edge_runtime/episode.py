@@ -208,7 +208,8 @@ class SimEpisodeDriver:
         return self._shields[key]
 
     def _perceive(self, world: SimWorld, cfg: EpisodeConfig) -> Perception:
-        from hardware.sim.camera import SimRGBDCamera, StreamingSimCamera
+        from hardware.sim.camera import SimRGBDCamera
+        from hardware.sim.render_process import ProcessSimCamera
 
         from .perception.detector import SegmentationOracleDetector, select
         from .perception.fit import fit_hazard
@@ -250,7 +251,7 @@ class SimEpisodeDriver:
             # Render only as often as the tracker reads (a frame costs ~75 ms here).
             stride = self.dmap.flow_stride
             camera = (
-                StreamingSimCamera(world, fps=1.0 / (stride * self.dmap.period))
+                ProcessSimCamera(world, fps=1.0 / (stride * self.dmap.period))
                 if self.realtime
                 else SimRGBDCamera(world)
             )
