@@ -147,12 +147,12 @@ def run(
     t_numpy, u_numpy = timed_pass(step_numpy, numpy_path, "runtime (numpy)")
     t_osqp, u_osqp = timed_pass(step_osqp, osqp, "runtime (OSQP)")
     t_ref, u_ref = timed_pass(step_ref, ref_shield, "reference (CVXPY)")
-    paced = {}
+    paced: dict = {"pace_ms": 1e3 * pace_s}
     if paced_n > 0:
-        for name, step, shield in (("compiled", step_ours, ours), ("numpy", step_numpy, numpy_path)):
-            times, _ = timed_pass(step, shield, f"paced ({name})", pace_s)
-            p50_, p99_ = _percentiles(times)
-            paced[name] = {"p50_ms": p50_, "p99_ms": p99_, "n": len(times)}
+        times, _ = timed_pass(step_ours, ours, "paced (compiled)", pace_s)
+        paced.update(zip(("p50_ms", "p99_ms"), _percentiles(times), strict=True), n=len(times))
+        times, _ = timed_pass(step_numpy, numpy_path, "paced (numpy)", pace_s)
+        paced["numpy"] = dict(zip(("p50_ms", "p99_ms"), _percentiles(times), strict=True))
     d_ours = np.max(np.abs(u_ours - u_ref), axis=1)
     d_numpy = np.max(np.abs(u_numpy - u_ref), axis=1)
     d_osqp = np.max(np.abs(u_osqp - u_ref), axis=1)
@@ -183,7 +183,7 @@ def run(
         "speedup_p50": r50 / p50,
         "speedup_p99": r99 / p99,
         "max_abs_diff": float(d_ours.max()),
-        "paced": {"pace_ms": 1e3 * pace_s, **paced},
+        "paced": paced,
         "variants": {
             "numpy-step": {"p50_ms": n50, "p99_ms": n99, "max_abs_diff": float(d_numpy.max())},
             "osqp-workspace": {"p50_ms": o50, "p99_ms": o99, "max_abs_diff": float(d_osqp.max())},
@@ -218,12 +218,13 @@ def markdown(result: dict) -> str:
         f"Speedup of the runtime (compiled step) over the reference: {result['speedup_p50']:.1f}x at p50, "
         f"{result['speedup_p99']:.1f}x at p99.",
     ]
-    if "compiled" in paced:
-        c, p = paced["compiled"], paced["numpy"]
+    if "p50_ms" in paced:
+        p = paced["numpy"]
         lines += [
             "",
-            f"Paced ({paced['pace_ms']:.0f} ms sleep before each call, n = {c['n']}): compiled "
-            f"{c['p50_ms']:.3f} / {c['p99_ms']:.3f} ms, numpy {p['p50_ms']:.3f} / {p['p99_ms']:.3f} ms "
+            f"Paced ({paced['pace_ms']:.0f} ms sleep before each call, n = {paced['n']}): compiled "
+            f"{paced['p50_ms']:.3f} / {paced['p99_ms']:.3f} ms, "
+            f"numpy {p['p50_ms']:.3f} / {p['p99_ms']:.3f} ms "
             "(p50 / p99). Back to back, the same steps: the table above.",
         ]
     return "\n".join(lines)

@@ -8,6 +8,11 @@ configuration; what differs is camera slots, text budget and flow steps.
 Also measured, on the deployed shape:
 - 5 vs 10 flow steps: the relative difference of the actions (the approximation, not hidden);
 - weight storage f32 / f16 / int8 (NNCF): bytes and the actions' relative error against f32.
+
+`precision_table` crosses weight storage with the inference precision hint (f32, bf16, f16) in
+one interleaved run: latency, the actions' error against f32 weights at f32 precision, weight
+MiB and the compiled model's resident memory. The precision each model actually runs at is read
+back from OpenVINO (a CPU without f16 arithmetic runs an f16 hint at f32, and says so).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import numpy as np
 from edge_runtime.policy.pi05.config import SERVING_CONFIGS
 
 DEFAULT_ARCH = "bench"
+WEIGHT_CHOICES = ("f32", "f16", "int8")
 CACHE = Path(os.environ.get("EDGE_RUNTIME_CACHE", Path.home() / ".cache" / "edge-runtime")) / "pi05-exports"
 WARMUP = 3
 
@@ -197,4 +203,84 @@ def markdown(r: dict) -> str:
         + f"; int8/f16 = {w['int8_over_f16_bytes']:.2f}"
     )
     rows.append(f"process peak RSS: {r['peak_rss_mib']:.0f} MiB")
+    return "\n".join(rows)
+
+
+PRECISIONS = ("f32", "bf16", "f16")
+
+
+def _type_name(t) -> str:
+    """OpenVINO's element type as its short name (f32, bf16, f16)."""
+    return t.get_type_name() if hasattr(t, "get_type_name") else str(t)
+
+
+def precision_table(
+    config: str,
+    weights: list[str],
+    precisions: list[str],
+    n: int,
+    seed: int,
+    device: str,
+    progress,
+    arch: str = DEFAULT_ARCH,
+) -> dict:
+    """Every (weights, precision) pair on one serving shape, timed interleaved."""
+    from edge_runtime.policy.pi05.runtime import Pi05Runtime
+
+    steps = SERVING_CONFIGS[config]["steps"]
+    f32_dir = _export_dir(config, "f32", seed, arch)
+    reference_rt = Pi05Runtime(f32_dir, device=device, steps=steps, precision="f32")
+    same = _inputs(reference_rt, seed)
+    reference = reference_rt.sample(*same).actions
+    del reference_rt
+    pairs = [(w, p) for w in weights for p in precisions]
+    runtimes, rows = {}, {}
+    for w, p in pairs:
+        rss0 = _rss_mib()
+        rt = Pi05Runtime(_export_dir(config, w, seed, arch), device=device, steps=steps, precision=p)
+        actual = {_type_name(c.get_property("INFERENCE_PRECISION_HINT")) for c in rt._compiled.values()}
+        for _ in range(WARMUP):
+            actions = rt.sample(*same).actions
+        runtimes[(w, p)] = rt
+        rows[(w, p)] = {
+            "weights": w,
+            "precision": p,
+            "runs_at": ", ".join(sorted(actual)),
+            "weights_mib": rt.weight_bytes / 2**20,
+            "compiled_rss_mib": round(_rss_mib() - rss0, 1),
+            "rel_err_vs_f32": _rel(actions, reference),
+            "calls": [],
+        }
+    for i in range(n):
+        for pair in pairs:
+            rows[pair]["calls"].append(runtimes[pair].sample(*same).timing.call_ms)
+        progress(i + 1, n, f"policy ({len(pairs)} weight x precision pairs)")
+    for row in rows.values():
+        row.update(_pct(row.pop("calls")))
+    best = min(rows.values(), key=lambda r: r["p50_ms"])
+    return {
+        "config": config,
+        "arch": arch,
+        "device": device,
+        "n": n,
+        "rows": list(rows.values()),
+        "fastest": f"{best['weights']} weights at {best['precision']}",
+    }
+
+
+def precision_markdown(t: dict) -> str:
+    rows = [
+        f"pi0.5 '{t['arch']}' architecture, {t['config']} shape, {t['device']}, n = {t['n']} calls each "
+        "(interleaved); error: max |a - a_ref| / max |a_ref| against f32 weights at f32.",
+        "",
+        "| weights | precision hint | runs at | call p50 (ms) | call p99 (ms) | error vs f32 | weights (MiB) "
+        "| compiled RSS (MiB) |",
+        "|---|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in t["rows"]:
+        rows.append(
+            f"| {r['weights']} | {r['precision']} | {r['runs_at']} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | "
+            f"{r['rel_err_vs_f32']:.2g} | {r['weights_mib']:.1f} | {r['compiled_rss_mib']:.0f} |"
+        )
+    rows.append(f"\nfastest: {t['fastest']}")
     return "\n".join(rows)

@@ -55,7 +55,7 @@ def _progress(i: int, n: int, label: str) -> None:
         print(f"\r{label:20s} [{bar:30s}] {i}/{n}", end="" if i < n else "\n", file=sys.stderr)
 
 
-def _policy_bench(n: int, seed: int, progress) -> tuple[dict, Callable[[], object]]:
+def _policy_bench(n: int, seed: int, progress, paced_n: int = 0) -> tuple[dict, Callable[[], object]]:
     from edge_runtime.policy.scripted import WaypointPolicy
 
     rng = np.random.default_rng(seed)
@@ -81,23 +81,26 @@ def _policy_bench(n: int, seed: int, progress) -> tuple[dict, Callable[[], objec
     return result, lambda: policy(states[0])
 
 
-def _barrier_bench(n: int, seed: int, progress) -> tuple[dict, Callable[[], object]]:
+def _barrier_bench(n: int, seed: int, progress, paced_n: int = 300) -> tuple[dict, Callable[[], object]]:
     from . import barrier_bench
 
-    result = barrier_bench.run(n=n, seed=seed, progress=progress)
+    result = barrier_bench.run(n=n, seed=seed, progress=progress, paced_n=paced_n)
     sample = barrier_bench.sample_states(barrier_bench.Shield.for_so101(), 1, seed)[0]
     shield = barrier_bench.Shield.for_so101(barrier_bench.ShieldConfig(command_limit=3.0))
     shield.reset(sample.q, [sample.hazard])
     return result, lambda: shield.filter(sample.q, sample.u_nom, [sample.hazard])
 
 
-def _flow_bench(n: int, seed: int, progress) -> tuple[dict, Callable[[], object]]:
+def _flow_bench(n: int, seed: int, progress, paced_n: int = 300, pace_s: float = 0.05):
     """Tracker updates on a rendered sequence (escape 300, stride 5: frames 0.25 s apart),
-    deployed (ROI) and full-frame variants on the same frames."""
+    deployed (ROI) and full-frame variants on the same frames, with the OpenCV threads of the
+    default device map; then the deployed variant paced (a 50 ms sleep before each update)."""
+    from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
     from edge_runtime.perception.flow import FlowConfig, FlowTracker
 
     from .perception_report import rendered_sequence
 
+    threads = load_device_map(DEVICE_MAPS_DIR / "sim.yaml").flow_options.apply()
     frames, fit = rendered_sequence(seed, key=4, condition="escape300", count=20)
     variants = {"roi": FlowConfig(), "full-frame": FlowConfig(use_roi=False)}
     times: dict[str, list[float]] = {k: [] for k in variants}
@@ -110,14 +113,31 @@ def _flow_bench(n: int, seed: int, progress) -> tuple[dict, Callable[[], object]
                 times[name].append(tracker.update(f).ms)
         done += len(frames) - 1
         progress(min(done, n), n, "flow")
+    paced: list[float] = []
+    while len(paced) < paced_n:
+        tracker = FlowTracker(variants["roi"])
+        tracker.reset(frames[0], fit)
+        for f in frames[1:]:
+            time.sleep(pace_s)
+            paced.append(tracker.update(f).ms)
+        progress(min(len(paced), paced_n), paced_n, "flow (paced)")
     p = {k: np.percentile(v[:n], (50, 99)) for k, v in times.items()}
+    q = np.percentile(paced[:paced_n], (50, 99)) if paced_n else (np.nan, np.nan)
     result = {
         "workload": "flow",
-        "implementation": "pyramidal LK forward/backward on a region of interest (deployed)",
+        "implementation": (
+            f"pyramidal LK forward/backward on a region of interest (deployed), {threads} thread(s)"
+        ),
         "device": "CPU",
+        "opencv_threads": threads,
         "n": min(n, len(times["roi"])),
         "p50_ms": float(p["roi"][0]),
         "p99_ms": float(p["roi"][1]),
+        "paced": (
+            {"pace_ms": 1e3 * pace_s, "n": paced_n, "p50_ms": float(q[0]), "p99_ms": float(q[1])}
+            if paced_n
+            else {}
+        ),
         "full_frame": {"p50_ms": float(p["full-frame"][0]), "p99_ms": float(p["full-frame"][1])},
         "samples_ms": times["roi"][:n],
     }
@@ -134,21 +154,31 @@ def _markdown(results: dict[str, dict]) -> str:
     from . import barrier_bench
 
     out = [
-        "| workload | implementation | p50 (ms) | p99 (ms) | n | energy above idle (J) |",
-        "|---|---|---:|---:|---:|---:|",
+        "| workload | implementation | p50 (ms) | p99 (ms) | n | paced p50 (ms) | paced p99 (ms) "
+        "| energy above idle (J) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for name, r in results.items():
         e = r.get("energy", {})
         ej = f"{e['energy_j']:.4g}" if e.get("available") else f"unavailable: {e.get('reason', '-')}"
-        out.append(
-            f"| {name} | {r['implementation']} | {r['p50_ms']:.3f} | {r['p99_ms']:.3f} | {r['n']} | {ej} |"
-        )
+        paced = r.get("paced", {})
+        pp = f"{paced['p50_ms']:.3f} | {paced['p99_ms']:.3f}" if "p50_ms" in paced else "- | -"
+        figures = f"{r['p50_ms']:.3f} | {r['p99_ms']:.3f} | {r['n']}"
+        out.append(f"| {name} | {r['implementation']} | {figures} | {pp} | {ej} |")
+    if any("paced" in r for r in results.values()):
+        out += [
+            "",
+            "Paced: a 50 ms sleep before each call, as the 20 Hz loop leaves between steps; the loop's "
+            "own figures are `edge-runtime run --summary-json`'s.",
+        ]
     if "barrier" in results:
         out += ["", barrier_bench.markdown(results["barrier"])]
     if "configs" in results.get("policy", {}):
         from . import policy_bench
 
         out += ["", policy_bench.markdown(results["policy"])]
+        if "precision_table" in results["policy"]:
+            out += ["", policy_bench.precision_markdown(results["policy"]["precision_table"])]
     return "\n".join(out)
 
 
@@ -181,6 +211,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, help="also write JSON, Markdown and a PNG plot into this folder")
     parser.add_argument("--energy-repeats", type=int, default=200, help="isolated calls per energy figure")
     parser.add_argument(
+        "--paced",
+        type=int,
+        default=300,
+        help="barrier and flow: samples timed after a 50 ms sleep each, as in the 20 Hz loop (0: none)",
+    )
+    parser.add_argument(
         "--policy-config",
         default="scripted",
         help="policy workload: scripted, or a comma list of pi0.5 serving configs (released, deployed)",
@@ -189,7 +225,32 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--policy-arch", default="bench", help="pi0.5 random-weight architecture (bench, tiny)"
     )
+    parser.add_argument(
+        "--weights",
+        help="policy: a comma list of weight storages (f32, f16, int8) for the precision table",
+    )
+    parser.add_argument(
+        "--precision",
+        help="policy: a comma list of inference precision hints (f32, bf16, f16) for the precision table",
+    )
     args = parser.parse_args(argv)
+    table_weights = [w.strip() for w in (args.weights or "f32").split(",")]
+    table_precisions = [p.strip() for p in (args.precision or "f32").split(",")]
+    table = args.weights is not None or args.precision is not None
+    if table and args.policy_config == "scripted":
+        args.policy_config = "deployed"  # the table is pi0.5's: its deployed shape unless told
+    from .policy_bench import PRECISIONS, WEIGHT_CHOICES
+
+    bad_table = [w for w in table_weights if w not in WEIGHT_CHOICES] + [
+        p for p in table_precisions if p not in PRECISIONS
+    ]
+    if bad_table:
+        print(
+            f"profile: --weights takes {', '.join(WEIGHT_CHOICES)} and --precision {', '.join(PRECISIONS)}; "
+            f"got {', '.join(bad_table)}",
+            file=sys.stderr,
+        )
+        return 2
     policy_configs = [c.strip() for c in args.policy_config.split(",")]
     bad = [c for c in policy_configs if c not in POLICY_CONFIGS]
     if bad or ("scripted" in policy_configs and len(policy_configs) > 1):
@@ -243,8 +304,19 @@ def main(argv: list[str] | None = None) -> int:
             result, call = policy_bench.run(
                 policy_configs, args.policy_calls, args.seed, device, _progress, args.policy_arch
             )
+            if table:
+                result["precision_table"] = policy_bench.precision_table(
+                    policy_configs[-1],
+                    table_weights,
+                    table_precisions,
+                    args.policy_calls,
+                    args.seed,
+                    device,
+                    _progress,
+                    args.policy_arch,
+                )
         else:
-            result, call = BENCHES[w](args.n, args.seed, _progress)
+            result, call = BENCHES[w](args.n, args.seed, _progress, args.paced)
         if meter is not None:
             result["energy"] = {"available": True, **meter.per_invocation(call, args.energy_repeats)}
         else:
@@ -259,6 +331,8 @@ def main(argv: list[str] | None = None) -> int:
         if pi05:
             cmd += f" --policy-config {args.policy_config} --policy-calls {args.policy_calls}"
             cmd += f" --policy-arch {args.policy_arch}"
+        if table:
+            cmd += f" --weights {','.join(table_weights)} --precision {','.join(table_precisions)}"
         doc = {"command": cmd, "machine": info, "workloads": results}
         stem.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
         stem.with_suffix(".md").write_text(f"`{cmd}` on {info['cpu']}\n\n{table}\n")

@@ -37,6 +37,10 @@ from .world import SimWorld
 SLOTS = 3
 _HEADER = 16  # per slot: [slot seq, sim time, render ms, rotation (9), position (3), state seq]
 _POLL_S = 0.002
+# The renderer stands in for a camera's own hardware: one software-rasterizer thread (Mesa's
+# llvmpipe would take every core) at a lower priority than the control loop.
+RENDER_THREADS = 1
+RENDER_NICE = 5
 
 
 def _layout(nq: int, height: int, width: int) -> dict[str, tuple[int, int]]:
@@ -61,7 +65,7 @@ class _Views:
         lay = _layout(nq, height, width)
 
         def view(name, dtype, shape):
-            off, size = lay[name]
+            off, _ = lay[name]
             return np.ndarray(shape, dtype=dtype, buffer=buf, offset=off)
 
         self.state = view("state", np.float64, (2 + nq,))
@@ -73,6 +77,11 @@ class _Views:
 
 def _serve(scene, camera: str, shm_name: str, nq: int, height: int, width: int, errors) -> None:
     """The renderer's process: same scene, newest published state, one frame per new state."""
+    os.environ["LP_NUM_THREADS"] = str(RENDER_THREADS)  # read when the GL context is created
+    try:
+        os.nice(RENDER_NICE)
+    except OSError:
+        pass
     import mujoco
 
     from .camera import SimRGBDCamera
@@ -168,7 +177,15 @@ class ProcessSimCamera(RGBDCamera):
         self._errors = ctx.Queue()
         self._proc = ctx.Process(
             target=_serve,
-            args=(self.world.scene, self.camera, self._shm.name, self._nq, self.height, self.width, self._errors),
+            args=(
+                self.world.scene,
+                self.camera,
+                self._shm.name,
+                self._nq,
+                self.height,
+                self.width,
+                self._errors,
+            ),
             name=self.name,
             daemon=True,
         )

@@ -30,6 +30,9 @@ class SimWorld:
         self.hazard_qadr = m.jnt_qposadr[m.joint("hazard_free").id]
         self.hazard_dadr = m.jnt_dofadr[m.joint("hazard_free").id]
         self.robot_bodies = {m.body(n).id for n in ROBOT_BODIES}
+        # Geom ids, for the per-substep contact check (plain sets: it runs 25 times a step).
+        self._hazard_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] == self.hazard_body}
+        self._robot_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] in self.robot_bodies}
         start = np.array([*scene.hazard_position, scene.hazard_height])
         self.motion = motion or HazardMotion("stationary", start, np.array([1.0, 0.0]))
         self.carried = True
@@ -58,12 +61,9 @@ class SimWorld:
         self.data.qvel[d + 3 : d + 6] = 0.0
 
     def robot_hazard_contact(self) -> bool:
-        m, d = self.model, self.data
-        hb = self.hazard_body
-        for i in range(d.ncon):
-            c = d.contact[i]
-            b1, b2 = m.geom_bodyid[c.geom[0]], m.geom_bodyid[c.geom[1]]
-            if (b1 == hb and b2 in self.robot_bodies) or (b2 == hb and b1 in self.robot_bodies):
+        hazard, robot = self._hazard_geoms, self._robot_geoms
+        for a, b in self.data.contact.geom.tolist():
+            if (a in hazard and b in robot) or (b in hazard and a in robot):
                 return True
         return False
 
