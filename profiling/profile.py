@@ -236,8 +236,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     table_weights = [w.strip() for w in (args.weights or "f32").split(",")]
     table_precisions = [p.strip() for p in (args.precision or "f32").split(",")]
-    table = args.weights is not None or args.precision is not None
-    if table and args.policy_config == "scripted":
+    want_table = args.weights is not None or args.precision is not None
+    if want_table and args.policy_config == "scripted":
         args.policy_config = "deployed"  # the table is pi0.5's: its deployed shape unless told
     from .policy_bench import PRECISIONS, WEIGHT_CHOICES
 
@@ -304,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
             result, call = policy_bench.run(
                 policy_configs, args.policy_calls, args.seed, device, _progress, args.policy_arch
             )
-            if table:
+            if want_table:
                 result["precision_table"] = policy_bench.precision_table(
                     policy_configs[-1],
                     table_weights,
@@ -331,7 +331,9 @@ def main(argv: list[str] | None = None) -> int:
         if pi05:
             cmd += f" --policy-config {args.policy_config} --policy-calls {args.policy_calls}"
             cmd += f" --policy-arch {args.policy_arch}"
-        if table:
+        if args.paced != 300 and any(w in results for w in ("barrier", "flow")):
+            cmd += f" --paced {args.paced}"
+        if want_table:
             cmd += f" --weights {','.join(table_weights)} --precision {','.join(table_precisions)}"
         doc = {"command": cmd, "machine": info, "workloads": results}
         stem.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
