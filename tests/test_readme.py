@@ -28,7 +28,8 @@ def _result_files(text: str) -> set[str]:
     for ref in re.findall(r"profiling/results/[\w./{},-]+", text):
         ref = ref.rstrip(".,")
         m = re.search(r"\{([^}]*)\}", ref)
-        parts = [ref] if m is None else [ref[: m.start()] + alt + ref[m.end() :] for alt in m.group(1).split(",")]
+        alternatives = [] if m is None else m.group(1).split(",")
+        parts = [ref[: m.start()] + alt + ref[m.end() :] for alt in alternatives] if m else [ref]
         for part in parts:
             names |= _result_files(part) if "{" in part else {part}
     return names

@@ -37,9 +37,11 @@ from .world import SimWorld
 SLOTS = 3
 _HEADER = 16  # per slot: [slot seq, sim time, render ms, rotation (9), position (3), state seq]
 _POLL_S = 0.002
-# The renderer stands in for a camera's own hardware: one software-rasterizer thread (Mesa's
-# llvmpipe would take every core) at a lower priority than the control loop.
-RENDER_THREADS = 1
+# The renderer stands in for a camera's own hardware, so it takes one core at most: Mesa's llvmpipe
+# rasterizes in the calling thread (0 extra threads; by default it starts one per core, and those
+# preempt the loop for milliseconds), a little below the loop's priority. About 110 ms a frame
+# here, well inside the 250 ms between the tracker's frames.
+RENDER_THREADS = 0
 RENDER_NICE = 5
 
 
