@@ -12,18 +12,24 @@ if TYPE_CHECKING:
     from .session import Session
 
 
-def status_line(tel: Telemetry, ep: int, total: int) -> str:
+def status_line(tel: Telemetry, ep: int, total: int, width: int = 80) -> str:
+    """One status line of at most `width` characters: the least important fields go first when
+    the terminal is narrow, and a figure not measured yet shows as "-", never "nan"."""
     s = tel.snapshot()
-    b = s["latency"].get("barrier", {})
+    b = s["latency"].get("barrier")
     c = s["counters"]
     h = s["hazard"].get("min_h_m")
-    hmm = f"{1e3 * h:6.1f} mm" if h is not None and np.isfinite(h) else "   -   "
-    nan = float("nan")
-    return (
-        f"[{s['state']}] episode {ep}/{total} step {c['steps']:6d} | barrier p50 {b.get('p50_ms', nan):.3f}"
-        f" p99 {b.get('p99_ms', nan):.3f} ms | jitter p99 {s['jitter']['p99_ms']:.2f} ms"
-        f" | interventions {c['interventions']} holds {c['holds']} | min h {hmm}"
-    )
+    jitter = s["jitter"]["p99_ms"] if s["latency"].get("step") else None
+    fields = [
+        f"[{s['state']}] ep {ep}/{total} step {c['steps']}",
+        f"barrier {b['p50_ms']:.3f}/{b['p99_ms']:.3f} ms" if b else "barrier -",
+        f"min h {1e3 * h:.1f} mm" if h is not None and np.isfinite(h) else "min h -",
+        f"corrected {c['interventions']} held {c['holds']}",
+        f"jitter p99 {jitter:.2f} ms" if jitter is not None and np.isfinite(jitter) else "jitter -",
+    ]
+    while len(fields) > 1 and len(" | ".join(fields)) > width:
+        fields.pop()
+    return " | ".join(fields)[:width]
 
 
 def episode_lines(summaries: list[dict]) -> list[str]:

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from hardware.bounded_yaml import clip
 from hardware.calibration.extrinsics import ExtrinsicsError
 from hardware.opencv_camera import ColorCameraUnavailable, OpenCVColorCamera
 from hardware.realsense.d455 import CameraUnavailable, D455Camera, D455Config
@@ -64,7 +65,7 @@ class Rig:
 
 
 def open_rig(run) -> Rig:
-    """Connect every part; RigUnavailable lists everything that is missing, on one line."""
+    """Connect every part; RigUnavailable lists everything that is missing, one part per line."""
     from .perception.grounding_dino import DetectorUnavailable
 
     dmap, rig, problems = run.dmap, Rig(), []
@@ -109,5 +110,6 @@ def open_rig(run) -> Rig:
             problems.append(str(exc))
     if problems:
         rig.close()
-        raise RigUnavailable("; ".join(problems))
+        lines = "\n".join(f"  - {clip(p, 300)}" for p in problems)
+        raise RigUnavailable(f"the real rig cannot start; {len(problems)} part(s) missing:\n{lines}")
     return rig

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -51,7 +52,7 @@ def stop_signals_interrupt() -> Iterator[dict]:
             signal.signal(sig, handler)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="edge-runtime run", description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
@@ -72,7 +73,11 @@ def main(argv: list[str] | None = None) -> int:
         default=Path("runs"),
         help="per-episode logs go to LOG_DIR/<run-id>/ (the newest 20 runs and 50 episodes a run are kept)",
     )
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     if args.episodes < 1:
         print(f"edge-runtime run: --episodes must be at least 1, got {args.episodes}", file=sys.stderr)
         return 2
@@ -139,8 +144,9 @@ def main(argv: list[str] | None = None) -> int:
     def report() -> None:
         tty = sys.stdout.isatty()
         while not done.wait(0.5 if tty else 5.0):
-            line = status_line(run.tel, current["ep"], args.episodes)
-            print("\r" + line if tty else line, end="" if tty else "\n", flush=True)
+            width = shutil.get_terminal_size((80, 24)).columns - 1  # the last column would wrap
+            line = status_line(run.tel, current["ep"], args.episodes, width)
+            print("\r" + line.ljust(width) if tty else line, end="" if tty else "\n", flush=True)
 
     reporter = threading.Thread(target=report, daemon=True)
     reporter.start()

@@ -12,8 +12,10 @@ device. One workload prints its own JSON object (top-level p50_ms/p99_ms); sever
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import platform
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -183,32 +185,57 @@ def _markdown(results: dict[str, dict]) -> str:
 
 
 def _plot(results: dict[str, dict], path: Path) -> None:
+    """One latency histogram per workload: titled with device and n, log counts so the tail shows."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.2), squeeze=False)
+    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.4), squeeze=False)
     for ax, (name, r) in zip(axes[0], results.items(), strict=True):
         ax.hist(r["samples_ms"], bins=60, color="#2a6")
+        ax.set_yscale("log")
         ax.axvline(r["p50_ms"], color="k", lw=1, label=f"p50 {r['p50_ms']:.3f} ms")
         ax.axvline(r["p99_ms"], color="r", lw=1, label=f"p99 {r['p99_ms']:.3f} ms")
-        ax.set_title(name)
-        ax.set_xlabel("latency (ms)")
+        ax.set_title(f"{name} on {r.get('device', 'CPU')}, n = {r['n']} (back to back)", fontsize=10)
+        ax.set_xlabel("latency per call (ms)")
+        ax.set_ylabel("calls (log scale)")
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
+def default_out_dir() -> Path:
+    """profiling/results/<host>-<date>/ under the working directory: one folder per machine and day."""
+    host = re.sub(r"[^A-Za-z0-9_.-]", "_", platform.node() or "host")
+    return Path("profiling") / "results" / f"{host}-{time.strftime('%Y-%m-%d')}"
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="profile", description=__doc__)
-    parser.add_argument("--device", default="cpu", choices=("cpu", "gpu", "npu"))
+    from edge_runtime.extras import run_command
+
+    return run_command("profile", lambda: _main(argv))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="profile", description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
+    parser.add_argument(
+        "--device", default="cpu", choices=("cpu", "gpu", "npu"), help="where the workloads run"
+    )
     parser.add_argument("--workload", default="all", help=f"all, or a comma list of {', '.join(WORKLOADS)}")
     parser.add_argument("-n", type=int, default=2000, help="timed samples per workload")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sampled states and frames")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--out", type=Path, help="also write JSON, Markdown and a PNG plot into this folder")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="write JSON, Markdown and a PNG plot into this folder (unset: profiling/results/<host>-<date>)",
+    )
+    parser.add_argument("--no-files", action="store_true", help="print only; write no files")
     parser.add_argument("--energy-repeats", type=int, default=200, help="isolated calls per energy figure")
     parser.add_argument(
         "--paced",
@@ -233,7 +260,11 @@ def main(argv: list[str] | None = None) -> int:
         "--precision",
         help="policy: a comma list of inference precision hints (f32, bf16, f16) for the precision table",
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _main(argv: list[str] | None) -> int:
+    args = build_parser().parse_args(argv)
     table_weights = [w.strip() for w in (args.weights or "f32").split(",")]
     table_precisions = [p.strip() for p in (args.precision or "f32").split(",")]
     want_table = args.weights is not None or args.precision is not None
@@ -261,6 +292,18 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     pi05 = policy_configs != ["scripted"]
+    if args.out is None and not args.no_files:
+        args.out = default_out_dir()
+    if args.no_files:
+        args.out = None
+    if pi05 and "policy" in (args.workload.split(",") if args.workload != "all" else WORKLOADS):
+        missing = [m for m in ("openvino", "torch") if importlib.util.find_spec(m) is None]
+        if missing:
+            from edge_runtime.extras import EXTRAS
+
+            why = "; ".join(f"{m}: {EXTRAS[m]}" for m in missing)
+            print(f"profile: pi0.5 needs {' and '.join(missing)}, not installed ({why})", file=sys.stderr)
+            return 2
 
     requested = list(WORKLOADS) if args.workload == "all" else [w.strip() for w in args.workload.split(",")]
     for w in requested:
@@ -339,6 +382,7 @@ def main(argv: list[str] | None = None) -> int:
         stem.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
         stem.with_suffix(".md").write_text(f"`{cmd}` on {info['cpu']}\n\n{table}\n")
         _plot(results, stem.with_suffix(".png"))
+        print(f"profile: wrote {stem}.json, .md and .png", file=sys.stderr)
     if args.json:
         slim = {k: {kk: vv for kk, vv in v.items() if kk != "samples_ms"} for k, v in results.items()}
         doc = (

@@ -25,8 +25,11 @@ def test_guards_command_errors(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_profile_barrier_json(capsys):
-    assert profile_main(["--workload", "barrier", "-n", "30", "--paced", "5", "--json"]) == 0
+def test_profile_barrier_json(capsys, tmp_path):
+    assert (
+        profile_main(["--workload", "barrier", "-n", "30", "--paced", "5", "--json", "--out", str(tmp_path)])
+        == 0
+    )
     result = json.loads(capsys.readouterr().out)
     for key in ("p50_ms", "p99_ms", "n", "speedup_p99", "max_abs_diff"):
         assert key in result
@@ -62,6 +65,7 @@ def test_profile_all_on_cpu_writes_json_markdown_and_plot(tmp_path, capsys):
 @pytest.mark.slow
 def test_profile_precision_table_crosses_weights_and_precision(capsys):
     args = ["--workload", "policy", "--policy-arch", "tiny", "--weights", "f32,int8", "--precision", "f32"]
+    args += ["--no-files"]
     assert profile_main([*args, "--policy-calls", "2", "--json"]) == 0
     table = json.loads(capsys.readouterr().out)["precision_table"]
     rows = {(r["weights"], r["precision"]): r for r in table["rows"]}
@@ -77,3 +81,84 @@ def test_profile_rejects_unknown_weights_and_precisions(capsys):
     assert profile_main(["--workload", "policy", "--precision", "f64"]) == 2
     err = capsys.readouterr().err
     assert "f8" in err and "f64" in err
+
+
+def test_profile_writes_to_a_folder_per_host_and_date_by_default(tmp_path, monkeypatch, capsys):
+    from profiling.profile import default_out_dir
+
+    monkeypatch.chdir(tmp_path)
+    assert profile_main(["--workload", "policy", "-n", "5"]) == 0
+    folder = tmp_path / default_out_dir()
+    assert folder.parent == tmp_path / "profiling" / "results"
+    assert sorted(p.name for p in folder.iterdir()) == ["policy_cpu.json", "policy_cpu.md", "policy_cpu.png"]
+    assert str(default_out_dir()) in capsys.readouterr().err
+    assert profile_main(["--workload", "policy", "-n", "5", "--no-files"]) == 0
+    assert len(list(folder.iterdir())) == 3  # nothing new
+
+
+def test_every_flag_of_every_command_says_what_it_does():
+    """Every option of every command has help text, and every command shows its defaults."""
+    import argparse
+
+    from edge_runtime.cli import build_parser as cli_parser
+    from edge_runtime.runner import build_parser as run_parser
+    from profiling.evaluate import build_parser as evaluate_parser
+    from profiling.profile import build_parser as profile_parser
+
+    sub = next(a for a in cli_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    parsers = {"run": run_parser(), "evaluate": evaluate_parser(), "profile": profile_parser()}
+    parsers.update({name: sub.choices[name] for name in ("export", "guards", "calibrate")})
+    for name, parser in parsers.items():
+        assert parser.formatter_class is argparse.ArgumentDefaultsHelpFormatter, name
+        for action in parser._actions:
+            if isinstance(action, argparse._HelpAction) or action.help == argparse.SUPPRESS:
+                continue
+            assert action.help and len(action.help) > 3, f"{name} {action.option_strings or action.dest}"
+
+
+@pytest.mark.parametrize(
+    "hidden, argv, extra",
+    [
+        ("torch", ["export", "detector", "--random-config", "tiny", "--out", "OUT"], "[export]"),
+        (
+            "openvino",
+            ["profile", "--workload", "policy", "--policy-config", "deployed", "--no-files"],
+            "[openvino]",
+        ),
+    ],
+)
+def test_a_missing_extra_is_one_line_naming_it(tmp_path, hidden, argv, extra):
+    """Without the optional module: exit 2 and one line naming the extra, no traceback."""
+    import subprocess
+    import sys
+
+    argv = [a.replace("OUT", str(tmp_path / "out")) for a in argv]
+    code = (
+        f"import sys; sys.modules[{hidden!r}] = None\n"
+        f"from edge_runtime.cli import main\nsys.exit(main({argv!r}))"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and hidden in lines[0] and extra in lines[0], done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def test_the_status_line_fits_the_terminal_and_never_says_nan():
+    from edge_runtime.console import status_line
+    from edge_runtime.telemetry import Telemetry
+
+    tel = Telemetry()
+    tel.set(state="running")
+    first = status_line(tel, 1, 4)
+    assert "nan" not in first and len(first) <= 80 and "barrier -" in first
+    for _ in range(50):
+        tel.record_latency("barrier", 0.123)
+        tel.record_latency("step", 2.0)
+        tel.step(0.05, 0.123, 0.0571, (0.1, 0.2, 0.3), True, 0.01)
+    full = status_line(tel, 3, 4, width=200)
+    assert "barrier 0.123/0.123 ms" in full and "min h 57.1 mm" in full and "jitter" in full
+    for width in (40, 60, 80, 100):
+        line = status_line(tel, 3, 4, width)
+        assert len(line) <= width and "nan" not in line and line.startswith("[running] ep 3/4")
+    assert "jitter" not in status_line(tel, 3, 4, width=80)  # the least important field goes first

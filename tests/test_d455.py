@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-rs = pytest.importorskip("pyrealsense2")
+rs = pytest.importorskip("pyrealsense2", exc_type=ImportError)  # libusb missing: skip
 
 from hardware.calibration.extrinsics import ExtrinsicsError, load_extrinsics, save_extrinsics  # noqa: E402
 from hardware.camera import Extrinsics  # noqa: E402

@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-rs = pytest.importorskip("pyrealsense2")
+rs = pytest.importorskip("pyrealsense2", exc_type=ImportError)  # libusb missing: skip
 pytest.importorskip("lerobot.motors.feetech", reason="lerobot's Feetech bus")
 pytest.importorskip("torch")
 
