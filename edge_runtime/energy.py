@@ -8,6 +8,7 @@ measured idle floor. When the counter cannot be read, the reason is reported ins
 from __future__ import annotations
 
 import os
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -131,3 +132,54 @@ def open_meter(
         return EnergyMeter(find_zone("psys", root)), ""
     except EnergyUnavailable as exc:
         return None, str(exc)
+
+
+class PowerSampler:
+    """Package power over time and energy per workload, for the dashboard and /metrics.
+
+    Every `period_s` (in its own thread, never on the control path) it reads the counter, turns
+    the interval into watts and splits the energy above the idle floor among the workloads by
+    the time each spent busy in that interval (the telemetry's latency totals). That split is an
+    attribution, not a measurement: RAPL psys sees the whole platform, not one workload.
+    """
+
+    def __init__(self, meter: EnergyMeter, telemetry, period_s: float = 1.0) -> None:
+        self.meter, self.tel, self.period_s = meter, telemetry, period_s
+        self.workload_j: dict[str, float] = {}
+        self._last = meter.sample()
+        self._busy = dict(telemetry.busy_ms())
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def tick(self) -> float:
+        """One interval: publish its power (W) and the per-workload totals; returns the power."""
+        now = self.meter.sample()
+        reading = self.meter.between(self._last, now)
+        self._last = now
+        busy = self.tel.busy_ms()
+        spent = {k: v - self._busy.get(k, 0.0) for k, v in busy.items() if v > self._busy.get(k, 0.0)}
+        self._busy = dict(busy)
+        above = max(0.0, reading.joules - (self.meter.idle_w or 0.0) * reading.seconds)
+        total = sum(spent.values())
+        for name, ms in spent.items():
+            self.workload_j[name] = self.workload_j.get(name, 0.0) + above * ms / total
+        self.tel.set_power(reading.watts, self.workload_j)
+        return reading.watts
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            try:
+                self.tick()
+            except EnergyUnavailable as exc:  # the counter went away mid-run: say so, stop sampling
+                self.tel.set(energy={"available": False, "reason": str(exc)})
+                return
+
+    def start(self) -> PowerSampler:
+        self._thread = threading.Thread(target=self._run, name="power-sampler", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)

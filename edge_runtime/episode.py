@@ -340,6 +340,7 @@ class SimEpisodeDriver:
                     camera.publish()
                 corrected = loop.last_result is not None and loop.last_result.corrected
                 metrics.step(k, outcome, corrected)
+                self.tel.mark_truth(world.hazard_position())
                 if keep_commands:
                     commands.append(outcome.target.copy())
                 if log is not None:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 from .console import status_line, summary_doc, summary_text
 from .device_map import DEVICE_MAPS_DIR, DeviceMapError, load_device_map
-from .energy import open_meter
+from .energy import PowerSampler, open_meter
 from .run_log import RunLog, write_atomic
 from .scheduler import FATAL_FAULTS
 from .session import HardwareUnavailable, Session, is_real_rig
@@ -68,6 +68,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="scene seed (the scenes of `evaluate --seed`)")
     p.add_argument("--summary-json", type=Path, help="write the run's episodes and latencies here")
     p.add_argument(
+        "--serve-after",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="keep the status server up S seconds after the run, so open dashboards get the summary",
+    )
+    p.add_argument(
+        "--record",
+        type=Path,
+        metavar="FILE.rrd",
+        help="write a rerun recording of every episode here (needs the rerun extra)",
+    )
+    p.add_argument(
         "--log-dir",
         type=Path,
         default=Path("runs"),
@@ -107,9 +120,12 @@ def main(argv: list[str] | None = None) -> int:
 
     meter, why = open_meter(dmap.energy)
     energy = {"available": False, "reason": why}
+    sampler = None
     if meter is not None:
         meter.measure_idle(1.0)
         e0 = meter.sample()
+        energy = {"available": True, "reason": "", "idle_w": meter.idle_w}
+        sampler = PowerSampler(meter, run.tel).start()
     run.tel.set(energy=energy)
 
     server = None
@@ -179,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
                 rig.close()
             done.set()
             reporter.join(timeout=1.0)
+            if sampler is not None:
+                sampler.stop()
             if meter is not None:
                 reading = meter.between(e0, meter.sample())
                 energy = {
@@ -189,17 +207,19 @@ def main(argv: list[str] | None = None) -> int:
                     "power_w": reading.watts - meter.idle_w,
                 }
                 run.tel.set(energy=energy)
-            run.tel.set(state="stopped")
+            doc = summary_doc(run, energy)
+            run.tel.set(state="finished", summary=doc)
             print()
             print(summary_text(run, energy))
             if args.summary_json is not None:
                 try:
-                    write_atomic(args.summary_json, json.dumps(summary_doc(run, energy), indent=2) + "\n")
+                    write_atomic(args.summary_json, json.dumps(doc, indent=2) + "\n")
                 except OSError as exc:
                     print(
                         f"edge-runtime run: warning: {args.summary_json} not written: {exc}", file=sys.stderr
                     )
             if server is not None:
+                run.stop_event.wait(max(0.0, args.serve_after))  # Ctrl-C ends this wait too
                 server.stop()
     return code
 

@@ -272,6 +272,9 @@ class ControlLoop:
             self.recovery.reset()
         if self.hazard is not None and self.shield is not None:
             self.shield.reset(q0, [self.hazard])  # z at the best planes before the deadline applies
+        tel.set(deadlines={"period_ms": 1e3 * cfg.period, "barrier_ms": cfg.barrier_deadline_ms})
+        if self.shield is not None:
+            tel.set(h_rows=self.shield.row_names, shield_margin_m=float(self.shield.config.margin))
         start = self.clock()
         prev = None
         for k in range(steps):
@@ -283,8 +286,10 @@ class ControlLoop:
                 if wait > 0:
                     self.sleep(wait)
             began = self.clock()
+            period_ms = math.nan
             if prev is not None:
-                self.periods_ms.append((began - prev) * 1e3)
+                period_ms = (began - prev) * 1e3
+                self.periods_ms.append(period_ms)
             prev = began
             jitter_ms = (began - due) * 1e3 if cfg.realtime else 0.0
             outcome = self.step(k)
@@ -296,7 +301,8 @@ class ControlLoop:
                     "overrun", "loop", f"step {k} ended {1e3 * (self.clock() - due):.1f} ms after it was due"
                 )
             o = outcome
-            tel.step(jitter_ms, o.barrier_ms, o.min_h, o.hazard_center, o.corrected, o.radius)
+            h = self.last_result.h if self.last_result is not None else None
+            tel.step(jitter_ms, o.barrier_ms, o.min_h, o.hazard_center, o.corrected, o.radius, period_ms, h)
             self.steps_done = k + 1
             if on_step is not None:
                 on_step(k, outcome)

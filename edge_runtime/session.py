@@ -219,7 +219,7 @@ class Session:
         driver = self.driver
         driver.halted = self.halted
         self.tel.set(state="halted" if self.halted else "running")
-        self.tel.set(episode={**ep.describe(), "index": index, "condition": condition})
+        self.tel.start_episode({**ep.describe(), "index": index, "condition": condition})
         outcome = driver.run(ep, condition, deployed_config(self.dmap), keep_log=self.run_log is not None)
         summary = {"episode": index, **outcome.to_dict()}
         self.tel.count("episodes")
@@ -229,6 +229,7 @@ class Session:
         if self.run_log is not None:  # after the episode, off the control path
             self.run_log.write_episode(index, {**summary, **outcome.log})
         self.summaries.append(summary)
+        self.tel.finish_episode(summary)
         if outcome.interrupted:
             raise KeyboardInterrupt
         return summary

@@ -1,8 +1,12 @@
-"""Loop telemetry: bounded latency histograms, counters, events and a short time series.
+"""Loop telemetry: bounded latency histograms, counters, events and two time series.
 
 Everything is preallocated or bounded (ring buffers, deques with maxlen), so a long run does not
 grow memory, and recording from the 20 Hz path costs a few array writes: no I/O, no logging.
 Readers (status server, console) take a `snapshot()` under the lock.
+
+The step series holds one row per control step (`SERIES_COLUMNS`); the history holds one row per
+`history_every_s` of percentiles and power (`HISTORY_COLUMNS`), sampled by the readers, never by
+the loop, so that the percentile arithmetic stays off the control path.
 """
 
 from __future__ import annotations
@@ -48,6 +52,36 @@ class LatencyHistogram:
         return {"p50_ms": p50, "p99_ms": p99, "count": self.count}
 
 
+MAX_H_ROWS = 8  # barrier rows kept per step (the SO-101 has five guards and one hazard)
+SERIES_COLUMNS = (
+    "t_s",
+    "period_ms",
+    "jitter_ms",
+    "barrier_ms",
+    "min_h_m",
+    "margin_m",
+    *(f"h{i}_m" for i in range(MAX_H_ROWS)),
+    "hazard_x_m",
+    "hazard_y_m",
+    "hazard_z_m",
+    "true_x_m",
+    "true_y_m",
+    "true_z_m",
+    "interventions",
+    "holds",
+    "recoveries",
+    "chunks_late",
+    "episode",
+)
+_COL = {name: i for i, name in enumerate(SERIES_COLUMNS)}
+HISTORY_WORKLOADS = ("barrier", "flow", "policy", "step")
+HISTORY_COLUMNS = (
+    "t_s",
+    *(f"{w}_{q}_ms" for w in HISTORY_WORKLOADS for q in ("p50", "p99")),
+    "power_w",
+)
+
+
 @dataclass(frozen=True)
 class Event:
     t: float
@@ -57,9 +91,17 @@ class Event:
 
 
 class Telemetry:
-    def __init__(self, series_len: int = 600, events_len: int = 256) -> None:
+    def __init__(
+        self,
+        series_len: int = 1200,
+        events_len: int = 256,
+        history_len: int = 1200,
+        history_every_s: float = 0.5,
+        clock=time.time,
+    ) -> None:
         self._lock = threading.Lock()
-        self.started = time.time()
+        self._clock = clock
+        self.started = clock()
         self.latency: dict[str, LatencyHistogram] = {}
         self.counters: dict[str, int] = {
             "steps": 0,
@@ -77,7 +119,19 @@ class Telemetry:
         }
         self.events: deque[Event] = deque(maxlen=events_len)
         self.event_counts: dict[str, int] = {}
-        self.series: deque[tuple] = deque(maxlen=series_len)
+        self._series = np.full((series_len, len(SERIES_COLUMNS)), np.nan)
+        self._rows = 0
+        self.history: deque[tuple] = deque(maxlen=history_len)
+        self.history_every_s = history_every_s
+        self._power_w = float("nan")
+        self.h_rows: tuple[str, ...] = ()
+        self.shield_margin_m = 0.0
+        self.deadlines: dict[str, float] = {}
+        self.episode: dict = {}
+        self._episode_index = float("nan")
+        self.finished: deque[dict] = deque(maxlen=500)
+        self.summary: dict | None = None
+        self.workload_energy_j: dict[str, float] = {}
         self.state = "starting"
         self.devices: dict[str, dict] = {}
         self.energy: dict = {"available": False, "reason": "not measured yet"}
@@ -108,43 +162,101 @@ class Telemetry:
         hazard_center,
         corrected: bool,
         hazard_radius: float = 0.0,
+        period_ms: float = float("nan"),
+        h=None,
     ) -> None:
-        """One control step's numbers, in one lock acquisition."""
+        """One control step's numbers, in one lock acquisition (one row written in place)."""
         with self._lock:
-            self.counters["steps"] += 1
-            self.counters["interventions"] += int(corrected)
+            c = self.counters
+            c["steps"] += 1
+            c["interventions"] += int(corrected)
             self.jitter.add(abs(jitter_ms))
-            c = hazard_center
-            self.hazard = {
-                "center": [float(c[0]), float(c[1]), float(c[2])],
-                "min_h_m": float(min_h),
-                "radius_m": float(hazard_radius),
-            }
-            self.series.append(
-                (
-                    time.time() - self.started,
-                    barrier_ms,
-                    float(jitter_ms),
-                    float(min_h),
-                    float(c[0]),
-                    float(c[1]),
-                    int(corrected),
-                )
+            x, y, z = float(hazard_center[0]), float(hazard_center[1]), float(hazard_center[2])
+            self.hazard = {"center": [x, y, z], "min_h_m": float(min_h), "radius_m": float(hazard_radius)}
+            row = self._series[self._rows % self._series.shape[0]]
+            self._rows += 1
+            row[:] = np.nan
+            row[0] = self._clock() - self.started
+            row[1], row[2], row[3], row[4] = period_ms, jitter_ms, barrier_ms, min_h
+            row[5] = self.shield_margin_m + hazard_radius
+            if h is not None:
+                n = min(len(h), MAX_H_ROWS)
+                row[6 : 6 + n] = h[:n]
+            i = _COL["hazard_x_m"]
+            row[i], row[i + 1], row[i + 2] = x, y, z
+            i = _COL["interventions"]
+            row[i], row[i + 1], row[i + 2], row[i + 3] = (
+                c["interventions"],
+                c["holds"],
+                c["recoveries"],
+                c["chunks_late"],
             )
+            row[-1] = self._episode_index
+
+    def mark_truth(self, position) -> None:
+        """The simulator's true hazard position for the step just recorded."""
+        with self._lock:
+            if self._rows:
+                row = self._series[(self._rows - 1) % self._series.shape[0]]
+                i = _COL["true_x_m"]
+                row[i], row[i + 1], row[i + 2] = position[0], position[1], position[2]
+
+    def start_episode(self, info: dict) -> None:
+        with self._lock:
+            self.episode = dict(info)
+            self._episode_index = float(info.get("index", np.nan))
+
+    def finish_episode(self, summary: dict) -> None:
+        with self._lock:
+            self.finished.append(dict(summary))
+
+    def set_power(self, watts: float, workload_energy_j: dict[str, float]) -> None:
+        """Package power over the last interval and energy per workload so far (from RAPL)."""
+        with self._lock:
+            self._power_w = float(watts)
+            self.workload_energy_j = dict(workload_energy_j)
+
+    def busy_ms(self) -> dict[str, float]:
+        """Total time spent in each workload so far (the weights of energy attribution)."""
+        with self._lock:
+            return {k: h.total_ms for k, h in self.latency.items()}
 
     def set(self, **fields) -> None:
         with self._lock:
             for k, v in fields.items():
                 setattr(self, k, v)
 
-    def snapshot(self) -> dict:
+    def _sample_history(self) -> None:
+        """Append one history row when `history_every_s` has passed (called by readers)."""
+        now = self._clock() - self.started
+        if self.history and now - self.history[-1][0] < self.history_every_s:
+            return
+        row = [now]
+        for w in HISTORY_WORKLOADS:
+            hist = self.latency.get(w)
+            row += hist.percentiles() if hist is not None else (float("nan"), float("nan"))
+        row.append(self._power_w)
+        self.history.append(tuple(row))
+
+    def series_rows(self, last: int) -> list[list[float]]:
+        with self._lock:
+            return self._series_rows(last)
+
+    def _series_rows(self, last: int) -> list[list[float]]:
+        cap = self._series.shape[0]
+        n = min(self._rows, cap, last)
+        idx = [(self._rows - n + k) % cap for k in range(n)]
+        return self._series[idx].tolist()
+
+    def snapshot(self, series_last: int = 200, history_last: int = 240) -> dict:
         import psutil
 
         with self._lock:
+            self._sample_history()
             j50, j99 = self.jitter.percentiles()
             return {
                 "state": self.state,
-                "uptime_s": time.time() - self.started,
+                "uptime_s": self._clock() - self.started,
                 "devices": dict(self.devices),
                 "latency": {k: h.summary() for k, h in self.latency.items()},
                 "jitter": {"p50_ms": j50, "p99_ms": j99},
@@ -153,10 +265,19 @@ class Telemetry:
                     "counts": dict(self.event_counts),
                     "recent": [e.__dict__ for e in list(self.events)[-20:]],
                 },
-                "energy": dict(self.energy),
+                "energy": {**self.energy, "workload_j": dict(self.workload_energy_j)},
                 "hazard": dict(self.hazard),
                 "memory": {"rss_bytes": psutil.Process().memory_info().rss},
-                "series": [list(s) for s in list(self.series)[-200:]],
+                "episode": dict(self.episode),
+                "finished": list(self.finished),
+                "summary": self.summary,
+                "h_rows": list(self.h_rows),
+                "deadlines": dict(self.deadlines),
+                "series": {"columns": list(SERIES_COLUMNS), "rows": self._series_rows(series_last)},
+                "history": {
+                    "columns": list(HISTORY_COLUMNS),
+                    "rows": [list(r) for r in list(self.history)[-history_last:]],
+                },
             }
 
     def histograms(self) -> dict[str, tuple[np.ndarray, float, int]]:

@@ -80,3 +80,37 @@ def test_wraparound_and_idle_floor(tmp_path):
 def test_energy_disabled_and_unknown_source(tmp_path):
     assert open_meter("none")[1].startswith("energy disabled")
     assert "unknown energy source" in open_meter("smart-plug")[1]
+
+
+def test_power_sampler_publishes_watts_and_splits_energy_by_busy_time(tmp_path):
+    from edge_runtime.energy import PowerSampler
+    from edge_runtime.server.app import create_app
+    from edge_runtime.telemetry import Telemetry
+
+    z = _zone(tmp_path, "intel-rapl:1", "psys", 0)
+    t = {"now": 0.0}
+    meter = EnergyMeter(find_zone("psys", tmp_path), clock=lambda: t["now"])
+    meter.idle_w = 2.0
+    tel = Telemetry(clock=lambda: t["now"])
+    sampler = PowerSampler(meter, tel)
+    # 1 s at 5 W: 3 J above the 2 W floor, barrier busy 30 ms and flow 10 ms of it -> 3:1
+    tel.record_latency("barrier", 30.0)
+    tel.record_latency("flow", 10.0)
+    t["now"], uj = 1.0, 5_000_000
+    (z / "energy_uj").write_text(str(uj))
+    assert sampler.tick() == pytest.approx(5.0)
+    assert sampler.workload_j == pytest.approx({"barrier": 2.25, "flow": 0.75})
+    # then 2 s at 2 W (idle): no energy above the floor, nothing more attributed
+    tel.record_latency("barrier", 5.0)
+    t["now"], uj = 3.0, uj + 4_000_000
+    (z / "energy_uj").write_text(str(uj))
+    assert sampler.tick() == pytest.approx(2.0)
+    assert sampler.workload_j["barrier"] == pytest.approx(2.25)
+    snap = tel.snapshot()
+    assert snap["energy"]["workload_j"] == pytest.approx({"barrier": 2.25, "flow": 0.75})
+    history = dict(zip(snap["history"]["columns"], snap["history"]["rows"][-1], strict=True))
+    assert history["power_w"] == pytest.approx(2.0)
+    tel.set(energy={"available": True, "energy_j": 3.0, "idle_w": 2.0})
+    text = create_app(tel, None, lambda: None, lambda: None).state.metrics_text.get()
+    assert 'edge_runtime_workload_energy_joules_total{workload="barrier"} 2.25' in text
+    assert "edge_runtime_power_watts 2.0" in text

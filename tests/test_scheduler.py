@@ -161,6 +161,10 @@ def test_telemetry_is_bounded(n):
         tel.event("hold", "barrier", str(i))
         tel.step(0.1, 0.2, 0.01, np.zeros(3), i % n == 0)
     snap = tel.snapshot()
-    assert len(snap["series"]) == 10 and len(tel.events) == 5
+    rows, cols = snap["series"]["rows"], snap["series"]["columns"]
+    assert len(rows) == 10 and len(tel.events) == 5
+    col = cols.index("interventions")  # oldest first, the newest row carries the running count
+    assert [r[col] for r in rows] == sorted(r[col] for r in rows)
+    assert rows[-1][col] == snap["counters"]["interventions"] == len(range(0, 1000, n))
     assert snap["events"]["counts"]["hold"] == 1000
     assert snap["latency"]["barrier"]["count"] == 1000 and snap["latency"]["barrier"]["p50_ms"] == 3.0

@@ -82,29 +82,62 @@ def test_control_endpoints_need_the_token(client):
     assert no_token.post("/control/stop", headers={"Authorization": "Bearer x"}).status_code == 403
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(shutil.which("chromedriver") is None, reason="Debian chromium-driver not installed")
-def test_dashboard_updates_in_headless_chromium():
+def _feed_like_a_run(tel, stop: threading.Event, powercap) -> None:
+    """Two short episodes of plausible numbers at 20 Hz, and RAPL counters that tick."""
+    from edge_runtime.energy import EnergyMeter, PowerSampler, find_zone
+
+    guards = ("gripper", "wrist", "forearm_a", "forearm_b", "forearm_c")
+    tel.set(
+        state="running", h_rows=guards, shield_margin_m=0.01, deadlines={"period_ms": 50, "barrier_ms": 10}
+    )
+    meter = EnergyMeter(find_zone("psys", powercap))
+    meter.idle_w = 3.0
+    sampler = PowerSampler(meter, tel)
+    uj, i = 0, 0
+    while not stop.is_set():
+        i += 1
+        ep = (i // 40) % 2
+        if i % 40 == 1:
+            tel.start_episode(
+                {
+                    "index": ep,
+                    "condition": "moving",
+                    "scene": ep,
+                    "type": "forearm",
+                    "placement": "side",
+                    "approach": "sweep",
+                }
+            )
+        tel.record_latency("barrier", 0.1 + 0.02 * (i % 10))
+        if i % 5 == 0:
+            tel.record_latency("flow", 1.0 + 0.1 * (i % 7))
+        if i % 10 == 0:
+            tel.record_latency("policy", 40.0 + i % 9)
+            tel.count("recoveries", int(i % 30 == 0))
+        h = 0.02 + 0.01 * np.sin(0.1 * i + np.arange(5))
+        x = 0.2 + 0.002 * (i % 40)
+        tel.step(
+            0.3 * (i % 4),
+            0.1 + 0.02 * (i % 10),
+            float(h.min()),
+            np.array([x, 0.01, 0.05]),
+            i % 3 == 0,
+            0.004,
+            50.0 + 0.3 * (i % 4),
+            h,
+        )
+        tel.mark_truth(np.array([x + 0.003, 0.012, 0.05]))
+        if i % 10 == 0:
+            uj += 700_000  # 7 W over each half second
+            (powercap / "intel-rapl:1" / "energy_uj").write_text(str(uj))
+            sampler.tick()
+        time.sleep(0.05)
+
+
+def _chromium():
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
-    tel = _telemetry()
-    server = StatusServer(create_app(tel, None, lambda: None, lambda: None, interval=0.2), "127.0.0.1", 0)
-    server.start()
-    stop = threading.Event()
-
-    def feed():
-        i = 0
-        while not stop.is_set():
-            i += 1
-            tel.record_latency("barrier", 0.1 + 0.05 * (i % 10))
-            tel.step(
-                0.2, 0.1 + 0.05 * (i % 10), 0.02 * (i % 5), np.array([0.2 + 0.01 * i, 0.0, 0.05]), i % 2 == 0
-            )
-            time.sleep(0.05)
-
-    feeder = threading.Thread(target=feed, daemon=True)
-    feeder.start()
     opts = webdriver.ChromeOptions()
     opts.binary_location = shutil.which("chromium") or "/usr/bin/chromium"
     for flag in (
@@ -115,28 +148,87 @@ def test_dashboard_updates_in_headless_chromium():
         "--disable-background-networking",
         "--disable-component-update",
         "--no-first-run",
+        "--window-size=1400,1800",
     ):
         opts.add_argument(flag)
-    driver = webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=opts)
+    return webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=opts)
+
+
+# Pixels of a chart's canvas that are clearly coloured (series strokes), not white or grey (axes).
+INKED = """
+const u = window.dashboard.charts[arguments[0]];
+const c = u.ctx.canvas, d = u.ctx.getImageData(0, 0, c.width, c.height).data;
+let n = 0;
+for (let i = 0; i < d.length; i += 4) {
+  const mx = Math.max(d[i], d[i + 1], d[i + 2]), mn = Math.min(d[i], d[i + 1], d[i + 2]);
+  if (d[i + 3] > 0 && mx - mn > 60) n++;
+}
+return [u.data[0].length, n, u.series.map(s => s.label), u.axes.map(a => a.label)];
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("chromedriver") is None, reason="Debian chromium-driver not installed")
+def test_dashboard_draws_every_chart_in_headless_chromium(tmp_path):
+    powercap = tmp_path / "powercap"
+    z = powercap / "intel-rapl:1"
+    z.mkdir(parents=True)
+    (z / "name").write_text("psys\n")
+    (z / "energy_uj").write_text("0\n")
+    (z / "max_energy_range_uj").write_text("262143328850\n")
+    tel = Telemetry()
+    tel.set(energy={"available": True, "reason": "", "idle_w": 3.0})
+    server = StatusServer(create_app(tel, None, lambda: None, lambda: None, interval=0.2), "127.0.0.1", 0)
+    server.start()
+    stop = threading.Event()
+    feeder = threading.Thread(target=_feed_like_a_run, args=(tel, stop, powercap), daemon=True)
+    feeder.start()
+    driver = _chromium()
     try:
         driver.get(f"http://127.0.0.1:{server.port}/")
         assert driver.title == "edge-runtime"
-
-        def updates():
-            return int(driver.find_element("id", "updates").text)
-
-        def chart():
-            return driver.execute_script("return document.getElementById('latency-chart').toDataURL()")
-
         t0 = time.time()
-        while updates() < 2 and time.time() - t0 < 15:
+        while time.time() - t0 < 30:
+            drawn = {
+                k: driver.execute_script(INKED, k)
+                for k in ("latency", "loop", "h", "activity", "hazard", "power")
+            }
+            if all(points > 2 and inked > 50 for points, inked, _, _ in drawn.values()):
+                break
+            time.sleep(0.5)
+        for name, (points, inked, labels, axes) in drawn.items():
+            assert points > 2 and inked > 50, f"chart {name} drew no data ({points} points, {inked} px)"
+            assert axes[0] == "time since start (s)" and axes[1], f"chart {name} lacks axis labels"
+            assert all(labels[1:]), f"chart {name} has a series without a legend label"
+        assert drawn["h"][2][1:] == ["gripper", "wrist", "forearm_a", "forearm_b", "forearm_c", "margin"]
+        assert "barrier deadline" in drawn["latency"][2]
+        assert "condition moving" in driver.find_element("id", "episode").text
+        assert "barrier" in driver.find_element("id", "energy-table").text
+        driver.save_screenshot(str(tmp_path / "dashboard.png"))
+        # the end of a run: the summary shows and stays when the service goes away
+        stop.set()
+        feeder.join(timeout=5)
+        tel.finish_episode(
+            {
+                "episode": 0,
+                "scene": {"scene": 0, "type": "forearm"},
+                "condition": "moving",
+                "collision": False,
+                "success": True,
+                "contact": False,
+                "time_to_success_s": 3.2,
+                "steps": 64,
+            }
+        )
+        tel.set(state="finished", summary={"episodes": [{"success": True, "collision": False}]})
+        t0 = time.time()
+        while not driver.find_element("id", "summary").is_displayed() and time.time() - t0 < 10:
             time.sleep(0.2)
-        first_count, first_chart = updates(), chart()
-        assert first_count >= 2, "the page must receive the event stream"
-        time.sleep(1.5)
-        assert updates() > first_count
-        assert chart() != first_chart, "the latency figure must change as telemetry arrives"
-        assert driver.find_element("id", "barrier-p50").text != "–"
+        assert "Run finished" in driver.find_element("id", "summary").text
+        assert "reached goal" in driver.find_element("id", "episodes").text
+        server.stop()
+        time.sleep(1.0)
+        assert driver.find_element("id", "state").text == "finished"
     finally:
         driver.quit()
         stop.set()

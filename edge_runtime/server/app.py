@@ -3,7 +3,8 @@
 GET /status   JSON snapshot (schema in the README)
 GET /metrics  Prometheus text exposition
 GET /events   server-sent events: one snapshot every `interval` seconds
-GET /         the dashboard page
+GET /         the dashboard page (uPlot charts, served from the package: no CDN)
+GET /static/  the page's script and style sheet
 POST /control/stop (the arm halts, holding its last safe command) and /control/resume
       need `Authorization: Bearer <token>`
 
@@ -32,6 +33,7 @@ from fastapi.responses import FileResponse, PlainTextResponse, Response, Streami
 from ..telemetry import BUCKETS_MS, Telemetry
 
 STATIC = Path(__file__).resolve().parent / "static"
+STATIC_FILES = {"uPlot.iife.min.js": "text/javascript", "uPlot.min.css": "text/css"}
 
 
 def _clean(obj):
@@ -75,7 +77,54 @@ def prometheus_text(tel: Telemetry) -> str:
             "# TYPE edge_runtime_energy_joules_total counter",
             f"edge_runtime_energy_joules_total {energy['energy_j']}",
         ]
+    if energy.get("workload_j"):
+        lines += ["# TYPE edge_runtime_workload_energy_joules_total counter"]
+        for workload, joules in sorted(energy["workload_j"].items()):
+            lines.append(f'edge_runtime_workload_energy_joules_total{{workload="{workload}"}} {joules}')
+    history = snap["history"]
+    if history["rows"]:
+        power = history["rows"][-1][history["columns"].index("power_w")]
+        if power is not None and math.isfinite(power):
+            lines += ["# TYPE edge_runtime_power_watts gauge", f"edge_runtime_power_watts {power}"]
+    lines += [
+        "# TYPE edge_runtime_episode gauge",
+        f"edge_runtime_episode {snap['episode'].get('index', -1)}",
+    ]
+    lines += _latest_step_gauges(snap)
     return "\n".join(lines) + "\n"
+
+
+def _latest_step_gauges(snap: dict) -> list[str]:
+    """Gauges of the newest control step: h per guard, margin, period, hazard estimate and truth."""
+    rows = snap["series"]["rows"]
+    if not rows:
+        return []
+    row = dict(zip(snap["series"]["columns"], rows[-1], strict=True))
+
+    def ok(v) -> bool:
+        return v is not None and math.isfinite(v)
+
+    lines = []
+    guards = [(name, row[f"h{i}_m"]) for i, name in enumerate(snap["h_rows"]) if f"h{i}_m" in row]
+    if any(ok(v) for _, v in guards):
+        lines.append("# TYPE edge_runtime_barrier_h_meters gauge")
+        lines += [f'edge_runtime_barrier_h_meters{{guard="{g}"}} {v}' for g, v in guards if ok(v)]
+    for name, key in (("barrier_margin_meters", "margin_m"), ("loop_period_ms", "period_ms")):
+        if ok(row[key]):
+            lines += [f"# TYPE edge_runtime_{name} gauge", f"edge_runtime_{name} {row[key]}"]
+    position = [
+        (source, axis, row[f"{prefix}_{axis}_m"])
+        for source, prefix in (("estimate", "hazard"), ("true", "true"))
+        for axis in "xyz"
+    ]
+    if any(ok(v) for *_, v in position):
+        lines.append("# TYPE edge_runtime_hazard_position_meters gauge")
+        lines += [
+            f'edge_runtime_hazard_position_meters{{source="{src}",axis="{ax}"}} {v}'
+            for src, ax, v in position
+            if ok(v)
+        ]
+    return lines
 
 
 class SharedSnapshot:
@@ -187,6 +236,7 @@ def create_app(
     app.state.stream_slots = slots
     app.add_middleware(StreamGate, slots=slots)
     app.state.status_snapshot = status_text
+    app.state.metrics_text = metrics_text
 
     def _authorize(authorization: str | None) -> None:
         if expected is None:
@@ -224,6 +274,13 @@ def create_app(
     @app.get("/")
     async def dashboard() -> FileResponse:
         return FileResponse(STATIC / "index.html", media_type="text/html")
+
+    @app.get("/static/{name}", include_in_schema=False)
+    async def static(name: str) -> FileResponse:
+        path = STATIC / name
+        if name not in STATIC_FILES or not path.is_file():
+            raise HTTPException(404, f"no static file {name!r}")
+        return FileResponse(path, media_type=STATIC_FILES[name])
 
     @app.post("/control/stop")
     async def stop(authorization: str | None = Header(default=None)) -> dict:
