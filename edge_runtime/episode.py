@@ -45,6 +45,7 @@ from .telemetry import Telemetry
 
 if TYPE_CHECKING:
     from .real_rig import Rig
+    from .recording import EpisodeRecorder
     from .session import Session
 
 HAZARD_SOURCES = ("oracle", "frozen", "fit", "flow")
@@ -168,6 +169,7 @@ class Perception:
     tracker: object | None
     camera: object | None  # the camera the tracker reads in the loop
     refused: str | None = None
+    frame: object | None = None  # the reset frame the fit came from
 
 
 class SimEpisodeDriver:
@@ -256,7 +258,7 @@ class SimEpisodeDriver:
                 else SimRGBDCamera(world)
             )
             camera.connect()
-        return Perception(fit, tracker, camera)
+        return Perception(fit, tracker, camera, frame=frame)
 
     def _source(self, world: SimWorld, cfg: EpisodeConfig, perception: Perception | None):
         unc = self.dmap.uncertainty if cfg.uncertainty else UncertaintyConfig(enabled=False)
@@ -285,6 +287,8 @@ class SimEpisodeDriver:
         keep_commands: bool = False,
         keep_log: bool = False,
         on_step: Callable[[int], None] | None = None,
+        recorder: EpisodeRecorder | None = None,
+        index: int = 0,
     ) -> EpisodeOutcome:
         world = SimWorld(ep.scene.spec, ep.motion(condition))
         world.reset(ep.q_start)
@@ -320,6 +324,11 @@ class SimEpisodeDriver:
             {"true": [], "commanded": [], "estimated": [], "radius": [], "targets": []} if keep_log else None
         )
         camera = perception.camera if perception is not None else None
+        if recorder is not None:
+            rows = shield.row_names if shield is not None else ()
+            info = {**ep.describe(), "condition": condition, "config": cfg.name}
+            recorder.start_episode(index, info, rows, perception.frame if perception is not None else None)
+            guard_axes = None if shield is None else np.array([g.local.semi_axes for g in shield.guards])
         arm = SimSO101Arm(world, dt=self.dmap.period)
         with arm:
             loop = ControlLoop(
@@ -334,6 +343,27 @@ class SimEpisodeDriver:
             )
             self.loop = loop
             loop.paused = self.halted
+
+            def record_step(k: int, outcome: StepOutcome) -> None:
+                """Copies for the recorder's writer thread (only when recording)."""
+                result, est = loop.last_result, loop.current_estimate(k)
+                guards = None
+                if shield is not None:
+                    pos, rot, _ = shield.guard_kinematics(world.arm_q())
+                    guards = (pos, rot, guard_axes)
+                color = None
+                if camera is not None and k % recorder.frame_every == 0:
+                    color = camera.read().color
+                recorder.step(
+                    k,
+                    None if result is None else result.nominal,
+                    outcome.target,
+                    None if result is None else result.h,
+                    None if est is None else est.ellipsoid,
+                    guards,
+                    world.hazard_position(),
+                    color,
+                )
 
             def step_hook(k: int, outcome: StepOutcome) -> None:
                 if camera is not None and hasattr(camera, "publish"):
@@ -352,6 +382,8 @@ class SimEpisodeDriver:
                     )
                     log["radius"].append(None if est is None else round(est.radius, 5))
                     log["targets"].append(outcome.target.tolist())
+                if recorder is not None:
+                    record_step(k, outcome)
                 if on_step is not None:
                     on_step(k)
                 if metrics.time_to_success is not None:
@@ -389,6 +421,8 @@ class SimEpisodeDriver:
             log=log or {},
             interrupted=interrupted,
         )
+        if recorder is not None:
+            recorder.end_episode(outcome.to_dict())
         return outcome
 
 

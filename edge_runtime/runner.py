@@ -117,6 +117,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"device map {dmap.path}:")
     print("\n".join(lines))
+    if args.record is not None:
+        if rig is not None:
+            rig.close()
+            print("edge-runtime run: --record covers simulated episodes only for now", file=sys.stderr)
+            return 2
+        from .recording import EpisodeRecorder  # rerun-sdk: a missing one is one line (extras)
+
+        run.recorder = EpisodeRecorder(args.record, frame_every=dmap.flow_stride)
+        print(f"recording: {args.record} (view with `rerun {args.record}`)")
 
     meter, why = open_meter(dmap.energy)
     energy = {"available": False, "reason": why}
@@ -218,6 +227,14 @@ def main(argv: list[str] | None = None) -> int:
                     print(
                         f"edge-runtime run: warning: {args.summary_json} not written: {exc}", file=sys.stderr
                     )
+            if run.recorder is not None:
+                stats = run.recorder.close()
+                dropped = stats.dropped_steps + stats.dropped_frames
+                print(
+                    f"recording: {args.record}: {stats.steps} steps, {stats.frames} frames"
+                    + (f", {dropped} dropped (the writer fell behind)" if dropped else "")
+                    + (f", {len(stats.errors)} write errors: {stats.errors[0]}" if stats.errors else "")
+                )
             if server is not None:
                 run.stop_event.wait(max(0.0, args.serve_after))  # Ctrl-C ends this wait too
                 server.stop()

@@ -51,6 +51,7 @@ class Session:
         self.pi05 = None  # Pi05Runtime when the device map's policy is pi0.5 (compiled once per run)
         self._namer = None
         self._detector = None
+        self.recorder = None  # an EpisodeRecorder when the run writes a rerun recording
         limit_arenas()
 
     def namer(self):
@@ -220,7 +221,14 @@ class Session:
         driver.halted = self.halted
         self.tel.set(state="halted" if self.halted else "running")
         self.tel.start_episode({**ep.describe(), "index": index, "condition": condition})
-        outcome = driver.run(ep, condition, deployed_config(self.dmap), keep_log=self.run_log is not None)
+        outcome = driver.run(
+            ep,
+            condition,
+            deployed_config(self.dmap),
+            keep_log=self.run_log is not None,
+            recorder=self.recorder,
+            index=index,
+        )
         summary = {"episode": index, **outcome.to_dict()}
         self.tel.count("episodes")
         self.tel.count("collisions", int(outcome.collision))

@@ -31,20 +31,30 @@ def driver() -> SimEpisodeDriver:
     return _DRIVER
 
 
-def run_episode(seed: int, key: int, condition: str, config: str, keep_log: bool = False) -> EpisodeOutcome:
+def run_episode(
+    seed: int, key: int, condition: str, config: str, keep_log: bool = False, record: Path | None = None
+) -> EpisodeOutcome:
+    """One episode under one configuration; `record`: write it to this rerun `.rrd` file."""
     configs = benchmark_configs(driver().dmap)
     if config not in configs:
         raise ValueError(f"unknown configuration {config!r}; choose from {', '.join(configs)}")
-    return driver().run(make_episode(seed, key), condition, configs[config], keep_log=keep_log)
+    ep = make_episode(seed, key)
+    if record is None:
+        return driver().run(ep, condition, configs[config], keep_log=keep_log)
+    from edge_runtime.recording import EpisodeRecorder
+
+    with EpisodeRecorder(record, frame_every=driver().dmap.flow_stride) as recorder:
+        return driver().run(ep, condition, configs[config], keep_log=keep_log, recorder=recorder, index=key)
 
 
 def run_scene_condition(task: tuple) -> tuple[dict, list[EpisodeOutcome]]:
-    seed, key, condition, configs, log_dir = task
+    seed, key, condition, configs, log_dir, record_dir = task
     ep = make_episode(seed, key)
     flags = find_path(ep, condition).to_dict()
     outcomes = []
     for name in configs:
-        r = run_episode(seed, key, condition, name, keep_log=log_dir is not None)
+        record = None if record_dir is None else Path(record_dir) / f"{name}_{condition}_{key:04d}.rrd"
+        r = run_episode(seed, key, condition, name, keep_log=log_dir is not None, record=record)
         if log_dir is not None:
             path = Path(log_dir) / f"{name}_{condition}_{key:04d}.json"
             path.write_text(json.dumps({"key": key, "condition": condition, "config": name, **r.log}))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import itertools
 import json
 import sys
@@ -258,6 +259,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--markdown", type=Path, help="write the Markdown table here")
     p.add_argument("--log-dir", type=Path, help="write one per-step log per episode here")
     p.add_argument(
+        "--record",
+        type=Path,
+        metavar="DIR",
+        help="write one rerun recording (.rrd) per episode and configuration here (needs the rerun extra)",
+    )
+    p.add_argument(
         "--stride", type=int, default=5, help="control steps between optical-flow updates (perception report)"
     )
     p.add_argument(
@@ -295,7 +302,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.log_dir is not None:
         args.log_dir.mkdir(parents=True, exist_ok=True)
     log_dir = str(args.log_dir) if args.log_dir else None
-    tasks = [(args.seed, k, c, tuple(configs), log_dir) for k in range(args.episodes) for c in conditions]
+    record_dir = None
+    if args.record is not None:
+        # Checked, not imported: rerun's threads must not exist when the workers fork.
+        if importlib.util.find_spec("rerun") is None:
+            raise ModuleNotFoundError("No module named 'rerun'", name="rerun")  # one line (extras)
+
+        args.record.mkdir(parents=True, exist_ok=True)
+        record_dir = str(args.record)
+    tasks = [
+        (args.seed, k, c, tuple(configs), log_dir, record_dir)
+        for k in range(args.episodes)
+        for c in conditions
+    ]
     results: list[EpisodeOutcome] = []
     feasible: dict = {}
     with Pool(args.workers) as pool:

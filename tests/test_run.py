@@ -46,12 +46,44 @@ def test_real_rig_map_without_hardware_exits_2_naming_every_missing_part(tmp_pat
     assert main(["run", "--device-map", str(rig_map), "--no-server"]) == 2
     captured = capsys.readouterr()
     err = captured.err.strip().splitlines()
-    assert len(err) == 1 and "Traceback" not in captured.err
-    line = err[0]
+    assert "Traceback" not in captured.err
+    header, parts = err[0], err[1:]  # a short list: one missing part per line
+    assert header.endswith(f"the real rig cannot start; {len(parts)} part(s) missing:")
+    assert all(p.startswith("  - ") and len(p) <= 305 for p in parts)
+    line = "\n".join(parts)
     assert "arm:" in line and "/dev/ttyACM0" in line and "my_so101_follower.json" in line
     assert "camera:" in line and "serial 000000000000" in line
     assert "d455_extrinsics.yaml" in line and "/dev/video4" in line
     assert "detector:" in line and "pi0.5 policy:" in line
+
+
+def test_run_and_evaluate_write_rerun_recordings_that_read_back(tmp_path, capsys, spawn):
+    from rerun.chunk import RrdReader
+
+    rrd = tmp_path / "run.rrd"
+    code = main(
+        ["run", "--episodes", "1", "--no-realtime", "--no-server", "--seed", "3", "--record", str(rrd)]
+    )
+    out = capsys.readouterr().out
+    assert code == 0 and f"recording: {rrd}:" in out and "dropped" not in out
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(rrd).stream():
+        rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    steps = rows.get("/episode_0/command/shield/joint0", 0)
+    assert steps > 20
+    assert rows["/episode_0/world/hazard/estimate"] == rows["/episode_0/world/guards"] == steps
+    assert rows["/episode_0/h/gripper"] == steps and rows["/episode_0/world/hazard/true"] == steps
+    assert rows["/episode_0/world/camera/image/rgb"] >= steps // 5
+    assert "/episode_0/world/camera/image/depth" in rows and "/episode_0/outcome" in rows
+    # evaluate forks its workers: in its own process, as a user runs it (this one holds rerun's threads)
+    cmd = [sys.executable, "-m", "edge_runtime.cli", "evaluate", "--episodes", "1", "--conditions"]
+    cmd += ["stationary", "--configs", "deployed", "--workers", "1", "--record", str(tmp_path / "eval")]
+    proc = spawn(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    (one,) = (tmp_path / "eval").glob("*.rrd")
+    assert one.name == "deployed_stationary_0000.rrd"
+    assert any(c.entity_path.endswith("/h/gripper") for c in RrdReader(one).stream())
 
 
 def test_calibrate_without_hardware_exits_2(capsys):
