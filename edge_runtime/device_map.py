@@ -116,13 +116,46 @@ def policy_threads(cores: int | None = None) -> int:
 
 
 class PolicyOptions(InferenceOptions):
-    kind: Literal["scripted", "pi05"] = "scripted"
+    kind: Literal["scripted", "pi05", "lerobot-async"] = "scripted"
     chunk: Annotated[int, Field(ge=1, le=1000)] = 10
     export: Text | None = None
     task: Text | None = None
     steps: Annotated[int, Field(ge=1, le=100)] = 5
     cache_dir: Text | None = None
     config: Text | None = None  # which export configuration a profile compares (informational)
+    # kind: lerobot-async (a lerobot PolicyServer on another machine; edge_runtime/policy/lerobot_async.py)
+    server: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\-\[\]:]{1,255}:[0-9]{1,5}$")] = "127.0.0.1:8080"
+    policy_type: Annotated[str, Field(pattern=r"^[a-z0-9_]{1,32}$")] = "pi05"
+    pretrained: Text | None = None
+    actions_per_chunk: Annotated[int, Field(ge=1, le=1000)] = 50
+    chunk_size_threshold: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.5
+    timeout_ms: Annotated[int, Field(ge=1, le=600_000)] = 2000
+    staleness_ms: Annotated[int, Field(ge=1, le=600_000)] = 1000
+    server_device: Annotated[str, Field(pattern=r"^[a-z]{2,8}(:[0-9]{1,2})?$")] = "cpu"
+    camera_key: Annotated[str, Field(pattern=r"^[A-Za-z0-9_]{1,64}$")] = "front"
+    tls_ca: Text | None = None
+
+    def prefetch(self) -> int:
+        """Actions left in a chunk when the next is asked for: lerobot's `chunk_size_threshold`
+        for a remote policy (at least the local policies' 4)."""
+        if self.kind != "lerobot-async":
+            return 4
+        return max(4, math.ceil(self.chunk_size_threshold * self.actions_per_chunk))
+
+    def remote_options(self):
+        from .policy.lerobot_async import RemotePolicyOptions
+
+        return RemotePolicyOptions(
+            server=self.server,
+            policy_type=self.policy_type,
+            pretrained=self.pretrained or "",
+            actions_per_chunk=self.actions_per_chunk,
+            server_device=self.server_device,
+            timeout_ms=self.timeout_ms,
+            staleness_ms=self.staleness_ms,
+            camera_key=self.camera_key,
+            tls_ca=self.tls_ca,
+        )
 
 
 class DetectorOptions(InferenceOptions):

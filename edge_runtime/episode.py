@@ -315,6 +315,7 @@ class SimEpisodeDriver:
             realtime=self.realtime,
             hazard_stride=stride,
             extrapolate=cfg.uncertainty and self.dmap.uncertainty.extrapolate,
+            prefetch=self.dmap.policy_options.prefetch(),
         )
         recovery = make_recovery(self.dmap, shield) if cfg.recovery else None
         metrics = EpisodeMetrics(world, ep.q_goal, self.dmap.period)
@@ -479,12 +480,18 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         return [latest["rgb"]] + ([rig.wrist.read()] if rig.wrist is not None else [])
 
     kin = run.shield.kin
-    policy = Pi05JointPolicy(run.pi05, task, images, (kin.lower, kin.upper))
+    if run.remote is not None:  # the policy on another machine; the shield stays here
+        from .policy.lerobot_async import LerobotAsyncPolicy
+
+        policy = LerobotAsyncPolicy(run.remote, task, lambda: latest["rgb"])
+    else:
+        policy = Pi05JointPolicy(run.pi05, task, images, (kin.lower, kin.upper))
     cfg = LoopConfig(
         period=dmap.period,
         realtime=True,
         hazard_stride=dmap.flow_stride,
         extrapolate=dmap.uncertainty.enabled and dmap.uncertainty.extrapolate,
+        prefetch=dmap.policy_options.prefetch(),
     )
     recovery = make_recovery(dmap, run.shield) if dmap.recovery.enabled else None
     loop = ControlLoop(rig.arm, run.shield, policy, source, tel, cfg, worker=run.worker, recovery=recovery)

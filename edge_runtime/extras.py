@@ -22,6 +22,8 @@ EXTRAS = {
     "lerobot": "pip install -e '.[robot]'",
     "pyrealsense2": "pip install -e '.[robot]'",
     "rerun": "pip install -e '.[rerun]'",
+    "grpc": "pip install -e '.[remote]'",
+    "torchvision": "pip install -e '.[remote]' (lerobot's async inference imports it)",
 }
 
 

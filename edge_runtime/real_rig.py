@@ -99,9 +99,10 @@ def open_rig(run) -> Rig:
             rig.detector = run.model_detector()
         except DetectorUnavailable as exc:
             problems.append(str(exc))
-    if dmap.policy_options.kind != "pi05":
+    if dmap.policy_options.kind == "scripted":
         problems.append(
-            "policy: the scripted policy only runs in simulation; set workloads.policy.options.kind: pi05"
+            "policy: the scripted policy only runs in simulation; set workloads.policy.options.kind: "
+            "pi05 or lerobot-async"
         )
     else:
         try:

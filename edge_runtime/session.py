@@ -49,6 +49,7 @@ class Session:
         self.flow_threads = dmap.flow_options.apply()  # OpenCV's pool is per process: set it once
         self.worker = PolicyWorker()  # one policy thread for the whole run
         self.pi05 = None  # Pi05Runtime when the device map's policy is pi0.5 (compiled once per run)
+        self.remote = None  # LerobotAsyncClient when the policy is served by a lerobot PolicyServer
         self._namer = None
         self._detector = None
         self.recorder = None  # an EpisodeRecorder when the run writes a rerun recording
@@ -83,6 +84,9 @@ class Session:
         """Compile pi0.5 when the device map asks for it; HardwareUnavailable says what is missing."""
         opts = self.dmap.policy_options
         if opts.kind == "scripted":
+            return
+        if opts.kind == "lerobot-async":
+            self.remote = self._connect_remote_policy()
             return
         for key in ("export", "task"):
             if getattr(opts, key) is None:
@@ -161,6 +165,11 @@ class Session:
             return "VLM (OpenVINO GenAI)" if namer.model_dir else f"configured phrase {namer.phrase!r}"
         if name == "policy":
             policy = dmap.policy_options
+            if policy.kind == "lerobot-async":
+                return (
+                    f"lerobot PolicyServer at {policy.server} ({policy.policy_type} {policy.pretrained}, "
+                    f"{policy.actions_per_chunk} actions a chunk, on its {policy.server_device})"
+                )
             if policy.kind == "pi05":
                 props = policy.openvino_properties(self.dmap.workloads["policy"].device, policy_threads())
                 knobs = ", ".join(f"{k}={v}" for k, v in props.items() if k != "PERFORMANCE_HINT")
@@ -171,8 +180,42 @@ class Session:
             return f"sparse LK on the external camera, {threads or 'default'} OpenCV thread(s)"
         return ""
 
+    def _connect_remote_policy(self):
+        """The lerobot PolicyServer named in the map, handshaken now: a server that is down is
+        one line (exit 2), not a run of held episodes."""
+        opts = self.dmap.policy_options
+        for key in ("pretrained", "task"):
+            if getattr(opts, key) is None:
+                raise HardwareUnavailable(
+                    f"{self.dmap.path}: workloads.policy.options.{key} is required for lerobot-async"
+                )
+        try:
+            from .policy.lerobot_async import LerobotAsyncClient, RemotePolicyUnavailable
+        except ImportError as exc:
+            raise HardwareUnavailable(
+                f"policy lerobot-async: needs lerobot's async inference ({exc.name} is missing): "
+                "pip install -e '.[remote]'"
+            ) from None
+        height, width = self._camera_shape()
+        client = LerobotAsyncClient(opts.remote_options(), (height, width, 3))
+        try:
+            client.connect(timeout_s=max(2.0, opts.timeout_ms / 1e3))
+        except RemotePolicyUnavailable as exc:
+            raise HardwareUnavailable(str(exc)) from None
+        return client
+
+    def _camera_shape(self) -> tuple[int, int]:
+        cam = self.dmap.camera
+        return (cam.height or 480, cam.width or 640)
+
     def _episode_policy(self, ep, camera):
-        """pi0.5 for the driver's episodes (only used when the device map asks for it)."""
+        """pi0.5 or the remote policy for the driver's episodes (when the device map asks for it)."""
+        if self.remote is not None:
+            from .policy.lerobot_async import LerobotAsyncPolicy
+
+            if camera is None:
+                raise RuntimeError("the remote policy needs the camera (reset perception failed)")
+            return LerobotAsyncPolicy(self.remote, self.dmap.policy_options.task, lambda: camera.read().color)
         from .policy.pi05.joint_policy import Pi05JointPolicy
 
         task = self.dmap.policy_options.task
@@ -198,7 +241,7 @@ class Session:
                 worker=self.worker,
                 namer=self.namer(),
                 detector=self.model_detector(),
-                policy_factory=self._episode_policy if self.pi05 is not None else None,
+                policy_factory=self._episode_policy if self.pi05 or self.remote else None,
                 shield=self.shield,
             )
         return self._driver

@@ -175,6 +175,10 @@ def _markdown(results: dict[str, dict]) -> str:
         ]
     if "barrier" in results:
         out += ["", barrier_bench.markdown(results["barrier"])]
+    if "staleness" in results.get("policy", {}):
+        from . import remote_policy_bench
+
+        out += ["", remote_policy_bench.markdown(results["policy"])]
     if "configs" in results.get("policy", {}):
         from . import policy_bench
 
@@ -249,6 +253,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="policy workload: scripted, or a comma list of pi0.5 serving configs (released, deployed)",
     )
     parser.add_argument("--policy-calls", type=int, default=50, help="timed calls per pi0.5 config")
+    parser.add_argument(
+        "--policy",
+        choices=("local", "remote"),
+        default="local",
+        help="policy workload: in this process, or served by a lerobot PolicyServer (--server)",
+    )
+    parser.add_argument(
+        "--server", default="127.0.0.1:8080", help="remote policy: the PolicyServer's address"
+    )
+    parser.add_argument(
+        "--policy-type", default="act", help="remote policy: lerobot policy type (act, pi05, ...)"
+    )
+    parser.add_argument(
+        "--pretrained", help="remote policy: a path or Hugging Face id, as the server sees it"
+    )
+    parser.add_argument("--actions-per-chunk", type=int, default=50, help="remote policy: actions a chunk")
     parser.add_argument(
         "--policy-arch", default="bench", help="pi0.5 random-weight architecture (bench, tiny)"
     )
@@ -341,7 +361,28 @@ def _main(argv: list[str] | None) -> int:
         meter.measure_idle(2.0)
     results = {}
     for w in requested:
-        if w == "policy" and pi05:
+        if w == "policy" and args.policy == "remote":
+            from . import remote_policy_bench
+
+            if args.pretrained is None:
+                print("profile: --policy remote needs --pretrained (path or id)", file=sys.stderr)
+                return 2
+            from edge_runtime.policy.lerobot_async import RemotePolicyUnavailable
+
+            try:
+                result, call = remote_policy_bench.run(
+                    args.server,
+                    args.policy_type,
+                    args.pretrained,
+                    args.policy_calls,
+                    args.seed,
+                    _progress,
+                    args.actions_per_chunk,
+                )
+            except RemotePolicyUnavailable as exc:
+                print(f"profile: {exc}", file=sys.stderr)
+                return 2
+        elif w == "policy" and pi05:
             from . import policy_bench
 
             result, call = policy_bench.run(
@@ -371,7 +412,10 @@ def _main(argv: list[str] | None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         stem = args.out / f"{'_'.join(results)}_{device.lower()}"
         cmd = f"profile --device {args.device} --workload {args.workload} -n {args.n} --seed {args.seed}"
-        if pi05:
+        if args.policy == "remote" and "policy" in results:
+            cmd += f" --policy remote --server {args.server} --policy-type {args.policy_type}"
+            cmd += f" --pretrained {args.pretrained} --policy-calls {args.policy_calls}"
+        elif pi05:
             cmd += f" --policy-config {args.policy_config} --policy-calls {args.policy_calls}"
             cmd += f" --policy-arch {args.policy_arch}"
         if args.paced != 300 and any(w in results for w in ("barrier", "flow")):

@@ -358,3 +358,25 @@ def test_device_map_threads_and_precision_reach_openvinos_compiled_model(exports
         assert int(compiled.get_property("INFERENCE_NUM_THREADS")) == 1
         assert int(compiled.get_property("NUM_STREAMS")) == 1
         assert str(compiled.get_property("INFERENCE_PRECISION_HINT")) in ("f32", "<Type: 'float32'>")
+
+
+def test_one_cpu_thread_at_bf16_is_compiled_at_f32_instead():
+    """OpenVINO 2026.4 faults (SIGFPE, the process dies) compiling denoise on one thread at bf16."""
+    from edge_runtime.policy.pi05.runtime import single_thread_precision
+
+    one = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": 1}
+    assert single_thread_precision("CPU", one, ["FP32", "BF16", "INT8"]) == "f32"
+    assert single_thread_precision("CPU", one, ["FP32", "INT8"]) is None  # no bf16: nothing to avoid
+    assert single_thread_precision("CPU", {**one, "INFERENCE_NUM_THREADS": 2}, ["BF16"]) is None
+    assert single_thread_precision("CPU", {**one, "INFERENCE_PRECISION_HINT": "bf16"}, ["BF16"]) is None
+    assert single_thread_precision("GPU", one, ["BF16"]) is None
+
+
+def test_the_default_one_policy_thread_compiles_and_runs(exports):
+    """On this CI's 2 cores the policy gets one thread (policy_threads): it must compile and run."""
+    from edge_runtime.device_map import PolicyOptions
+
+    props = PolicyOptions(kind="pi05").openvino_properties("CPU", default_threads=1)
+    rt = Pi05Runtime(exports["released"], properties=props, steps=2)
+    obs = Pi05Observation([np.zeros((224, 224, 3), np.uint8)], np.zeros(5), "pick the red cube")
+    assert np.all(np.isfinite(rt(obs).actions))

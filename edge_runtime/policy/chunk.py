@@ -18,10 +18,18 @@ class PolicyTiming:
     cache_ms: float | None = None
     loop_ms: float | None = None
     steps: int | None = None
+    send_ms: float | None = None  # a remote policy: sending the observation (the network, mostly)
+    server_ms: float | None = None  # a remote policy: waiting for the chunk (server compute + reply)
 
     def parts(self) -> dict[str, float]:
         """The measured parts, by telemetry name (policy_encode, ...)."""
-        named = {"encode": self.encode_ms, "cache": self.cache_ms, "loop": self.loop_ms}
+        named = {
+            "encode": self.encode_ms,
+            "cache": self.cache_ms,
+            "loop": self.loop_ms,
+            "send": self.send_ms,
+            "server": self.server_ms,
+        }
         return {f"policy_{k}": v for k, v in named.items() if v is not None}
 
 

@@ -69,6 +69,18 @@ def check_device(core, device: str) -> None:
         )
 
 
+def single_thread_precision(device: str, config: dict, capabilities) -> str | None:
+    """The precision to pin, or None. OpenVINO 2026.4's CPU plugin dies of SIGFPE compiling the
+    denoise graph with one inference thread at its default bf16 precision (seen on a Xeon with
+    AMX); f32 on one thread compiles. Only that case is changed: one thread, no precision asked
+    for, a CPU that would default to bf16."""
+    if not device.upper().startswith("CPU") or config.get("INFERENCE_PRECISION_HINT") is not None:
+        return None
+    if config.get("INFERENCE_NUM_THREADS") != 1 or "BF16" not in capabilities:
+        return None
+    return "f32"
+
+
 class Pi05Runtime:
     """Compiled pi0.5 graphs plus the host flow loop; callable as a chunked policy."""
 
@@ -103,6 +115,12 @@ class Pi05Runtime:
         config: dict[str, object] = {"PERFORMANCE_HINT": "LATENCY", **(properties or {})}
         if precision is not None:
             config["INFERENCE_PRECISION_HINT"] = precision
+        if device.upper().startswith("CPU"):
+            pinned = single_thread_precision(
+                device, config, core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+            )
+            if pinned is not None:
+                config["INFERENCE_PRECISION_HINT"] = pinned
         self.properties = dict(config)
         t0 = time.perf_counter()
         self._compiled = {

@@ -1,0 +1,253 @@
+"""The policy on another machine, through lerobot's async inference (its gRPC `PolicyServer`).
+
+The robot's side speaks lerobot's own protocol with lerobot's own stubs and message types
+(`lerobot.transport`, `lerobot.async_inference.helpers`): `Ready`, then `SendPolicyInstructions`
+with a `RemotePolicyConfig`, then per chunk `SendObservations` (a `TimedObservation`: joint state
+in lerobot's keys and degrees, the camera frame, the task) and `GetActions` (a list of
+`TimedAction`). The shield stays here and filters every action, whatever served it.
+
+lerobot's payloads are pickles, and unpickling runs code. So the server must be trusted: this
+side connects to loopback unless told otherwise (reach a GPU machine through an SSH tunnel or with
+TLS credentials, `tls_ca`), and it unpickles the server's answers with an allowlist: lerobot's
+`TimedAction`, torch's tensor rebuild, and tensor storage loaded with `torch.load(weights_only=True)`.
+Anything else in an answer is refused.
+
+Faults: a server that cannot be reached at start is `RemotePolicyUnavailable` (one line, exit 2);
+one lost mid-run makes calls fail fast while it reconnects with exponential backoff (the loop
+holds the arm and counts late chunks meanwhile), then the session resumes with a fresh handshake.
+An answer older than `staleness_ms`, or one that answers another observation, is dropped.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import pickle  # nosec: lerobot's wire format; answers are unpickled through an allowlist
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import SimpleNamespace
+
+import numpy as np
+
+from .chunk import PolicyChunk, PolicyTiming
+
+# lerobot's SO-101 joints, in the order of its observation state and action features.
+SO101_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
+
+
+class RemotePolicyUnavailable(RuntimeError):
+    """The policy server cannot be used now; str(exc) says which server and why."""
+
+
+class StaleChunk(RuntimeError):
+    """An answer that came too late, or that answers an observation other than the one sent."""
+
+
+@dataclass(frozen=True)
+class RemotePolicyOptions:
+    server: str = "127.0.0.1:8080"
+    policy_type: str = "act"
+    pretrained: str = ""
+    actions_per_chunk: int = 50
+    server_device: str = "cpu"
+    timeout_ms: int = 2000
+    staleness_ms: int = 1000
+    load_timeout_s: float = 300.0
+    camera_key: str = "front"
+    tls_ca: str | None = None
+    backoff_s: tuple[float, float] = (0.25, 8.0)
+
+
+def _safe_load_storage(data: bytes):
+    import torch
+
+    return torch.load(io.BytesIO(data), weights_only=True)
+
+
+class _AnswerUnpickler(pickle.Unpickler):
+    """Only what a list of lerobot `TimedAction`s of torch tensors needs."""
+
+    def find_class(self, module: str, name: str):
+        if (module, name) == ("lerobot.async_inference.helpers", "TimedAction"):
+            from lerobot.async_inference.helpers import TimedAction
+
+            return TimedAction
+        if (module, name) == ("torch._utils", "_rebuild_tensor_v2"):
+            import torch._utils
+
+            return torch._utils._rebuild_tensor_v2
+        if (module, name) == ("torch.storage", "_load_from_bytes"):
+            return _safe_load_storage
+        if (module, name) == ("collections", "OrderedDict"):
+            from collections import OrderedDict
+
+            return OrderedDict
+        raise pickle.UnpicklingError(f"the policy server's answer refers to {module}.{name}: refused")
+
+
+def load_answer(data: bytes) -> list:
+    """A `GetActions` payload, unpickled through the allowlist."""
+    return _AnswerUnpickler(io.BytesIO(data)).load()
+
+
+class LerobotAsyncClient:
+    """One connection to a `PolicyServer`: handshake, one chunk per call, reconnect with backoff."""
+
+    def __init__(
+        self,
+        options: RemotePolicyOptions,
+        image_shape: tuple[int, int, int],
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        import grpc
+        from lerobot.async_inference.helpers import RemotePolicyConfig, map_robot_keys_to_lerobot_features
+        from lerobot.transport import services_pb2, services_pb2_grpc
+
+        self._grpc, self._pb2, self._pb2_grpc = grpc, services_pb2, services_pb2_grpc
+        self.options, self.clock = options, clock
+        # lerobot's features of an SO-101 follower with one camera, from its own mapping
+        hardware = {f"{j}.pos": float for j in SO101_JOINTS} | {options.camera_key: tuple(image_shape)}
+        self.features = map_robot_keys_to_lerobot_features(SimpleNamespace(observation_features=hardware))
+        self.policy_config = RemotePolicyConfig(
+            options.policy_type,
+            options.pretrained,
+            self.features,
+            options.actions_per_chunk,
+            options.server_device,
+        )
+        self._channel = None
+        self._stub = None
+        self._lock = threading.Lock()
+        self._retry_at = -math.inf
+        self._backoff = options.backoff_s[0]
+        self._timestep = 0
+        self.connected = False
+        self.reconnects = 0
+
+    # -- connection ----------------------------------------------------------------------
+
+    def _open_channel(self):
+        grpc, opts = self._grpc, self.options
+        if opts.tls_ca:
+            with open(opts.tls_ca, "rb") as f:
+                creds = grpc.ssl_channel_credentials(root_certificates=f.read())
+            return grpc.secure_channel(opts.server, creds)
+        return grpc.insecure_channel(opts.server)
+
+    def connect(self, timeout_s: float) -> None:
+        """Handshake: the server resets, then loads the policy. Raises RemotePolicyUnavailable."""
+        grpc, pb2, opts = self._grpc, self._pb2, self.options
+        self.close()
+        channel = self._open_channel()
+        try:
+            grpc.channel_ready_future(channel).result(timeout=timeout_s)
+            stub = self._pb2_grpc.AsyncInferenceStub(channel)
+            stub.Ready(pb2.Empty(), timeout=timeout_s)
+            setup = pb2.PolicySetup(data=pickle.dumps(self.policy_config))
+            stub.SendPolicyInstructions(setup, timeout=opts.load_timeout_s)
+        except grpc.FutureTimeoutError:
+            channel.close()
+            raise RemotePolicyUnavailable(
+                f"policy server {opts.server}: no answer within {timeout_s:.1f} s (is it running? "
+                "python -m lerobot.async_inference.policy_server --host=127.0.0.1 --port=8080)"
+            ) from None
+        except grpc.RpcError as exc:
+            channel.close()
+            raise RemotePolicyUnavailable(
+                f"policy server {opts.server}: {exc.code().name}: {exc.details()}"
+            ) from None
+        self._channel, self._stub, self.connected = channel, stub, True
+
+    def close(self) -> None:
+        if self._channel is not None:
+            self._channel.close()
+        self._channel, self._stub, self.connected = None, None, False
+
+    def _ensure_connected(self) -> None:
+        now = self.clock()
+        if self.connected:
+            return
+        if now < self._retry_at:
+            raise RemotePolicyUnavailable(
+                f"policy server {self.options.server} lost; reconnecting in {self._retry_at - now:.1f} s"
+            )
+        try:
+            self.connect(timeout_s=min(2.0, self.options.timeout_ms / 1e3))
+        except RemotePolicyUnavailable:
+            self._retry_at = self.clock() + self._backoff
+            self._backoff = min(2 * self._backoff, self.options.backoff_s[1])
+            raise
+        self.reconnects += 1
+        self._backoff = self.options.backoff_s[0]
+
+    # -- one chunk -------------------------------------------------------------------------
+
+    def infer(self, observation: dict) -> tuple[np.ndarray, float, float]:
+        """(actions (k, d) in lerobot's units, send ms, wait ms) for one raw observation."""
+        from lerobot.async_inference.helpers import TimedObservation
+        from lerobot.transport.utils import send_bytes_in_chunks
+
+        grpc, pb2, opts = self._grpc, self._pb2, self.options
+        with self._lock:
+            self._ensure_connected()
+            self._timestep += 1
+            sent = self._timestep
+            obs = TimedObservation(time.time(), sent, observation=observation, must_go=True)
+            t0 = self.clock()
+            try:
+                chunks = send_bytes_in_chunks(pickle.dumps(obs), pb2.Observation, silent=True)
+                self._stub.SendObservations(chunks, timeout=opts.timeout_ms / 1e3)
+                t1 = self.clock()
+                answer = self._stub.GetActions(pb2.Empty(), timeout=opts.timeout_ms / 1e3)
+            except grpc.RpcError as exc:
+                self.close()
+                self._retry_at = self.clock() + self._backoff
+                raise RemotePolicyUnavailable(
+                    f"policy server {opts.server}: {exc.code().name}; holding while it reconnects"
+                ) from None
+            t2 = self.clock()
+        if not answer.data:
+            raise StaleChunk(f"policy server {opts.server} had no chunk for observation {sent}")
+        timed = load_answer(answer.data)
+        if not timed or timed[0].get_timestep() != sent:
+            got = timed[0].get_timestep() if timed else None
+            raise StaleChunk(f"the chunk answers observation {got}, not {sent}: dropped")
+        if (t2 - t0) * 1e3 > opts.staleness_ms:
+            age = 1e3 * (t2 - t0)
+            raise StaleChunk(f"chunk {age:.0f} ms old > staleness_ms {opts.staleness_ms}: dropped")
+        actions = np.stack([np.asarray(a.get_action().numpy(), dtype=float) for a in timed])
+        return actions, (t1 - t0) * 1e3, (t2 - t1) * 1e3
+
+
+class LerobotAsyncPolicy:
+    """The loop's policy: arm joints (rad) in, arm joint targets (rad) for this step onward out."""
+
+    def __init__(
+        self,
+        client: LerobotAsyncClient,
+        task: str,
+        image: Callable[[], np.ndarray],
+        n_joints: int = 5,
+        gripper: float = 0.0,
+    ) -> None:
+        self.client, self.task, self.image, self.n, self.gripper = client, task, image, n_joints, gripper
+
+    def observation(self, q: np.ndarray) -> dict:
+        """lerobot's raw observation: `<joint>.pos` in degrees, the camera frame, the task."""
+        deg = np.degrees(np.asarray(q, dtype=float))
+        obs = {f"{j}.pos": float(v) for j, v in zip(SO101_JOINTS[: self.n], deg, strict=True)}
+        obs["gripper.pos"] = float(self.gripper)
+        obs[self.client.options.camera_key] = self.image()
+        obs["task"] = self.task
+        return obs
+
+    def __call__(self, q: np.ndarray) -> PolicyChunk:
+        t0 = time.perf_counter()
+        actions, send_ms, wait_ms = self.client.infer(self.observation(q))
+        if actions.ndim != 2 or actions.shape[1] < self.n:
+            raise ValueError(f"the server's actions have shape {actions.shape}; need (k, >= {self.n})")
+        targets = np.radians(actions[:, : self.n])
+        timing = PolicyTiming((time.perf_counter() - t0) * 1e3, send_ms=send_ms, server_ms=wait_ms)
+        return PolicyChunk(targets, timing)

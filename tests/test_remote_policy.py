@@ -1,0 +1,211 @@
+"""The policy served by lerobot's own PolicyServer (async inference, gRPC) on 127.0.0.1.
+
+The server tests need lerobot's async inference importable here (lerobot 0.6 on Python 3.12: CI
+runs this file in `.venv-lerobot`, where `pip install -e .` put the runtime too); elsewhere they
+skip. The allowlist and option tests run everywhere.
+"""
+
+import json
+import os
+import pickle
+import re
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from edge_runtime.device_map import DEVICE_MAPS_DIR, DeviceMapError, load_device_map
+from edge_runtime.policy.lerobot_async import load_answer
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_an_answer_that_is_not_timed_actions_is_refused():
+    class Exploit:
+        def __reduce__(self):
+            return (os.system, ("echo owned",))
+
+    with pytest.raises(pickle.UnpicklingError, match="refused"):
+        load_answer(pickle.dumps(Exploit()))
+    with pytest.raises(pickle.UnpicklingError, match=r"builtins\.eval"):
+        load_answer(pickle.dumps([eval]))
+
+
+def test_the_remote_map_validates_and_bad_values_name_their_key(tmp_path):
+    dmap = load_device_map(DEVICE_MAPS_DIR / "sim-remote.yaml")
+    opts = dmap.policy_options
+    assert opts.kind == "lerobot-async" and opts.server == "127.0.0.1:8080"
+    assert opts.prefetch() == 25  # chunk_size_threshold 0.5 of 50 actions
+    doc = yaml.safe_load((DEVICE_MAPS_DIR / "sim-remote.yaml").read_text())
+    for key, value in (("server", "no-port"), ("chunk_size_threshold", 1.5), ("timeout_ms", 0)):
+        bad = json.loads(json.dumps(doc))
+        bad["workloads"]["policy"]["options"][key] = value
+        path = tmp_path / f"{key}.yaml"
+        path.write_text(yaml.safe_dump(bad))
+        with pytest.raises(DeviceMapError, match=f"workloads.policy.options.{key}"):
+            load_device_map(path)
+
+
+# -- against lerobot's PolicyServer ------------------------------------------------------------
+
+
+def _lerobot_async():
+    try:
+        import grpc  # noqa: F401
+        from lerobot.async_inference import helpers  # noqa: F401  (policy_server would set up logging)
+    except Exception as exc:  # ImportError, or a torchvision that does not match torch
+        pytest.skip(f"lerobot's async inference is not importable here: {type(exc).__name__}: {exc}")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory):
+    _lerobot_async()
+    out = tmp_path_factory.mktemp("tiny-act")
+    script = ROOT / "scripts" / "lerobot_tiny_policy.py"
+    subprocess.run([sys.executable, str(script), "--out", str(out), "--chunk", "20"], check=True, timeout=300)
+    return out
+
+
+class PolicyServerProcess:
+    """`python -m lerobot.async_inference.policy_server` on 127.0.0.1, killed when done."""
+
+    def __init__(self, port: int, latency_s: float = 0.0) -> None:
+        self.port, self.latency_s, self.proc = port, latency_s, None
+
+    def start(self) -> "PolicyServerProcess":
+        cmd = [sys.executable, "-m", "lerobot.async_inference.policy_server", "--host=127.0.0.1"]
+        cmd += [f"--port={self.port}", "--fps=20", f"--inference_latency={self.latency_s}"]
+        cmd += ["--obs_queue_timeout=5"]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd="/tmp")
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", self.port)) == 0:
+                    return self
+            if self.proc.poll() is not None:
+                raise RuntimeError("the PolicyServer exited at start")
+            time.sleep(0.2)
+        raise RuntimeError("the PolicyServer did not listen within 60 s")
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=30)
+
+
+@pytest.fixture
+def server():
+    _lerobot_async()
+    started: list[PolicyServerProcess] = []
+
+    def start(port: int | None = None, latency_s: float = 0.0) -> PolicyServerProcess:
+        s = PolicyServerProcess(port or _free_port(), latency_s).start()
+        started.append(s)
+        return s
+
+    yield start
+    for s in started:
+        s.stop()
+
+
+def _remote_map(tmp_path, port: int, policy_dir: Path, **options) -> Path:
+    doc = yaml.safe_load((DEVICE_MAPS_DIR / "sim-remote.yaml").read_text())
+    opts = doc["workloads"]["policy"]["options"]
+    opts.update(server=f"127.0.0.1:{port}", policy_type="act", pretrained=str(policy_dir))
+    opts.update({"server_device": "cpu", "actions_per_chunk": 20, **options})
+    path = tmp_path / "device_maps" / "remote.yaml"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+@pytest.mark.slow
+def test_a_whole_episode_with_the_policy_on_the_policy_server(tmp_path, tiny_policy, server, capsys):
+    from edge_runtime.cli import main
+
+    srv = server()
+    summary = tmp_path / "run.json"
+    dmap = _remote_map(tmp_path, srv.port, tiny_policy)
+    args = ["--episodes", "1", "--no-server", "--seed", "5", "--summary-json", str(summary)]
+    code = main(["run", "--device-map", str(dmap), *args])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert f"lerobot PolicyServer at 127.0.0.1:{srv.port} (act" in out
+    doc = json.loads(summary.read_text())
+    c, lat = doc["counters"], doc["latency"]
+    assert c["steps"] > 50 and c["overruns"] == 0  # the loop kept its period throughout
+    assert lat["policy"]["count"] >= 3 and lat["policy_server"]["count"] == lat["policy"]["count"]
+    assert lat["barrier"]["count"] + c["holds"] == c["steps"]  # every action went through the shield
+    # A chunk round trip (~60 ms here) is longer than a step, so the fresh chunk after the start
+    # and after each recovery's restart lands a step or two late; nothing else held the arm.
+    assert c["holds"] == c["chunks_late"] <= 3 * (1 + c["recoveries"])
+
+
+@pytest.mark.slow
+def test_a_server_that_is_down_at_start_is_one_line_and_exit_2(tmp_path, tiny_policy, capsys):
+    _lerobot_async()
+    from edge_runtime.cli import main
+
+    dmap = _remote_map(tmp_path, _free_port(), tiny_policy, timeout_ms=500)
+    assert main(["run", "--device-map", str(dmap), "--no-server"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "policy server 127.0.0.1:" in err[0] and "no answer within" in err[0]
+
+
+@pytest.mark.slow
+def test_a_server_lost_mid_run_holds_reconnects_with_backoff_and_resumes(tiny_policy, server):
+    from edge_runtime.policy.lerobot_async import (
+        LerobotAsyncClient,
+        LerobotAsyncPolicy,
+        RemotePolicyOptions,
+        RemotePolicyUnavailable,
+    )
+
+    srv = server()
+    now = {"t": 0.0}
+    opts = RemotePolicyOptions(f"127.0.0.1:{srv.port}", "act", str(tiny_policy), 20, timeout_ms=3000)
+    client = LerobotAsyncClient(opts, (96, 128, 3), clock=lambda: now["t"])
+    client.connect(timeout_s=30)
+    policy = LerobotAsyncPolicy(client, "move past the object", lambda: np.zeros((96, 128, 3), np.uint8))
+    q = np.zeros(5)
+    chunk = policy(q)
+    assert chunk.actions.shape == (20, 5) and np.all(np.isfinite(chunk.actions))
+    srv.stop()
+    with pytest.raises(RemotePolicyUnavailable, match="reconnects"):
+        policy(q)
+    with pytest.raises(RemotePolicyUnavailable, match=r"reconnecting in 0\.2"):
+        policy(q)  # within the backoff: fails at once, without touching the network
+    for wait in ("0.2", "0.5", "1.0"):  # each failed reconnect doubles the next wait
+        now["t"] += 2.0
+        with pytest.raises(RemotePolicyUnavailable, match="no answer"):
+            policy(q)
+        with pytest.raises(RemotePolicyUnavailable, match=f"reconnecting in {re.escape(wait)}"):
+            policy(q)
+    server(port=srv.port)  # back, on the same address
+    now["t"] += 1.0
+    chunk = policy(q)  # a fresh handshake, then the chunk
+    assert client.reconnects == 1 and chunk.actions.shape == (20, 5)
+
+
+@pytest.mark.slow
+def test_a_slow_server_gives_late_chunks_while_the_loop_keeps_its_period(tmp_path, tiny_policy, server):
+    from edge_runtime.cli import main
+
+    srv = server(latency_s=0.4)  # each chunk takes 0.4 s; 6 actions cover only 0.3 s
+    dmap = _remote_map(tmp_path, srv.port, tiny_policy, actions_per_chunk=6, chunk_size_threshold=0.0)
+    summary = tmp_path / "run.json"
+    args = ["--episodes", "1", "--no-server", "--seed", "5", "--summary-json", str(summary)]
+    assert main(["run", "--device-map", str(dmap), *args]) == 0
+    c = json.loads(summary.read_text())["counters"]
+    assert c["chunks_late"] > 10 and c["overruns"] == 0
