@@ -411,10 +411,13 @@ def _main(argv: list[str] | None) -> int:
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         stem = args.out / f"{'_'.join(results)}_{device.lower()}"
-        cmd = f"profile --device {args.device} --workload {args.workload} -n {args.n} --seed {args.seed}"
+        cmd = f"profile --device {args.device} --workload {args.workload} --seed {args.seed}"
+        if any(w in results for w in ("barrier", "flow")) or not (pi05 or args.policy == "remote"):
+            cmd += f" -n {args.n}"
         if args.policy == "remote" and "policy" in results:
             cmd += f" --policy remote --server {args.server} --policy-type {args.policy_type}"
-            cmd += f" --pretrained {args.pretrained} --policy-calls {args.policy_calls}"
+            cmd += f" --pretrained {args.pretrained} --actions-per-chunk {args.actions_per_chunk}"
+            cmd += f" --policy-calls {args.policy_calls}"
         elif pi05:
             cmd += f" --policy-config {args.policy_config} --policy-calls {args.policy_calls}"
             cmd += f" --policy-arch {args.policy_arch}"
