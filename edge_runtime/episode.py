@@ -35,11 +35,13 @@ from .hazard_sources import (
     OracleSource,
     UncertaintyConfig,
 )
+from .policy.chunk import PolicyChunk, PolicyTiming
 from .policy.scripted import WaypointPolicy
 from .recovery import RecoveryConfig, StallRecovery
 from .scenes import DT, SUCCESS_RADIUS, Episode, end_effector_position, hazard_local_ellipsoid, probe_shield
 from .scheduler import ControlLoop, LoopConfig, StepOutcome
 from .shield import Shield
+from .shield.chunk_pass import ChunkPass
 from .shield.guards import SO101_DEFAULT_GUARDS, SO101_EE_GUARDS
 from .telemetry import Telemetry
 
@@ -63,6 +65,7 @@ class EpisodeConfig:
     hazard_velocity: bool = False
     uncertainty: bool = False
     recovery: bool = False
+    chunk_pass: bool = False  # correct each chunk against the predicted hazard (shield/chunk_pass.py)
 
     def __post_init__(self) -> None:
         if self.hazard is not None and self.hazard not in HAZARD_SOURCES:
@@ -94,6 +97,15 @@ def benchmark_configs(dmap: DeviceMap) -> dict[str, EpisodeConfig]:
         EpisodeConfig("multilink-flow-velocity", "flow", five, hazard_velocity=True),
         EpisodeConfig("ee-flow", "flow", ee),
         deployed_config(dmap),
+        replace(deployed_config(dmap), name="deployed-chunk", chunk_pass=True),
+        EpisodeConfig(
+            "oracle-chunk",
+            "oracle",
+            dmap.shield.guards,
+            dmap.shield.hazard_velocity,
+            recovery=True,
+            chunk_pass=True,
+        ),
     ]
     return {c.name: c for c in configs}
 
@@ -117,6 +129,8 @@ class EpisodeOutcome:
     scene: dict = field(default_factory=dict)
     fit_refused: str | None = None
     interrupted: bool = False
+    chunks_corrected: int = 0  # chunks the chunk pass changed
+    chunk_pass_ms: list = field(default_factory=list)  # its time per chunk
     commands: np.ndarray | None = field(default=None, repr=False)
     log: dict = field(default_factory=dict, repr=False)
 
@@ -194,6 +208,7 @@ class SimEpisodeDriver:
         self.detector = detector  # a model detector; None: the simulator's segmentation oracle
         self.policy_factory = policy_factory  # (episode, camera) -> policy; None: scripted waypoints
         self._shields: dict[tuple, Shield] = {}
+        self._chunk_passes: dict[int, ChunkPass] = {}
         if shield is not None:  # the run's own shield serves the configuration it was built for
             self._shields[(shield.config.guards, shield.config.hazard_velocity)] = shield
         self.loop: ControlLoop | None = None
@@ -208,6 +223,13 @@ class SimEpisodeDriver:
         if key not in self._shields:
             self._shields[key] = Shield.for_so101(sc)
         return self._shields[key]
+
+    def chunk_pass_for(self, shield: Shield) -> ChunkPass:
+        """One chunk pass per shield configuration (its own kinematics: it runs in the worker)."""
+        key = id(shield)
+        if key not in self._chunk_passes:
+            self._chunk_passes[key] = ChunkPass(shield.config)
+        return self._chunk_passes[key]
 
     def _perceive(self, world: SimWorld, cfg: EpisodeConfig) -> Perception:
         from hardware.sim.camera import SimRGBDCamera
@@ -318,6 +340,9 @@ class SimEpisodeDriver:
             prefetch=self.dmap.policy_options.prefetch(),
         )
         recovery = make_recovery(self.dmap, shield) if cfg.recovery else None
+        passes: list[dict] = []
+        if cfg.chunk_pass and shield is not None:
+            policy = ChunkPassPolicy(policy, self.chunk_pass_for(shield), lambda: loop, passes)
         metrics = EpisodeMetrics(world, ep.q_goal, self.dmap.period)
         infeasible0 = shield.stats.infeasible if shield is not None else 0
         commands: list[np.ndarray] = []
@@ -419,12 +444,51 @@ class SimEpisodeDriver:
             scene=ep.describe(),
             fit_refused=perception.refused if perception is not None else None,
             commands=np.array(commands) if keep_commands else None,
-            log=log or {},
+            log=({**log, "chunk_pass": passes} if log is not None and cfg.chunk_pass else log) or {},
             interrupted=interrupted,
+            chunks_corrected=sum(p["changed"] for p in passes),
+            chunk_pass_ms=[p["ms"] for p in passes],
         )
         if recorder is not None:
             recorder.end_episode(outcome.to_dict())
         return outcome
+
+
+class ChunkPassPolicy:
+    """A policy whose every chunk goes through the chunk pass before the schedule sees it.
+
+    It runs in the policy worker, against the loop's hazard estimate at the time of the request
+    (aged and extrapolated to that step). `passes` collects one record per chunk for the logs."""
+
+    def __init__(self, policy, chunk_pass: ChunkPass, loop: Callable[[], ControlLoop], passes: list) -> None:
+        self.policy, self.chunk_pass, self.loop, self.passes = policy, chunk_pass, loop, passes
+
+    def __call__(self, q: np.ndarray) -> PolicyChunk:
+        out = self.policy(q)
+        chunk = (
+            out
+            if isinstance(out, PolicyChunk)
+            else PolicyChunk(np.asarray(out, dtype=float), PolicyTiming(0.0))
+        )
+        loop = self.loop()
+        step = loop.steps_done
+        est = loop.current_estimate(step)
+        if est is None:
+            return chunk
+        r = self.chunk_pass.correct(q, chunk.actions, est)
+        loop.telemetry.record_latency("chunk_pass", r.ms)
+        self.passes.append(
+            {
+                "step": step,
+                "status": r.status,
+                "changed": r.changed,
+                "min_margin_before_m": round(r.min_margin_before, 5),
+                "min_margin_after_m": round(r.min_margin_after, 5),
+                "max_change_rad": round(float(np.max(np.abs(r.targets - chunk.actions))), 5),
+                "ms": round(r.ms, 3),
+            }
+        )
+        return PolicyChunk(r.targets, chunk.timing)
 
 
 def make_recovery(dmap: DeviceMap, shield: Shield | None) -> StallRecovery:

@@ -69,6 +69,14 @@ def aggregate(
         } | {"episodes": sum(f["episodes"] for f in feas)}
         times = [r.time_to_success_s for r in results if r.config == cfg and r.time_to_success_s is not None]
         mean["time_to_success_s"] = float(np.median(times)) if times else None
+        passes = [ms for r in results if r.config == cfg for ms in r.chunk_pass_ms]
+        if passes:  # the chunk pass's time per chunk and the chunks it changed
+            mean["chunk_pass_ms"] = {
+                "p50": float(np.percentile(passes, 50)),
+                "p99": float(np.percentile(passes, 99)),
+                "chunks": len(passes),
+                "corrected": int(sum(r.chunks_corrected for r in results if r.config == cfg)),
+            }
         out[cfg]["mean"] = mean
         out[cfg]["by_type"] = {}
         for kind in sorted({r.scene["type"] for r in results}):
@@ -203,6 +211,16 @@ def markdown(summary: dict, conditions: list[str], configs: list[str], stats: di
     )
     rec = [str(sum(summary[cfg][c]["recoveries"] for c in conditions)) for cfg in configs]
     lines.append("| recoveries | " + " | ".join(rec) + " |")
+    if any("chunk_pass_ms" in summary[cfg]["mean"] for cfg in configs):
+        cells = []
+        for cfg in configs:
+            cp = summary[cfg]["mean"].get("chunk_pass_ms")
+            cells.append(
+                "-"
+                if cp is None
+                else f"{cp['p50']:.1f} / {cp['p99']:.1f} ({cp['corrected']} of {cp['chunks']})"
+            )
+        lines.append("| chunk pass p50 / p99 ms (chunks changed) | " + " | ".join(cells) + " |")
     if stats:
         any_row = next((v for rows in stats.values() for v in rows.values()), None)
         n = any_row["scenes"] if any_row else 0

@@ -1,0 +1,83 @@
+"""The chunk pass: a chunk that would run into the hazard is corrected, minimally and within the
+step and joint bounds; a clear chunk is left alone; its gradients are the barrier's."""
+
+import numpy as np
+import pytest
+
+from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
+from edge_runtime.hazard_sources import HazardEstimate
+from edge_runtime.policy.scripted import WaypointPolicy
+from edge_runtime.scenes import hazard_local_ellipsoid, make_episode
+from edge_runtime.shield.chunk_pass import ChunkPass
+from hardware.sim.world import SimWorld
+
+
+@pytest.fixture(scope="module")
+def setting():
+    """A scene built so that the straight sweep hits the hazard (seed 1, key 3: a forearm scene)."""
+    dmap = load_device_map(DEVICE_MAPS_DIR / "sim.yaml")
+    ep = make_episode(1, 3)
+    world = SimWorld(ep.scene.spec)
+    world.reset(ep.q_start)
+    hazard = hazard_local_ellipsoid(world.model, world.hazard_body).transformed(
+        np.eye(3), world.hazard_position()
+    )
+    world.close()
+    cp = ChunkPass(dmap.shield)
+    plan = WaypointPolicy(ep.q_goal, dt=dmap.period, chunk=60)(ep.q_start).actions
+    return cp, plan, HazardEstimate(hazard, np.zeros(3), radius=0.01), ep
+
+
+def _risky_chunk(cp, plan, est):
+    h, _, _ = cp.evaluate(plan, [est.ellipsoid] * len(plan))
+    first = int(np.argmax(h.min(axis=1) < cp.margin + est.radius))
+    assert first > 4, "the sweep must start clear of the hazard"
+    return plan[first - 5], plan[first - 4 : first + 6]
+
+
+def test_a_chunk_into_the_hazard_is_corrected_within_its_bounds(setting):
+    cp, plan, est, _ = setting
+    q0, chunk = _risky_chunk(cp, plan, est)
+    r = cp.correct(q0, chunk, est)
+    assert r.min_margin_before < 0 and r.status == "corrected" and r.changed
+    assert r.min_margin_after >= -1e-4  # every waypoint clear of the margin after the pass
+    steps = np.diff(np.vstack([q0, r.targets]), axis=0)
+    assert np.all(np.abs(steps) <= cp.step + 1e-6)
+    assert np.all(r.targets >= cp.lower - 1e-9) and np.all(r.targets <= cp.upper + 1e-9)
+    # minimal: far less change than the trivial safe plan (stay where the arm is)
+    assert np.linalg.norm(r.targets - chunk) < 0.8 * np.linalg.norm(q0 - chunk)
+    h, _, _ = cp.evaluate(r.targets, [est.ellipsoid] * len(chunk))
+    assert h.min() >= cp.margin + est.radius - 1e-4 and r.ms > 0
+
+
+def test_a_clear_chunk_is_left_as_it_is(setting):
+    cp, plan, est, _ = setting
+    far = est.ellipsoid.transformed(np.eye(3), np.array([2.0, 2.0, 0.0]))
+    r = cp.correct(plan[0], plan[1:11], HazardEstimate(far, np.zeros(3)))
+    assert r.status == "clear" and not r.changed and np.array_equal(r.targets, plan[1:11])
+
+
+def test_a_moving_hazard_is_predicted_along_its_velocity(setting):
+    """The same chunk against a hazard that starts far and comes towards the path is corrected."""
+    cp, plan, est, _ = setting
+    q0, chunk = _risky_chunk(cp, plan, est)
+    offset = np.array([0.0, 0.0, 0.25])
+    away = HazardEstimate(est.ellipsoid.transformed(np.eye(3), offset), np.zeros(3), radius=0.01)
+    coming = HazardEstimate(away.ellipsoid, -offset / (len(chunk) * cp.dt), radius=0.01)
+    assert cp.correct(q0, chunk, away).status == "clear"
+    assert cp.correct(q0, chunk, coming).status == "corrected"
+
+
+def test_the_rows_gradient_is_the_barriers(setting):
+    """dh/dq at the best plane against central differences of the best-plane h."""
+    cp, plan, est, _ = setting
+    _, chunk = _risky_chunk(cp, plan, est)
+    q = chunk[0]
+    _, grad, _ = cp.evaluate(q[None], [est.ellipsoid])
+    eps = 1e-5
+    for j in range(cp.n):
+        dq = np.zeros(cp.n)
+        dq[j] = eps
+        hp, _, _ = cp.evaluate((q + dq)[None], [est.ellipsoid])
+        hm, _, _ = cp.evaluate((q - dq)[None], [est.ellipsoid])
+        np.testing.assert_allclose(grad[0, :, j], (hp - hm)[0] / (2 * eps), atol=2e-3)
