@@ -488,7 +488,7 @@ class ChunkPassPolicy:
                 "ms": round(r.ms, 3),
             }
         )
-        return PolicyChunk(r.targets, chunk.timing)
+        return PolicyChunk(r.targets, chunk.timing, intent=chunk.actions if r.changed else None)
 
 
 def make_recovery(dmap: DeviceMap, shield: Shield | None) -> StallRecovery:

@@ -243,9 +243,13 @@ class ControlLoop:
         self.last_safe = self._send(target)
         rec = self.recovery
         if rec is not None and not held and not recovering and est is not None:
-            if rec.observe(q, np.asarray(nominal, dtype=float), self.last_safe, active):
+            want = np.asarray(nominal, dtype=float)
+            intent = self.schedule.intent(step)  # a chunk pass moved this target: judge by the intent
+            if intent is not None and not np.array_equal(intent, want):
+                want, active = intent, True
+            if rec.observe(q, want, self.last_safe, active):
                 radius = float(np.max(est.ellipsoid.semi_axes[:2])) + est.radius
-                rec.start(q, np.asarray(nominal, dtype=float), est.ellipsoid.center, radius, est.velocity)
+                rec.start(q, want, est.ellipsoid.center, radius, est.velocity)
                 tel.count("recoveries")
                 tel.event("recovery", "barrier", f"stalled at step {step}; detour via the tuck pose")
         return StepOutcome(

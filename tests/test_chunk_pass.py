@@ -81,3 +81,31 @@ def test_the_rows_gradient_is_the_barriers(setting):
         hp, _, _ = cp.evaluate((q + dq)[None], [est.ellipsoid])
         hm, _, _ = cp.evaluate((q - dq)[None], [est.ellipsoid])
         np.testing.assert_allclose(grad[0, :, j], (hp - hm)[0] / (2 * eps), atol=2e-3)
+
+
+def test_the_schedule_keeps_the_policys_intent_beside_the_corrected_chunk():
+    from edge_runtime.policy.chunk import PolicyChunk, PolicyTiming
+    from edge_runtime.policy.worker import ChunkSchedule
+
+    intent = np.arange(10.0)[:, None] * np.ones(5)
+
+    def corrected(q):
+        return PolicyChunk(intent * 0.5, PolicyTiming(0.0), intent=intent)
+
+    sched = ChunkSchedule(corrected, background=False)
+    assert sched.target(0, np.zeros(5))[0] == 0.0 and sched.intent(0)[0] == 0.0
+    assert sched.target(3, np.zeros(5))[0] == 1.5 and sched.intent(3)[0] == 3.0
+    plain = ChunkSchedule(lambda q: intent, background=False)
+    plain.target(0, np.zeros(5))
+    assert plain.intent(0) is None  # nothing corrected: the loop judges by the target itself
+
+
+@pytest.mark.slow
+def test_a_plan_parked_on_the_margin_still_starts_a_detour():
+    """Before the intent reached the stall detector, this episode timed out in front of the hazard
+    with no recovery (the corrected plan asked for no progress, so nothing looked stalled)."""
+    from profiling.episodes import run_episode
+
+    r = run_episode(1, 3, "stationary", "deployed-chunk", keep_log=True)
+    assert r.recoveries >= 1 and r.success and not r.collision
+    assert r.chunks_corrected >= 1 and any(p["changed"] for p in r.log["chunk_pass"])

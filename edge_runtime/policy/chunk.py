@@ -37,3 +37,6 @@ class PolicyTiming:
 class PolicyChunk:
     actions: np.ndarray  # (chunk, n) targets
     timing: PolicyTiming
+    # What the policy itself asked for, when a chunk pass changed `actions`: stall detection
+    # compares progress with the intent, since a corrected plan may ask for no progress at all.
+    intent: np.ndarray | None = None

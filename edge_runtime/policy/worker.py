@@ -33,6 +33,7 @@ class ChunkResult:
     call_ms: float
     error: str | None = None
     timing: PolicyTiming | None = None
+    intent: np.ndarray | None = None  # the policy's own chunk, when a chunk pass changed it
 
 
 def _call(policy: Callable, obs, step: int) -> ChunkResult:
@@ -41,11 +42,12 @@ def _call(policy: Callable, obs, step: int) -> ChunkResult:
     try:
         out = policy(obs)
         timing = out.timing if isinstance(out, PolicyChunk) else None
+        intent = out.intent if isinstance(out, PolicyChunk) else None
         actions = np.asarray(out.actions if isinstance(out, PolicyChunk) else out, dtype=float)
         err = None
     except Exception as exc:  # reported to the loop as an event, never raised there
-        actions, timing, err = None, None, f"{type(exc).__name__}: {exc}"
-    return ChunkResult(actions, step, (time.perf_counter() - t0) * 1e3, err, timing)
+        actions, timing, intent, err = None, None, None, f"{type(exc).__name__}: {exc}"
+    return ChunkResult(actions, step, (time.perf_counter() - t0) * 1e3, err, timing, intent)
 
 
 class PolicyWorker:
@@ -162,6 +164,14 @@ class ChunkSchedule:
         if self.late:
             return None
         return self.current.actions[step - self.current.request_step - 1]
+
+    def intent(self, step: int) -> np.ndarray | None:
+        """The policy's own target for this step when a chunk pass changed it (else None)."""
+        cur = self.current
+        if cur is None or cur.intent is None:
+            return None
+        i = step - cur.request_step - 1
+        return cur.intent[i] if 0 <= i < len(cur.intent) else None
 
     def prime(self, obs: np.ndarray, step: int, timeout: float = 10.0) -> bool:
         """Before the loop starts: wait for the first chunk (an episode has no command to hold yet)."""
