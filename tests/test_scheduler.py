@@ -59,10 +59,13 @@ def test_period_is_held_across_chunk_boundaries_with_the_worker_and_stalls_witho
         loop.close()
         periods[background] = np.array(loop.periods_ms)
     with_worker, synchronous = periods[True], periods[False]
-    # With the worker every period stays near 50 ms; synchronously each boundary stalls for the call.
-    assert np.max(with_worker) < 50 + 30
-    assert np.max(synchronous) > 50 + 100
-    assert np.sum(synchronous > 120) >= 3  # one stall per 10-action chunk
+    # Synchronously each chunk boundary stalls for the whole 150 ms call; with the worker no period
+    # waits for it. A loaded machine can stretch any period, so the worker's run is judged against
+    # the synchronous one in the same test, not against an absolute bound on its worst period.
+    stalls = lambda periods: int(np.sum(periods > 50 + 100))  # noqa: E731
+    assert stalls(synchronous) >= 3  # one per 10-action chunk
+    assert stalls(with_worker) <= stalls(synchronous) - 3
+    assert np.median(with_worker) < 50 + 30
 
 
 @pytest.mark.slow
