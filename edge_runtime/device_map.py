@@ -24,6 +24,7 @@ from hardware.descriptions import SO101_GUARDS_FILE
 from .hazard_sources import UncertaintyConfig
 from .recovery import RecoveryConfig
 from .shield import ShieldConfig
+from .shield.chunk_pass import ChunkPassConfig
 from .shield.guards import GuardSet
 
 WORKLOADS = ("policy", "detector", "namer", "barrier", "flow")
@@ -34,7 +35,18 @@ ENERGY_SOURCES = ("rapl-psys", "none")
 _DEVICE = r"^(CPU|GPU(\.\d+)?|NPU|AUTO|cpu|gpu(\.\d+)?|npu|auto)$"
 _STRIDE = re.compile(r"^stride\s+(\d+)$")
 MAX_STRIDE = 100  # at 20 Hz, one update every 5 s: anything rarer means the hazard is never tracked
-TOP_KEYS = {"control", "arm", "camera", "energy", "workloads", "shield", "server", "recovery", "uncertainty"}
+TOP_KEYS = {
+    "control",
+    "arm",
+    "camera",
+    "energy",
+    "workloads",
+    "shield",
+    "server",
+    "recovery",
+    "uncertainty",
+    "chunk_pass",
+}
 DEVICE_MAPS_DIR = Path(__file__).resolve().parents[1] / "device_maps"
 
 PATTERN_HELP = {
@@ -243,6 +255,7 @@ class DeviceMap:
     server: ServerSection
     recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
     uncertainty: UncertaintyConfig = field(default_factory=lambda: UncertaintyConfig(enabled=False))
+    chunk_pass: ChunkPassConfig = field(default_factory=ChunkPassConfig)
 
     @property
     def policy_options(self) -> PolicyOptions:
@@ -402,7 +415,11 @@ def load_device_map(path: str | os.PathLike, check_models: bool = True) -> Devic
     except ValueError as exc:
         _fail(path, "shield.guards", list(shield.guards), clip(str(exc), 300))
     sections = {}
-    for key, cls in (("recovery", RecoveryConfig), ("uncertainty", UncertaintyConfig)):
+    for key, cls in (
+        ("recovery", RecoveryConfig),
+        ("uncertainty", UncertaintyConfig),
+        ("chunk_pass", ChunkPassConfig),
+    ):
         raw = doc.get(key)
         if raw is not None and not isinstance(raw, dict):
             _fail(path, key, raw, "expected a mapping")
@@ -424,6 +441,7 @@ def load_device_map(path: str | os.PathLike, check_models: bool = True) -> Devic
         server,
         sections["recovery"],
         sections["uncertainty"],
+        sections["chunk_pass"],
     )
 
 

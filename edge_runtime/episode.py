@@ -81,6 +81,7 @@ def deployed_config(dmap: DeviceMap) -> EpisodeConfig:
         dmap.shield.hazard_velocity,
         dmap.uncertainty.enabled,
         dmap.recovery.enabled,
+        dmap.chunk_pass.enabled,
     )
 
 
@@ -228,7 +229,7 @@ class SimEpisodeDriver:
         """One chunk pass per shield configuration (its own kinematics: it runs in the worker)."""
         key = id(shield)
         if key not in self._chunk_passes:
-            self._chunk_passes[key] = ChunkPass(shield.config)
+            self._chunk_passes[key] = ChunkPass(shield.config, self.dmap.chunk_pass)
         return self._chunk_passes[key]
 
     def _perceive(self, world: SimWorld, cfg: EpisodeConfig) -> Perception:
@@ -342,7 +343,14 @@ class SimEpisodeDriver:
         recovery = make_recovery(self.dmap, shield) if cfg.recovery else None
         passes: list[dict] = []
         if cfg.chunk_pass and shield is not None:
-            policy = ChunkPassPolicy(policy, self.chunk_pass_for(shield), lambda: loop, passes)
+            policy = ChunkPassPolicy(
+                policy,
+                self.chunk_pass_for(shield),
+                lambda: loop,
+                passes,
+                recovery_progress(recovery),
+                loop_cfg.prefetch,
+            )
         metrics = EpisodeMetrics(world, ep.q_goal, self.dmap.period)
         infeasible0 = shield.stats.infeasible if shield is not None else 0
         commands: list[np.ndarray] = []
@@ -460,11 +468,31 @@ class ChunkPassPolicy:
     It runs in the policy worker, against the loop's hazard estimate at the time of the request
     (aged and extrapolated to that step). `passes` collects one record per chunk for the logs."""
 
-    def __init__(self, policy, chunk_pass: ChunkPass, loop: Callable[[], ControlLoop], passes: list) -> None:
+    def __init__(
+        self,
+        policy,
+        chunk_pass: ChunkPass,
+        loop: Callable[[], ControlLoop],
+        passes: list,
+        progress_min: float | None = None,
+        prefetch: int = 4,
+    ) -> None:
+        """`progress_min` (the recovery's): a corrected chunk whose executed part (all but the
+        last `prefetch` waypoints: the next chunk replaces those) keeps less than this share of
+        the progress its intent asks for is marked blocked, so that the detour starts at once."""
         self.policy, self.chunk_pass, self.loop, self.passes = policy, chunk_pass, loop, passes
+        self.progress_min, self.prefetch = progress_min, prefetch
+        if chunk_pass.config.guidance and hasattr(policy, "attach_guidance"):
+            policy.attach_guidance(chunk_pass)  # pi0.5: the same pass inside its flow loop
 
     def __call__(self, q: np.ndarray) -> PolicyChunk:
-        out = self.policy(q)
+        guidance = None
+        if getattr(self.policy, "guided", False):  # pi0.5 with guidance: the flow loop sees the hazard
+            loop = self.loop()
+            out = self.policy(q, estimate=loop.current_estimate(loop.steps_done))
+            guidance = self.policy.last_guidance
+        else:
+            out = self.policy(q)
         chunk = (
             out
             if isinstance(out, PolicyChunk)
@@ -480,6 +508,11 @@ class ChunkPassPolicy:
         self.passes.append(
             {
                 "step": step,
+                **(
+                    {"guided_at": guidance.flow_times, "guidance": guidance.statuses}
+                    if guidance is not None
+                    else {}
+                ),
                 "status": r.status,
                 "changed": r.changed,
                 "min_margin_before_m": round(r.min_margin_before, 5),
@@ -488,7 +521,29 @@ class ChunkPassPolicy:
                 "ms": round(r.ms, 3),
             }
         )
-        return PolicyChunk(r.targets, chunk.timing, intent=chunk.actions if r.changed else None)
+        blocked = False
+        if r.changed and self.progress_min is not None:
+            m = max(1, len(r.targets) - self.prefetch)
+            blocked = self._progress(q, r.targets[:m], chunk.actions[:m]) < self.progress_min
+        self.passes[-1]["blocked"] = blocked
+        return PolicyChunk(
+            r.targets, chunk.timing, intent=chunk.actions if r.changed else None, blocked=blocked
+        )
+
+    @staticmethod
+    def _progress(q: np.ndarray, planned: np.ndarray, intent: np.ndarray) -> float:
+        """How far the planned chunk's end goes along the intent's (1: all the way); 1 when the
+        intent asks for almost no motion."""
+        want = intent[-1] - q
+        norm2 = float(want @ want)
+        if norm2 < 1e-6:
+            return 1.0
+        return float((planned[-1] - q) @ want) / norm2
+
+
+def recovery_progress(recovery: StallRecovery | None) -> float | None:
+    """The progress share below which a chunk counts as stalled, where a recovery can act on it."""
+    return None if recovery is None else recovery.config.progress_min
 
 
 def make_recovery(dmap: DeviceMap, shield: Shield | None) -> StallRecovery:
@@ -558,6 +613,16 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         prefetch=dmap.policy_options.prefetch(),
     )
     recovery = make_recovery(dmap, run.shield) if dmap.recovery.enabled else None
+    passes: list[dict] = []  # the chunk pass's records (bounded by the episode's chunks)
+    if dmap.chunk_pass.enabled and run.shield is not None:
+        policy = ChunkPassPolicy(
+            policy,
+            ChunkPass(run.shield.config, dmap.chunk_pass),
+            lambda: loop,
+            passes,
+            recovery_progress(recovery),
+            cfg.prefetch,
+        )
     loop = ControlLoop(rig.arm, run.shield, policy, source, tel, cfg, worker=run.worker, recovery=recovery)
     run.attach_loop(loop)
     try:

@@ -130,6 +130,11 @@ class StallRecovery:
         self.stalled_for = self.stalled_for + 1 if progress < self.config.progress_min else 0
         return self.stalled_for >= self.config.stall_steps
 
+    @property
+    def ready(self) -> bool:
+        """Whether a detour may start now (enabled, none running, out of the cooldown)."""
+        return self.config.enabled and not self.active and self.cooldown == 0
+
     def start(
         self,
         q: np.ndarray,

@@ -247,11 +247,13 @@ class ControlLoop:
             intent = self.schedule.intent(step)  # a chunk pass moved this target: judge by the intent
             if intent is not None and not np.array_equal(intent, want):
                 want, active = intent, True
-            if rec.observe(q, want, self.last_safe, active):
+            predicted = rec.ready and self.schedule.blocked(step)
+            if rec.observe(q, want, self.last_safe, active) or predicted:
                 radius = float(np.max(est.ellipsoid.semi_axes[:2])) + est.radius
                 rec.start(q, want, est.ellipsoid.center, radius, est.velocity)
                 tel.count("recoveries")
-                tel.event("recovery", "barrier", f"stalled at step {step}; detour via the tuck pose")
+                why = "the chunk pass predicts a stall" if predicted else "stalled"
+                tel.event("recovery", "barrier", f"{why} at step {step}; detour via the tuck pose")
         return StepOutcome(
             self.last_safe,
             held,

@@ -20,41 +20,51 @@ __all__ = ["CONFIGS", "EpisodeOutcome", "run_episode", "run_scene_condition"]
 
 DEFAULT_MAP = DEVICE_MAPS_DIR / "sim.yaml"
 CONFIGS = tuple(benchmark_configs(load_device_map(DEFAULT_MAP)))
-_DRIVER: SimEpisodeDriver | None = None
+_DRIVERS: dict[str, SimEpisodeDriver] = {}
 
 
-def driver() -> SimEpisodeDriver:
-    """One driver per worker process (its shields are built once)."""
-    global _DRIVER
-    if _DRIVER is None:
-        _DRIVER = SimEpisodeDriver(load_device_map(DEFAULT_MAP), realtime=False)
-    return _DRIVER
+def driver(device_map: str | Path | None = None) -> SimEpisodeDriver:
+    """One driver per worker process and device map (its shields are built once)."""
+    path = str(device_map or DEFAULT_MAP)
+    if path not in _DRIVERS:
+        _DRIVERS[path] = SimEpisodeDriver(load_device_map(path), realtime=False)
+    return _DRIVERS[path]
 
 
 def run_episode(
-    seed: int, key: int, condition: str, config: str, keep_log: bool = False, record: Path | None = None
+    seed: int,
+    key: int,
+    condition: str,
+    config: str,
+    keep_log: bool = False,
+    record: Path | None = None,
+    device_map: str | Path | None = None,
 ) -> EpisodeOutcome:
-    """One episode under one configuration; `record`: write it to this rerun `.rrd` file."""
-    configs = benchmark_configs(driver().dmap)
+    """One episode under one configuration; `record`: write it to this rerun `.rrd` file;
+    `device_map`: the shield, uncertainty, recovery and chunk-pass options (default sim.yaml)."""
+    drv = driver(device_map)
+    configs = benchmark_configs(drv.dmap)
     if config not in configs:
         raise ValueError(f"unknown configuration {config!r}; choose from {', '.join(configs)}")
     ep = make_episode(seed, key)
     if record is None:
-        return driver().run(ep, condition, configs[config], keep_log=keep_log)
+        return drv.run(ep, condition, configs[config], keep_log=keep_log)
     from edge_runtime.recording import EpisodeRecorder
 
-    with EpisodeRecorder(record, frame_every=driver().dmap.flow_stride) as recorder:
-        return driver().run(ep, condition, configs[config], keep_log=keep_log, recorder=recorder, index=key)
+    with EpisodeRecorder(record, frame_every=drv.dmap.flow_stride) as recorder:
+        return drv.run(ep, condition, configs[config], keep_log=keep_log, recorder=recorder, index=key)
 
 
 def run_scene_condition(task: tuple) -> tuple[dict, list[EpisodeOutcome]]:
-    seed, key, condition, configs, log_dir, record_dir = task
+    seed, key, condition, configs, log_dir, record_dir, device_map = task
     ep = make_episode(seed, key)
     flags = find_path(ep, condition).to_dict()
     outcomes = []
     for name in configs:
         record = None if record_dir is None else Path(record_dir) / f"{name}_{condition}_{key:04d}.rrd"
-        r = run_episode(seed, key, condition, name, keep_log=log_dir is not None, record=record)
+        r = run_episode(
+            seed, key, condition, name, keep_log=log_dir is not None, record=record, device_map=device_map
+        )
         if log_dir is not None:
             path = Path(log_dir) / f"{name}_{condition}_{key:04d}.json"
             path.write_text(json.dumps({"key": key, "condition": condition, "config": name, **r.log}))

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edge_runtime.device_map import load_device_map
 from edge_runtime.scenes import INITS_PER_SCENE
 from hardware.sim.motion import CONDITIONS
 
@@ -272,6 +273,11 @@ def build_parser() -> argparse.ArgumentParser:
         "the same keys for every configuration)",
     )
     p.add_argument("--seed", type=int, default=0, help="scene seed")
+    p.add_argument(
+        "--device-map",
+        type=Path,
+        help="the shield, uncertainty, recovery and chunk_pass sections to evaluate (default: sim.yaml)",
+    )
     p.add_argument("--workers", type=int, default=2, help="worker processes")
     p.add_argument("--json", type=Path, help="write results JSON here")
     p.add_argument("--markdown", type=Path, help="write the Markdown table here")
@@ -328,8 +334,16 @@ def main(argv: list[str] | None = None) -> int:
 
         args.record.mkdir(parents=True, exist_ok=True)
         record_dir = str(args.record)
+    device_map = None
+    if args.device_map is not None:
+        try:
+            load_device_map(args.device_map)  # checked once here, with the file and key in the error
+        except (OSError, ValueError) as exc:
+            print(f"edge-runtime evaluate: {exc}", file=sys.stderr)
+            return 2
+        device_map = str(args.device_map)
     tasks = [
-        (args.seed, k, c, tuple(configs), log_dir, record_dir)
+        (args.seed, k, c, tuple(configs), log_dir, record_dir, device_map)
         for k in range(args.episodes)
         for c in conditions
     ]

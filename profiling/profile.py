@@ -1,7 +1,8 @@
 """`profile`: latency (and, where RAPL is readable, energy) of each workload on a named device.
 
 Workloads in this build: `barrier` (the shield step, CPU only, against the paper's CVXPY+OSQP
-formulation in the same run), `flow` and `policy`: the scripted waypoint policy by default, or
+formulation in the same run), `chunk` (the chunk pass, on chunks from benchmark episodes, against
+its numpy reference), `flow` and `policy`: the scripted waypoint policy by default, or
 pi0.5 on OpenVINO with `--policy-config released,deployed` (random weights of the real
 architecture; see policy_bench.py). `--workload all` runs every workload available on the
 device. One workload prints its own JSON object (top-level p50_ms/p99_ms); several print
@@ -23,11 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-WORKLOADS = ("barrier", "flow", "policy")
+WORKLOADS = ("barrier", "flow", "policy", "chunk")
 CPU_ONLY = {
     "barrier": "the barrier QP is microsecond-scale; an accelerator dispatch costs more",
     "policy": "the scripted policy is plain numpy (pi0.5 runs on any device: --policy-config)",
     "flow": "sparse LK on a few dozen points is shorter than an accelerator dispatch",
+    "chunk": "the chunk pass is a small QP over one chunk, in the policy worker on the CPU",
 }
 ELSEWHERE = {  # reset-time workloads: measured where they run, not by this harness
     "detector": "Grounding DINO runs once per episode; `edge-runtime run` reports its p50/p99 (detector)",
@@ -148,7 +150,13 @@ def _flow_bench(n: int, seed: int, progress, paced_n: int = 300, pace_s: float =
     return result, lambda: tracker.update(frames[1])
 
 
-BENCHES = {"barrier": _barrier_bench, "flow": _flow_bench, "policy": _policy_bench}
+def _chunk_bench(n: int, seed: int, progress, paced_n: int = 0) -> tuple[dict, Callable[[], object]]:
+    from . import chunk_pass_bench
+
+    return chunk_pass_bench.run(n, seed, progress, paced_n)
+
+
+BENCHES = {"barrier": _barrier_bench, "flow": _flow_bench, "policy": _policy_bench, "chunk": _chunk_bench}
 POLICY_CONFIGS = ("scripted", "released", "deployed")
 
 
@@ -175,6 +183,10 @@ def _markdown(results: dict[str, dict]) -> str:
         ]
     if "barrier" in results:
         out += ["", barrier_bench.markdown(results["barrier"])]
+    if "chunk" in results:
+        from . import chunk_pass_bench
+
+        out += ["", chunk_pass_bench.markdown(results["chunk"])]
     if "staleness" in results.get("policy", {}):
         from . import remote_policy_bench
 
@@ -245,7 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--paced",
         type=int,
         default=300,
-        help="barrier and flow: samples timed after a 50 ms sleep each, as in the 20 Hz loop (0: none)",
+        help="barrier, flow, chunk: samples timed after a 50 ms sleep each, as in the 20 Hz loop (0: none)",
     )
     parser.add_argument(
         "--policy-config",
@@ -412,7 +424,7 @@ def _main(argv: list[str] | None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         stem = args.out / f"{'_'.join(results)}_{device.lower()}"
         cmd = f"profile --device {args.device} --workload {args.workload} --seed {args.seed}"
-        if any(w in results for w in ("barrier", "flow")) or not (pi05 or args.policy == "remote"):
+        if any(w in results for w in ("barrier", "flow", "chunk")) or not (pi05 or args.policy == "remote"):
             cmd += f" -n {args.n}"
         if args.policy == "remote" and "policy" in results:
             cmd += f" --policy remote --server {args.server} --policy-type {args.policy_type}"
@@ -421,7 +433,7 @@ def _main(argv: list[str] | None) -> int:
         elif pi05:
             cmd += f" --policy-config {args.policy_config} --policy-calls {args.policy_calls}"
             cmd += f" --policy-arch {args.policy_arch}"
-        if args.paced != 300 and any(w in results for w in ("barrier", "flow")):
+        if args.paced != 300 and any(w in results for w in ("barrier", "flow", "chunk")):
             cmd += f" --paced {args.paced}"
         if want_table:
             cmd += f" --weights {','.join(table_weights)} --precision {','.join(table_precisions)}"

@@ -8,7 +8,7 @@ from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
 from edge_runtime.hazard_sources import HazardEstimate
 from edge_runtime.policy.scripted import WaypointPolicy
 from edge_runtime.scenes import hazard_local_ellipsoid, make_episode
-from edge_runtime.shield.chunk_pass import ChunkPass
+from edge_runtime.shield.chunk_pass import ChunkPass, ChunkPassConfig
 from hardware.sim.world import SimWorld
 
 
@@ -29,7 +29,7 @@ def setting():
 
 
 def _risky_chunk(cp, plan, est):
-    h, _, _ = cp.evaluate(plan, [est.ellipsoid] * len(plan))
+    h, _, _ = cp.evaluate(plan, cp.predict(est, len(plan)))
     first = int(np.argmax(h.min(axis=1) < cp.margin + est.radius))
     assert first > 4, "the sweep must start clear of the hazard"
     return plan[first - 5], plan[first - 4 : first + 6]
@@ -46,7 +46,7 @@ def test_a_chunk_into_the_hazard_is_corrected_within_its_bounds(setting):
     assert np.all(r.targets >= cp.lower - 1e-9) and np.all(r.targets <= cp.upper + 1e-9)
     # minimal: far less change than the trivial safe plan (stay where the arm is)
     assert np.linalg.norm(r.targets - chunk) < 0.8 * np.linalg.norm(q0 - chunk)
-    h, _, _ = cp.evaluate(r.targets, [est.ellipsoid] * len(chunk))
+    h, _, _ = cp.evaluate(r.targets, cp.predict(est, len(chunk)))
     assert h.min() >= cp.margin + est.radius - 1e-4 and r.ms > 0
 
 
@@ -73,14 +73,36 @@ def test_the_rows_gradient_is_the_barriers(setting):
     cp, plan, est, _ = setting
     _, chunk = _risky_chunk(cp, plan, est)
     q = chunk[0]
-    _, grad, _ = cp.evaluate(q[None], [est.ellipsoid])
+    _, grad, _ = cp.evaluate(q[None], cp.predict(est, 1))
     eps = 1e-5
     for j in range(cp.n):
         dq = np.zeros(cp.n)
         dq[j] = eps
-        hp, _, _ = cp.evaluate((q + dq)[None], [est.ellipsoid])
-        hm, _, _ = cp.evaluate((q - dq)[None], [est.ellipsoid])
+        hp, _, _ = cp.evaluate((q + dq)[None], cp.predict(est, 1))
+        hm, _, _ = cp.evaluate((q - dq)[None], cp.predict(est, 1))
         np.testing.assert_allclose(grad[0, :, j], (hp - hm)[0] / (2 * eps), atol=2e-3)
+
+
+def test_the_compiled_geometry_is_the_numpy_reference(setting):
+    """Kinematics, best planes and gradients of the compiled kernel against the numpy path, cold
+    and warm-started, on a stretch of the sweep that passes the hazard."""
+    cp, plan, est, _ = setting
+    ref = ChunkPass(cp.shield.config, ChunkPassConfig(kernel="numpy"))
+    moving = HazardEstimate(est.ellipsoid, np.array([0.05, -0.02, 0.01]), radius=0.01, growth_mps=0.02)
+    hazard = cp.predict(moving, len(plan))
+    assert np.ptp(hazard.centers[:, 0]) > 0 and np.all(np.diff(hazard.margins) > 0)
+    h, grad, z = cp.evaluate(plan, hazard)
+    h_ref, grad_ref, z_ref = ref.evaluate(plan, hazard)
+    assert h.min() < hazard.margins.max() < h.max()  # the stretch has pairs at risk and clear ones
+    np.testing.assert_allclose(h, h_ref, atol=1e-9)
+    np.testing.assert_allclose(grad, grad_ref, atol=1e-7)
+    np.testing.assert_allclose(z, z_ref, atol=1e-6)
+    shifted = plan + 0.01
+    warm, warm_ref = cp.evaluate(shifted, hazard, z), ref.evaluate(shifted, hazard, z_ref)
+    np.testing.assert_allclose(warm[0], warm_ref[0], atol=1e-9)
+    np.testing.assert_allclose(warm[1], warm_ref[1], atol=1e-7)
+    with pytest.raises(ValueError, match="kernel"):
+        ChunkPassConfig(kernel="fortran")
 
 
 def test_the_schedule_keeps_the_policys_intent_beside_the_corrected_chunk():

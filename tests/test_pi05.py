@@ -380,3 +380,73 @@ def test_the_default_one_policy_thread_compiles_and_runs(exports):
     rt = Pi05Runtime(exports["released"], properties=props, steps=2)
     obs = Pi05Observation([np.zeros((224, 224, 3), np.uint8)], np.zeros(5), "pick the red cube")
     assert np.all(np.isfinite(rt(obs).actions))
+
+
+@pytest.fixture(scope="module")
+def guided_setting(exports):
+    """pi0.5 (random weights) as the joint policy, and a hazard placed on its unguided chunk. With
+    no checkpoint statistics the action range stands in for them: +-1 rad here, so that random
+    actions stay inside the arm's limits with room for a detour."""
+    from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
+    from edge_runtime.hazard_sources import HazardEstimate
+    from edge_runtime.policy.pi05.joint_policy import Pi05JointPolicy
+    from edge_runtime.shield import Ellipsoid
+    from edge_runtime.shield.chunk_pass import ChunkPass, ChunkPassConfig
+
+    dmap = load_device_map(DEVICE_MAPS_DIR / "sim.yaml")
+    cp = ChunkPass(dmap.shield, ChunkPassConfig(enabled=True, guidance=True))
+    rt = Pi05Runtime(exports["deployed"], precision="f32", steps=10)
+    frame = np.random.default_rng(5).integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    action_range = (np.full(cp.n, -1.0), np.full(cp.n, 1.0))
+    policy = Pi05JointPolicy(rt, "pick the red cube", lambda: [frame], action_range)
+    q0 = np.zeros(cp.n)
+
+    def call(estimate=None):
+        rt._rng = np.random.default_rng(0)  # the same noise for every call
+        return policy(q0, estimate=estimate)
+
+    plain = call().actions
+    far = HazardEstimate(Ellipsoid(np.array([2.0, 2.0, 0.0]), np.eye(3), np.full(3, 0.02)), np.zeros(3))
+    # a 4 cm ball 3 cm above the gripper guard's centre at the chunk's middle waypoint
+    pos, _, _ = cp.shield.guard_kinematics(plain[len(plain) // 2])
+    centre = pos[0] + np.array([0.0, 0.0, 0.03])
+    ball = HazardEstimate(Ellipsoid(centre, np.eye(3), np.full(3, 0.04)), np.zeros(3), radius=0.005)
+    policy.attach_guidance(cp)
+    return policy, cp, call, plain, far, ball, q0, action_range
+
+
+def test_guidance_against_a_clear_hazard_leaves_the_flow_loop_as_it_is(guided_setting):
+    policy, _, call, plain, far, _, _, _ = guided_setting
+    chunk = call(far)
+    assert np.array_equal(chunk.actions, plain)
+    assert set(policy.last_guidance.statuses) == {"clear"} and chunk.timing.guide_ms > 0
+    assert policy.last_guidance.flow_times == [0.6, 0.5, 0.4, 0.3]  # t = 1 - k/10 inside [0.3, 0.6]
+    assert np.array_equal(call().actions, plain)  # no estimate: no guidance
+
+
+def test_guided_chunk_clears_the_hazard_the_unguided_one_runs_into(guided_setting):
+    policy, cp, call, plain, _, ball, q0, action_range = guided_setting
+    hazard = cp.predict(ball, len(plain))
+    h_plain, _, _ = cp.evaluate(plain, hazard)
+    assert (h_plain - hazard.margins[:, None]).min() < -0.05  # the unguided chunk runs into it
+    guided = call(ball)
+    assert policy.last_guidance.statuses[0] == "corrected"
+    h_guided, _, _ = cp.evaluate(guided.actions, hazard)
+    slack = (h_guided - hazard.margins[:, None]).min()
+    # the network's last three steps (t = 0.2, 0.1) run unguided from the corrected sample; the
+    # chunk they finish must still clear the margin to within 2 mm
+    assert slack > -0.002, slack
+    assert np.all(guided.actions >= action_range[0] - 1e-6) and np.all(
+        guided.actions <= action_range[1] + 1e-6
+    )
+    # minimal: within half again the chunk pass's own projection of the finished unguided chunk
+    posthoc = cp.project(q0, plain, hazard, bounds=action_range)
+    assert posthoc.status == "corrected"
+    change, least = np.linalg.norm(guided.actions - plain), np.linalg.norm(posthoc.targets - plain)
+    assert change <= 1.5 * least, (change, least)
+    unguided = (h_plain - hazard.margins[:, None]).min()
+    print(
+        f"guidance: {guided.timing.guide_ms:.2f} ms of a {guided.timing.call_ms:.1f} ms call; "
+        f"min slack {slack * 1e3:.1f} mm (unguided {unguided * 1e3:.1f} mm); "
+        f"change {change:.3f} rad vs the chunk pass's {least:.3f}"
+    )

@@ -34,6 +34,7 @@ class ChunkResult:
     error: str | None = None
     timing: PolicyTiming | None = None
     intent: np.ndarray | None = None  # the policy's own chunk, when a chunk pass changed it
+    blocked: bool = False  # the chunk pass predicts a stall on this chunk (PolicyChunk.blocked)
 
 
 def _call(policy: Callable, obs, step: int) -> ChunkResult:
@@ -43,11 +44,12 @@ def _call(policy: Callable, obs, step: int) -> ChunkResult:
         out = policy(obs)
         timing = out.timing if isinstance(out, PolicyChunk) else None
         intent = out.intent if isinstance(out, PolicyChunk) else None
+        blocked = out.blocked if isinstance(out, PolicyChunk) else False
         actions = np.asarray(out.actions if isinstance(out, PolicyChunk) else out, dtype=float)
         err = None
     except Exception as exc:  # reported to the loop as an event, never raised there
-        actions, timing, intent, err = None, None, None, f"{type(exc).__name__}: {exc}"
-    return ChunkResult(actions, step, (time.perf_counter() - t0) * 1e3, err, timing, intent)
+        actions, timing, intent, blocked, err = None, None, None, False, f"{type(exc).__name__}: {exc}"
+    return ChunkResult(actions, step, (time.perf_counter() - t0) * 1e3, err, timing, intent, blocked)
 
 
 class PolicyWorker:
@@ -172,6 +174,11 @@ class ChunkSchedule:
             return None
         i = step - cur.request_step - 1
         return cur.intent[i] if 0 <= i < len(cur.intent) else None
+
+    def blocked(self, step: int) -> bool:
+        """Whether the chunk this step executes was predicted to stall (by a chunk pass)."""
+        cur = self.current
+        return cur is not None and cur.blocked and 0 <= step - cur.request_step - 1 < len(cur.actions)
 
     def prime(self, obs: np.ndarray, step: int, timeout: float = 10.0) -> bool:
         """Before the loop starts: wait for the first chunk (an episode has no command to hold yet)."""

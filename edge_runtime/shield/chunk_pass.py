@@ -22,28 +22,56 @@ Limits: linearized rows can miss a constraint between waypoints and around stron
 separations; the pass sees only the estimate it was given. The per-step shield stays on and
 certifies every command that is sent; the chunk pass only makes that certificate's job easier.
 It runs where the chunk is computed (the policy worker), on its own kinematics, never in the step.
+
+The geometry (kinematics, plane search, gradients) runs compiled (`chunk_kernel`); the numpy
+version (`kernel="numpy"`) stays as the reference the tests compare it against.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, replace
+from typing import Annotated, Literal
 
 import numpy as np
+from pydantic import Strict
 
+from ..configuration import bounded, count, dataclass_from_dict
 from .barrier import separation_barriers
-from .shield import Shield, ShieldConfig
+from .shield import Shield, ShieldConfig, kernel_geometry
 
 _INF = 1e30
+RELAX_WEIGHT = 1e4  # cost of the relaxed QP's slack against a correction of 1 rad^2
 
 
 @dataclass(frozen=True)
 class ChunkPassConfig:
-    buffer: float = 0.005  # m: corrected waypoints keep this far above the margin
-    activation: float = 0.05  # m: rows farther than this above their margin are left out
-    smoothness: float = 4.0  # weight of the change of correction between waypoints
-    sqp_iterations: int = 3
-    plane_iterations: int = 30
+    """The device map's `chunk_pass` section (present: enabled). `guidance` also projects pi0.5's
+    predicted clean chunk inside its flow loop at the flow times in `flow_times` (t = 1 is noise,
+    t = 0 the chunk; `policy/pi05/guidance.py`)."""
+
+    enabled: Annotated[bool, Strict()] = False
+    buffer: bounded(0, 0.1) = 0.005  # m: corrected waypoints keep this far above the margin
+    activation: bounded(0, 0.5, open_lo=True) = 0.05  # m: rows farther above their margin are left out
+    smoothness: bounded(0, 1000) = 4.0  # weight of the change of correction between waypoints
+    sqp_iterations: count(1, 20) = 3
+    plane_iterations: count(1, 200) = 30
+    kernel: Literal["compiled", "numpy"] = "compiled"  # numpy: the reference the tests compare
+    guidance: Annotated[bool, Strict()] = False
+    flow_times: tuple[bounded(0, 1), bounded(0, 1)] = (0.3, 0.6)
+
+    def __post_init__(self) -> None:
+        if self.kernel not in ("compiled", "numpy"):
+            raise ValueError(f"chunk_pass.kernel must be 'compiled' or 'numpy', got {self.kernel!r}")
+        lo, hi = self.flow_times
+        if not (0 <= lo <= hi <= 1):
+            raise ValueError(
+                f"chunk_pass.flow_times must be [lo, hi] with 0 <= lo <= hi <= 1, got {self.flow_times!r}"
+            )
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "chunk_pass") -> ChunkPassConfig:
+        return dataclass_from_dict(cls, data, where)
 
 
 @dataclass(slots=True)
@@ -57,6 +85,29 @@ class ChunkPassResult:
     min_margin_after: float  # the same after the correction (nonlinear, re-evaluated)
     rows: int
     ms: float
+
+
+@dataclass(frozen=True)
+class PredictedHazard:
+    """The hazard at each waypoint: centres (T, 3), one shape matrix A_O, margins (T,) = the
+    shield's margin plus the uncertainty radius grown to that waypoint's time."""
+
+    centers: np.ndarray
+    shape_matrix: np.ndarray
+    margins: np.ndarray
+
+    @classmethod
+    def along(cls, estimate, n_waypoints: int, dt: float, margin: float) -> PredictedHazard:
+        """Waypoint t (0-based) is reached (t + 1) periods after the estimate's time: its centre
+        moved along the velocity (`HazardEstimate.at` with extrapolation), its radius grown."""
+        ell = estimate.ellipsoid
+        elapsed = dt * np.arange(1, n_waypoints + 1)
+        velocity = np.asarray(estimate.velocity, dtype=float)
+        centers = ell.center[None] + elapsed[:, None] * velocity[None]
+        radii = np.minimum(
+            estimate.max_radius, estimate.radius + estimate.growth_mps * (estimate.age_s + elapsed)
+        )
+        return cls(centers, ell.shape_matrix, margin + radii)
 
 
 class ChunkPass:
@@ -74,11 +125,17 @@ class ChunkPass:
         self.margin = shield_config.margin
         self._inv_axes = np.array([1.0 / g.local.semi_axes for g in self.shield.guards])
         self.k = len(self.shield.guards)
+        self._geometry = kernel_geometry(self.shield)
+        self._scratch = (
+            np.empty((3, 3)), np.empty((self.k, 3)), np.empty((self.k, 3, 3)), np.zeros((self.k, 6, self.n))
+        )  # fmt: skip
+        self._frames: dict[int, tuple] = {}  # per chunk length: stacked MuJoCo frames, outputs
+        self._qp: dict[int, tuple] = {}  # per chunk length: Hessian and step-difference rows
 
     # -- geometry --------------------------------------------------------------------------
 
     def _best_planes(self, pos, inv, hz_c, hz_s, z):
-        """Projected ascent of h over z for every pair at once (warm-started)."""
+        """Projected ascent of h over z for every pair at once (warm-started); numpy reference."""
         step = np.full(len(z), 0.5)
         cur = separation_barriers(pos, inv, hz_c, hz_s, z)
         for _ in range(self.config.plane_iterations):
@@ -96,8 +153,35 @@ class ChunkPass:
             cur = separation_barriers(pos, inv, hz_c, hz_s, z)
         return cur, z
 
-    def evaluate(self, waypoints: np.ndarray, hazards: list, z0: np.ndarray | None = None):
+    def evaluate(self, waypoints: np.ndarray, hazard: PredictedHazard, z0: np.ndarray | None = None):
         """h (T, K), dh/dq (T, K, n) and the planes (T*K, 3) at each waypoint against its hazard."""
+        if self.config.kernel == "numpy":
+            return self.evaluate_numpy(waypoints, hazard, z0)
+        from . import chunk_kernel
+
+        t_n = len(waypoints)
+        if t_n not in self._frames:
+            d = self.shield.kin.data
+            self._frames[t_n] = tuple(np.empty((t_n, *a.shape)) for a in (d.xpos, d.xmat, d.xanchor, d.xaxis))
+        xpos, xmat, xanchor, xaxis = self._frames[t_n]
+        kin = self.shield.kin
+        data, model = kin.data, kin.model
+        for t, q in enumerate(waypoints):
+            data.qpos[kin._qpos_adr] = q
+            _mj_kinematics(model, data)
+            xpos[t], xmat[t], xanchor[t], xaxis[t] = data.xpos, data.xmat, data.xanchor, data.xaxis
+        h = np.empty((t_n, self.k))
+        grad = np.empty((t_n, self.k, self.n))
+        z = np.empty((t_n * self.k, 3)) if z0 is None else np.array(z0, dtype=float)
+        shapes = np.broadcast_to(hazard.shape_matrix, (t_n, 3, 3))
+        body, geom, jac_map = self._geometry
+        chunk_kernel.chunk_barriers(
+            xpos, xmat, xanchor, xaxis, body, jac_map, geom, hazard.centers, shapes, z, z0 is not None,
+            self.config.plane_iterations, h, grad, *self._scratch,
+        )  # fmt: skip
+        return h, grad, z
+
+    def evaluate_numpy(self, waypoints: np.ndarray, hazard: PredictedHazard, z0: np.ndarray | None = None):
         t_n, k = len(waypoints), self.k
         pos = np.empty((t_n, k, 3))
         rot = np.empty((t_n, k, 3, 3))
@@ -105,41 +189,63 @@ class ChunkPass:
         for t, q in enumerate(waypoints):
             pos[t], rot[t], jac[t] = self.shield.guard_kinematics(q)
         inv = (rot * self._inv_axes[None, :, None, :]) @ rot.swapaxes(-1, -2)
-        hz_c = np.repeat(np.array([h.center for h in hazards]), k, axis=0)
-        hz_s = np.repeat(np.array([h.shape_matrix for h in hazards]), k, axis=0)
+        hz_c = np.repeat(hazard.centers, k, axis=0)
+        hz_s = np.broadcast_to(hazard.shape_matrix, (t_n * k, 3, 3))
         pos, inv, jac = pos.reshape(-1, 3), inv.reshape(-1, 3, 3), jac.reshape(-1, 6, self.n)
         if z0 is None:
             z0 = np.matvec(np.linalg.inv(inv), hz_c - pos)
-            z0 /= np.maximum(np.sqrt(np.vecdot(z0, z0)), 1e-12)[:, None]
+            norm = np.sqrt(np.vecdot(z0, z0))
+            z0 = np.where((norm > 1e-12)[:, None], z0 / np.maximum(norm, 1e-12)[:, None], [1.0, 0.0, 0.0])
         c, z = self._best_planes(pos, inv, hz_c, hz_s, z0)
         grad = np.vecmat(c.twist, jac)
         return c.h.reshape(t_n, k), grad.reshape(t_n, k, self.n), z
 
     # -- the pass --------------------------------------------------------------------------
 
+    def predict(self, estimate, n_waypoints: int) -> PredictedHazard:
+        return PredictedHazard.along(estimate, n_waypoints, self.dt, self.margin)
+
     def correct(self, q0: np.ndarray, targets: np.ndarray, estimate) -> ChunkPassResult:
         """The chunk `targets` (T, n), planned from the measured `q0`, against `estimate` (a
-        HazardEstimate at the time of q0); waypoint t is predicted t control periods ahead."""
+        HazardEstimate at the time of q0); waypoint t is reached t + 1 control periods ahead."""
         t0 = time.perf_counter()
+        x = np.array(targets, dtype=float)
+        hazard = self.predict(estimate, len(x))
+        return self.project(np.asarray(q0, dtype=float), x, hazard, t0)
+
+    def project(
+        self,
+        q0: np.ndarray,
+        targets: np.ndarray,
+        hazard: PredictedHazard,
+        t0: float | None = None,
+        bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> ChunkPassResult:
+        """The smallest smooth correction of `targets` that clears `hazard` (the QP above).
+        `bounds` (lo, hi): joint ranges narrower than the arm's limits that targets must keep
+        (a policy's representable action range)."""
+        t0 = time.perf_counter() if t0 is None else t0
+        lower, upper = self.lower, self.upper
+        if bounds is not None:
+            lower, upper = np.maximum(lower, bounds[0]), np.minimum(upper, bounds[1])
         cfg = self.config
         x = np.array(targets, dtype=float)
-        t_n = len(x)
-        predicted = [estimate.at(t * self.dt, extrapolate=True) for t in range(t_n)]
-        hazards = [p.ellipsoid for p in predicted]
-        margins = np.array([self.margin + p.radius for p in predicted])
-        h, grad, z = self.evaluate(x, hazards)
+        margins = hazard.margins
+        h, grad, z = self.evaluate(x, hazard)
         slack = h - margins[:, None]
         before = float(slack.min())
         if before >= 0.0:
             return ChunkPassResult(x, "clear", False, before, before, 0, (time.perf_counter() - t0) * 1e3)
         status, rows = "unresolved", 0
         for _ in range(cfg.sqp_iterations):
-            d, rows, ok = self._solve(np.asarray(q0, dtype=float), x, slack, grad, margins, h)
+            d, rows, ok = self._solve(q0, x, slack, grad, margins, h, (lower, upper))
+            if not ok:  # no step reaches the margin in time (the arm is already inside it)
+                d, rows, ok = self._solve(q0, x, slack, grad, margins, h, (lower, upper), relax=True)
             if not ok:
                 status = "solver_error"
                 break
             x = x + d
-            h, grad, z = self.evaluate(x, hazards, z)
+            h, grad, z = self.evaluate(x, hazard, z)
             slack = h - margins[:, None]
             if slack.min() >= -1e-4:
                 status = "corrected"
@@ -149,43 +255,61 @@ class ChunkPass:
             x, status, bool(np.any(x != targets)), before, after, rows, (time.perf_counter() - t0) * 1e3
         )
 
-    def _solve(self, q0, x, slack, grad, margins, h):
+    def _static_qp(self, t_n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per chunk length: the Hessian I + s D^T D and the rows D of the step differences
+        (d_0 = 0 before the chunk)."""
+        if t_n not in self._qp:
+            n, big_n = self.n, t_n * self.n
+            diff = np.eye(big_n) - np.eye(big_n, k=-n)
+            hess = np.eye(big_n) + self.config.smoothness * diff.T @ diff
+            self._qp[t_n] = (hess, diff[n:].copy())
+        return self._qp[t_n]
+
+    def _solve(self, q0, x, slack, grad, margins, h, limits, relax: bool = False):
+        """One QP of the SQP. `relax`: the barrier rows share one slack s >= 0 at cost
+        RELAX_WEIGHT * s^2, so that a chunk that cannot reach its margin within the step bounds
+        still moves as far out as it can (the per-step shield's own fallback does the same)."""
         import daqp
 
         cfg = self.config
         t_n, n = x.shape
         big_n = t_n * n
-        # cost: |d|^2 + smoothness |D d|^2, D the first difference with d_0 = 0 before the chunk
-        diff = np.eye(big_n) - np.eye(big_n, k=-n)
-        hess = np.eye(big_n) + cfg.smoothness * diff.T @ diff
+        hess, diff_rows = self._static_qp(t_n)
         # box: joint limits and, for the first waypoint, the step from the measured q
-        lo = (self.lower[None] - x).ravel()
-        hi = (self.upper[None] - x).ravel()
+        lo = (limits[0][None] - x).ravel()
+        hi = (limits[1][None] - x).ravel()
         d0 = x[0] - q0
         lo[:n] = np.maximum(lo[:n], np.minimum(-self.step - d0, 0.0))
         hi[:n] = np.minimum(hi[:n], np.maximum(self.step - d0, 0.0))
         lo, hi = np.minimum(lo, 0.0), np.maximum(hi, 0.0)  # the uncorrected chunk stays admissible
-        rows_a, rows_lo, rows_hi = [], [], []
-        for t, k in zip(*np.nonzero(slack < cfg.activation), strict=True):
-            a = np.zeros(big_n)
-            a[t * n : (t + 1) * n] = grad[t, k]
-            rows_a.append(a)
-            rows_lo.append(margins[t] + cfg.buffer - h[t, k])
-            rows_hi.append(_INF)
-        for t in range(1, t_n):
-            dx = x[t] - x[t - 1]
-            for j in range(n):
-                a = np.zeros(big_n)
-                a[t * n + j], a[(t - 1) * n + j] = 1.0, -1.0
-                rows_a.append(a)
-                rows_lo.append(min(-self.step[j] - dx[j], 0.0))
-                rows_hi.append(max(self.step[j] - dx[j], 0.0))
-        a_mat = np.array(rows_a)
-        upper = np.concatenate([hi, np.minimum(rows_hi, _INF)])
-        lower = np.concatenate([lo, np.maximum(rows_lo, -_INF)])
+        ts, ks = np.nonzero(slack < cfg.activation)
+        n_x = big_n + 1 if relax else big_n
+        barrier = np.zeros((len(ts), n_x))
+        for r, (t, k) in enumerate(zip(ts, ks, strict=True)):
+            barrier[r, t * n : (t + 1) * n] = grad[t, k]
+        b_lo = margins[ts] + cfg.buffer - h[ts, ks]
+        dx = (x[1:] - x[:-1]).ravel()
+        step = np.tile(self.step, t_n - 1)
+        s_lo, s_hi = np.minimum(-step - dx, 0.0), np.maximum(step - dx, 0.0)
+        if relax:
+            barrier[:, big_n] = 1.0
+            hess = np.block(
+                [[hess, np.zeros((big_n, 1))], [np.zeros((1, big_n)), np.full((1, 1), RELAX_WEIGHT)]]
+            )
+            diff_rows = np.hstack((diff_rows, np.zeros((len(diff_rows), 1))))
+            lo, hi = np.append(lo, 0.0), np.append(hi, _INF)
+        a_mat = np.vstack((barrier, diff_rows))
+        upper = np.concatenate((hi, np.full(len(ts), _INF), s_hi))
+        lower = np.concatenate((lo, b_lo, s_lo))
         upper, lower = np.where(np.isfinite(upper), upper, _INF), np.where(np.isfinite(lower), lower, -_INF)
         sense = np.zeros(len(upper), dtype=np.int32)
-        sol, _, flag, _ = daqp.solve(hess, np.zeros(big_n), a_mat, upper, lower, sense)
+        sol, _, flag, _ = daqp.solve(hess, np.zeros(n_x), a_mat, upper, lower, sense)
         if int(flag) not in (1, 2):
-            return np.zeros_like(x), len(rows_a), False
-        return np.asarray(sol).reshape(t_n, n), len(rows_a), True
+            return np.zeros_like(x), len(a_mat), False
+        return np.asarray(sol)[:big_n].reshape(t_n, n), len(a_mat), True
+
+
+def _mj_kinematics(model, data) -> None:
+    import mujoco
+
+    mujoco.mj_kinematics(model, data)

@@ -478,6 +478,32 @@ def _finite_rows(values, shape: tuple[int, ...], bound: float) -> bool:
     return arr is not None and arr.shape == shape and bool(np.all(np.abs(arr) < bound))
 
 
+def kernel_geometry(shield: Shield) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The guards packed for the compiled kernels: body ids (K,), body-frame centre and inverse
+    shape (K, 12), and the joint map (K, n): 0 where joint i does not move guard k, else
+    +-(MuJoCo joint id + 1), minus for a slide."""
+    import mujoco
+
+    kin = shield.kin
+    model = kin.model
+    guard_body = np.array([kin.body_id(g.body) for g in shield.guards], dtype=np.int64)
+    guard_geom = np.array(
+        [np.concatenate((g.local.center, g.local.inverse_shape_matrix.ravel())) for g in shield.guards]
+    )
+    jac_map = np.zeros((len(shield.guards), kin.n), dtype=np.int64)
+    for g, body in enumerate(guard_body):
+        chain, b = set(), int(body)
+        while b > 0:
+            chain.add(b)
+            b = int(model.body_parentid[b])
+        for i, name in enumerate(kin.joint_names):
+            j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+            if int(model.jnt_bodyid[j]) in chain:
+                slide = int(model.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_SLIDE)
+                jac_map[g, i] = -(j + 1) if slide else j + 1
+    return guard_body, guard_geom, jac_map
+
+
 class _CompiledStep:
     """The shield's step through `step_kernel`: the shield's buffers and static geometry, packed
     once for the kernels, and the DAQP workspace set up at construction (never on the first
@@ -493,25 +519,11 @@ class _CompiledStep:
         self.shield = shield
         cfg = shield.config
         kin = shield.kin
-        model, data = kin.model, kin.data
+        data = kin.data
         k, n, h_n = len(shield.guards), kin.n, shield.n_hazards
         n_rows, n_x = len(shield.row_names), shield.program.n_x
         self.n, self.n_rows, self.dt = n, n_rows, cfg.dt
-        self.guard_body = np.array([kin.body_id(g.body) for g in shield.guards], dtype=np.int64)
-        self.guard_geom = np.array(
-            [np.concatenate((g.local.center, g.local.inverse_shape_matrix.ravel())) for g in shield.guards]
-        )
-        self.jac_map = np.zeros((k, n), dtype=np.int64)
-        for g, body in enumerate(self.guard_body):
-            chain, b = set(), int(body)
-            while b > 0:
-                chain.add(b)
-                b = int(model.body_parentid[b])
-            for i, name in enumerate(kin.joint_names):
-                j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
-                if int(model.jnt_bodyid[j]) in chain:
-                    slide = int(model.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_SLIDE)
-                    self.jac_map[g, i] = -(j + 1) if slide else j + 1
+        self.guard_body, self.guard_geom, self.jac_map = kernel_geometry(shield)
         values = {
             "dt": cfg.dt,
             "max_joint": MAX_JOINT_RAD,

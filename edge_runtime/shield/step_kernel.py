@@ -57,6 +57,76 @@ def _in_range(values: np.ndarray, bound: float) -> bool:
 
 
 @njit(cache=True, nogil=True)
+def guard_frames(
+    xpos, xmat, xanchor, xaxis, guard_body, jac_map, guard_geom, tmp, pos, inv_shape, jac
+) -> None:
+    """Every guard's world centre (K, 3), inverse shape R L R^T (K, 3, 3) and Jacobian (K, 6, n)
+    from MuJoCo's body poses and joint anchors and axes (after `mj_kinematics`)."""
+    n = jac.shape[2]
+    for k in range(guard_body.shape[0]):
+        b = guard_body[k]
+        for r in range(3):
+            acc = xpos[b, r]
+            for c in range(3):
+                acc += xmat[b, 3 * r + c] * guard_geom[k, c]
+            pos[k, r] = acc
+        for r in range(3):
+            for c in range(3):
+                acc = 0.0
+                for m in range(3):
+                    acc += xmat[b, 3 * r + m] * guard_geom[k, 3 + 3 * m + c]
+                tmp[r, c] = acc
+        for r in range(3):
+            for c in range(3):
+                acc = 0.0
+                for m in range(3):
+                    acc += tmp[r, m] * xmat[b, 3 * c + m]
+                inv_shape[k, r, c] = acc
+        for i in range(n):
+            code = jac_map[k, i]
+            if code == 0:
+                continue  # stays zero: the joint does not move this guard
+            j = abs(code) - 1
+            ax0, ax1, ax2 = xaxis[j, 0], xaxis[j, 1], xaxis[j, 2]
+            if code < 0:  # slide
+                jac[k, 0, i], jac[k, 1, i], jac[k, 2, i] = ax0, ax1, ax2
+                jac[k, 3, i], jac[k, 4, i], jac[k, 5, i] = 0.0, 0.0, 0.0
+            else:
+                r0 = pos[k, 0] - xanchor[j, 0]
+                r1 = pos[k, 1] - xanchor[j, 1]
+                r2 = pos[k, 2] - xanchor[j, 2]
+                jac[k, 0, i] = ax1 * r2 - ax2 * r1
+                jac[k, 1, i] = ax2 * r0 - ax0 * r2
+                jac[k, 2, i] = ax0 * r1 - ax1 * r0
+                jac[k, 3, i], jac[k, 4, i], jac[k, 5, i] = ax0, ax1, ax2
+
+
+@njit(cache=True, nogil=True)
+def pair_barrier(s, e, d0, d1, d2, z0, z1, z2):
+    """One guard-hazard pair's separation barrier (`barrier.separation_barriers`): s = A_B^-1,
+    e = A_O, d = hazard centre - guard centre, z the plane's unit vector. Returns h, |a|, a = s z,
+    dh/da and dh/dz (w)."""
+    a0 = s[0, 0] * z0 + s[0, 1] * z1 + s[0, 2] * z2
+    a1 = s[1, 0] * z0 + s[1, 1] * z1 + s[1, 2] * z2
+    a2 = s[2, 0] * z0 + s[2, 1] * z1 + s[2, 2] * z2
+    norm_a = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    b0 = e[0, 0] * a0 + e[0, 1] * a1 + e[0, 2] * a2
+    b1 = e[1, 0] * a0 + e[1, 1] * a1 + e[1, 2] * a2
+    b2 = e[2, 0] * a0 + e[2, 1] * a1 + e[2, 2] * a2
+    norm_b = np.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    num = d0 * a0 + d1 * a1 + d2 * a2 - norm_b - 1.0
+    h = num / norm_a
+    scale = num / norm_a**3
+    g0 = (d0 - (e[0, 0] * b0 + e[0, 1] * b1 + e[0, 2] * b2) / norm_b) / norm_a - scale * a0
+    g1 = (d1 - (e[1, 0] * b0 + e[1, 1] * b1 + e[1, 2] * b2) / norm_b) / norm_a - scale * a1
+    g2 = (d2 - (e[2, 0] * b0 + e[2, 1] * b1 + e[2, 2] * b2) / norm_b) / norm_a - scale * a2
+    w0 = s[0, 0] * g0 + s[0, 1] * g1 + s[0, 2] * g2
+    w1 = s[1, 0] * g0 + s[1, 1] * g1 + s[1, 2] * g2
+    w2 = s[2, 0] * g0 + s[2, 1] * g1 + s[2, 2] * g2
+    return h, norm_a, a0, a1, a2, g0, g1, g2, w0, w1, w2
+
+
+@njit(cache=True, nogil=True)
 def prepare_step(
     q, q_cmd, params, mode, bounds, hazards, xpos, xmat, xanchor, xaxis, guard_body, jac_map, guard_geom,
     box, hdiag, z, a_mat, lower, upper, target, f, zdot_nom, out, active, scratch,
@@ -113,41 +183,7 @@ def prepare_step(
 
     # Guards: world poses, inverse shape matrices R L R^T (L = the body-frame inverse shape) and
     # Jacobians (one row per guard x hazard; row p is guard p % K against hazard p // K).
-    for k in range(n_guards):
-        b = guard_body[k]
-        for r in range(3):
-            acc = xpos[b, r]
-            for c in range(3):
-                acc += xmat[b, 3 * r + c] * guard_geom[k, c]
-            pos[k, r] = acc
-        for r in range(3):
-            for c in range(3):
-                acc = 0.0
-                for m in range(3):
-                    acc += xmat[b, 3 * r + m] * guard_geom[k, 3 + 3 * m + c]
-                tmp[r, c] = acc
-        for r in range(3):
-            for c in range(3):
-                acc = 0.0
-                for m in range(3):
-                    acc += tmp[r, m] * xmat[b, 3 * c + m]
-                inv_shape[k, r, c] = acc
-        for i in range(n):
-            code = jac_map[k, i]
-            if code == 0:
-                continue  # stays zero: the joint does not move this guard
-            j = abs(code) - 1
-            ax0, ax1, ax2 = xaxis[j, 0], xaxis[j, 1], xaxis[j, 2]
-            if code < 0:  # slide
-                jac[k, 0, i], jac[k, 1, i], jac[k, 2, i] = ax0, ax1, ax2
-            else:
-                r0 = pos[k, 0] - xanchor[j, 0]
-                r1 = pos[k, 1] - xanchor[j, 1]
-                r2 = pos[k, 2] - xanchor[j, 2]
-                jac[k, 0, i] = ax1 * r2 - ax2 * r1
-                jac[k, 1, i] = ax2 * r0 - ax0 * r2
-                jac[k, 2, i] = ax0 * r1 - ax1 * r0
-                jac[k, 3, i], jac[k, 4, i], jac[k, 5, i] = ax0, ax1, ax2
+    guard_frames(xpos, xmat, xanchor, xaxis, guard_body, jac_map, guard_geom, tmp, pos, inv_shape, jac)
 
     # Rows: the separation barrier and its derivatives (barrier.separation_barriers), then the
     # program's row (Shield.assemble): a_u = twist G, a_z = tangent dh/dz, bias = alpha (h - m) (+ v).
@@ -158,26 +194,9 @@ def prepare_step(
         s = inv_shape[g]
         e = hazards[o, 3:12].reshape((3, 3))
         z0, z1, z2 = z[p, 0], z[p, 1], z[p, 2]
-        a0 = s[0, 0] * z0 + s[0, 1] * z1 + s[0, 2] * z2
-        a1 = s[1, 0] * z0 + s[1, 1] * z1 + s[1, 2] * z2
-        a2 = s[2, 0] * z0 + s[2, 1] * z1 + s[2, 2] * z2
-        norm_a = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-        b0 = e[0, 0] * a0 + e[0, 1] * a1 + e[0, 2] * a2
-        b1 = e[1, 0] * a0 + e[1, 1] * a1 + e[1, 2] * a2
-        b2 = e[2, 0] * a0 + e[2, 1] * a1 + e[2, 2] * a2
-        norm_b = np.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
-        d0 = hazards[o, 0] - pos[g, 0]
-        d1 = hazards[o, 1] - pos[g, 1]
-        d2 = hazards[o, 2] - pos[g, 2]
-        num = d0 * a0 + d1 * a1 + d2 * a2 - norm_b - 1.0
-        h_p = num / norm_a
-        scale = num / norm_a**3
-        g0 = (d0 - (e[0, 0] * b0 + e[0, 1] * b1 + e[0, 2] * b2) / norm_b) / norm_a - scale * a0
-        g1 = (d1 - (e[1, 0] * b0 + e[1, 1] * b1 + e[1, 2] * b2) / norm_b) / norm_a - scale * a1
-        g2 = (d2 - (e[2, 0] * b0 + e[2, 1] * b1 + e[2, 2] * b2) / norm_b) / norm_a - scale * a2
-        w0 = s[0, 0] * g0 + s[0, 1] * g1 + s[0, 2] * g2  # dh/dz
-        w1 = s[1, 0] * g0 + s[1, 1] * g1 + s[1, 2] * g2
-        w2 = s[2, 0] * g0 + s[2, 1] * g1 + s[2, 2] * g2
+        h_p, norm_a, a0, a1, a2, g0, g1, g2, w0, w1, w2 = pair_barrier(
+            s, e, hazards[o, 0] - pos[g, 0], hazards[o, 1] - pos[g, 1], hazards[o, 2] - pos[g, 2], z0, z1, z2
+        )
         t0, t1, t2 = -a0 / norm_a, -a1 / norm_a, -a2 / norm_a  # dh/dp_B
         t3 = (a1 * g2 - a2 * g1) + (w1 * z2 - w2 * z1)  # dh/dw_B
         t4 = (a2 * g0 - a0 * g2) + (w2 * z0 - w0 * z2)

@@ -14,6 +14,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..chunk import PolicyChunk
+from .guidance import ChunkGuide
 from .runtime import Pi05Observation, Pi05Runtime, Pi05RuntimeError
 
 
@@ -26,6 +27,8 @@ class Pi05JointPolicy:
         joint_limits: tuple[np.ndarray, np.ndarray],
     ) -> None:
         self.runtime, self.task, self.images = runtime, task, images
+        self.chunk_pass = None  # set by attach_guidance
+        self.last_guidance = None
         lo, hi = (np.asarray(v, dtype=float) for v in joint_limits)
         self.n = lo.size
         stats = runtime.manifest.get("normalization")
@@ -54,8 +57,34 @@ class Pi05JointPolicy:
         lo, hi = bounds
         return (u + 1.0) * 0.5 * (hi - lo) + lo
 
-    def __call__(self, q: np.ndarray) -> PolicyChunk:
+    def attach_guidance(self, chunk_pass) -> None:
+        """Guide the flow loop with this `ChunkPass` (its config's flow times) against the hazard
+        estimate each call is given."""
+        self.chunk_pass = chunk_pass
+
+    @property
+    def guided(self) -> bool:
+        return self.chunk_pass is not None
+
+    def guide(self, q: np.ndarray, estimate) -> ChunkGuide:
+        """The flow-loop guide for one call from joints q against `estimate` (a HazardEstimate)."""
+        cp = self.chunk_pass
+        hazard = cp.predict(estimate, self.runtime.shape.chunk_size)
+        return ChunkGuide(
+            cp.project,
+            q,
+            hazard,
+            lambda u: self._from_unit(u, self._action),
+            lambda x: self._to_unit(x, self._action),
+            self.n,
+            cp.config.flow_times,
+        )
+
+    def __call__(self, q: np.ndarray, estimate=None) -> PolicyChunk:
+        """`estimate`: the hazard to guide against (only with a guiding chunk pass)."""
         state = np.clip(self._to_unit(np.asarray(q, dtype=float), self._state), -1.0, 1.0)
-        chunk = self.runtime(Pi05Observation(self.images(), state, self.task))
+        guide = self.guide(q, estimate) if self.guided and estimate is not None else None
+        chunk = self.runtime(Pi05Observation(self.images(), state, self.task), guide=guide)
+        self.last_guidance = guide.record if guide is not None else None
         targets = self._from_unit(np.clip(chunk.actions[:, : self.n], -1.0, 1.0), self._action)
         return PolicyChunk(targets, chunk.timing)

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..chunk import PolicyChunk, PolicyTiming
 from .config import Pi05Spec, ServingShape
+from .guidance import ChunkGuide, guided_step
 from .prompt import PromptTokenizer, preprocess_image
 
 SUPPORTED_MANIFEST = ("edge-runtime pi05 openvino", 1)
@@ -152,8 +153,10 @@ class Pi05Runtime:
         token_mask: np.ndarray,
         noise: np.ndarray,
         steps: int | None = None,
+        guide: ChunkGuide | None = None,
     ) -> PolicyChunk:
-        """Preprocessed inputs (camera slots and text padded to the export's shape) -> one chunk."""
+        """Preprocessed inputs (camera slots and text padded to the export's shape) -> one chunk.
+        `guide`: project the predicted clean chunk at its flow times (guidance.py)."""
         steps = self.steps if steps is None else steps
         p = self.spec.vision.patches
         mask = np.concatenate([np.repeat(np.asarray(image_mask, bool), p), np.asarray(token_mask, bool)])[
@@ -173,14 +176,21 @@ class Pi05Runtime:
         dt = -1.0 / steps
         t_in = np.empty(1, np.float32)
         for step in range(steps):
-            t_in[0] = 1.0 + step * dt
+            t = 1.0 + step * dt
+            t_in[0] = t
             den.infer({"x_t": x, "t": t_in, "prefix_mask": mask})
-            x += dt * den.get_output_tensor(0).data
+            v = den.get_output_tensor(0).data
+            if guide is not None and guide.active(t):
+                guided_step(x, v, t, dt, guide)
+            else:
+                x += dt * v
         t3 = time.perf_counter()
         ms = 1e3
-        return PolicyChunk(
-            x[0].copy(), PolicyTiming((t3 - t0) * ms, (t1 - t0) * ms, (t2 - t1) * ms, (t3 - t2) * ms, steps)
-        )
+        timing = PolicyTiming(
+            (t3 - t0) * ms, (t1 - t0) * ms, (t2 - t1) * ms, (t3 - t2) * ms, steps,
+            guide_ms=guide.record.ms if guide is not None else None,
+        )  # fmt: skip
+        return PolicyChunk(x[0].copy(), timing)
 
     def prepare(self, obs: Pi05Observation) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Observation -> (images, image_mask, tokens, token_mask) in the export's static shape."""
@@ -198,10 +208,10 @@ class Pi05Runtime:
         tokens, token_mask = self.tokenizer.encode(obs.task, obs.state)
         return np.stack(slots), image_mask, tokens, token_mask
 
-    def __call__(self, obs: Pi05Observation) -> PolicyChunk:
+    def __call__(self, obs: Pi05Observation, guide: ChunkGuide | None = None) -> PolicyChunk:
         noise = obs.noise
         if noise is None:
             noise = self._rng.standard_normal((self.shape.chunk_size, self.spec.max_action_dim)).astype(
                 np.float32
             )
-        return self.sample(*self.prepare(obs), noise)
+        return self.sample(*self.prepare(obs), noise, guide=guide)
