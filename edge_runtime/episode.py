@@ -35,7 +35,7 @@ from .hazard_sources import (
     OracleSource,
     UncertaintyConfig,
 )
-from .policy.chunk import PolicyChunk, PolicyTiming
+from .policy.chunk_pass_policy import ChunkPassPolicy
 from .policy.scripted import WaypointPolicy
 from .recovery import RecoveryConfig, StallRecovery
 from .scenes import DT, SUCCESS_RADIUS, Episode, end_effector_position, hazard_local_ellipsoid, probe_shield
@@ -460,85 +460,6 @@ class SimEpisodeDriver:
         if recorder is not None:
             recorder.end_episode(outcome.to_dict())
         return outcome
-
-
-class ChunkPassPolicy:
-    """A policy whose every chunk goes through the chunk pass before the schedule sees it.
-
-    It runs in the policy worker, against the loop's hazard estimate at the time of the request
-    (aged and extrapolated to that step). `passes` collects one record per chunk for the logs."""
-
-    def __init__(
-        self,
-        policy,
-        chunk_pass: ChunkPass,
-        loop: Callable[[], ControlLoop],
-        passes: list,
-        progress_min: float | None = None,
-        prefetch: int = 4,
-    ) -> None:
-        """`progress_min` (the recovery's): a corrected chunk whose executed part (all but the
-        last `prefetch` waypoints: the next chunk replaces those) keeps less than this share of
-        the progress its intent asks for is marked blocked, so that the detour starts at once."""
-        self.policy, self.chunk_pass, self.loop, self.passes = policy, chunk_pass, loop, passes
-        self.progress_min, self.prefetch = progress_min, prefetch
-        if chunk_pass.config.guidance and hasattr(policy, "attach_guidance"):
-            policy.attach_guidance(chunk_pass)  # pi0.5: the same pass inside its flow loop
-
-    def __call__(self, q: np.ndarray) -> PolicyChunk:
-        guidance = None
-        if getattr(self.policy, "guided", False):  # pi0.5 with guidance: the flow loop sees the hazard
-            loop = self.loop()
-            out = self.policy(q, estimate=loop.current_estimate(loop.steps_done))
-            guidance = self.policy.last_guidance
-        else:
-            out = self.policy(q)
-        chunk = (
-            out
-            if isinstance(out, PolicyChunk)
-            else PolicyChunk(np.asarray(out, dtype=float), PolicyTiming(0.0))
-        )
-        loop = self.loop()
-        step = loop.steps_done
-        est = loop.current_estimate(step)
-        if est is None:
-            return chunk
-        r = self.chunk_pass.correct(q, chunk.actions, est)
-        loop.telemetry.record_latency("chunk_pass", r.ms)
-        self.passes.append(
-            {
-                "step": step,
-                **(
-                    {"guided_at": guidance.flow_times, "guidance": guidance.statuses}
-                    if guidance is not None
-                    else {}
-                ),
-                "status": r.status,
-                "changed": r.changed,
-                "min_margin_before_m": round(r.min_margin_before, 5),
-                "min_margin_after_m": round(r.min_margin_after, 5),
-                "max_change_rad": round(float(np.max(np.abs(r.targets - chunk.actions))), 5),
-                "ms": round(r.ms, 3),
-            }
-        )
-        blocked = False
-        if r.changed and self.progress_min is not None:
-            m = max(1, len(r.targets) - self.prefetch)
-            blocked = self._progress(q, r.targets[:m], chunk.actions[:m]) < self.progress_min
-        self.passes[-1]["blocked"] = blocked
-        return PolicyChunk(
-            r.targets, chunk.timing, intent=chunk.actions if r.changed else None, blocked=blocked
-        )
-
-    @staticmethod
-    def _progress(q: np.ndarray, planned: np.ndarray, intent: np.ndarray) -> float:
-        """How far the planned chunk's end goes along the intent's (1: all the way); 1 when the
-        intent asks for almost no motion."""
-        want = intent[-1] - q
-        norm2 = float(want @ want)
-        if norm2 < 1e-6:
-            return 1.0
-        return float((planned[-1] - q) @ want) / norm2
 
 
 def recovery_progress(recovery: StallRecovery | None) -> float | None:

@@ -8,6 +8,7 @@ from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
 from edge_runtime.hazard_sources import HazardEstimate
 from edge_runtime.policy.scripted import WaypointPolicy
 from edge_runtime.scenes import hazard_local_ellipsoid, make_episode
+from edge_runtime.shield import Ellipsoid
 from edge_runtime.shield.chunk_pass import ChunkPass, ChunkPassConfig
 from hardware.sim.world import SimWorld
 
@@ -35,19 +36,41 @@ def _risky_chunk(cp, plan, est):
     return plan[first - 5], plan[first - 4 : first + 6]
 
 
-def test_a_chunk_into_the_hazard_is_corrected_within_its_bounds(setting):
+def test_a_chunk_into_the_hazard_is_steered_around_it_within_its_bounds(setting):
     cp, plan, est, _ = setting
     q0, chunk = _risky_chunk(cp, plan, est)
     r = cp.correct(q0, chunk, est)
-    assert r.min_margin_before < 0 and r.status == "corrected" and r.changed
+    assert r.min_margin_before < 0 and r.status == "corrected" and r.changed and r.mode == "steer"
     assert r.min_margin_after >= -1e-4  # every waypoint clear of the margin after the pass
     steps = np.diff(np.vstack([q0, r.targets]), axis=0)
     assert np.all(np.abs(steps) <= cp.step + 1e-6)
     assert np.all(r.targets >= cp.lower - 1e-9) and np.all(r.targets <= cp.upper + 1e-9)
-    # minimal: far less change than the trivial safe plan (stay where the arm is)
-    assert np.linalg.norm(r.targets - chunk) < 0.8 * np.linalg.norm(q0 - chunk)
     h, _, _ = cp.evaluate(r.targets, cp.predict(est, len(chunk)))
     assert h.min() >= cp.margin + est.radius - 1e-4 and r.ms > 0
+    # steered: every correction lies across the path's direction of travel, so the chunk keeps
+    # its progress along the path (after re-linearization, the sum of per-iteration corrections
+    # is across each iteration's own path: compare against the first)
+    d = r.targets - chunk
+    path = np.vstack((q0, chunk, chunk[-1]))
+    travel = path[2:] - path[:-2]
+    along = np.abs(np.vecdot(d, travel / np.linalg.norm(travel, axis=1, keepdims=True)))
+    assert np.all(along <= 0.2 * np.linalg.norm(d, axis=1) + 1e-9), along
+
+
+def test_with_no_way_around_the_pass_brakes_as_far_out_as_it_can(setting):
+    """A ball too big to steer around within the chunk's step bounds: the full (relaxed)
+    correction, which moves every waypoint out of the ball by as much as the bounds allow."""
+    cp, plan, est, _ = setting
+    q0, chunk = _risky_chunk(cp, plan, est)
+    pos, _, _ = cp.shield.guard_kinematics(chunk[-1])
+    ball = HazardEstimate(Ellipsoid(pos[0], np.eye(3), np.full(3, 0.15)), np.zeros(3))
+    r = cp.correct(q0, chunk, ball)
+    assert r.mode == "brake" and r.status in ("corrected", "unresolved") and r.changed
+    assert r.min_margin_after > r.min_margin_before + 0.1
+    steps = np.diff(np.vstack([q0, r.targets]), axis=0)
+    assert np.all(
+        np.abs(steps) <= np.maximum(cp.step, np.abs(np.diff(np.vstack([q0, chunk]), axis=0))) + 1e-6
+    )
 
 
 def test_a_clear_chunk_is_left_as_it_is(setting):
@@ -65,7 +88,13 @@ def test_a_moving_hazard_is_predicted_along_its_velocity(setting):
     away = HazardEstimate(est.ellipsoid.transformed(np.eye(3), offset), np.zeros(3), radius=0.01)
     coming = HazardEstimate(away.ellipsoid, -offset / (len(chunk) * cp.dt), radius=0.01)
     assert cp.correct(q0, chunk, away).status == "clear"
-    assert cp.correct(q0, chunk, coming).status == "corrected"
+    # at risk only through its predicted motion; faster than steer_max_speed, so it is yielded
+    # to (left to the per-step shield), unless steering is allowed at that speed
+    yielded = cp.correct(q0, chunk, coming)
+    assert np.linalg.norm(coming.velocity) > cp.config.steer_max_speed
+    assert yielded.status == "yield" and yielded.min_margin_before < 0 and not yielded.changed
+    fast = ChunkPass(cp.shield.config, ChunkPassConfig(steer_max_speed=10.0))
+    assert fast.correct(q0, chunk, coming).status == "corrected"
 
 
 def test_the_rows_gradient_is_the_barriers(setting):
@@ -120,6 +149,44 @@ def test_the_schedule_keeps_the_policys_intent_beside_the_corrected_chunk():
     plain = ChunkSchedule(lambda q: intent, background=False)
     plain.target(0, np.zeros(5))
     assert plain.intent(0) is None  # nothing corrected: the loop judges by the target itself
+
+
+def test_realized_progress_tells_an_arm_that_circles_from_one_that_arrives():
+    from edge_runtime.policy.chunk_pass_policy import RealizedProgress
+
+    def chunk_from(q, end):
+        return q + np.linspace(0.1, 1.0, 10)[:, None] * (end - q)
+
+    goal = np.array([1.0, 0.0])
+    straight, q = RealizedProgress(3), np.zeros(2)
+    shares = []
+    for k in range(5):  # moves 6 of 10 waypoints along each chunk, as the schedule does
+        intent = chunk_from(q, goal)
+        shares.append(straight.observe(6 * k, q, intent))
+        q = intent[5]
+    assert shares[:3] == [None, None, None] and shares[3] > 0.9
+    circling, shares = RealizedProgress(3), []
+    for k in range(5):  # on a circle of radius 0.5 around the goal: always asks, never gets closer
+        q = goal + 0.5 * np.array([np.cos(k), np.sin(k)])
+        shares.append(circling.observe(6 * k, q, chunk_from(q, goal)))
+    assert abs(shares[3]) < 0.05
+    assert circling.observe(200, q, chunk_from(q, goal)) is None  # a detour came between: start over
+    assert circling.observe(206, q, None) is None  # an uncorrected chunk starts over too
+
+
+def test_the_schedule_reports_a_blocked_chunk_while_it_runs():
+    from edge_runtime.policy.chunk import PolicyChunk, PolicyTiming
+    from edge_runtime.policy.worker import ChunkSchedule
+
+    plan = np.arange(10.0)[:, None] * np.ones(5)
+    sched = ChunkSchedule(lambda q: PolicyChunk(plan, PolicyTiming(0.0), blocked=True), background=False)
+    sched.target(0, np.zeros(5))
+    assert sched.blocked(0) and sched.blocked(9) and not sched.blocked(10)
+    sched.restart(3, np.zeros(5))
+    assert not sched.blocked(3)  # dropped: the detour's hand-back asks afresh
+    plain = ChunkSchedule(lambda q: plan, background=False)
+    plain.target(0, np.zeros(5))
+    assert not plain.blocked(0)
 
 
 @pytest.mark.slow

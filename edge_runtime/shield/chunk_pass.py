@@ -1,10 +1,11 @@
 """The chunk pass: correct a whole action chunk before it runs, not only its next command.
 
 The per-step barrier sees one command at a time, so it stops the arm in front of a hazard. The
-chunk pass looks at the chunk's waypoints q_1..q_T (joint targets, one per control step) against
-the hazard's predicted motion (the estimate moved along its velocity and its uncertainty radius
-grown with time, `HazardEstimate.at`). Where a waypoint would bring a guard's barrier below its
-margin, it solves one QP over all waypoints for the smallest smooth correction:
+chunk pass looks at the chunk's waypoints q_1..q_T (joint targets, one per control step; q_t is
+reached t periods after the measured q_0) against the hazard's predicted motion: the estimate's
+centre moved along its velocity, its uncertainty radius grown with time (`PredictedHazard`, as
+`HazardEstimate.at`). Where a waypoint would bring a guard's barrier below its margin, it solves
+for the smallest smooth correction d of all waypoints at once:
 
     min_d  sum_t |d_t|^2 + smoothness * sum_t |d_t - d_(t-1)|^2          (d_0 = 0 at the measured q)
     s.t.   h_tk + g_tk . d_t >= m_t + buffer    rows at risk: h_tk - m_t < activation
@@ -12,16 +13,31 @@ margin, it solves one QP over all waypoints for the smallest smooth correction:
            joint limits
 
 h_tk is the separating-plane barrier of guard k at waypoint t, with its plane at the best
-separating plane (found by batched projected ascent on z), and g_tk = dh/dq there (by the
-envelope theorem, the partial derivative at the optimal z). The rows are linearized, so the pass
-re-linearizes at the corrected waypoints and solves again (`sqp_iterations`). The smoothness term
-spreads a correction over the neighbouring waypoints, so that the path keeps its shape and slides
-around the hazard instead of piling up in front of it.
+separating plane (projected ascent on z, per pair), and g_tk = dh/dq there (by the envelope
+theorem, the partial derivative at the optimal z). The rows are linearized, so the pass
+re-linearizes at the corrected waypoints and solves again (`sqp_iterations`).
+
+Two modes, in turn:
+- steer: each d_t restricted to the directions across the chunk's travel at q_t (d_t = P_t y_t,
+  P_t = I - u_t u_t^T, u_t the path's unit tangent there). The chunk keeps its progress along its
+  own path and goes around the hazard. Used when it clears every row.
+- brake: otherwise the full correction above, which may also hold the arm back along its path;
+  with no way around in the chunk it is all that is left (PACS-like braking). If even that cannot
+  reach the margin within the step bounds (the arm already inside it), the barrier rows share one
+  slack s >= 0 at a high cost, so the chunk moves out as far as the bounds allow.
+- yield: a hazard moving faster than `steer_max_speed` is neither steered around nor braked for
+  here. The chunk goes on unchanged (status "yield") and the per-step shield brakes for it step
+  by step, so that a stall shows up, and its detour starts, as without the pass. Measured on the
+  development seeds: steering around a moving hazard sometimes won seconds and sometimes circled
+  it into a second detour, and braking for it at chunk level held the arm back just enough to
+  delay the stall and its detour.
 
 Limits: linearized rows can miss a constraint between waypoints and around strongly curved
-separations; the pass sees only the estimate it was given. The per-step shield stays on and
-certifies every command that is sent; the chunk pass only makes that certificate's job easier.
-It runs where the chunk is computed (the policy worker), on its own kinematics, never in the step.
+separations; steering is local (around within one chunk) and can circle a goal that lies behind
+the hazard, which `policy/chunk_pass_policy.py` watches for; the pass sees only the estimate it
+was given. The per-step shield stays on and certifies every command that is sent; the chunk pass
+only makes that certificate's job easier. It runs where the chunk is computed (the policy
+worker), on its own kinematics, never in the step.
 
 The geometry (kinematics, plane search, gradients) runs compiled (`chunk_kernel`); the numpy
 version (`kernel="numpy"`) stays as the reference the tests compare it against.
@@ -51,12 +67,13 @@ class ChunkPassConfig:
     t = 0 the chunk; `policy/pi05/guidance.py`)."""
 
     enabled: Annotated[bool, Strict()] = False
-    buffer: bounded(0, 0.1) = 0.005  # m: corrected waypoints keep this far above the margin
+    buffer: bounded(0, 0.1) = 0.02  # m: corrected waypoints keep this far above the margin
     activation: bounded(0, 0.5, open_lo=True) = 0.05  # m: rows farther above their margin are left out
     smoothness: bounded(0, 1000) = 4.0  # weight of the change of correction between waypoints
     sqp_iterations: count(1, 20) = 3
     plane_iterations: count(1, 200) = 30
     kernel: Literal["compiled", "numpy"] = "compiled"  # numpy: the reference the tests compare
+    steer_max_speed: bounded(0, 10) = 0.025  # m/s: a hazard faster than this is yielded to (brake only)
     guidance: Annotated[bool, Strict()] = False
     flow_times: tuple[bounded(0, 1), bounded(0, 1)] = (0.3, 0.6)
 
@@ -76,7 +93,11 @@ class ChunkPassConfig:
 
 @dataclass(slots=True)
 class ChunkPassResult:
-    """What the pass did to one chunk (status: clear, corrected, unresolved, solver_error)."""
+    """What the pass did to one chunk (status: clear, corrected, unresolved, solver_error, or
+    yield: at risk from a hazard moving faster than `steer_max_speed`, left to the per-step
+    shield) and how: mode "steer" (corrected across its direction of travel only: the chunk goes
+    around and keeps its progress), "brake" (no way around in the chunk: the full correction,
+    which may hold the arm back along its path), "yield", or "" for a clear chunk."""
 
     targets: np.ndarray
     status: str
@@ -85,6 +106,7 @@ class ChunkPassResult:
     min_margin_after: float  # the same after the correction (nonlinear, re-evaluated)
     rows: int
     ms: float
+    mode: str = ""
 
 
 @dataclass(frozen=True)
@@ -211,7 +233,9 @@ class ChunkPass:
         t0 = time.perf_counter()
         x = np.array(targets, dtype=float)
         hazard = self.predict(estimate, len(x))
-        return self.project(np.asarray(q0, dtype=float), x, hazard, t0)
+        speed = float(np.linalg.norm(estimate.velocity))
+        steer = speed <= self.config.steer_max_speed
+        return self.project(np.asarray(q0, dtype=float), x, hazard, t0, steer=steer)
 
     def project(
         self,
@@ -220,27 +244,46 @@ class ChunkPass:
         hazard: PredictedHazard,
         t0: float | None = None,
         bounds: tuple[np.ndarray, np.ndarray] | None = None,
+        steer: bool = True,
     ) -> ChunkPassResult:
         """The smallest smooth correction of `targets` that clears `hazard` (the QP above).
         `bounds` (lo, hi): joint ranges narrower than the arm's limits that targets must keep
-        (a policy's representable action range)."""
+        (a policy's representable action range). `steer`: try going around first."""
         t0 = time.perf_counter() if t0 is None else t0
         lower, upper = self.lower, self.upper
         if bounds is not None:
             lower, upper = np.maximum(lower, bounds[0]), np.minimum(upper, bounds[1])
-        cfg = self.config
         x = np.array(targets, dtype=float)
-        margins = hazard.margins
         h, grad, z = self.evaluate(x, hazard)
-        slack = h - margins[:, None]
+        slack = h - hazard.margins[:, None]
         before = float(slack.min())
         if before >= 0.0:
             return ChunkPassResult(x, "clear", False, before, before, 0, (time.perf_counter() - t0) * 1e3)
+        if not steer:  # a moving hazard: the per-step shield brakes for it, step by step
+            return ChunkPassResult(
+                x, "yield", False, before, before, 0, (time.perf_counter() - t0) * 1e3, "yield"
+            )
+        limits = (lower, upper)
+        lateral = self._lateral_basis(q0, x)
+        status, y, rows, after = self._sqp(q0, x, hazard, limits, (h, grad, z), lateral)
+        mode = "steer"
+        if status != "corrected":
+            status, y, rows, after = self._sqp(q0, x, hazard, limits, (h, grad, z), None)
+            mode = "brake"
+        return ChunkPassResult(
+            y, status, bool(np.any(y != targets)), before, after, rows, (time.perf_counter() - t0) * 1e3, mode
+        )
+
+    def _sqp(self, q0, x, hazard, limits, first, basis):
+        """Re-linearized QPs from the chunk x; `basis`: corrections restricted to its columns."""
+        h, grad, z = first
+        margins = hazard.margins
+        slack = h - margins[:, None]
         status, rows = "unresolved", 0
-        for _ in range(cfg.sqp_iterations):
-            d, rows, ok = self._solve(q0, x, slack, grad, margins, h, (lower, upper))
+        for _ in range(self.config.sqp_iterations):
+            d, rows, ok = self._solve(q0, x, slack, grad, margins, h, limits, basis=basis)
             if not ok:  # no step reaches the margin in time (the arm is already inside it)
-                d, rows, ok = self._solve(q0, x, slack, grad, margins, h, (lower, upper), relax=True)
+                d, rows, ok = self._solve(q0, x, slack, grad, margins, h, limits, basis=basis, relax=True)
             if not ok:
                 status = "solver_error"
                 break
@@ -250,10 +293,21 @@ class ChunkPass:
             if slack.min() >= -1e-4:
                 status = "corrected"
                 break
-        after = float(slack.min())
-        return ChunkPassResult(
-            x, status, bool(np.any(x != targets)), before, after, rows, (time.perf_counter() - t0) * 1e3
-        )
+        return status, x, rows, float(slack.min())
+
+    def _lateral_basis(self, q0: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Block-diagonal (T*n, T*n): at each waypoint the projector across the chunk's direction
+        of travel there (central differences, q0 before the first), identity where it stands."""
+        t_n, n = x.shape
+        path = np.vstack((q0[None], x, x[-1:]))
+        travel = path[2:] - path[:-2]
+        norm = np.sqrt(np.vecdot(travel, travel))
+        unit = np.where((norm > 1e-6)[:, None], travel / np.maximum(norm, 1e-12)[:, None], 0.0)
+        blocks = np.eye(n)[None] - unit[:, :, None] * unit[:, None, :]
+        basis = np.zeros((t_n * n, t_n * n))
+        for t in range(t_n):
+            basis[t * n : (t + 1) * n, t * n : (t + 1) * n] = blocks[t]
+        return basis
 
     def _static_qp(self, t_n: int) -> tuple[np.ndarray, np.ndarray]:
         """Per chunk length: the Hessian I + s D^T D and the rows D of the step differences
@@ -265,8 +319,9 @@ class ChunkPass:
             self._qp[t_n] = (hess, diff[n:].copy())
         return self._qp[t_n]
 
-    def _solve(self, q0, x, slack, grad, margins, h, limits, relax: bool = False):
-        """One QP of the SQP. `relax`: the barrier rows share one slack s >= 0 at cost
+    def _solve(self, q0, x, slack, grad, margins, h, limits, basis=None, relax: bool = False):
+        """One QP of the SQP. `basis` B: the correction is d = B y (y the variables), with the
+        box on d as rows. `relax`: the barrier rows share one slack s >= 0 at cost
         RELAX_WEIGHT * s^2, so that a chunk that cannot reach its margin within the step bounds
         still moves as far out as it can (the per-step shield's own fallback does the same)."""
         import daqp
@@ -283,30 +338,41 @@ class ChunkPass:
         hi[:n] = np.minimum(hi[:n], np.maximum(self.step - d0, 0.0))
         lo, hi = np.minimum(lo, 0.0), np.maximum(hi, 0.0)  # the uncorrected chunk stays admissible
         ts, ks = np.nonzero(slack < cfg.activation)
-        n_x = big_n + 1 if relax else big_n
-        barrier = np.zeros((len(ts), n_x))
+        barrier = np.zeros((len(ts), big_n))
         for r, (t, k) in enumerate(zip(ts, ks, strict=True)):
             barrier[r, t * n : (t + 1) * n] = grad[t, k]
         b_lo = margins[ts] + cfg.buffer - h[ts, ks]
         dx = (x[1:] - x[:-1]).ravel()
         step = np.tile(self.step, t_n - 1)
         s_lo, s_hi = np.minimum(-step - dx, 0.0), np.maximum(step - dx, 0.0)
+        rows = np.vstack((barrier, diff_rows))
+        row_lo, row_hi = np.concatenate((b_lo, s_lo)), np.concatenate((np.full(len(ts), _INF), s_hi))
+        if basis is not None:  # in y: H -> B'HB (+ a little, for the directions B drops), box as rows
+            hess = basis.T @ hess @ basis + 1e-6 * np.eye(big_n)
+            rows = np.vstack((basis, rows @ basis))
+            row_lo, row_hi = np.concatenate((lo, row_lo)), np.concatenate((hi, row_hi))
+            lo, hi = np.full(big_n, -_INF), np.full(big_n, _INF)
+        n_x = big_n
         if relax:
-            barrier[:, big_n] = 1.0
+            first = big_n if basis is not None else 0  # where the barrier rows start
+            slack_col = np.zeros((len(rows), 1))
+            slack_col[first : first + len(ts)] = 1.0
+            rows = np.hstack((rows, slack_col))
             hess = np.block(
                 [[hess, np.zeros((big_n, 1))], [np.zeros((1, big_n)), np.full((1, 1), RELAX_WEIGHT)]]
             )
-            diff_rows = np.hstack((diff_rows, np.zeros((len(diff_rows), 1))))
             lo, hi = np.append(lo, 0.0), np.append(hi, _INF)
-        a_mat = np.vstack((barrier, diff_rows))
-        upper = np.concatenate((hi, np.full(len(ts), _INF), s_hi))
-        lower = np.concatenate((lo, b_lo, s_lo))
+            n_x += 1
+        upper = np.concatenate((hi, row_hi))
+        lower = np.concatenate((lo, row_lo))
         upper, lower = np.where(np.isfinite(upper), upper, _INF), np.where(np.isfinite(lower), lower, -_INF)
         sense = np.zeros(len(upper), dtype=np.int32)
-        sol, _, flag, _ = daqp.solve(hess, np.zeros(n_x), a_mat, upper, lower, sense)
+        sol, _, flag, _ = daqp.solve(hess, np.zeros(n_x), rows, upper, lower, sense)
         if int(flag) not in (1, 2):
-            return np.zeros_like(x), len(a_mat), False
-        return np.asarray(sol)[:big_n].reshape(t_n, n), len(a_mat), True
+            return np.zeros_like(x), len(rows), False
+        y = np.asarray(sol)[:big_n]
+        d = basis @ y if basis is not None else y
+        return d.reshape(t_n, n), len(rows), True
 
 
 def _mj_kinematics(model, data) -> None:

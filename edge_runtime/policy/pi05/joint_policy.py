@@ -66,9 +66,12 @@ class Pi05JointPolicy:
     def guided(self) -> bool:
         return self.chunk_pass is not None
 
-    def guide(self, q: np.ndarray, estimate) -> ChunkGuide:
-        """The flow-loop guide for one call from joints q against `estimate` (a HazardEstimate)."""
+    def guide(self, q: np.ndarray, estimate) -> ChunkGuide | None:
+        """The flow-loop guide for one call from joints q against `estimate` (a HazardEstimate);
+        None for a hazard the chunk pass yields to (faster than its steer_max_speed)."""
         cp = self.chunk_pass
+        if float(np.linalg.norm(estimate.velocity)) > cp.config.steer_max_speed:
+            return None
         hazard = cp.predict(estimate, self.runtime.shape.chunk_size)
         return ChunkGuide(
             cp.project,
