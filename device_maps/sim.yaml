@@ -20,6 +20,7 @@ shield:
   guards: [gripper, wrist, forearm_distal, forearm_mid, forearm_proximal, upper_arm]
 uncertainty: {}            # defaults: fit radius 10 mm, +20 mm/s of estimate age, at most 30 mm
 recovery: {}               # defaults: stall after 10 steps below 25 % progress; detour via the tuck pose
+# chunk_pass: {}           # correct each chunk before it runs (docs/shield.md, "The chunk pass"); off
 server:
   host: 127.0.0.1
   port: 8000

@@ -150,10 +150,12 @@ def _flow_bench(n: int, seed: int, progress, paced_n: int = 300, pace_s: float =
     return result, lambda: tracker.update(frames[1])
 
 
-def _chunk_bench(n: int, seed: int, progress, paced_n: int = 0) -> tuple[dict, Callable[[], object]]:
+def _chunk_bench(
+    n: int, seed: int, progress, paced_n: int = 0, episodes: int = 6
+) -> tuple[dict, Callable[[], object]]:
     from . import chunk_pass_bench
 
-    return chunk_pass_bench.run(n, seed, progress, paced_n)
+    return chunk_pass_bench.run(n, seed, progress, paced_n, episodes)
 
 
 BENCHES = {"barrier": _barrier_bench, "flow": _flow_bench, "policy": _policy_bench, "chunk": _chunk_bench}
@@ -266,6 +268,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--policy-calls", type=int, default=50, help="timed calls per pi0.5 config")
     parser.add_argument(
+        "--chunk-episodes",
+        type=int,
+        default=6,
+        help="chunk workload: deployed-chunk episodes whose chunks are timed (three conditions in turn)",
+    )
+    parser.add_argument(
         "--policy",
         choices=("local", "remote"),
         default="local",
@@ -348,6 +356,9 @@ def _main(argv: list[str] | None) -> int:
     if args.n < 1:
         print(f"profile: -n must be at least 1, got {args.n}", file=sys.stderr)
         return 2
+    if args.chunk_episodes < 1:
+        print(f"profile: --chunk-episodes must be at least 1, got {args.chunk_episodes}", file=sys.stderr)
+        return 2
     device = args.device.upper()
     if device != "CPU":
         devices, why = available_devices()
@@ -411,6 +422,8 @@ def _main(argv: list[str] | None) -> int:
                     _progress,
                     args.policy_arch,
                 )
+        elif w == "chunk":
+            result, call = _chunk_bench(args.n, args.seed, _progress, args.paced, args.chunk_episodes)
         else:
             result, call = BENCHES[w](args.n, args.seed, _progress, args.paced)
         if meter is not None:
@@ -435,6 +448,8 @@ def _main(argv: list[str] | None) -> int:
             cmd += f" --policy-arch {args.policy_arch}"
         if args.paced != 300 and any(w in results for w in ("barrier", "flow", "chunk")):
             cmd += f" --paced {args.paced}"
+        if args.chunk_episodes != 6 and "chunk" in results:
+            cmd += f" --chunk-episodes {args.chunk_episodes}"
         if want_table:
             cmd += f" --weights {','.join(table_weights)} --precision {','.join(table_precisions)}"
         doc = {"command": cmd, "machine": info, "workloads": results}

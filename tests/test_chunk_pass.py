@@ -193,8 +193,12 @@ def test_the_schedule_reports_a_blocked_chunk_while_it_runs():
 def test_a_plan_parked_on_the_margin_still_starts_a_detour():
     """Before the intent reached the stall detector, this episode timed out in front of the hazard
     with no recovery (the corrected plan asked for no progress, so nothing looked stalled)."""
-    from profiling.episodes import run_episode
+    from profiling.episodes import driver, run_episode
 
     r = run_episode(1, 3, "stationary", "deployed-chunk", keep_log=True)
     assert r.recoveries >= 1 and r.success and not r.collision
     assert r.chunks_corrected >= 1 and any(p["changed"] for p in r.log["chunk_pass"])
+    # here the detour starts on the pass's prediction, at the first step of a blocked chunk
+    blocked = [p["step"] for p in r.log["chunk_pass"] if p["blocked"]]
+    starts = [e.detail for e in driver().tel.events if e.kind == "recovery" and "predicts" in e.detail]
+    assert blocked and starts and f"at step {blocked[0]};" in starts[-1]
