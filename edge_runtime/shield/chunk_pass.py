@@ -153,6 +153,10 @@ class ChunkPass:
         )  # fmt: skip
         self._frames: dict[int, tuple] = {}  # per chunk length: stacked MuJoCo frames, outputs
         self._qp: dict[int, tuple] = {}  # per chunk length: Hessian and step-difference rows
+        if self.config.kernel == "compiled":  # load the compiled kernel now, not on the first chunk
+            q = np.clip(np.zeros(self.n), self.lower, self.upper)
+            far = PredictedHazard(np.array([[5.0, 5.0, 5.0]]), np.eye(3) * 0.01, np.array([self.margin]))
+            self.evaluate(q[None], far)
 
     # -- geometry --------------------------------------------------------------------------
 
