@@ -281,7 +281,8 @@ def test_export_cli_random_config_writes_a_manifest(tmp_path):
 
 def test_profile_policy_configs_reports_breakdown_speedup_and_memory(tmp_path):
     env = {**os.environ, "EDGE_RUNTIME_CACHE": str(tmp_path)}
-    args = "--workload policy --policy-config released,deployed --policy-arch tiny --policy-calls 4 --json"
+    args = "--workload policy --policy-config released,deployed --policy-arch tiny --policy-calls 4"
+    args += " --json --no-files"
     done = _cli("profiling.profile", *args.split(), env=env)
     assert done.returncode == 0, done.stderr[-3000:]
     r = json.loads(done.stdout)
