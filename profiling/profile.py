@@ -158,7 +158,7 @@ def _chunk_bench(
     return chunk_pass_bench.run(n, seed, progress, paced_n, episodes)
 
 
-BENCHES = {"barrier": _barrier_bench, "flow": _flow_bench, "policy": _policy_bench, "chunk": _chunk_bench}
+BENCHES = {"barrier": _barrier_bench, "flow": _flow_bench, "policy": _policy_bench}  # chunk: below
 POLICY_CONFIGS = ("scripted", "released", "deployed")
 
 

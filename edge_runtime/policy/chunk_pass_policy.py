@@ -80,9 +80,9 @@ class ChunkPassPolicy:
             policy.attach_guidance(chunk_pass)  # pi0.5: the same pass inside its flow loop
 
     def __call__(self, q: np.ndarray) -> PolicyChunk:
+        loop = self.loop()
         guidance = None
         if getattr(self.policy, "guided", False):  # pi0.5 with guidance: the flow loop sees the hazard
-            loop = self.loop()
             out = self.policy(q, estimate=loop.current_estimate(loop.steps_done))
             guidance = self.policy.last_guidance
         else:
@@ -92,8 +92,7 @@ class ChunkPassPolicy:
             if isinstance(out, PolicyChunk)
             else PolicyChunk(np.asarray(out, dtype=float), PolicyTiming(0.0))
         )
-        loop = self.loop()
-        step = loop.steps_done
+        step = loop.steps_done  # after the call: the estimate as fresh as it is now
         est = loop.current_estimate(step)
         if est is None:
             return chunk

@@ -3,7 +3,8 @@ barrier gradients in one call.
 
 The arithmetic is `ChunkPass`'s numpy reference (`ChunkPass.evaluate_numpy`: guard kinematics,
 then projected ascent of h over each plane's unit vector z, then dh/dq = twist . Jacobian), and
-the per-pair pieces are the shield step's own (`step_kernel.guard_frames`, `pair_barrier`). What
+the per-pair pieces are the shield step's own (`step_kernel.guard_frames`, `pair_barrier`,
+`joint_gradient`). What
 changes is the cost: numpy spends most of the pass creating small arrays in the plane search, where
 this loops over 3-vectors in registers, stops each pair's search on its own, and evaluates each
 trial plane once.
@@ -14,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .step_kernel import guard_frames, pair_barrier
+from .step_kernel import guard_frames, joint_gradient, pair_barrier
 
 
 @njit(cache=True, nogil=True)
@@ -49,7 +50,6 @@ def chunk_barriers(
     (the envelope theorem: z's own change does not enter). tmp, pos, inv_shape, jac: scratch."""
     n_t = xpos.shape[0]
     n_guards = guard_body.shape[0]
-    n = jac.shape[2]
     for t in range(n_t):
         guard_frames(
             xpos[t], xmat[t], xanchor[t], xaxis[t], guard_body, jac_map, guard_geom, tmp, pos, inv_shape, jac
@@ -83,14 +83,6 @@ def chunk_barriers(
                     step = min(step * 1.5, 1.0)
                 else:
                     step *= 0.5
-            t0, t1, t2 = -a0 / norm_a, -a1 / norm_a, -a2 / norm_a  # dh/dp_B
-            t3 = (a1 * g2 - a2 * g1) + (w1 * z2 - w2 * z1)  # dh/dw_B
-            t4 = (a2 * g0 - a0 * g2) + (w2 * z0 - w0 * z2)
-            t5 = (a0 * g1 - a1 * g0) + (w0 * z1 - w1 * z0)
-            for i in range(n):
-                grad[t, k, i] = (
-                    t0 * jac[k, 0, i] + t1 * jac[k, 1, i] + t2 * jac[k, 2, i]
-                    + t3 * jac[k, 3, i] + t4 * jac[k, 4, i] + t5 * jac[k, 5, i]
-                )  # fmt: skip
+            joint_gradient(norm_a, a0, a1, a2, g0, g1, g2, w0, w1, w2, z0, z1, z2, jac[k], grad[t, k])
             h[t, k] = h_c
             z[p, 0], z[p, 1], z[p, 2] = z0, z1, z2

@@ -342,9 +342,9 @@ class ChunkPass:
         hi[:n] = np.minimum(hi[:n], np.maximum(self.step - d0, 0.0))
         lo, hi = np.minimum(lo, 0.0), np.maximum(hi, 0.0)  # the uncorrected chunk stays admissible
         ts, ks = np.nonzero(slack < cfg.activation)
-        barrier = np.zeros((len(ts), big_n))
-        for r, (t, k) in enumerate(zip(ts, ks, strict=True)):
-            barrier[r, t * n : (t + 1) * n] = grad[t, k]
+        barrier = np.zeros((len(ts), t_n, n))
+        barrier[np.arange(len(ts)), ts] = grad[ts, ks]  # row r: g_tk in waypoint t's columns
+        barrier = barrier.reshape(len(ts), big_n)
         b_lo = margins[ts] + cfg.buffer - h[ts, ks]
         dx = (x[1:] - x[:-1]).ravel()
         step = np.tile(self.step, t_n - 1)

@@ -127,6 +127,18 @@ def pair_barrier(s, e, d0, d1, d2, z0, z1, z2):
 
 
 @njit(cache=True, nogil=True)
+def joint_gradient(norm_a, a0, a1, a2, g0, g1, g2, w0, w1, w2, z0, z1, z2, jg, out) -> None:
+    """dh/dq into out[:n] from `pair_barrier`'s terms at plane z and the guard's Jacobian jg
+    (6, n): the twist [dh/dp_B; dh/dw_B] (barrier.separation_barriers) times jg."""
+    t0, t1, t2 = -a0 / norm_a, -a1 / norm_a, -a2 / norm_a  # dh/dp_B
+    t3 = (a1 * g2 - a2 * g1) + (w1 * z2 - w2 * z1)  # dh/dw_B
+    t4 = (a2 * g0 - a0 * g2) + (w2 * z0 - w0 * z2)
+    t5 = (a0 * g1 - a1 * g0) + (w0 * z1 - w1 * z0)
+    for i in range(jg.shape[1]):
+        out[i] = t0 * jg[0, i] + t1 * jg[1, i] + t2 * jg[2, i] + t3 * jg[3, i] + t4 * jg[4, i] + t5 * jg[5, i]
+
+
+@njit(cache=True, nogil=True)
 def prepare_step(
     q, q_cmd, params, mode, bounds, hazards, xpos, xmat, xanchor, xaxis, guard_body, jac_map, guard_geom,
     box, hdiag, z, a_mat, lower, upper, target, f, zdot_nom, out, active, scratch,
@@ -197,15 +209,7 @@ def prepare_step(
         h_p, norm_a, a0, a1, a2, g0, g1, g2, w0, w1, w2 = pair_barrier(
             s, e, hazards[o, 0] - pos[g, 0], hazards[o, 1] - pos[g, 1], hazards[o, 2] - pos[g, 2], z0, z1, z2
         )
-        t0, t1, t2 = -a0 / norm_a, -a1 / norm_a, -a2 / norm_a  # dh/dp_B
-        t3 = (a1 * g2 - a2 * g1) + (w1 * z2 - w2 * z1)  # dh/dw_B
-        t4 = (a2 * g0 - a0 * g2) + (w2 * z0 - w0 * z2)
-        t5 = (a0 * g1 - a1 * g0) + (w0 * z1 - w1 * z0)
-        jg = jac[g]
-        for i in range(n):
-            a_mat[p, i] = (
-                t0 * jg[0, i] + t1 * jg[1, i] + t2 * jg[2, i] + t3 * jg[3, i] + t4 * jg[4, i] + t5 * jg[5, i]
-            )
+        joint_gradient(norm_a, a0, a1, a2, g0, g1, g2, w0, w1, w2, z0, z1, z2, jac[g], a_mat[p])
         bias = alpha * (h_p - (margin + max(0.0, hazards[o, 15])))
         if mode[2]:
             bias += (a0 * hazards[o, 12] + a1 * hazards[o, 13] + a2 * hazards[o, 14]) / norm_a
