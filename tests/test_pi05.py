@@ -451,3 +451,14 @@ def test_guided_chunk_clears_the_hazard_the_unguided_one_runs_into(guided_settin
         f"min slack {slack * 1e3:.1f} mm (unguided {unguided * 1e3:.1f} mm); "
         f"change {change:.3f} rad vs the chunk pass's {least:.3f}"
     )
+
+
+def test_guidance_bench_reports_cost_and_clearance(tmp_path):
+    env = {**os.environ, "EDGE_RUNTIME_CACHE": str(tmp_path / "cache")}
+    done = _cli("profiling.guidance_bench", "--arch", "tiny", "--calls", "2", "--out", str(tmp_path), env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    r = json.loads((tmp_path / "guidance_cpu.json").read_text())
+    assert r["guided_at"] and len(r["statuses"]) == len(r["guided_at"])
+    assert r["guide"]["p50_ms"] > 0 and r["guided_call"]["p50_ms"] > r["guide"]["p50_ms"]
+    assert r["clearance_unguided_mm"] < 0  # the ball sits on the unguided chunk
+    assert "--arch tiny --calls 2" in (tmp_path / "guidance_cpu.md").read_text()
