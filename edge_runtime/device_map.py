@@ -176,9 +176,15 @@ class DetectorOptions(InferenceOptions):
 
 class FlowOptions(_Section):
     """OpenCV's worker threads in the loop process (null: OpenCV's default, one per core). One
-    keeps sparse LK, a few dozen points, off the cores that the renderer and the policy need."""
+    keeps sparse LK, a few dozen points, off the cores that the renderer and the policy need.
+
+    The cadence's stride is the longest, for a still hazard; a moving one is measured often enough
+    that it travels at most `travel_mm` between measurements, never more often than every
+    `min_stride` steps (a stale estimate is measured at `min_stride`)."""
 
     threads: Annotated[int, Field(ge=1, le=256)] | None = 1
+    min_stride: Annotated[int, Field(ge=1, le=10_000, strict=True)] = 1
+    travel_mm: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)] = 12.5
 
     def apply(self) -> int:
         """Set OpenCV's thread count for this process; returns what OpenCV then reports."""

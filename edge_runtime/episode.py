@@ -127,6 +127,7 @@ class EpisodeOutcome:
     infeasible_steps: int
     recoveries: int
     steps: int
+    holds: int = 0
     scene: dict = field(default_factory=dict)
     fit_refused: str | None = None
     interrupted: bool = False
@@ -158,6 +159,7 @@ class EpisodeMetrics:
         self.time_to_success: float | None = None
         self.stalled = False
         self.corrected = 0
+        self.holds = 0  # steps the arm held: a fault, a late chunk or a too-uncertain estimate
         self._ee: list[np.ndarray] = []
         self._active: list[bool] = []
 
@@ -166,6 +168,7 @@ class EpisodeMetrics:
         self.peak = max(self.peak, d)
         self.collision |= d > 1e-3
         self.corrected += int(corrected)
+        self.holds += int(outcome.held or outcome.stale_hold)
         ee = end_effector_position(self.world.arm_q())
         if self.time_to_success is None and np.linalg.norm(ee - self.goal) < SUCCESS_RADIUS:
             self.time_to_success = (k + 1) * self.dt
@@ -238,7 +241,6 @@ class SimEpisodeDriver:
 
         from .perception.detector import SegmentationOracleDetector, select
         from .perception.fit import fit_hazard
-        from .perception.flow import FlowTracker
 
         instruction = self.dmap.namer_options.instruction or "move past the object"
         reset_cam = SimRGBDCamera(world)
@@ -267,14 +269,15 @@ class SimEpisodeDriver:
                 return Perception(None, None, None, str(exc))
             tracker = None
             if cfg.hazard == "flow":
-                tracker = FlowTracker()
+                tracker = flow_tracker(self.dmap)
                 tracker.reset(frame, fit)
         finally:
             reset_cam.disconnect()
         camera = None
         if tracker is not None:
-            # Render only as often as the tracker reads (a frame costs ~75 ms here).
-            stride = self.dmap.flow_stride
+            # Render only as often as the tracker may read (a frame costs ~40 ms here): at the
+            # shortest stride the hazard's speed may ask for.
+            stride = min(self.dmap.flow_options.min_stride, self.dmap.flow_stride)
             camera = (
                 ProcessSimCamera(world, fps=1.0 / (stride * self.dmap.period))
                 if self.realtime
@@ -300,7 +303,15 @@ class SimEpisodeDriver:
             if not r.accepted:
                 self.tel.event("flow_hold", "flow", r.reason)
 
-        return FlowSource(perception.tracker, perception.camera, self.dmap.flow_stride, unc, on_update)
+        return FlowSource(
+            perception.tracker,
+            perception.camera,
+            self.dmap.flow_stride,
+            unc,
+            on_update,
+            arm_q=world.arm_q,
+            on_fault=lambda why: perception_fault(self.tel, why),
+        )
 
     def run(
         self,
@@ -333,13 +344,7 @@ class SimEpisodeDriver:
             raise RuntimeError("no hazard estimate (reset perception failed)")
 
         stride = getattr(source, "stride", 1) if source is not None else 1
-        loop_cfg = LoopConfig(
-            period=self.dmap.period,
-            realtime=self.realtime,
-            hazard_stride=stride,
-            extrapolate=cfg.uncertainty and self.dmap.uncertainty.extrapolate,
-            prefetch=self.dmap.policy_options.prefetch(),
-        )
+        loop_cfg = loop_config(self.dmap, self.realtime, stride, cfg.uncertainty)
         recovery = make_recovery(self.dmap, shield) if cfg.recovery else None
         passes: list[dict] = []
         if cfg.chunk_pass and shield is not None:
@@ -449,6 +454,7 @@ class SimEpisodeDriver:
             infeasible_steps=(shield.stats.infeasible - infeasible0) if shield is not None else 0,
             recoveries=recovery.recoveries if recovery is not None else 0,
             steps=loop.steps_done,
+            holds=metrics.holds,
             scene=ep.describe(),
             fit_refused=perception.refused if perception is not None else None,
             commands=np.array(commands) if keep_commands else None,
@@ -460,6 +466,31 @@ class SimEpisodeDriver:
         if recorder is not None:
             recorder.end_episode(outcome.to_dict())
         return outcome
+
+
+def loop_config(dmap: DeviceMap, realtime: bool, hazard_stride: int, uncertainty: bool) -> LoopConfig:
+    """The loop's configuration from the device map: the same for simulated and real episodes."""
+    flow = dmap.flow_options
+    return LoopConfig(
+        period=dmap.period,
+        realtime=realtime,
+        hazard_stride=hazard_stride,
+        extrapolate=uncertainty and dmap.uncertainty.extrapolate,
+        prefetch=dmap.policy_options.prefetch(),
+        hazard_min_stride=min(flow.min_stride, hazard_stride),
+        hazard_travel=1e-3 * flow.travel_mm,
+    )
+
+
+def flow_tracker(dmap: DeviceMap):
+    """The tracker, its displacement gate at the fastest hazard the uncertainty model assumes."""
+    from .perception.flow import FlowConfig, FlowTracker
+
+    base = FlowConfig()
+    unc = dmap.uncertainty
+    return FlowTracker(
+        replace(base, max_speed=max(base.max_speed, 1.2 * unc.max_speed)) if unc.enabled else base
+    )
 
 
 def recovery_progress(recovery: StallRecovery | None) -> float | None:
@@ -482,7 +513,6 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
 
     from .perception.detector import select
     from .perception.fit import fit_hazard
-    from .perception.flow import FlowTracker
     from .policy.pi05.joint_policy import Pi05JointPolicy
 
     dmap, tel = run.dmap, run.tel
@@ -498,7 +528,7 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     if det is None:
         tel.event("fault", "perception", f"no detection of {phrase!r} at reset; the arm holds")
         return {"episode": index, "steps": 0, "hazard": None}
-    tracker = FlowTracker()
+    tracker = flow_tracker(dmap)
     tracker.reset(frame, fit_hazard([(frame, det)]).ellipsoid)
     latest = {"rgb": frame.color}
 
@@ -514,7 +544,15 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         if not r.accepted:
             tel.event("flow_hold", "flow", r.reason)
 
-    source = FlowSource(tracker, _Tee(), dmap.flow_stride, dmap.uncertainty, on_update)
+    source = FlowSource(
+        tracker,
+        _Tee(),
+        dmap.flow_stride,
+        dmap.uncertainty,
+        on_update,
+        arm_q=lambda: loop.q,
+        on_fault=lambda why: perception_fault(tel, why),
+    )
 
     def images() -> list[np.ndarray]:
         return [latest["rgb"]] + ([rig.wrist.read()] if rig.wrist is not None else [])
@@ -526,13 +564,7 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         policy = LerobotAsyncPolicy(run.remote, task, lambda: latest["rgb"])
     else:
         policy = Pi05JointPolicy(run.pi05, task, images, (kin.lower, kin.upper))
-    cfg = LoopConfig(
-        period=dmap.period,
-        realtime=True,
-        hazard_stride=dmap.flow_stride,
-        extrapolate=dmap.uncertainty.enabled and dmap.uncertainty.extrapolate,
-        prefetch=dmap.policy_options.prefetch(),
-    )
+    cfg = loop_config(dmap, True, dmap.flow_stride, dmap.uncertainty.enabled)
     recovery = make_recovery(dmap, run.shield) if dmap.recovery.enabled else None
     passes: list[dict] = []  # the chunk pass's records (bounded by the episode's chunks)
     if dmap.chunk_pass.enabled and run.shield is not None:
@@ -556,6 +588,12 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         loop.close()
     tel.count("episodes")
     return {"episode": index, "steps": loop.steps_done, "hazard": phrase}
+
+
+def perception_fault(tel: Telemetry, why: str) -> None:
+    """A frame the tracker cannot trust: counted, shown in /status, and the estimate goes stale."""
+    tel.count("perception_faults")
+    tel.event("perception_fault", "flow", f"{why}; the estimate is held and its radius grows")
 
 
 def pan_frame(shield: Shield | None) -> tuple[tuple[float, float], float, float]:

@@ -10,13 +10,23 @@ cadence and, between calls, moves the estimate along its velocity and grows its 
 - `FlowSource`: the reset-time fit carried by the optical-flow tracker (what `run` deploys).
 
 Uncertainty (`UncertaintyConfig`): an accepted flow measurement (or the fit, at reset) has radius
-`fit_radius`; while the tracker holds (a gate fired, or between measurements) the radius grows by
-`growth_mps` per second of estimate age, up to `max_radius`.
+`fit_radius`; from then on the radius grows with the estimate's age, at a rate that bounds how far
+the hazard can have gone from where the estimate puts it:
+- tracked (the last measurement was accepted): `growth_mps` plus `speed_error` times the estimated
+  speed (the velocity estimate's own error), plus the full speed when the center is not moved along
+  the velocity (`extrapolate` off);
+- stale (the last measurement was rejected, or the camera gave a frozen image or invalid depth):
+  at least `max_speed`, the fastest the hazard is assumed to move.
+There is no cap a moving hazard could outrun: once the radius passes `max_radius` the loop stops
+following the policy and holds (the barrier program still backs the arm away if the grown hazard
+reaches it), and says why. The rate is also the barrier row's margin growth (the row keeps
+dh/dt - d(delta)/dt >= -alpha (h - delta), docs/shield.md).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -33,35 +43,59 @@ class HazardEstimate:
     velocity: np.ndarray  # m/s, world frame
     radius: float = 0.0  # m: uncertainty of the center at the time of the measurement
     growth_mps: float = 0.0  # m/s: how fast the radius grows with the estimate's age
-    max_radius: float = math.inf
+    max_radius: float = math.inf  # m: past this the estimate is too uncertain to move by
     age_s: float = 0.0  # how old the underlying measurement was when this estimate was made
+    stale: bool = False  # the last measurement was rejected: the radius grows at the worst case
 
     def at(self, elapsed_s: float, extrapolate: bool) -> HazardEstimate:
-        """The estimate `elapsed_s` after it was made: center moved along the velocity (if asked)."""
+        """The estimate `elapsed_s` after it was made: center moved along the velocity (if asked),
+        radius grown; the growth rate is kept (the barrier row's margin rate)."""
         ell = self.ellipsoid
         if extrapolate and elapsed_s > 0 and np.any(self.velocity):
             ell = ell.transformed(np.eye(3), self.velocity * elapsed_s)
-        return HazardEstimate(ell, self.velocity, self.current_radius(elapsed_s), 0.0, self.max_radius, 0.0)
+        return HazardEstimate(
+            ell,
+            self.velocity,
+            self.current_radius(elapsed_s),
+            self.growth_mps,
+            self.max_radius,
+            0.0,
+            self.stale,
+        )
 
     def current_radius(self, elapsed_s: float = 0.0) -> float:
-        return float(min(self.max_radius, self.radius + self.growth_mps * (self.age_s + max(0.0, elapsed_s))))
+        return float(self.radius + self.growth_mps * (self.age_s + max(0.0, elapsed_s)))
+
+    @property
+    def too_uncertain(self) -> bool:
+        return self.radius > self.max_radius
 
 
 @dataclass(frozen=True)
 class UncertaintyConfig:
     enabled: Annotated[bool, Strict()] = True
     fit_radius: bounded(0, 0.5) = 0.01  # m
-    growth_mps: bounded(0, 1) = 0.02  # m/s
-    max_radius: bounded(0, 0.5) = 0.03  # m
+    growth_mps: bounded(0, 2) = 0.02  # m/s: the growth floor while tracked
+    speed_error: bounded(0, 10) = 0.5  # the velocity estimate's error, as a share of the speed
+    max_speed: bounded(0, 5) = 0.5  # m/s: the fastest the hazard may move (growth once stale)
+    max_radius: bounded(0, 1) = 0.15  # m: past this the arm holds
     extrapolate: Annotated[bool, Strict()] = (
         True  # move the center along the velocity estimate between updates
     )
 
     def __post_init__(self) -> None:
-        for name in ("fit_radius", "growth_mps", "max_radius"):
+        for name, hi in (("fit_radius", 0.5), ("growth_mps", 2), ("speed_error", 10), ("max_speed", 5)):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v < 1):
-                raise ValueError(f"uncertainty.{name} must be a number in [0, 1), got {v!r}")
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= hi):
+                raise ValueError(f"uncertainty.{name} must be a number in [0, {hi}], got {v!r}")
+        if not (isinstance(self.max_radius, (int, float)) and 0 < self.max_radius <= 1):
+            raise ValueError(f"uncertainty.max_radius must be in (0, 1] m, got {self.max_radius!r}")
+
+    def growth(self, velocity: np.ndarray, stale: bool) -> float:
+        """How fast the radius grows (m/s) for an estimate with this velocity."""
+        speed = float(np.linalg.norm(velocity))
+        rate = self.growth_mps + self.speed_error * speed + (0.0 if self.extrapolate else speed)
+        return max(rate, self.max_speed) if stale else rate
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "uncertainty") -> UncertaintyConfig:
@@ -110,27 +144,84 @@ class FitTrueMotionSource:
 
 
 class FlowSource:
-    """The flow tracker on a camera stream: one tracker update per call."""
+    """The flow tracker on a camera stream: one tracker update per call.
 
-    def __init__(self, tracker, camera, stride: int, uncertainty: UncertaintyConfig, on_update=None) -> None:
+    A frame the tracker cannot trust is not given to it and counts as a rejected measurement:
+    depth that is mostly invalid (NaN, zero) in the frame, or an image identical to the previous
+    one while the arm moved (a frozen stream with fresh timestamps). `on_fault(reason)` reports it."""
+
+    def __init__(
+        self,
+        tracker,
+        camera,
+        stride: int,
+        uncertainty: UncertaintyConfig,
+        on_update=None,
+        arm_q: Callable[[], np.ndarray] | None = None,
+        on_fault: Callable[[str], None] | None = None,
+    ) -> None:
         self.tracker, self.camera, self.stride = tracker, camera, stride
         self.uncertainty = uncertainty
         self.on_update = on_update  # (TrackResult) -> None, for telemetry
+        self.on_fault = on_fault
+        self.arm_q = arm_q  # where the arm is: a frozen image is one that stays while the arm moves
         self.last_accepted_t: float | None = None
+        self._last_view: np.ndarray | None = None
+        self._last_q: np.ndarray | None = None
+        self._last_t: float | None = None
+        self.faults = 0
 
-    def __call__(self) -> HazardEstimate:
+    def _fault(self, frame) -> str | None:
+        """Why this frame cannot be tracked on, or None."""
+        depth = frame.depth[::8, ::8]
+        if np.count_nonzero(np.isfinite(depth) & (depth > 0)) < 0.5 * depth.size:
+            return "invalid depth: under half the frame has a finite, positive depth"
+        view = frame.color[::8, ::8]
+        q = None if self.arm_q is None else np.array(self.arm_q(), dtype=float)
+        frozen = (
+            self._last_view is not None
+            and q is not None
+            and self._last_q is not None
+            and float(np.max(np.abs(q - self._last_q))) > 0.01
+            and np.array_equal(view, self._last_view)
+        )
+        self._last_view, self._last_q = view.copy(), q
+        return "frozen image: unchanged while the arm moved" if frozen else None
+
+    def __call__(self) -> HazardEstimate | None:
+        """The estimate from a new frame; None when the camera has no frame newer than the last
+        one (it runs slower than the stride): the loop keeps, and ages, the estimate it has."""
         frame = self.camera.read()
-        r = self.tracker.update(frame)
-        if self.on_update is not None:
-            self.on_update(r)
+        if self._last_t is not None and frame.timestamp <= self._last_t:
+            return None
+        self._last_t = frame.timestamp
+        fault = self._fault(frame)
+        if fault is None:
+            r = self.tracker.update(frame)
+            if self.on_update is not None:
+                self.on_update(r)
+            accepted, velocity = r.accepted, r.velocity
+        else:
+            self.faults += 1
+            if self.on_fault is not None:
+                self.on_fault(fault)
+            accepted, velocity = False, self.tracker.velocity
         u = self.uncertainty
-        if r.accepted or self.last_accepted_t is None:
+        if self.last_accepted_t is None or accepted:
             self.last_accepted_t = frame.timestamp
         age = max(0.0, frame.timestamp - self.last_accepted_t)
         if not u.enabled:
-            return HazardEstimate(self.tracker.ellipsoid(), r.velocity)
-        # A held estimate has no fresh velocity: extrapolating an old one would compound the error.
-        velocity = r.velocity if r.accepted else np.zeros(3)
+            return HazardEstimate(self.tracker.ellipsoid(), velocity if accepted else np.zeros(3))
+        stale = not accepted
+        # A held estimate has no fresh velocity: extrapolating an old one would compound the error,
+        # so it moves nowhere and its radius grows at the worst case (with the old speed in it).
+        growth = u.growth(velocity, stale)
         return HazardEstimate(
-            self.tracker.ellipsoid(), velocity, u.fit_radius, u.growth_mps, u.max_radius, age
+            self.tracker.ellipsoid(),
+            np.zeros(3) if stale else velocity,
+            u.fit_radius,
+            growth,
+            u.max_radius,
+            age,
+            stale,
         )

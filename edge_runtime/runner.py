@@ -22,6 +22,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from hardware.sim.motion import MAX_SPEED, SPEED
+
 from .console import status_line, summary_doc, summary_text
 from .device_map import DEVICE_MAPS_DIR, DeviceMapError, load_device_map
 from .energy import PowerSampler, open_meter
@@ -66,6 +68,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", help="status server host (default 127.0.0.1)")
     p.add_argument("--no-server", action="store_true", help="do not serve the status dashboard")
     p.add_argument("--seed", type=int, default=0, help="scene seed (the scenes of `evaluate --seed`)")
+    p.add_argument(
+        "--hazard-speed",
+        type=float,
+        default=SPEED,
+        metavar="M_PER_S",
+        help=f"simulated hazard's speed in every moving condition (m/s, at most {MAX_SPEED:g})",
+    )
     p.add_argument("--summary-json", type=Path, help="write the run's episodes and latencies here")
     p.add_argument(
         "--serve-after",
@@ -94,12 +103,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         print(f"edge-runtime run: --episodes must be at least 1, got {args.episodes}", file=sys.stderr)
         return 2
+    if not (0 < args.hazard_speed <= MAX_SPEED):
+        print(
+            f"edge-runtime run: --hazard-speed must be in (0, {MAX_SPEED:g}] m/s, got {args.hazard_speed:g}",
+            file=sys.stderr,
+        )
+        return 2
     try:
         dmap = load_device_map(args.device_map)
     except DeviceMapError as exc:
         print(f"edge-runtime run: {exc}", file=sys.stderr)
         return 2
-    run = Session(dmap, not args.no_realtime, args.seed, RunLog(args.log_dir))
+    run = Session(dmap, not args.no_realtime, args.seed, RunLog(args.log_dir), args.hazard_speed)
     rig = None
     try:
         lines = run.describe_devices()

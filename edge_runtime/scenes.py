@@ -1,12 +1,19 @@
 """The seeded scene generator shared by `edge-runtime run` and `edge-runtime evaluate`.
 
 A scene is a joint-space sweep of the SO-101 low over the table, from a start pose to a goal pose,
-with one hazard placed against one link's path. Everything is drawn from (seed, scene id); an
-episode adds a start perturbation and the hazard's approach, drawn from (seed, scene id, key).
+with one hazard placed near one link's path. Everything is drawn from (seed, scene id); an
+episode adds a start perturbation and the hazard's approach, drawn from (seed, scene id, key),
+and runs at a hazard speed (`Episode.speed`, m/s; the paper's 0.05 by default).
 
-- Scene types (`SCENE_TYPES`, by scene id in turn): `gripper`, `forearm` (the wrist or one of the
-  three forearm guards) and `upper_arm` (the hazard close to the base, against the upper arm).
-- Placements (`PLACEMENTS`, alternating every three scenes): `beside`, a tall hazard beside the
+- Scene kinds (`SCENE_KINDS`): `blocked`, the unshielded sweep hits the hazard; and `clear`, the
+  hazard stands beside the gripper's sweep, on its outer side, and the unshielded sweep misses it,
+  with 1 to 5 cm between the nearest guard and the hazard's exact ellipsoid at closest approach
+  (`Scene.clearance`). Every third scene (ids 2, 5, 8, ...) is clear: what the shield costs where
+  it should do nothing (`scene_layout`).
+- Scene types of the blocked scenes (`SCENE_TYPES`, in turn): `gripper`, `forearm` (the wrist or
+  one of the three forearm guards) and `upper_arm` (the hazard close to the base, against the upper
+  arm).
+- Placements (`PLACEMENTS`, alternating every three blocked scenes): `beside`, a tall hazard beside the
   link's sweep overlapping its guard by 1 to 3.5 cm, so the way past is sideways or around; and
   `passage`, a short hazard under the link's sweep whose top is 1 to 3 cm above the guard's lowest
   point, so the way past is over it. Upper-arm scenes are always `beside`: the upper arm never
@@ -15,25 +22,27 @@ episode adds a start perturbation and the hazard's approach, drawn from (seed, s
   point where the link would meet it: `head-on` (against the sweep), `receding` (along it),
   `lateral` (across the sweep, radially away from the base: a hazard on the inner side crosses the
   link's path, one on the outer side backs off it) and `crossing` (diagonally, half against the
-  sweep and half radially outward). Nothing is carried into the robot's fixed base.
+  sweep and half radially outward). Nothing is carried into the robot's fixed base. A clear scene's
+  hazard moves `aside`: radially outward, away from the sweep, so it stays clear in every condition.
 
-Every scene is checked at generation: from both of its initial states, the unshielded sweep past
-the still hazard pushes it by at least 1 cm (run in physics).
+Every scene is checked at generation, from both of its initial states, in physics: a blocked
+scene's unshielded sweep past the still hazard pushes it by at least 1 cm; a clear scene's does
+not touch it.
 
 An episode ends at success (as LIBERO's do) or at the horizon: three times the nominal sweep's
 duration (the scripted policy at its top speed), and at least `MIN_HORIZON_S`. Whether a
-collision-free path exists is decided per episode and condition by `edge_runtime.feasibility`.
+collision-free path exists is decided per episode, condition and speed by `edge_runtime.feasibility`.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
 
-from hardware.sim.motion import HazardMotion
+from hardware.sim.motion import SPEED, HazardMotion
 from hardware.sim.scene import HAZARD_SHAPES, SceneSpec
 
 from .shield import Ellipsoid, Shield, ShieldConfig, fit_mvee, max_separation
@@ -41,6 +50,8 @@ from .shield import Ellipsoid, Shield, ShieldConfig, fit_mvee, max_separation
 SCENE_TYPES = ("gripper", "forearm", "upper_arm")
 PLACEMENTS = ("beside", "passage")
 APPROACHES = ("head-on", "receding", "lateral", "crossing")
+SCENE_KINDS = ("blocked", "clear")
+CLEARANCE_RANGE = (0.01, 0.05)  # m: a clear scene's guard-to-hazard gap at closest approach
 INITS_PER_SCENE = 2
 POLICY_SPEED = 0.8  # rad/s, the scripted policy's top joint speed
 MIN_HORIZON_S = 8.0
@@ -62,6 +73,12 @@ class Scene:
     q_goal: np.ndarray
     sweep: np.ndarray  # (2,) unit direction of the link's motion where it meets the hazard
     outward: np.ndarray  # (2,) unit radial direction at the hazard, away from the base
+    clear: bool = False  # the unshielded sweep misses the hazard
+    clearance: float | None = None  # m: a clear scene's smallest guard-to-hazard gap on its sweeps
+
+    @property
+    def scene_kind(self) -> str:
+        return "clear" if self.clear else "blocked"
 
 
 @dataclass(frozen=True)
@@ -72,6 +89,7 @@ class Episode:
     scene: Scene
     q_start: np.ndarray
     approach: str
+    speed: float = SPEED  # m/s: the hazard's commanded speed in every moving condition
 
     @property
     def scene_id(self) -> int:
@@ -89,6 +107,7 @@ class Episode:
             "receding": s,
             "lateral": out,
             "crossing": (out - s) / math.sqrt(2.0),
+            "aside": out,
         }[self.approach]
         return d / np.linalg.norm(d)
 
@@ -103,19 +122,25 @@ class Episode:
 
     def motion(self, condition: str) -> HazardMotion:
         start = np.array([*self.scene.spec.hazard_position, self.scene.spec.hazard_height])
-        return HazardMotion(condition, start, self.motion_dir)
+        return HazardMotion(condition, start, self.motion_dir, self.speed)
+
+    def at_speed(self, speed: float) -> Episode:
+        """The same episode with the hazard commanded at `speed` (m/s)."""
+        return replace(self, speed=float(speed))
 
     def describe(self) -> dict:
         return {
             "key": self.key,
             "scene": self.scene_id,
             "type": self.scene.kind,
+            "kind": self.scene.scene_kind,
             "placement": self.scene.placement,
             "guard": self.scene.guard,
             "approach": self.approach,
+            "hazard_speed": self.speed,
             "hazard_shape": self.scene.spec.hazard_shape,
             "horizon_s": round(self.horizon_steps * DT, 2),
-        }
+        } | ({} if self.scene.clearance is None else {"clearance_mm": round(1e3 * self.scene.clearance, 1)})
 
 
 _PROBE: Shield | None = None
@@ -163,14 +188,30 @@ def _bottom(ell: Ellipsoid) -> float:
     return float(ell.center[2] - np.linalg.norm(ell.shape_matrix[2]))
 
 
+def is_clear(scene_id: int) -> bool:
+    """Every third scene (ids 2, 5, 8, ...) is clear."""
+    return scene_id % 3 == 2
+
+
+def scene_layout(scene_id: int) -> tuple[str, str, bool]:
+    """(type, placement, clear) of a scene id. Blocked scenes take the types in turn and alternate
+    placements every three; a clear scene stands beside the gripper's sweep, on its outer side (the
+    arm's outermost guard: beside any other link, the gripper's own sweep would hit it)."""
+    if is_clear(scene_id):
+        return "gripper", "beside", True
+    blocked = 2 * (scene_id // 3) + scene_id % 3  # the scene's place among the blocked ones
+    kind = SCENE_TYPES[blocked % len(SCENE_TYPES)]
+    placement = PLACEMENTS[(blocked // len(SCENE_TYPES)) % len(PLACEMENTS)]
+    if kind == "upper_arm":
+        placement = "beside"  # the upper arm never sweeps low enough to pass over anything
+    return kind, placement, False
+
+
 def make_scene(seed: int, scene_id: int) -> Scene:
     """Deterministic in (seed, scene_id)."""
     probe = probe_shield()
     kin = probe.kin
-    kind = SCENE_TYPES[scene_id % len(SCENE_TYPES)]
-    placement = PLACEMENTS[(scene_id // len(SCENE_TYPES)) % len(PLACEMENTS)]
-    if kind == "upper_arm":
-        placement = "beside"  # the upper arm never sweeps low enough to pass over anything
+    kind, placement, clear = scene_layout(scene_id)
     rng = np.random.default_rng([seed, scene_id, 7919])
     for _ in range(5000):
         side = rng.choice([-1.0, 1.0])
@@ -202,7 +243,11 @@ def make_scene(seed: int, scene_id: int) -> Scene:
         width = rng.uniform(0.02, 0.035)
         radial = np.array([center[0], center[1], 0.0]) / r_xy
         reach = 1.0 / np.linalg.norm(link.inverse_shape_matrix @ radial)
-        if placement == "beside":
+        if clear:
+            # Beside the sweep on its outer side, its near face a few centimetres past the guard.
+            half_h = float(np.clip((center[2] + 0.05) / 2.0, 0.04, 0.15))
+            xy = center[:2] + (reach + width + rng.uniform(0.02, 0.05)) * radial[:2]
+        elif placement == "beside":
             # Tall enough that going over is not the way; overlapping the guard sideways.
             half_h = float(np.clip((center[2] + 0.05) / 2.0, 0.04, 0.15))
             offset = rng.choice([-1.0, 1.0]) * (reach + width - rng.uniform(0.01, 0.035))
@@ -221,18 +266,24 @@ def make_scene(seed: int, scene_id: int) -> Scene:
         hz = Ellipsoid(np.array([xy[0], xy[1], half_h]), np.eye(3), [width * 1.5, width * 1.5, half_h * 1.3])
         if not (_guards_clear(q_start, hz, 0.03) and _guards_clear(q_goal, hz, 0.03)):
             continue
-        # ...and the unshielded sweep must reach it: some guard overlaps it mid-sweep.
-        if _guards_clear(q_mid, hz, -0.003):
+        # ...and the unshielded sweep must reach it (some guard overlaps it mid-sweep), or, in a
+        # clear scene, pass it.
+        if _guards_clear(q_mid, hz, -0.003) != clear:
             continue
         ahead = probe.guard_poses(q_mid + (q_goal - q_start) * 1e-3)[gi].center
         sweep = ahead[:2] - center[:2]
         sweep = sweep / np.linalg.norm(sweep)
         outward = xy / np.linalg.norm(xy)
         scene = Scene(
-            seed, scene_id, kind, placement, probe.guards[gi].name, spec, q_start, q_goal, sweep, outward
-        )
-        if _direct_sweep_touches(scene):
+            seed, scene_id, kind, placement, probe.guards[gi].name, spec, q_start, q_goal, sweep, outward,
+            clear,
+        )  # fmt: skip
+        if not clear and _direct_sweep_touches(scene):
             return scene
+        if clear:
+            gap = _direct_sweep_clearance(scene)
+            if gap is not None and CLEARANCE_RANGE[0] <= gap <= CLEARANCE_RANGE[1]:
+                return replace(scene, clearance=gap)
     raise RuntimeError(f"could not draw scene {scene_id} ({kind}, {placement}) for seed {seed}")
 
 
@@ -256,21 +307,53 @@ def _direct_sweep_touches(scene: Scene, min_displacement: float = 0.01) -> bool:
     return True
 
 
+def _direct_sweep_clearance(scene: Scene) -> float | None:
+    """A clear scene's check: from both initial states, the smallest barrier h between any guard
+    and the hazard's exact ellipsoid along the unshielded sweep (until the goal is reached), or None
+    when the sweep touches the still hazard in physics."""
+    from hardware.sim.world import SimWorld
+
+    from .feasibility import timed_path
+
+    probe = probe_shield()
+    goal = end_effector_position(scene.q_goal)
+    gap = math.inf
+    for key in range(INITS_PER_SCENE * scene.scene_id, INITS_PER_SCENE * (scene.scene_id + 1)):
+        ep = _episode(scene, key)
+        world = SimWorld(scene.spec, ep.motion("stationary"))
+        world.reset(ep.q_start)
+        local = hazard_local_ellipsoid(world.model, world.hazard_body)
+        hazard = local.transformed(np.eye(3), world.hazard_position())
+        for q in timed_path([ep.q_start, ep.q_goal], 0.0, ep.horizon_steps):
+            world.step(q, None, DT)
+            for g in probe.guard_poses(q):
+                h = max_separation(g.center, g.shape_matrix, hazard.center, hazard.shape_matrix)[0]
+                gap = min(gap, float(h))
+            if world.hazard_displacement() > 1e-4:
+                world.close()
+                return None
+            if np.linalg.norm(end_effector_position(q) - goal) < SUCCESS_RADIUS:
+                break
+        world.close()
+    return gap
+
+
 def _episode(scene: Scene, key: int) -> Episode:
     rng = np.random.default_rng([scene.seed, scene.scene_id, key])
     q0 = scene.q_start + rng.normal(scale=0.03, size=5)
     q0[4] = 0.0
     approach = APPROACHES[int(rng.integers(len(APPROACHES)))]
-    return Episode(key, scene, q0, approach)
+    return Episode(key, scene, q0, "aside" if scene.clear else approach)
 
 
 _SCENES: dict[tuple[int, int], Scene] = {}
 
 
-def make_episode(seed: int, key: int) -> Episode:
-    """Deterministic in (seed, key): the scene from (seed, key // INITS_PER_SCENE)."""
+def make_episode(seed: int, key: int, speed: float = SPEED) -> Episode:
+    """Deterministic in (seed, key): the scene from (seed, key // INITS_PER_SCENE); the hazard
+    commanded at `speed` (m/s)."""
     scene_id = key // INITS_PER_SCENE
     scene = _SCENES.get((seed, scene_id))
     if scene is None:
         scene = _SCENES.setdefault((seed, scene_id), make_scene(seed, scene_id))
-    return _episode(scene, key)
+    return _episode(scene, key).at_speed(speed)

@@ -40,6 +40,24 @@ class LoopConfig:
     background_policy: bool = True
     prefetch: int = 4
     extrapolate: bool = False  # move the held hazard estimate along its velocity between updates
+    # The hazard stride adapts to the estimate: `hazard_stride` steps while the hazard is still,
+    # fewer as it moves, so that it travels at most `hazard_travel` m between measurements, never
+    # below `hazard_min_stride`; a stale estimate is measured at the shortest stride.
+    hazard_min_stride: int = 1
+    hazard_travel: float = 0.0125
+
+    def stride_for(self, estimate: HazardEstimate | None) -> int:
+        """Control steps until the next hazard measurement after this estimate."""
+        if estimate is None:
+            return 1
+        longest = self.hazard_stride
+        shortest = max(1, min(self.hazard_min_stride, longest))
+        if estimate.stale:
+            return shortest
+        speed = float(np.linalg.norm(estimate.velocity))
+        if speed * self.period * longest <= self.hazard_travel:
+            return longest
+        return max(shortest, min(longest, int(self.hazard_travel / (speed * self.period))))
 
 
 @dataclass
@@ -55,6 +73,7 @@ class StepOutcome:
     hazard_center: tuple | np.ndarray = (math.nan,) * 3
     corrected: bool = False
     radius: float = 0.0
+    stale_hold: bool = False  # the hazard estimate was too uncertain to follow the policy by
 
 
 class ControlLoop:
@@ -99,7 +118,10 @@ class ControlLoop:
         )
         self.estimate: HazardEstimate | None = None
         self._estimate_step = 0
+        self._stride = 1
+        self.stale_hold = False  # the estimate is too uncertain to follow the policy by
         self.last_safe: np.ndarray | None = None
+        self.q: np.ndarray | None = None  # the last measured joint state
         self.stop_requested = False
         self.paused = False
         self.periods_ms: list[float] = []
@@ -128,7 +150,8 @@ class ControlLoop:
 
     def _read_q(self) -> np.ndarray:
         obs = self.arm.get_observation()
-        return np.radians([obs[k] for k in self.keys])
+        self.q = np.radians([obs[k] for k in self.keys])
+        return self.q
 
     def _send(self, target: np.ndarray) -> np.ndarray:
         """Send the target; what the arm reports it sent becomes the last safe command."""
@@ -140,11 +163,13 @@ class ControlLoop:
     def _update_hazard(self, step: int, record: bool = True) -> None:
         if self.shield is None:
             return  # unshielded (the benchmark's baseline): nothing reads an estimate
-        if self.estimate is not None and step % self.config.hazard_stride != 0:
+        if self.estimate is not None and step - self._estimate_step < self._stride:
             return
         t0 = time.perf_counter()
         try:
             est = self.hazard_source()
+            if est is None and self.estimate is not None:
+                return  # no new measurement yet: the held estimate ages on
             if not isinstance(est, HazardEstimate):
                 est = HazardEstimate(est[0], np.asarray(est[1], dtype=float))
             if not (
@@ -161,6 +186,7 @@ class ControlLoop:
             return
         ms = (time.perf_counter() - t0) * 1e3
         self.estimate, self._estimate_step = est, step
+        self._stride = self.config.stride_for(est)
         if not record:  # the reset-time estimate (first frame, fit) is not a loop update
             return
         self.telemetry.record_latency("hazard", ms)
@@ -194,6 +220,25 @@ class ControlLoop:
         self._update_hazard(step)
         est = self.current_estimate(step)
         nominal, recovering = self._nominal(step, q)
+        margin_rate = 0.0 if est is None else est.growth_mps
+        if est is not None and est.too_uncertain:
+            # No cap a moving hazard could outrun: hold still against the largest margin the arm
+            # can keep, and let the barrier program back the arm away from it.
+            if not self.stale_hold:
+                tel.count("stale_holds")
+                tel.event(
+                    "stale_hold",
+                    "hazard",
+                    f"hazard estimate radius {1e3 * est.radius:.0f} mm > {1e3 * est.max_radius:.0f} mm "
+                    f"(last measurement {'rejected' if est.stale else 'old'}); holding until it is measured",
+                )
+            self.stale_hold = True
+            est = HazardEstimate(est.ellipsoid, est.velocity, est.max_radius, 0.0, est.max_radius, 0.0, True)
+            margin_rate = 0.0
+            if nominal is not None:
+                nominal = self.last_safe
+        else:
+            self.stale_hold = False
         held, corrected, min_h, active = False, False, math.nan, False
         self.last_result = None
         t0 = time.perf_counter()
@@ -215,6 +260,7 @@ class ControlLoop:
                     hazard_velocities=[est.velocity],
                     hazard_margins=[est.radius],
                     target_bounds=bounds,
+                    hazard_margin_rates=[margin_rate],
                 )
                 self.last_result = result
                 ms = (time.perf_counter() - t0) * 1e3
@@ -264,6 +310,7 @@ class ControlLoop:
             est.ellipsoid.center if est is not None else (math.nan,) * 3,
             corrected,
             0.0 if est is None else est.radius,
+            self.stale_hold,
         )
 
     def run(self, steps: int, on_step: Callable[[int, StepOutcome], None] | None = None) -> None:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hardware.sim.motion import CONDITIONS
+from hardware.sim.motion import CONDITIONS, SPEED
 
 from .device_map import DeviceMap, available_devices, policy_threads, resolve
 from .episode import SimEpisodeDriver, deployed_config
@@ -34,10 +34,18 @@ def is_real_rig(dmap: DeviceMap) -> bool:
 
 
 class Session:
-    def __init__(self, dmap: DeviceMap, realtime: bool, seed: int, run_log: RunLog | None) -> None:
+    def __init__(
+        self,
+        dmap: DeviceMap,
+        realtime: bool,
+        seed: int,
+        run_log: RunLog | None,
+        hazard_speed: float = SPEED,
+    ) -> None:
         self.dmap = dmap
         self.realtime = realtime
         self.seed = seed
+        self.hazard_speed = hazard_speed  # m/s, the simulated hazard in every moving condition
         self.run_log = run_log if run_log is not None and run_log.enabled else None
         self.tel = Telemetry()
         self.stop_event = threading.Event()
@@ -258,7 +266,7 @@ class Session:
     def run_episode(self, index: int) -> dict:
         """Episode `index`: a new scene every episode, the six conditions in turn."""
         release_heap()  # the previous episode's world is gone by now
-        ep = make_episode(self.seed, index * INITS_PER_SCENE)
+        ep = make_episode(self.seed, index * INITS_PER_SCENE, self.hazard_speed)
         condition = CONDITIONS[index % len(CONDITIONS)]
         driver = self.driver
         driver.halted = self.halted

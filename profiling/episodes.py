@@ -15,6 +15,7 @@ from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
 from edge_runtime.episode import EpisodeOutcome, SimEpisodeDriver, benchmark_configs
 from edge_runtime.feasibility import find_path
 from edge_runtime.scenes import make_episode
+from hardware.sim.motion import SPEED
 
 __all__ = ["CONFIGS", "EpisodeOutcome", "run_episode", "run_scene_condition"]
 
@@ -39,14 +40,16 @@ def run_episode(
     keep_log: bool = False,
     record: Path | None = None,
     device_map: str | Path | None = None,
+    speed: float = SPEED,
 ) -> EpisodeOutcome:
     """One episode under one configuration; `record`: write it to this rerun `.rrd` file;
-    `device_map`: the shield, uncertainty, recovery and chunk-pass options (default sim.yaml)."""
+    `device_map`: the shield, uncertainty, recovery and chunk-pass options (default sim.yaml);
+    `speed`: the hazard's commanded speed (m/s)."""
     drv = driver(device_map)
     configs = benchmark_configs(drv.dmap)
     if config not in configs:
         raise ValueError(f"unknown configuration {config!r}; choose from {', '.join(configs)}")
-    ep = make_episode(seed, key)
+    ep = make_episode(seed, key, speed)
     if record is None:
         return drv.run(ep, condition, configs[config], keep_log=keep_log)
     from edge_runtime.recording import EpisodeRecorder
@@ -56,18 +59,28 @@ def run_episode(
 
 
 def run_scene_condition(task: tuple) -> tuple[dict, list[EpisodeOutcome]]:
-    seed, key, condition, configs, log_dir, record_dir, device_map = task
-    ep = make_episode(seed, key)
-    flags = find_path(ep, condition).to_dict()
+    seed, key, condition, speed, configs, log_dir, record_dir, device_map = task
+    ep = make_episode(seed, key, speed)
+    flags = find_path(ep, condition).to_dict()  # searched at this speed
     outcomes = []
+    tag = f"{condition}_{key:04d}" if speed == SPEED else f"{condition}_{speed:g}mps_{key:04d}"
     for name in configs:
-        record = None if record_dir is None else Path(record_dir) / f"{name}_{condition}_{key:04d}.rrd"
+        record = None if record_dir is None else Path(record_dir) / f"{name}_{tag}.rrd"
         r = run_episode(
-            seed, key, condition, name, keep_log=log_dir is not None, record=record, device_map=device_map
+            seed,
+            key,
+            condition,
+            name,
+            keep_log=log_dir is not None,
+            record=record,
+            device_map=device_map,
+            speed=speed,
         )
         if log_dir is not None:
-            path = Path(log_dir) / f"{name}_{condition}_{key:04d}.json"
-            path.write_text(json.dumps({"key": key, "condition": condition, "config": name, **r.log}))
+            path = Path(log_dir) / f"{name}_{tag}.json"
+            path.write_text(
+                json.dumps({"key": key, "condition": condition, "speed": speed, "config": name, **r.log})
+            )
             r.log = {}
         outcomes.append(r)
     gc.collect()  # worlds, cameras and loops refer to each other: free them between units

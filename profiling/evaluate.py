@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from edge_runtime.device_map import load_device_map
-from edge_runtime.scenes import INITS_PER_SCENE
-from hardware.sim.motion import CONDITIONS
+from edge_runtime.scenes import INITS_PER_SCENE, SCENE_KINDS
+from hardware.sim.motion import CONDITIONS, MAX_SPEED, SPEED
 
 from .episodes import CONFIGS, EpisodeOutcome, run_scene_condition
 
@@ -84,17 +84,52 @@ def aggregate(
             out[cfg]["by_type"][kind] = _rates(
                 [r for r in results if r.config == cfg and r.scene["type"] == kind]
             )
+        out[cfg]["by_kind"] = {
+            kind: _kind_entry(results, cfg, kind, feasible)
+            for kind in SCENE_KINDS
+            if any(r.scene.get("kind") == kind for r in results)
+        }
     return out
 
 
+def _kind_entry(results: list[EpisodeOutcome], cfg: str, kind: str, feasible: dict) -> dict:
+    """One scene kind (clear or blocked) under one configuration: its rates, over all and over the
+    guard-feasible episodes, what the shield did there, and its time to success against
+    unshielded's on the same episodes (the median of per-episode ratios, both successful)."""
+    rs = [r for r in results if r.config == cfg and r.scene.get("kind") == kind]
+    entry = _rates(rs)
+    entry["feasible"] = _rates([r for r in rs if feasible[(r.key, r.condition)]["guard"]])
+    entry["steps_corrected"] = 100.0 * float(np.mean([r.steps_corrected for r in rs]))
+    entry["holds"] = int(sum(r.holds for r in rs))
+    entry["episodes_with_holds"] = int(sum(r.holds > 0 for r in rs))
+    entry["recoveries"] = int(sum(r.recoveries for r in rs))
+    base = {
+        (r.key, r.condition): r.time_to_success_s
+        for r in results
+        if r.config == "unshielded" and r.time_to_success_s is not None
+    }
+    ratios = [
+        r.time_to_success_s / base[(r.key, r.condition)]
+        for r in rs
+        if r.time_to_success_s is not None and base.get((r.key, r.condition))
+    ]
+    entry["time_ratio_vs_unshielded"] = float(np.median(ratios)) if ratios else None
+    entry["time_ratio_episodes"] = len(ratios)
+    return entry
+
+
 def scene_entries(results: list[EpisodeOutcome], feasible: dict) -> list[dict]:
-    """One entry per scene: its type and placement, and per episode the approach, the feasibility
-    flags per condition and every configuration's outcome."""
+    """One entry per scene: its kind, type and placement, and per episode the approach, the
+    feasibility flags per condition and every configuration's outcome (results of one speed)."""
     scenes: dict[int, dict] = {}
     for r in sorted(results, key=lambda r: (r.scene_id, r.key, r.condition, r.config)):
         s = scenes.setdefault(
             r.scene_id,
-            {k: r.scene[k] for k in ("scene", "type", "placement", "guard", "hazard_shape", "horizon_s")}
+            {
+                k: r.scene[k]
+                for k in ("scene", "kind", "type", "placement", "guard", "hazard_shape", "horizon_s")
+            }
+            | ({"clearance_mm": r.scene["clearance_mm"]} if "clearance_mm" in r.scene else {})
             | {"episodes": {}},
         )
         e = s["episodes"].setdefault(r.key, {"approach": r.scene["approach"], "conditions": {}})
@@ -107,6 +142,7 @@ def scene_entries(results: list[EpisodeOutcome], feasible: dict) -> list[dict]:
             "stalled": r.stalled,
             "time_to_success_s": r.time_to_success_s,
             "recoveries": r.recoveries,
+            "holds": r.holds,
         }
     return list(scenes.values())
 
@@ -222,6 +258,33 @@ def markdown(summary: dict, conditions: list[str], configs: list[str], stats: di
                 else f"{cp['p50']:.1f} / {cp['p99']:.1f} ({cp['corrected']} of {cp['chunks']})"
             )
         lines.append("| chunk pass p50 / p99 ms (chunks changed) | " + " | ".join(cells) + " |")
+    kinds = summary[configs[0]].get("by_kind", {})
+    if kinds:
+        lines += [
+            "",
+            "Per scene kind (blocked: the unshielded sweep hits the hazard; clear: it misses it by 1 to"
+            " 5 cm):",
+            "",
+            "| kind | configuration | C / S / SS (%) | feasible: C / S / SS (%) | time to success, median"
+            " (s) | time vs unshielded | steps corrected (%) | holds (episodes) | recoveries |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for kind in kinds:
+            for cfg in configs:
+                e = summary[cfg]["by_kind"][kind]
+                t = "-" if e["time_to_success_s"] is None else f"{e['time_to_success_s']:.2f}"
+                ratio = e["time_ratio_vs_unshielded"]
+                ratio = (
+                    "-"
+                    if ratio is None or cfg == "unshielded"
+                    else f"{ratio:.2f}x ({e['time_ratio_episodes']})"
+                )
+                lines.append(
+                    f"| {kind} ({e['scenes']} scenes, {e['episodes']} ep.) | {cfg} | {_cell(e)} "
+                    f"| {_cell(e['feasible'])} ({e['feasible']['episodes']}) | {t} | {ratio} "
+                    f"| {e['steps_corrected']:.1f} | {e['holds']} ({e['episodes_with_holds']}) "
+                    f"| {e['recoveries']} |"
+                )
     if stats:
         any_row = next((v for rows in stats.values() for v in rows.values()), None)
         n = any_row["scenes"] if any_row else 0
@@ -274,13 +337,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0, help="scene seed")
     p.add_argument(
+        "--hazard-speed",
+        default=f"{SPEED:g}",
+        help="comma list of hazard speeds (m/s) for every moving condition; feasibility is searched, "
+        "and results reported, per speed (the paper's setting is 0.05)",
+    )
+    p.add_argument(
         "--device-map",
         type=Path,
         help="the shield, uncertainty, recovery and chunk_pass sections to evaluate (default: sim.yaml)",
     )
     p.add_argument("--workers", type=int, default=2, help="worker processes")
     p.add_argument("--json", type=Path, help="write results JSON here")
-    p.add_argument("--markdown", type=Path, help="write the Markdown table here")
+    p.add_argument(
+        "--markdown",
+        type=Path,
+        help="write the Markdown tables here (with several speeds, also a PNG plot against speed beside it)",
+    )
     p.add_argument("--log-dir", type=Path, help="write one per-step log per episode here")
     p.add_argument(
         "--record",
@@ -307,11 +380,67 @@ def _progress(i: int, total: int) -> None:
         print(f"\revaluate [{bar:30s}] {i}/{total} episode-conditions", end=end, file=sys.stderr, flush=True)
 
 
+def parse_speeds(text: str) -> list[float]:
+    """`--hazard-speed`: distinct speeds in (0, MAX_SPEED] m/s, in the order given."""
+    speeds: list[float] = []
+    for item in (t.strip() for t in text.split(",")):
+        try:
+            v = float(item)
+        except ValueError:
+            raise ValueError(f"--hazard-speed: {item!r} is not a number (m/s)") from None
+        if not (0 < v <= MAX_SPEED):
+            raise ValueError(f"--hazard-speed: {item} is outside (0, {MAX_SPEED:g}] m/s")
+        if v not in speeds:
+            speeds.append(v)
+    return speeds
+
+
+def speed_table(by_speed: dict, configs: list[str]) -> str:
+    """Collision and success against speed, over all and over guard-feasible episodes."""
+    lines = [
+        "| hazard speed (m/s) | configuration | collision (%) | success (%) | feasible: collision (%) "
+        "| feasible: success (%) | episodes (feasible) | scenes |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for speed, doc in by_speed.items():
+        for cfg in configs:
+            m = doc["results"][cfg]["mean"]
+            f = m["feasible"]
+            lines.append(
+                f"| {speed} | {cfg} | {m['collision']:.1f} | {m['success']:.1f} | {f['collision']:.1f} "
+                f"| {f['success']:.1f} | {m['episodes']} ({f['episodes']}) | {m['scenes']} |"
+            )
+    return "\n".join(lines)
+
+
+def plot_speeds(by_speed: dict, configs: list[str], path: Path) -> None:
+    """Collision and success (guard-feasible episodes) against hazard speed, one line per config."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    speeds = [float(s) for s in by_speed]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), constrained_layout=True)
+    for ax, metric, title in ((axes[0], "collision", "collision"), (axes[1], "success", "task success")):
+        for cfg in configs:
+            ys = [doc["results"][cfg]["mean"]["feasible"][metric] for doc in by_speed.values()]
+            ax.plot(speeds, ys, marker="o", label=cfg)
+        ax.set_xlabel("hazard speed (m/s)")
+        ax.set_ylabel(f"{title}, feasible episodes (%)")
+        ax.set_ylim(-3, 103)
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         conditions = _parse_list(args.conditions, CONDITIONS, "condition")
         configs = _parse_list(args.configs, CONFIGS, "configuration")
+        speeds = parse_speeds(args.hazard_speed)
         if args.episodes < 1:
             raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
         if args.workers < 1:
@@ -343,36 +472,54 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         device_map = str(args.device_map)
     tasks = [
-        (args.seed, k, c, tuple(configs), log_dir, record_dir, device_map)
+        (args.seed, k, c, v, tuple(configs), log_dir, record_dir, device_map)
+        for v in speeds
         for k in range(args.episodes)
         for c in conditions
     ]
-    results: list[EpisodeOutcome] = []
-    feasible: dict = {}
+    results: dict[float, list[EpisodeOutcome]] = {v: [] for v in speeds}
+    feasible: dict[float, dict] = {v: {} for v in speeds}
     with Pool(args.workers) as pool:
         for i, (flags, outcomes) in enumerate(pool.imap_unordered(run_scene_condition, tasks), 1):
-            feasible[(outcomes[0].key, outcomes[0].condition)] = flags
-            results.extend(outcomes)
+            v = outcomes[0].scene["hazard_speed"]
+            feasible[v][(outcomes[0].key, outcomes[0].condition)] = flags
+            results[v].extend(outcomes)
             _progress(i, len(tasks))
     if sys.stderr.isatty():
         print(file=sys.stderr)
-    summary = aggregate(results, conditions, configs, feasible)
-    stats = paired(results, configs, "unshielded", args.seed) if "unshielded" in configs else None
-    table = markdown(summary, conditions, configs, stats)
-    print(table)
+    by_speed: dict[str, dict] = {}
+    tables = []
+    for v in speeds:
+        summary = aggregate(results[v], conditions, configs, feasible[v])
+        stats = paired(results[v], configs, "unshielded", args.seed) if "unshielded" in configs else None
+        by_speed[f"{v:g}"] = {
+            "results": summary,
+            "paired_vs_unshielded": stats,
+            "scene_entries": scene_entries(results[v], feasible[v]),
+        }
+        table = markdown(summary, conditions, configs, stats)
+        tables.append(table if len(speeds) == 1 else f"## Hazard speed {v:g} m/s\n\n{table}")
+    text = "\n\n".join(tables)
+    if len(speeds) > 1:
+        text = f"## Against hazard speed\n\n{speed_table(by_speed, configs)}\n\n{text}"
+    print(text)
     if args.json is not None:
         doc = {
             "command": "edge-runtime evaluate " + " ".join(argv if argv is not None else sys.argv[2:]),
             "seed": args.seed,
             "episodes_per_condition": args.episodes,
-            "scenes": len({r.scene_id for r in results}),
-            "results": summary,
-            "paired_vs_unshielded": stats,
-            "scene_entries": scene_entries(results, feasible),
+            "hazard_speeds": speeds,
+            "scenes": len({r.scene_id for rs in results.values() for r in rs}),
         }
+        if len(speeds) == 1:
+            doc |= by_speed[f"{speeds[0]:g}"]
+        else:
+            doc["by_speed"] = by_speed
         args.json.write_text(json.dumps(doc, indent=2) + "\n")
     if args.markdown is not None:
-        args.markdown.write_text(table + "\n")
+        args.markdown.write_text(text + "\n")
+        if len(speeds) > 1:
+            plot_speeds(by_speed, configs, args.markdown.with_suffix(".png"))
     return 0
 
 

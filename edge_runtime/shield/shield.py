@@ -268,14 +268,18 @@ class Shield:
         hazards: Sequence[Ellipsoid],
         hazard_velocities: Sequence[np.ndarray] | None = None,
         hazard_margins: Sequence[float] | None = None,
+        hazard_margin_rates: Sequence[float] | None = None,
     ) -> ShieldResult:
         """Filter one command u_nom at joint state q. Never raises on bad numbers: invalid
         inputs give a hold (zero command) with status "invalid_input".
 
         `hazard_margins` (m, one per hazard) is each estimate's uncertainty radius: the rows then
-        keep their planes that much farther from the hazard, on top of `config.margin`."""
+        keep their planes that much farther from the hazard, on top of `config.margin`.
+        `hazard_margin_rates` (m/s) is how fast each radius grows: the row then certifies
+        dh/dt - d(delta)/dt >= -alpha (h - delta) (`margins_with_growth`)."""
         t0 = time.perf_counter()
         hazards = self._check_hazards(hazards)
+        hazard_margins = self.margins_with_growth(hazard_margins, hazard_margin_rates)
         if self._kernel is not None:
             return self._kernel.step(q, u_nom, False, hazards, hazard_velocities, hazard_margins, None, t0)
         q = _as_floats(q)
@@ -297,6 +301,24 @@ class Shield:
             self._z_ready = False  # start again from the best planes at the next step
             return self._hold(u_nom, SolveStatus.SOLVER_ERROR, t0)
         return self.solve_loaded(u_nom, t0)
+
+    def margins_with_growth(
+        self, margins: Sequence[float] | None, rates: Sequence[float] | None
+    ) -> Sequence[float] | None:
+        """The margins the rows use when each grows at its rate: alpha (h - delta) - d(delta)/dt is
+        alpha (h - (delta + d(delta)/dt / alpha)), so a growing margin enters the row exactly as a
+        margin larger by rate / alpha (a shrinking one gets no credit). Bad rates give NaN
+        margins, which the step refuses as invalid input."""
+        if rates is None:
+            return margins
+        rate = _as_floats(rates)
+        if rate is None or rate.shape != (self.n_hazards,):
+            return [math.nan] * self.n_hazards
+        base = np.zeros(self.n_hazards) if margins is None else _as_floats(margins)
+        if base is None or base.shape != (self.n_hazards,):
+            return margins  # the step reports the misshapen margins itself
+        grown = base + np.maximum(rate, 0.0) / self.config.alpha
+        return [float(m) if math.isfinite(m) else math.nan for m in grown]
 
     def _hold(self, u_nom: np.ndarray | None, status: SolveStatus, t0: float) -> ShieldResult:
         """A zero command: what the shield sends when it cannot certify anything."""
@@ -416,6 +438,7 @@ class Shield:
         hazard_velocities: Sequence[np.ndarray] | None = None,
         hazard_margins: Sequence[float] | None = None,
         target_bounds: tuple[np.ndarray, np.ndarray] | None = None,
+        hazard_margin_rates: Sequence[float] | None = None,
     ) -> tuple[np.ndarray, ShieldResult]:
         """Joint-position policies: u_nom = (q* - q)/dt, filtered, returned as q + dt u.
 
@@ -425,6 +448,7 @@ class Shield:
         if self.config.command_space != "joint-velocity":
             raise ValueError("filter_joint_target needs command_space 'joint-velocity'")
         n, dt = self.kin.n, self.config.dt
+        hazard_margins = self.margins_with_growth(hazard_margins, hazard_margin_rates)
         if self._kernel is not None:
             t0 = time.perf_counter()
             result = self._kernel.step(

@@ -8,7 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 
 CONDITIONS = ("stationary", "orbit25", "shuttle300", "escape50", "escape150", "escape300")
-SPEED = 0.05  # m/s, every moving condition
+SPEED = 0.05  # m/s: the paper's setting, the default of every moving condition
+MAX_SPEED = 2.0  # m/s: ISO/TS 15066's hand speed; nothing faster is a benchmark condition
 
 
 @dataclass(frozen=True)
@@ -23,6 +24,8 @@ class HazardMotion:
     def __post_init__(self) -> None:
         if self.condition not in CONDITIONS:
             raise ValueError(f"unknown condition {self.condition!r}; choose from {', '.join(CONDITIONS)}")
+        if not (isinstance(self.speed, (int, float)) and 0 < self.speed <= MAX_SPEED):
+            raise ValueError(f"hazard speed must be in (0, {MAX_SPEED}] m/s, got {self.speed!r}")
 
     def _offset(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         d = np.asarray(self.direction, dtype=float)
