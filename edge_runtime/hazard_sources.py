@@ -92,9 +92,11 @@ class UncertaintyConfig:
             raise ValueError(f"uncertainty.max_radius must be in (0, 1] m, got {self.max_radius!r}")
 
     def growth(self, velocity: np.ndarray, stale: bool) -> float:
-        """How fast the radius grows (m/s) for an estimate with this velocity."""
+        """How fast the radius grows (m/s) for an estimate with this velocity. A stale estimate's
+        center is not moved along its velocity, so its radius must cover the whole speed."""
         speed = float(np.linalg.norm(velocity))
-        rate = self.growth_mps + self.speed_error * speed + (0.0 if self.extrapolate else speed)
+        moved = self.extrapolate and not stale
+        rate = self.growth_mps + self.speed_error * speed + (0.0 if moved else speed)
         return max(rate, self.max_speed) if stale else rate
 
     @classmethod

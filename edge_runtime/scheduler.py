@@ -54,10 +54,8 @@ class LoopConfig:
         shortest = max(1, min(self.hazard_min_stride, longest))
         if estimate.stale:
             return shortest
-        speed = float(np.linalg.norm(estimate.velocity))
-        if speed * self.period * longest <= self.hazard_travel:
-            return longest
-        return max(shortest, min(longest, int(self.hazard_travel / (speed * self.period))))
+        steps = self.hazard_travel / max(1e-9, float(np.linalg.norm(estimate.velocity)) * self.period)
+        return max(shortest, min(longest, int(steps + 1e-9)))
 
 
 @dataclass

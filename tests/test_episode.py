@@ -105,7 +105,8 @@ def test_estimate_ages_and_extrapolates():
     later = est.at(0.2, extrapolate=True)
     assert np.allclose(later.ellipsoid.center, [0.21, 0.0, 0.05])
     assert later.radius == pytest.approx(0.02)
-    assert est.at(5.0, extrapolate=False).radius == pytest.approx(0.03)
+    assert est.at(5.0, extrapolate=False).radius == pytest.approx(0.26)  # grown, never capped
+    assert est.at(5.0, extrapolate=False).too_uncertain and not later.too_uncertain
     assert np.allclose(est.at(0.2, extrapolate=False).ellipsoid.center, ell.center)
 
 

@@ -171,3 +171,36 @@ def test_telemetry_is_bounded(n):
     assert rows[-1][col] == snap["counters"]["interventions"] == len(range(0, 1000, n))
     assert snap["events"]["counts"]["hold"] == 1000
     assert snap["latency"]["barrier"]["count"] == 1000 and snap["latency"]["barrier"]["p50_ms"] == 3.0
+
+
+def test_an_estimate_too_uncertain_to_move_by_holds_the_arm_until_it_is_measured():
+    """A lost track whose radius passes the limit: the loop stops following the policy (the shield
+    may still back the arm away), says why once, and follows the policy again once measured."""
+    from edge_runtime.hazard_sources import HazardEstimate
+
+    calls = {"n": 0}
+
+    def losing(hazard):
+        def call():
+            calls["n"] += 1
+            ell, _ = hazard()
+            if 3 <= calls["n"] <= 12:  # lost: the radius grows at 0.5 m/s from the last good fix
+                age = 0.05 * (calls["n"] - 2)
+                return HazardEstimate(ell, np.zeros(3), 0.01, 0.5, 0.05, age, stale=True)
+            return HazardEstimate(ell, np.zeros(3), 0.01, 0.02, 0.05)
+
+        return call
+
+    loop, tel, _ = _setup(hazard_wrap=losing, realtime=False, background_policy=False, hazard_stride=1)
+    sent, stale = [], []
+    loop.run(24, lambda k, o: (sent.append(o.target.copy()), stale.append(o.stale_hold)))
+    loop.close()
+    # Measured before step 0 and at every step: steps 2 to 11 are lost, and from step 3 (10 mm +
+    # 0.5 m/s x 0.1 s) the radius is past 50 mm.
+    assert stale[:3] == [False] * 3 and all(stale[3:12]) and not any(stale[12:])
+    assert tel.counters["stale_holds"] == 1
+    assert sum(e.kind == "stale_hold" for e in tel.events) == 1
+    held = np.array(sent[3:12])
+    assert np.max(np.abs(np.diff(held, axis=0))) < 0.02  # no longer following the sweep
+    resumed = np.array(sent[12:])
+    assert np.max(np.abs(resumed[-1] - resumed[0])) > 0.05  # the policy moves it again

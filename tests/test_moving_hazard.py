@@ -1,0 +1,178 @@
+"""A hazard that moves fast: the radius that keeps up, the margin's growth in the row, the stride
+that follows the speed, perception faults as estimate faults, and the loop's hold past the limit."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from edge_runtime.hazard_sources import FlowSource, HazardEstimate, UncertaintyConfig
+from edge_runtime.perception.flow import FlowTracker
+from edge_runtime.scheduler import LoopConfig
+from edge_runtime.shield import Ellipsoid, Shield, ShieldConfig, max_separation
+from hardware.camera import RGBDFrame
+from profiling.evaluate import parse_speeds
+from profiling.perception_report import rendered_sequence
+
+
+def test_radius_grows_at_the_speed_bound_without_a_cap():
+    cfg = UncertaintyConfig(growth_mps=0.02, speed_error=0.5, max_speed=0.5, extrapolate=True)
+    v = np.array([0.3, 0.0, 0.0])
+    assert cfg.growth(v, stale=False) == pytest.approx(0.02 + 0.5 * 0.3)
+    assert cfg.growth(v, stale=True) == pytest.approx(0.5)  # at least the assumed top speed
+    assert cfg.growth(np.array([0.8, 0, 0]), stale=True) == pytest.approx(0.02 + 1.5 * 0.8)
+    no_extrapolation = dataclasses.replace(cfg, extrapolate=False)
+    assert no_extrapolation.growth(v, stale=False) == pytest.approx(0.02 + 1.5 * 0.3)
+    ell = Ellipsoid.sphere([0.2, 0.0, 0.05], 0.03)
+    est = HazardEstimate(ell, np.zeros(3), 0.01, 0.5, max_radius=0.15, age_s=0.1, stale=True)
+    later = est.at(1.0, extrapolate=True)
+    assert later.radius == pytest.approx(0.01 + 0.5 * 1.1)  # no cap the hazard could outrun
+    assert later.growth_mps == pytest.approx(0.5)  # the rate travels with it: the row's d(delta)/dt
+    assert later.too_uncertain and not est.at(0.1, extrapolate=True).too_uncertain
+
+
+def test_the_stride_follows_the_hazard_speed():
+    cfg = LoopConfig(period=0.05, hazard_stride=5, hazard_min_stride=1, hazard_travel=0.0125)
+    ell = Ellipsoid.sphere([0.2, 0.0, 0.05], 0.03)
+
+    def stride(speed: float, stale: bool = False) -> int:
+        return cfg.stride_for(HazardEstimate(ell, np.array([speed, 0.0, 0.0]), stale=stale))
+
+    assert stride(0.0) == 5 and stride(0.05) == 5  # still, or the paper's speed: every 5th step
+    assert stride(0.1) == 2
+    assert stride(0.3) == 1 and stride(2.0) == 1
+    assert stride(0.0, stale=True) == 1  # a lost track is looked for at every step
+    slow_camera = dataclasses.replace(cfg, hazard_min_stride=3)
+    assert slow_camera.stride_for(HazardEstimate(ell, np.array([0.5, 0, 0]))) == 3
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_growing_margin_enters_the_row_as_rate_over_alpha(compiled):
+    shield = Shield.for_so101(ShieldConfig(step="compiled" if compiled else "numpy"))
+    q = np.array([0.3, 0.2, 0.4, 0.1, 0.0])
+    target = q + np.array([0.04, 0.03, -0.02, 0.0, 0.0])
+    hazard = Ellipsoid.sphere(shield.guard_poses(q)[0].center + np.array([0.09, 0.0, 0.0]), 0.03)
+    shield.reset(q, [hazard])
+    z = shield.z.copy()
+    grown, r1 = shield.filter_joint_target(
+        q, target, [hazard], hazard_margins=[0.01], hazard_margin_rates=[0.3]
+    )
+    shield.z[:] = z
+    same, r2 = shield.filter_joint_target(
+        q, target, [hazard], hazard_margins=[0.01 + 0.3 / shield.config.alpha]
+    )
+    assert np.allclose(grown, same, atol=1e-12) and r1.status == r2.status
+    shield.z[:] = z
+    still, _ = shield.filter_joint_target(q, target, [hazard], hazard_margins=[0.01])
+    assert not np.allclose(still, grown)  # the rate changes the certified command
+    _, bad = shield.filter_joint_target(
+        q, target, [hazard], hazard_margins=[0.01], hazard_margin_rates=[np.nan]
+    )
+    assert bad.status == "invalid_input"
+
+
+def _approach(rates: bool, speed: float = 0.3, steps: int = 14) -> float:
+    """A hazard comes at the gripper at `speed` while its estimate is stale: the estimate stays
+    where it was last seen and its radius grows at the uncertainty model's stale rate. The arm's
+    policy holds still; the shield (with or without the margin's growth in its row) may move it.
+    Returns the smallest true separation (barrier h at the best plane) over the approach."""
+    unc = UncertaintyConfig()
+    shield = Shield.for_so101(ShieldConfig(guards=("gripper", "wrist", "forearm_distal")))
+    q = np.array([0.0, 0.6, 0.6, 0.2, 0.0])
+    gripper = shield.guard_poses(q)[0].center
+    direction = np.array([-1.0, 0.0, 0.0])
+    start = gripper - 0.12 * direction
+    seen = Ellipsoid.sphere(start, 0.025)
+    rate = unc.growth(direction * speed, stale=True)
+    worst = np.inf
+    shield.reset(q, [seen])
+    for k in range(steps):
+        t = k * shield.config.dt
+        radius = unc.fit_radius + rate * t
+        q, _ = shield.filter_joint_target(
+            q, q, [seen], hazard_margins=[radius], hazard_margin_rates=[rate] if rates else None
+        )
+        true = Ellipsoid.sphere(start + direction * speed * (t + shield.config.dt), 0.025)
+        for g in shield.guard_poses(q):
+            worst = min(worst, max_separation(g.center, g.shape_matrix, true.center, true.shape_matrix)[0])
+    return float(worst)
+
+
+def test_a_stale_estimate_of_a_fast_hazard_keeps_the_true_separation():
+    """0.3 m/s toward the arm, never measured again: the growing margin backs the arm away in time."""
+    with_rate = _approach(rates=True)
+    assert with_rate >= 0.0
+    assert _approach(rates=False) < with_rate  # the rate term is what buys the distance
+
+
+class _Replay:
+    """Recorded frames of a rendered episode, in order, then a fault injected by the test."""
+
+    def __init__(self, frames, edit=None):
+        self.frames, self.edit, self.i = frames, edit, 0
+
+    def read(self) -> RGBDFrame:
+        f = self.frames[min(self.i, len(self.frames) - 1)]
+        self.i += 1
+        if self.edit is not None and self.i > 2:
+            f = self.edit(f, self.i)
+        return f
+
+
+@pytest.fixture(scope="module")
+def sequence():
+    return rendered_sequence(0, key=0, condition="escape150", count=6)
+
+
+def _source(frames, fit, edit, arm_q=None):
+    tracker = FlowTracker()
+    tracker.reset(frames[0], fit)
+    faults: list[str] = []
+    camera = _Replay(frames[1:], edit)
+    return FlowSource(tracker, camera, 5, UncertaintyConfig(), arm_q=arm_q, on_fault=faults.append), faults
+
+
+def test_invalid_depth_makes_the_estimate_stale(sequence):
+    frames, fit = sequence
+
+    def nan_depth(f, i):
+        return RGBDFrame(f.color, np.full_like(f.depth, np.nan), f.timestamp, f.intrinsics, f.extrinsics)
+
+    src, faults = _source(frames, fit, nan_depth)
+    assert not src().stale and not src().stale and faults == []
+    est = src()
+    assert est.stale and faults and faults[0].startswith("invalid depth")
+    assert est.growth_mps >= UncertaintyConfig().max_speed
+    assert est.age_s > 0  # counted from the last frame that was tracked
+
+
+def test_a_frozen_image_while_the_arm_moves_makes_the_estimate_stale(sequence):
+    frames, fit = sequence
+    held = frames[2]
+
+    def frozen(f, i):  # fresh timestamps, the same pixels
+        return RGBDFrame(held.color, held.depth, f.timestamp + 0.25 * i, f.intrinsics, f.extrinsics)
+
+    steps = iter(np.linspace(0.0, 1.0, 20))
+    src, faults = _source(frames, fit, frozen, arm_q=lambda: np.full(5, next(steps)))
+    states = [src() for _ in range(5)]
+    assert not states[0].stale
+    assert states[-1].stale and any(f.startswith("frozen image") for f in faults)
+    # A still arm over a still hazard may well give identical frames: that is no fault.
+    src, faults = _source(frames, fit, frozen, arm_q=lambda: np.zeros(5))
+    states = [src() for _ in range(5)]
+    assert faults == [] and not states[-1].stale
+
+
+def test_no_new_frame_is_no_measurement(sequence):
+    frames, fit = sequence
+    src, faults = _source(frames, fit, lambda f, i: frames[2])  # the camera repeats one frame
+    assert src() is not None and src() is not None
+    assert src() is None and faults == []  # the loop keeps, and ages, what it has
+
+
+def test_hazard_speeds_parse_with_the_offending_value_named():
+    assert parse_speeds("0.05,0.15, 0.3,0.05") == [0.05, 0.15, 0.3]
+    for bad, word in (("0.05,fast", "'fast'"), ("0", "0"), ("3", "3")):
+        with pytest.raises(ValueError, match=word):
+            parse_speeds(bad)
