@@ -172,6 +172,7 @@ class FlowSource:
         self._last_q: np.ndarray | None = None
         self._last_t: float | None = None
         self.faults = 0
+        self.accepted = 0  # measurements accepted since the reset
 
     def _fault(self, frame) -> str | None:
         """Why this frame cannot be tracked on, or None."""
@@ -209,12 +210,15 @@ class FlowSource:
                 self.on_fault(fault)
             accepted, velocity = False, self.tracker.velocity
         u = self.uncertainty
+        self.accepted += int(accepted)
         if self.last_accepted_t is None or accepted:
             self.last_accepted_t = frame.timestamp
         age = max(0.0, frame.timestamp - self.last_accepted_t)
         if not u.enabled:
             return HazardEstimate(self.tracker.ellipsoid(), velocity if accepted else np.zeros(3))
-        stale = not accepted
+        # Until two measurements after the reset one have been accepted, the hazard's velocity is
+        # unknown: it may be moving at up to max_speed already.
+        stale = not accepted or self.accepted < 3
         # A held estimate has no fresh velocity: extrapolating an old one would compound the error,
         # so it moves nowhere and its radius grows at the worst case (with the old speed in it).
         growth = u.growth(velocity, stale)

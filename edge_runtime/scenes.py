@@ -23,7 +23,8 @@ and runs at a hazard speed (`Episode.speed`, m/s; the paper's 0.05 by default).
   `lateral` (across the sweep, radially away from the base: a hazard on the inner side crosses the
   link's path, one on the outer side backs off it) and `crossing` (diagonally, half against the
   sweep and half radially outward). Nothing is carried into the robot's fixed base. A clear scene's
-  hazard moves `aside`: radially outward, away from the sweep, so it stays clear in every condition.
+  hazard moves `head-on` or `receding`: along the tangent of the sweep's arc, on its outer side, so
+  that it only gets farther from the arc (and stays in the external camera's view).
 
 Every scene is checked at generation, from both of its initial states, in physics: a blocked
 scene's unshielded sweep past the still hazard pushes it by at least 1 cm; a clear scene's does
@@ -107,7 +108,6 @@ class Episode:
             "receding": s,
             "lateral": out,
             "crossing": (out - s) / math.sqrt(2.0),
-            "aside": out,
         }[self.approach]
         return d / np.linalg.norm(d)
 
@@ -343,7 +343,9 @@ def _episode(scene: Scene, key: int) -> Episode:
     q0 = scene.q_start + rng.normal(scale=0.03, size=5)
     q0[4] = 0.0
     approach = APPROACHES[int(rng.integers(len(APPROACHES)))]
-    return Episode(key, scene, q0, "aside" if scene.clear else approach)
+    if scene.clear:  # along the sweep's tangent, either way: off the sweep's arc, and in view
+        approach = APPROACHES[int(rng.integers(2))]
+    return Episode(key, scene, q0, approach)
 
 
 _SCENES: dict[tuple[int, int], Scene] = {}

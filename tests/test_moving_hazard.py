@@ -114,7 +114,7 @@ class _Replay:
     def read(self) -> RGBDFrame:
         f = self.frames[min(self.i, len(self.frames) - 1)]
         self.i += 1
-        if self.edit is not None and self.i > 2:
+        if self.edit is not None and self.i > 3:
             f = self.edit(f, self.i)
         return f
 
@@ -139,7 +139,10 @@ def test_invalid_depth_makes_the_estimate_stale(sequence):
         return RGBDFrame(f.color, np.full_like(f.depth, np.nan), f.timestamp, f.intrinsics, f.extrinsics)
 
     src, faults = _source(frames, fit, nan_depth)
-    assert not src().stale and not src().stale and faults == []
+    settling = [src() for _ in range(3)]
+    # the velocity is unknown until two measurements after the reset one: treated as stale
+    assert [s.stale for s in settling] == [True, True, False] and faults == []
+    assert settling[0].growth_mps >= UncertaintyConfig().max_speed
     est = src()
     assert est.stale and faults and faults[0].startswith("invalid depth")
     assert est.growth_mps >= UncertaintyConfig().max_speed
@@ -148,7 +151,7 @@ def test_invalid_depth_makes_the_estimate_stale(sequence):
 
 def test_a_frozen_image_while_the_arm_moves_makes_the_estimate_stale(sequence):
     frames, fit = sequence
-    held = frames[2]
+    held = frames[3]
 
     def frozen(f, i):  # fresh timestamps, the same pixels
         return RGBDFrame(held.color, held.depth, f.timestamp + 0.25 * i, f.intrinsics, f.extrinsics)
@@ -156,7 +159,7 @@ def test_a_frozen_image_while_the_arm_moves_makes_the_estimate_stale(sequence):
     steps = iter(np.linspace(0.0, 1.0, 20))
     src, faults = _source(frames, fit, frozen, arm_q=lambda: np.full(5, next(steps)))
     states = [src() for _ in range(5)]
-    assert not states[0].stale
+    assert not states[2].stale
     assert states[-1].stale and any(f.startswith("frozen image") for f in faults)
     # A still arm over a still hazard may well give identical frames: that is no fault.
     src, faults = _source(frames, fit, frozen, arm_q=lambda: np.zeros(5))
@@ -166,8 +169,8 @@ def test_a_frozen_image_while_the_arm_moves_makes_the_estimate_stale(sequence):
 
 def test_no_new_frame_is_no_measurement(sequence):
     frames, fit = sequence
-    src, faults = _source(frames, fit, lambda f, i: frames[2])  # the camera repeats one frame
-    assert src() is not None and src() is not None
+    src, faults = _source(frames, fit, lambda f, i: frames[3])  # the camera repeats one frame
+    assert all(src() is not None for _ in range(3))
     assert src() is None and faults == []  # the loop keeps, and ages, what it has
 
 

@@ -115,14 +115,14 @@ def test_namers(tmp_path):
 
 @pytest.mark.slow
 def test_tracker_follows_known_motion_on_rendered_frames():
-    r = track_episode(0, 4, "escape150")
+    r = track_episode(0, 6, "escape150")  # a blocked upper-arm scene
     assert r["fit_error_mm"] < 40
     assert np.median(r["track_errors_mm"]) < 15 and r["accepted"] >= 18
 
 
 @pytest.fixture(scope="module")
 def sequence():
-    return rendered_sequence(0, key=4, condition="escape150", count=6)
+    return rendered_sequence(0, key=6, condition="escape150", count=6)
 
 
 def test_occlusion_holds_then_template_search_reseeds(sequence):

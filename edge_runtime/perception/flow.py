@@ -12,7 +12,8 @@ agrees with the depth at uv0 becomes the seeds. Every measurement then:
 
 Two gates guard step 5: a bound on the center's motion per measurement, and the normalized
 correlation of the patch at the new pixel against the reset appearance. When either fires, the
-last accepted center is held and a bounded template search around it runs; a match above the
+last accepted center is held and a bounded template search around it runs (wider the longer the
+hazard has been lost, as far as it can have moved at the gate's speed); a match above the
 correlation threshold, whose depth is where the hazard's surface would be (not in front of it,
 as an occluding arm is), re-seeds the tracker there. The center's velocity (smoothed finite
 differences of accepted centers) feeds the shield's optional hazard-velocity term.
@@ -46,6 +47,7 @@ class FlowConfig:
     search_ncc_min: float = 0.6  # a template-search match must be surer than that to re-seed
     template_half: int = 12  # px
     search_half: int = 60  # px
+    search_max: int = 320  # px: the widest the search grows for a hazard lost for long
     roi_margin: int = 40  # px
     use_roi: bool = True
     lk_window: int = 15
@@ -199,7 +201,7 @@ class FlowTracker:
                 self.points, self.depths, self.seeds = pts.reshape(-1, 1, 2), depths, seeds
                 return self._accept(gray, frame, center, uv, reason, n, t0, dt)
         # A gate fired or the points were lost: hold, and search for the reset appearance.
-        found = self._search(gray)
+        found = self._search(gray, gate)
         if found is not None:
             uv, score = found
             center = self.p0 + (ray_plane(uv, self.intr, self.ext, self.p0[2]) - self.c0)
@@ -230,10 +232,18 @@ class FlowTracker:
         expected = float(project(center, self.intr, self.ext)[1][0]) + self.surface_offset
         return bool(depth[y, x] > 0 and abs(float(depth[y, x]) - expected) <= self.config.depth_jump)
 
-    def _search(self, gray: np.ndarray) -> tuple[np.ndarray, float] | None:
-        """Best match of the reset template within search_half pixels of the last accepted pixel."""
+    def _search_half(self, reach: float) -> int:
+        """The search window's half size: `search_half` pixels, plus how far `reach` metres (the
+        farthest the hazard can have gone since it was last seen) appear at its depth."""
+        depth = float(project(self.center, self.intr, self.ext)[1][0])
+        extra = reach * max(self.intr.fx, self.intr.fy) / max(depth, 0.1)
+        return int(min(self.config.search_half + extra, self.config.search_max))
+
+    def _search(self, gray: np.ndarray, reach: float = 0.0) -> tuple[np.ndarray, float] | None:
+        """Best match of the reset template near the last accepted pixel: within search_half
+        pixels, widened by how far the hazard can have moved since (`reach`, m)."""
         cfg = self.config
-        h, s = cfg.template_half, cfg.search_half
+        h, s = cfg.template_half, self._search_half(reach)
         x, y = round(self.last_uv[0]), round(self.last_uv[1])
         x0, y0 = max(x - s - h, 0), max(y - s - h, 0)
         x1, y1 = min(x + s + h + 1, gray.shape[1]), min(y + s + h + 1, gray.shape[0])
