@@ -22,6 +22,7 @@ from hardware.bounded_yaml import YamlInputError, clip, read_yaml, short
 from hardware.descriptions import SO101_GUARDS_FILE
 
 from .hazard_sources import UncertaintyConfig
+from .planner import PlannerConfig
 from .recovery import RecoveryConfig
 from .shield import ShieldConfig
 from .shield.chunk_pass import ChunkPassConfig
@@ -46,6 +47,7 @@ TOP_KEYS = {
     "recovery",
     "uncertainty",
     "chunk_pass",
+    "planner",
 }
 DEVICE_MAPS_DIR = Path(__file__).resolve().parents[1] / "device_maps"
 
@@ -262,6 +264,7 @@ class DeviceMap:
     recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
     uncertainty: UncertaintyConfig = field(default_factory=lambda: UncertaintyConfig(enabled=False))
     chunk_pass: ChunkPassConfig = field(default_factory=ChunkPassConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
 
     @property
     def policy_options(self) -> PolicyOptions:
@@ -425,6 +428,7 @@ def load_device_map(path: str | os.PathLike, check_models: bool = True) -> Devic
         ("recovery", RecoveryConfig),
         ("uncertainty", UncertaintyConfig),
         ("chunk_pass", ChunkPassConfig),
+        ("planner", PlannerConfig),
     ):
         raw = doc.get(key)
         if raw is not None and not isinstance(raw, dict):
@@ -448,6 +452,7 @@ def load_device_map(path: str | os.PathLike, check_models: bool = True) -> Devic
         sections["recovery"],
         sections["uncertainty"],
         sections["chunk_pass"],
+        sections["planner"],
     )
 
 

@@ -35,6 +35,7 @@ from .hazard_sources import (
     OracleSource,
     UncertaintyConfig,
 )
+from .planner import JointPathPlanner, PlanWorker
 from .policy.chunk_pass_policy import ChunkPassPolicy
 from .policy.scripted import WaypointPolicy
 from .recovery import RecoveryConfig, StallRecovery
@@ -66,6 +67,7 @@ class EpisodeConfig:
     uncertainty: bool = False
     recovery: bool = False
     chunk_pass: bool = False  # correct each chunk against the predicted hazard (shield/chunk_pass.py)
+    planner: bool = False  # the stall recovery plans its way around (edge_runtime/planner.py)
 
     def __post_init__(self) -> None:
         if self.hazard is not None and self.hazard not in HAZARD_SOURCES:
@@ -82,6 +84,7 @@ def deployed_config(dmap: DeviceMap) -> EpisodeConfig:
         dmap.uncertainty.enabled,
         dmap.recovery.enabled,
         dmap.chunk_pass.enabled,
+        dmap.recovery.enabled and dmap.planner.enabled,
     )
 
 
@@ -99,6 +102,9 @@ def benchmark_configs(dmap: DeviceMap) -> dict[str, EpisodeConfig]:
         EpisodeConfig("ee-flow", "flow", ee),
         deployed_config(dmap),
         replace(deployed_config(dmap), name="deployed-chunk", chunk_pass=True),
+        replace(deployed_config(dmap), name="deployed-detour", planner=False, chunk_pass=False),
+        replace(deployed_config(dmap), name="deployed-planner", planner=True, chunk_pass=False),
+        replace(deployed_config(dmap), name="deployed-chunk-planner", planner=True, chunk_pass=True),
         EpisodeConfig(
             "oracle-chunk",
             "oracle",
@@ -128,6 +134,9 @@ class EpisodeOutcome:
     recoveries: int
     steps: int
     holds: int = 0
+    plans: int = 0  # planned detours
+    planner_fallbacks: int = 0  # plans that found nothing (the tuck detour ran)
+    plan_ms: list = field(default_factory=list)  # planning time per plan
     scene: dict = field(default_factory=dict)
     fit_refused: str | None = None
     interrupted: bool = False
@@ -213,6 +222,7 @@ class SimEpisodeDriver:
         self.policy_factory = policy_factory  # (episode, camera) -> policy; None: scripted waypoints
         self._shields: dict[tuple, Shield] = {}
         self._chunk_passes: dict[int, ChunkPass] = {}
+        self._planners: dict[int, JointPathPlanner] = {}
         if shield is not None:  # the run's own shield serves the configuration it was built for
             self._shields[(shield.config.guards, shield.config.hazard_velocity)] = shield
         self.loop: ControlLoop | None = None
@@ -234,6 +244,15 @@ class SimEpisodeDriver:
         if key not in self._chunk_passes:
             self._chunk_passes[key] = ChunkPass(shield.config, self.dmap.chunk_pass)
         return self._chunk_passes[key]
+
+    def plan_worker(self, shield: Shield | None) -> PlanWorker:
+        """One planner per shield configuration (OMPL and the compiled geometry are built once)."""
+        sh = shield or probe_shield()
+        key = id(sh)
+        if key not in self._planners:
+            kin = sh.kin
+            self._planners[key] = JointPathPlanner(sh.config, self.dmap.planner, kin.lower, kin.upper)
+        return PlanWorker(self._planners[key], self.realtime)
 
     def _perceive(self, world: SimWorld, cfg: EpisodeConfig) -> Perception:
         from hardware.sim.camera import SimRGBDCamera
@@ -345,7 +364,11 @@ class SimEpisodeDriver:
 
         stride = getattr(source, "stride", 1) if source is not None else 1
         loop_cfg = loop_config(self.dmap, self.realtime, stride, cfg.uncertainty)
-        recovery = make_recovery(self.dmap, shield) if cfg.recovery else None
+        recovery = None
+        if cfg.recovery:
+            recovery = make_recovery(self.dmap, shield, self.plan_worker(shield) if cfg.planner else None)
+            if self.policy_factory is None:
+                recovery.goal = ep.q_goal  # the scripted policy's goal, known to the planner
         passes: list[dict] = []
         if cfg.chunk_pass and shield is not None:
             policy = ChunkPassPolicy(
@@ -455,6 +478,9 @@ class SimEpisodeDriver:
             recoveries=recovery.recoveries if recovery is not None else 0,
             steps=loop.steps_done,
             holds=metrics.holds,
+            plans=len(recovery.plans) if recovery is not None else 0,
+            planner_fallbacks=recovery.fallbacks if recovery is not None else 0,
+            plan_ms=[p.ms for p in recovery.plans] if recovery is not None else [],
             scene=ep.describe(),
             fit_refused=perception.refused if perception is not None else None,
             commands=np.array(commands) if keep_commands else None,
@@ -498,11 +524,16 @@ def recovery_progress(recovery: StallRecovery | None) -> float | None:
     return None if recovery is None else recovery.config.progress_min
 
 
-def make_recovery(dmap: DeviceMap, shield: Shield | None) -> StallRecovery:
+def make_recovery(dmap: DeviceMap, shield: Shield | None, planner: PlanWorker | None = None) -> StallRecovery:
     rc = dmap.recovery if dmap.recovery.enabled else RecoveryConfig(enabled=True)
     kin = (shield or probe_shield()).kin
     return StallRecovery(
-        replace(rc, enabled=True), kin.n, dmap.period, *pan_frame(shield), limits=(kin.lower, kin.upper)
+        replace(rc, enabled=True),
+        kin.n,
+        dmap.period,
+        *pan_frame(shield),
+        limits=(kin.lower, kin.upper),
+        planner=planner,
     )
 
 
@@ -565,7 +596,15 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     else:
         policy = Pi05JointPolicy(run.pi05, task, images, (kin.lower, kin.upper))
     cfg = loop_config(dmap, True, dmap.flow_stride, dmap.uncertainty.enabled)
-    recovery = make_recovery(dmap, run.shield) if dmap.recovery.enabled else None
+    recovery = None
+    if dmap.recovery.enabled:
+        planner = None
+        if dmap.planner.enabled:
+            kin = run.shield.kin
+            planner = PlanWorker(
+                JointPathPlanner(run.shield.config, dmap.planner, kin.lower, kin.upper), True
+            )
+        recovery = make_recovery(dmap, run.shield, planner)
     passes: list[dict] = []  # the chunk pass's records (bounded by the episode's chunks)
     if dmap.chunk_pass.enabled and run.shield is not None:
         policy = ChunkPassPolicy(

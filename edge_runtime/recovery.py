@@ -22,6 +22,12 @@ recovery that has not finished after `max_steps` hands back as well. Waypoints s
 the joint limits. After a hand-back, stalls
 are not counted for `cooldown_steps`.
 
+With a planner (`planner` in the device map, edge_runtime/planner.py), the detour is a planned
+path instead: from the stalled state to the policy's goal, or to where its chunk was heading,
+planned with OMPL against every guard and the hazard's predicted motion. The arm holds while the
+plan is computed (off the control thread, within a budget); when no path is found it takes the tuck
+detour above, and the fallback is counted.
+
 Another arm needs its own tuck pose: a pose whose guards are all close to the pan axis and high
 above the table (`tuck` in the device map's `recovery` section, radians per joint, null to keep).
 """
@@ -36,6 +42,7 @@ import numpy as np
 from pydantic import Field, Strict
 
 from .configuration import bounded, count, dataclass_from_dict
+from .planner import Plan, PlanWorker
 
 # SO-101 (lerobot's joint order): upper arm back, forearm folded up, wrist level. Every guard is
 # then within 10 cm of the pan axis and over 20 cm above the table.
@@ -86,6 +93,7 @@ class StallRecovery:
         pan_sign: float = 1.0,
         pan_offset: float = 0.0,
         limits: tuple[np.ndarray, np.ndarray] | None = None,
+        planner: PlanWorker | None = None,
     ) -> None:
         """`pan_origin` is where the pan axis meets the table; the arm's world bearing about it is
         `pan_offset + pan_sign * q[0]` (the SO-101's pan turns clockwise seen from above)."""
@@ -104,15 +112,24 @@ class StallRecovery:
         self.steps_in = 0
         self.recoveries = 0
         self.handed_back = False  # set for one step when a detour ends: the policy restarts
+        self.planner = planner
+        self.planning = False  # a plan was asked for and has not come back yet
+        self._fallback: tuple | None = None  # the tuck detour's arguments, should the plan fail
+        self.plans: list[Plan] = []  # this episode's plans (bounded by its recoveries)
+        self.fallbacks = 0  # plans that found nothing: the tuck detour ran instead
+        self.goal: np.ndarray | None = None  # the policy's goal, where known (a planner's target)
 
     @property
     def active(self) -> bool:
-        return bool(self.waypoints)
+        return bool(self.waypoints) or self.planning
 
     def reset(self) -> None:
         self.waypoints.clear()
         self.stalled_for = self.cooldown = self.steps_in = 0
         self.handed_back = False
+        self.planning = False
+        self.plans = []
+        self.fallbacks = 0
 
     def observe(self, q: np.ndarray, nominal: np.ndarray, sent: np.ndarray, active_rows: bool) -> bool:
         """After a policy step: True when this step completes a stall (a detour should start)."""
@@ -142,9 +159,26 @@ class StallRecovery:
         hazard_center: np.ndarray,
         hazard_radius: float,
         hazard_velocity: np.ndarray | None = None,
+        estimate=None,
+        goal: np.ndarray | None = None,
     ) -> None:
-        """Plan the detour from the stalled state (q) toward where the policy was heading. A moving
-        hazard is swung past where it will be when the detour ends, if that is farther along."""
+        """Start a detour from the stalled state (q) toward where the policy was heading: a planned
+        path to `goal` against `estimate` when a planner is attached, else (or when it finds
+        nothing) the tuck detour. A moving hazard is swung past where it will be when the detour
+        ends, if that is farther along."""
+        self.recoveries += 1
+        self.steps_in = 0
+        self.stalled_for = 0
+        self._best, self._since_best = math.inf, 0
+        if self.planner is not None and estimate is not None and goal is not None:
+            self._fallback = (q.copy(), np.array(nominal), hazard_center, hazard_radius, hazard_velocity)
+            self.planning = True
+            self.waypoints = []
+            self.planner.submit(q, goal, estimate)
+            return
+        self._tuck_detour(q, nominal, hazard_center, hazard_radius, hazard_velocity)
+
+    def _tuck_detour(self, q, nominal, hazard_center, hazard_radius, hazard_velocity) -> None:
         cfg = self.config
         tuck = np.array([q[j] if v is None else v for j, v in enumerate(cfg.tuck)], dtype=float)
         turn = float(nominal[0] - q[0])
@@ -171,15 +205,30 @@ class StallRecovery:
             self.waypoints.append(swung)
         if self.limits is not None:  # a waypoint past a joint limit would never be reached
             self.waypoints = [np.clip(w, *self.limits) for w in self.waypoints]
+
+    def _take_plan(self, plan: Plan) -> None:
+        """A finished plan: follow it, or fall back to the tuck detour when it found nothing."""
+        self.planning = False
+        self.plans.append(plan)
         self._best, self._since_best = math.inf, 0
-        self.steps_in = 0
-        self.stalled_for = 0
-        self.recoveries += 1
+        if plan.found:
+            self.waypoints = [np.asarray(w, dtype=float) for w in plan.waypoints]
+            if self.limits is not None:
+                self.waypoints = [np.clip(w, *self.limits) for w in self.waypoints]
+        else:
+            self.fallbacks += 1
+            self._tuck_detour(*self._fallback)
 
     def target(self, q: np.ndarray) -> np.ndarray:
-        """The detour's next joint target (speed-capped, toward the current waypoint)."""
+        """The detour's next joint target (speed-capped, toward the current waypoint); the arm
+        holds where it is while a plan is computed."""
         cfg = self.config
         self.steps_in += 1
+        if self.planning:
+            plan = self.planner.poll()
+            if plan is None:
+                return q.copy()
+            self._take_plan(plan)
         while self.waypoints:
             gap = float(np.max(np.abs(self.waypoints[0] - q)))
             if gap < self._best - 1e-3:
@@ -200,5 +249,6 @@ class StallRecovery:
 
     def finish(self) -> None:
         self.waypoints.clear()
+        self.planning = False
         self.cooldown = self.config.cooldown_steps
         self.handed_back = True

@@ -118,6 +118,7 @@ class ControlLoop:
         self._estimate_step = 0
         self._stride = 1
         self.stale_hold = False  # the estimate is too uncertain to follow the policy by
+        self._plans_seen = 0
         self.last_safe: np.ndarray | None = None
         self.q: np.ndarray | None = None  # the last measured joint state
         self.stop_requested = False
@@ -198,10 +199,30 @@ class ControlLoop:
         elapsed = (step - self._estimate_step) * self.config.period
         return self.estimate.at(elapsed, self.config.extrapolate)
 
+    def _report_plan(self, step: int) -> None:
+        """A plan the recovery took this step: its time, length and outcome to telemetry."""
+        rec, tel = self.recovery, self.telemetry
+        self._plans_seen = len(rec.plans)
+        plan = rec.plans[-1]
+        tel.record_latency("planner", plan.ms)
+        tel.count("plans")
+        if plan.found:
+            tel.event(
+                "plan",
+                "planner",
+                f"step {step}: {len(plan.waypoints)} waypoints, {plan.length_rad:.2f} rad, "
+                f"{plan.ms:.0f} ms, {plan.checks} checks",
+            )
+        else:
+            tel.count("planner_fallbacks")
+            tel.event("plan", "planner", f"step {step}: {plan.status} after {plan.ms:.0f} ms; tuck detour")
+
     def _nominal(self, step: int, q: np.ndarray) -> tuple[np.ndarray | None, bool]:
         rec = self.recovery
         if rec is not None and rec.active:
             target = rec.target(q)
+            if len(rec.plans) > self._plans_seen:
+                self._report_plan(step)
             if rec.active:
                 return target, True
             rec.handed_back = False
@@ -294,10 +315,12 @@ class ControlLoop:
             predicted = rec.ready and self.schedule.blocked(step)
             if rec.observe(q, want, self.last_safe, active) or predicted:
                 radius = float(np.max(est.ellipsoid.semi_axes[:2])) + est.radius
-                rec.start(q, want, est.ellipsoid.center, radius, est.velocity)
+                goal = rec.goal if rec.goal is not None else self.schedule.chunk_end()
+                rec.start(q, want, est.ellipsoid.center, radius, est.velocity, est, goal)
                 tel.count("recoveries")
                 why = "the chunk pass predicts a stall" if predicted else "stalled"
-                tel.event("recovery", "barrier", f"{why} at step {step}; detour via the tuck pose")
+                how = "planning a way around" if rec.planning else "detour via the tuck pose"
+                tel.event("recovery", "barrier", f"{why} at step {step}; {how}")
         return StepOutcome(
             self.last_safe,
             held,
@@ -321,6 +344,7 @@ class ControlLoop:
         self._update_hazard(0, record=False)
         if self.recovery is not None:
             self.recovery.reset()
+            self._plans_seen = 0
         if self.hazard is not None and self.shield is not None:
             self.shield.reset(q0, [self.hazard])  # z at the best planes before the deadline applies
         tel.set(deadlines={"period_ms": 1e3 * cfg.period, "barrier_ms": cfg.barrier_deadline_ms})

@@ -70,6 +70,14 @@ def aggregate(
         } | {"episodes": sum(f["episodes"] for f in feas)}
         times = [r.time_to_success_s for r in results if r.config == cfg and r.time_to_success_s is not None]
         mean["time_to_success_s"] = float(np.median(times)) if times else None
+        plans = [ms for r in results if r.config == cfg for ms in r.plan_ms]
+        if plans:  # the planner's time per plan, and the plans that found nothing
+            mean["plan_ms"] = {
+                "p50": float(np.percentile(plans, 50)),
+                "p99": float(np.percentile(plans, 99)),
+                "plans": len(plans),
+                "fallbacks": int(sum(r.planner_fallbacks for r in results if r.config == cfg)),
+            }
         passes = [ms for r in results if r.config == cfg for ms in r.chunk_pass_ms]
         if passes:  # the chunk pass's time per chunk and the chunks it changed
             mean["chunk_pass_ms"] = {
@@ -258,6 +266,16 @@ def markdown(summary: dict, conditions: list[str], configs: list[str], stats: di
                 else f"{cp['p50']:.1f} / {cp['p99']:.1f} ({cp['corrected']} of {cp['chunks']})"
             )
         lines.append("| chunk pass p50 / p99 ms (chunks changed) | " + " | ".join(cells) + " |")
+    if any("plan_ms" in summary[cfg]["mean"] for cfg in configs):
+        cells = []
+        for cfg in configs:
+            pm = summary[cfg]["mean"].get("plan_ms")
+            cells.append(
+                "-"
+                if pm is None
+                else f"{pm['p50']:.0f} / {pm['p99']:.0f} ({pm['plans']} plans, {pm['fallbacks']} fell back)"
+            )
+        lines.append("| planning p50 / p99 ms (plans, tuck fallbacks) | " + " | ".join(cells) + " |")
     kinds = summary[configs[0]].get("by_kind", {})
     if kinds:
         lines += [

@@ -24,12 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
-WORKLOADS = ("barrier", "flow", "policy", "chunk")
+WORKLOADS = ("barrier", "flow", "policy", "chunk", "planner")
 CPU_ONLY = {
     "barrier": "the barrier QP is microsecond-scale; an accelerator dispatch costs more",
     "policy": "the scripted policy is plain numpy (pi0.5 runs on any device: --policy-config)",
     "flow": "sparse LK on a few dozen points is shorter than an accelerator dispatch",
     "chunk": "the chunk pass is a small QP over one chunk, in the policy worker on the CPU",
+    "planner": "OMPL's sampling planner runs on the CPU, in a thread of its own",
 }
 ELSEWHERE = {  # reset-time workloads: measured where they run, not by this harness
     "detector": "Grounding DINO runs once per episode; `edge-runtime run` reports its p50/p99 (detector)",
@@ -189,6 +190,10 @@ def _markdown(results: dict[str, dict]) -> str:
         from . import chunk_pass_bench
 
         out += ["", chunk_pass_bench.markdown(results["chunk"])]
+    if "planner" in results:
+        from . import planner_bench
+
+        out += ["", planner_bench.markdown(results["planner"])]
     if "staleness" in results.get("policy", {}):
         from . import remote_policy_bench
 
@@ -274,6 +279,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="chunk workload: deployed-chunk episodes whose chunks are timed (three conditions in turn)",
     )
     parser.add_argument(
+        "--planner-problems",
+        type=int,
+        default=12,
+        help="planner workload: blocked scenes of --seed planned from start to goal",
+    )
+    parser.add_argument(
         "--policy",
         choices=("local", "remote"),
         default="local",
@@ -356,6 +367,9 @@ def _main(argv: list[str] | None) -> int:
     if args.n < 1:
         print(f"profile: -n must be at least 1, got {args.n}", file=sys.stderr)
         return 2
+    if args.planner_problems < 1:
+        print(f"profile: --planner-problems must be at least 1, got {args.planner_problems}", file=sys.stderr)
+        return 2
     if args.chunk_episodes < 1:
         print(f"profile: --chunk-episodes must be at least 1, got {args.chunk_episodes}", file=sys.stderr)
         return 2
@@ -424,6 +438,10 @@ def _main(argv: list[str] | None) -> int:
                 )
         elif w == "chunk":
             result, call = _chunk_bench(args.n, args.seed, _progress, args.paced, args.chunk_episodes)
+        elif w == "planner":
+            from . import planner_bench
+
+            result, call = planner_bench.run(args.planner_problems, args.seed, _progress)
         else:
             result, call = BENCHES[w](args.n, args.seed, _progress, args.paced)
         if meter is not None:
@@ -450,6 +468,8 @@ def _main(argv: list[str] | None) -> int:
             cmd += f" --paced {args.paced}"
         if args.chunk_episodes != 6 and "chunk" in results:
             cmd += f" --chunk-episodes {args.chunk_episodes}"
+        if "planner" in results:
+            cmd += f" --planner-problems {args.planner_problems}"
         if want_table:
             cmd += f" --weights {','.join(table_weights)} --precision {','.join(table_precisions)}"
         doc = {"command": cmd, "machine": info, "workloads": results}

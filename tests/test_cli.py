@@ -52,19 +52,22 @@ def test_profile_missing_device_exits_2(capsys):
 
 @pytest.mark.slow
 def test_profile_all_on_cpu_writes_json_markdown_and_plot(tmp_path, capsys):
-    args = ["-n", "20", "--paced", "3", "--chunk-episodes", "1", "--json", "--out", str(tmp_path)]
-    assert profile_main(args) == 0
+    args = ["-n", "20", "--paced", "3", "--chunk-episodes", "1", "--planner-problems", "2", "--json"]
+    assert profile_main([*args, "--out", str(tmp_path)]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert set(doc["workloads"]) == {"barrier", "flow", "policy", "chunk"}
+    assert set(doc["workloads"]) == {"barrier", "flow", "policy", "chunk", "planner"}
     for w in doc["workloads"].values():
         assert w["p99_ms"] >= w["p50_ms"] > 0
         assert w["energy"]["available"] is False and w["energy"]["reason"]
     chunk = doc["workloads"]["chunk"]
     assert chunk["episodes"] == 1 and chunk["chunks"] > 0 and chunk["numpy_reference"]["n"] == 20
     assert chunk["pi05_sized"]["waypoints"] == 50 and "meets_target" in chunk
-    assert (tmp_path / "barrier_flow_policy_chunk_cpu.png").stat().st_size > 1000
-    md = (tmp_path / "barrier_flow_policy_chunk_cpu.md").read_text()
+    planner = doc["workloads"]["planner"]
+    assert planner["n"] == 2 and 0 <= planner["found"] <= 2 and planner["checks_p50"] > 0
+    assert (tmp_path / "barrier_flow_policy_chunk_planner_cpu.png").stat().st_size > 1000
+    md = (tmp_path / "barrier_flow_policy_chunk_planner_cpu.md").read_text()
     assert "| policy |" in md and "Chunk pass on" in md and "--chunk-episodes 1" in md
+    assert "Planner: " in md and "--planner-problems 2" in md
 
 
 @pytest.mark.slow

@@ -175,6 +175,14 @@ class ChunkSchedule:
         i = step - cur.request_step - 1
         return cur.intent[i] if 0 <= i < len(cur.intent) else None
 
+    def chunk_end(self) -> np.ndarray | None:
+        """Where the current chunk was heading: its last target (the policy's own, if a chunk pass
+        changed it); a planner's goal when the policy's final goal is not known."""
+        cur = self.current
+        if cur is None or cur.actions is None or len(cur.actions) == 0:
+            return None
+        return np.array((cur.intent if cur.intent is not None else cur.actions)[-1], dtype=float)
+
     def blocked(self, step: int) -> bool:
         """Whether the chunk this step executes was predicted to stall (by a chunk pass)."""
         cur = self.current

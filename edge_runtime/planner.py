@@ -1,0 +1,236 @@
+"""A planned way around: a joint-space path past the hazard with OMPL, for the stall recovery.
+
+When the barrier program holds the arm at a boundary (or the chunk pass predicts it will), the
+recovery asks this planner for a path from the arm's state to the policy's goal (the scripted
+policy's, or the end of the policy's current chunk when the goal is not known). The planner is
+OMPL's RRT-Connect in the arm's joint space; a state is valid when
+- every guard keeps a positive barrier h (a lower bound on the distance: a pass is a proof) to the
+  hazard's predicted ellipsoid, at `samples` times over `horizon_s`: the centre moved along the
+  estimated velocity, the margin grown at the estimate's rate (for `remeasure_s` while the
+  hazard is tracked, since a measurement resets it; all along for a stale estimate), plus the
+  shield's margin and `clearance`; ends already closer than that only have to keep what they have;
+- every guard stays above the table (a flat ellipsoid under it, the same barrier).
+Both checks run on the chunk pass's compiled geometry (`ChunkPass.evaluate`). The path is
+shortened by OMPL's simplifier and followed by the recovery at its speed; every waypoint still
+passes the per-step shield, so the certificate is the shield's, never the plan's.
+
+Planning stops after `max_checks` validity checks (the same path on every machine: `evaluate`
+and `run --no-realtime` are reproducible) or, in real time, after `budget_s` of wall time;
+`PlanWorker` runs it in a thread of its own there, so the 20 Hz loop never waits on it. A planner
+that finds nothing gives status "no path" and the recovery falls back to its tuck detour.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import Strict
+
+from .configuration import bounded, count, dataclass_from_dict
+from .shield import ShieldConfig
+from .shield.chunk_pass import ChunkPass, ChunkPassConfig, PredictedHazard
+
+ALGORITHMS = ("rrt-connect", "rrt", "kpiece")
+TABLE_DEPTH = 5.0  # m: the table as a flat ellipsoid whose top is the table plane
+TABLE_CLEARANCE = 0.005  # m: guards stay this far above the table
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    enabled: Annotated[bool, Strict()] = False
+    algorithm: Literal["rrt-connect", "rrt", "kpiece"] = "rrt-connect"
+    max_checks: count(10, 1_000_000) = 3000  # per attempt (and as many again to shorten its path)
+    attempts: count(1, 100) = 3  # seeded attempts; the shortest path is kept
+    budget_s: bounded(0, 30, open_lo=True) = 1.0  # real time only: all attempts together
+    clearance: bounded(0, 0.2) = 0.01  # m, beyond the shield's margin and the uncertainty radius
+    horizon_s: bounded(0, 10) = 1.5  # s of the hazard's predicted motion a path is checked against
+    samples: count(1, 50) = 4  # times over the horizon
+    remeasure_s: bounded(0, 10) = 0.25  # s: a tracked hazard's radius grows at most this long
+    resolution: bounded(0, 0.5, open_lo=True) = 0.03  # rad between the states checked on a motion
+    seed: count(0, 2**31 - 1) = 0
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "planner") -> PlannerConfig:
+        return dataclass_from_dict(cls, data, where)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What one planning request gave: status "found", "no path", "invalid goal" or "invalid
+    start"; the path's waypoints (joint targets, start excluded) when found."""
+
+    status: str
+    waypoints: np.ndarray | None
+    length_rad: float
+    ms: float
+    checks: int
+
+    @property
+    def found(self) -> bool:
+        return self.status == "found"
+
+
+class JointPathPlanner:
+    """RRT-Connect (or RRT, KPIECE) over the arm's joints against the predicted hazard."""
+
+    def __init__(
+        self, shield: ShieldConfig, config: PlannerConfig, lower: np.ndarray, upper: np.ndarray
+    ) -> None:
+        from ompl import base as ob
+        from ompl import geometric as og
+        from ompl import util as ou
+
+        ou.setLogLevel(ou.LogLevel.LOG_WARN)
+        self.config = config
+        self.geometry = ChunkPass(shield, ChunkPassConfig())  # its compiled kinematics and barrier
+        self.margin = shield.margin
+        self.lower = np.asarray(lower, dtype=float) + 0.02
+        self.upper = np.asarray(upper, dtype=float) - 0.02
+        self.n = len(self.lower)
+        self._ob, self._og, self._ou = ob, og, ou
+        self._table = PredictedHazard(
+            np.array([[0.0, 0.0, -TABLE_DEPTH]]),
+            np.diag([50.0, 50.0, TABLE_DEPTH]),
+            np.array([TABLE_CLEARANCE]),
+        )
+        self._hazard: PredictedHazard | None = None
+        self._floor = 0.0
+        self.checks = 0
+
+    def _clearance(self, q: np.ndarray) -> float:
+        """The smallest h less its margin over every guard, time sample and the table (m)."""
+        hz = self._hazard
+        plan = np.broadcast_to(q, (len(hz.centers), self.n))
+        h, _, _ = self.geometry.evaluate(np.ascontiguousarray(plan), hz)
+        table, _, _ = self.geometry.evaluate(q[None], self._table)
+        return float(min(np.min(h - hz.margins[:, None]), np.min(table) - TABLE_CLEARANCE))
+
+    def _valid(self, state) -> bool:
+        self.checks += 1
+        q = np.fromiter((state[i] for i in range(self.n)), float, self.n)
+        return self._clearance(q) >= self._floor
+
+    def predicted(self, estimate, margin: float) -> PredictedHazard:
+        """The hazard at `samples` times over the horizon, as the chunk pass predicts it, its margin
+        grown at the estimate's rate plus the planner's clearance."""
+        cfg = self.config
+        times = np.linspace(0.0, cfg.horizon_s, cfg.samples)
+        ell = estimate.ellipsoid
+        v = np.asarray(estimate.velocity, dtype=float)
+        centers = ell.center[None] + times[:, None] * v[None]
+        # A tracked hazard is measured again within `remeasure_s` (the flow stride), which resets
+        # its radius; a stale one's radius keeps growing.
+        aging = times if estimate.stale else np.minimum(times, cfg.remeasure_s)
+        radii = estimate.radius + estimate.growth_mps * aging
+        return PredictedHazard(centers, ell.shape_matrix, margin + cfg.clearance + radii)
+
+    def plan(self, q0: np.ndarray, goal: np.ndarray, estimate, deadline_s: float | None = None) -> Plan:
+        """A path from q0 to goal against `estimate` (a HazardEstimate at the time of q0)."""
+        t0 = time.perf_counter()
+        cfg = self.config
+        q0 = np.clip(np.asarray(q0, dtype=float), self.lower, self.upper)
+        goal = np.clip(np.asarray(goal, dtype=float), self.lower, self.upper)
+        self._hazard = self.predicted(estimate, self.margin)
+        # The ends may lie closer than the planner's clearance (a stalled arm sits on the shield's
+        # boundary): the path then only has to keep what the closer end has. A goal inside the
+        # hazard grown by the shield's own margin is one the shield would never let the arm reach.
+        start_clear, goal_clear = self._clearance(q0), self._clearance(goal)
+        if goal_clear < -(self.config.clearance + estimate.growth_mps * self.config.horizon_s):
+            return Plan("invalid goal", None, 0.0, (time.perf_counter() - t0) * 1e3, 2)
+        self._floor = min(0.0, start_clear, goal_clear) - 1e-3
+        limit = math.inf if deadline_s is None else deadline_s
+        best: Plan | None = None
+        used = 0
+        for attempt in range(cfg.attempts):  # RRT-Connect's paths vary: keep the shortest
+            self.checks = 0
+            found = self._attempt(q0, goal, cfg.seed + attempt, lambda: time.perf_counter() - t0 > limit)
+            used += self.checks
+            if found is not None and (best is None or found[1] < best.length_rad):
+                best = Plan("found", found[0], found[1], 0.0, 0)
+            if time.perf_counter() - t0 > limit:
+                break
+        ms = (time.perf_counter() - t0) * 1e3
+        if best is None:
+            return Plan("no path", None, 0.0, ms, used)
+        return Plan("found", best.waypoints, best.length_rad, ms, used)
+
+    def _attempt(self, q0: np.ndarray, goal: np.ndarray, seed: int, late) -> tuple[np.ndarray, float] | None:
+        """One seeded RRT-Connect run and its shortcutting: (waypoints without the start, length)."""
+        ob, og, ou = self._ob, self._og, self._ou
+        cfg = self.config
+        # OMPL seeds every generator it creates from one global sequence: reset it before this
+        # attempt's sampler and planner exist, and the same request gives the same path in any
+        # process and after any earlier plans (OMPL logs that as an error; it warns of older RNGs).
+        ou.setLogLevel(ou.LogLevel.LOG_NONE)
+        ou.RNG.setSeed(seed + 1)  # OMPL's seeds must be positive
+        ou.setLogLevel(ou.LogLevel.LOG_WARN)
+        space = ob.RealVectorStateSpace(self.n)
+        bounds = ob.RealVectorBounds(self.n)
+        for i in range(self.n):
+            bounds.setLow(i, float(self.lower[i]))
+            bounds.setHigh(i, float(self.upper[i]))
+        space.setBounds(bounds)
+        setup = og.SimpleSetup(space)
+        setup.setStateValidityChecker(self._valid)
+        si = setup.getSpaceInformation()
+        si.setStateValidityCheckingResolution(cfg.resolution / space.getMaximumExtent())
+        start, target = space.allocState(), space.allocState()
+        start[0 : self.n] = q0.tolist()
+        target[0 : self.n] = goal.tolist()
+        setup.setStartAndGoalStates(start, target)
+        algorithm = {"rrt-connect": og.RRTConnect, "rrt": og.RRT, "kpiece": og.KPIECE1}[cfg.algorithm]
+        setup.setPlanner(algorithm(si))
+        solved = setup.solve(ob.PlannerTerminationCondition(lambda: self.checks >= cfg.max_checks or late()))
+        if not (solved and setup.haveExactSolutionPath()):
+            return None
+        cap = 2 * cfg.max_checks
+        setup.simplifySolution(ob.PlannerTerminationCondition(lambda: self.checks >= cap or late()))
+        states = [
+            np.fromiter((s[i] for i in range(self.n)), float, self.n)
+            for s in setup.getSolutionPath().getStates()
+        ]
+        waypoints = np.array(states[1:]) if len(states) > 1 else np.array([goal])
+        length = float(sum(np.max(np.abs(b - a)) for a, b in itertools.pairwise(states)))
+        return waypoints, length
+
+
+class PlanWorker:
+    """Plans off the control thread in real time; inline, and reproducibly, off the clock."""
+
+    def __init__(self, planner: JointPathPlanner, realtime: bool) -> None:
+        self.planner, self.realtime = planner, realtime
+        self._thread: threading.Thread | None = None
+        self._result: Plan | None = None
+
+    @property
+    def busy(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def submit(self, q0: np.ndarray, goal: np.ndarray, estimate) -> None:
+        self._result = None
+        if not self.realtime:
+            self._result = self.planner.plan(q0, goal, estimate)
+            return
+        budget = self.planner.config.budget_s
+
+        def work() -> None:
+            try:
+                self._result = self.planner.plan(q0, goal, estimate, deadline_s=budget)
+            except Exception as exc:  # a planner fault is a failed plan: the detour takes over
+                self._result = Plan(f"error: {type(exc).__name__}: {exc}", None, 0.0, 0.0, 0)
+
+        self._thread = threading.Thread(target=work, name="planner", daemon=True)
+        self._thread.start()
+
+    def poll(self) -> Plan | None:
+        """The finished plan, once (None while planning or when nothing was asked)."""
+        if self.busy:
+            return None
+        result, self._result = self._result, None
+        return result

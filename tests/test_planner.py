@@ -1,0 +1,114 @@
+"""The planned way around: paths clear in physics, the same path every time, the fallbacks."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
+from edge_runtime.episode import make_recovery
+from edge_runtime.feasibility import timed_path
+from edge_runtime.hazard_sources import HazardEstimate
+from edge_runtime.planner import JointPathPlanner, PlannerConfig, PlanWorker
+from edge_runtime.scenes import DT, hazard_local_ellipsoid, make_episode, probe_shield
+from edge_runtime.shield import max_separation
+from hardware.sim.world import SimWorld
+
+DMAP = load_device_map(DEVICE_MAPS_DIR / "sim.yaml")
+
+
+@pytest.fixture(scope="module")
+def planner():
+    kin = probe_shield().kin
+    return JointPathPlanner(DMAP.shield, PlannerConfig(enabled=True), kin.lower, kin.upper)
+
+
+def _blocked(seed: int = 5, key: int = 0):
+    """A blocked scene's start, goal and its still hazard's exact ellipsoid as a tracked estimate."""
+    ep = make_episode(seed, key)
+    assert not ep.scene.clear
+    world = SimWorld(ep.scene.spec, ep.motion("stationary"))
+    world.reset(ep.q_start)
+    ell = hazard_local_ellipsoid(world.model, world.hazard_body).transformed(
+        np.eye(3), world.hazard_position()
+    )
+    return ep, world, HazardEstimate(ell, np.zeros(3), 0.01, 0.02)
+
+
+def test_a_found_path_passes_the_hazard_in_physics(planner):
+    ep, world, est = _blocked()
+    plan = planner.plan(ep.q_start, ep.q_goal, est)
+    assert plan.found and plan.checks > 0 and plan.length_rad > 0
+    assert np.allclose(plan.waypoints[-1], np.clip(ep.q_goal, planner.lower, planner.upper))
+    path = timed_path([ep.q_start, *plan.waypoints], 0.0, ep.horizon_steps)
+    probe = probe_shield()
+    hz = est.ellipsoid
+    worst = np.inf
+    for q in path:
+        world.step(q, None, DT)
+        for g in probe.guard_poses(q):
+            worst = min(worst, max_separation(g.center, g.shape_matrix, hz.center, hz.shape_matrix)[0])
+    assert world.hazard_displacement() < 1e-4 and not world.touched  # the hazard was never touched
+    assert worst > 0.0  # every guard kept clear of the hazard's exact ellipsoid all the way
+    # ...where the straight sweep it replaces runs into it
+    direct = timed_path([ep.q_start, ep.q_goal], 0.0, ep.horizon_steps)
+    assert (
+        min(
+            max_separation(g.center, g.shape_matrix, hz.center, hz.shape_matrix)[0]
+            for q in direct
+            for g in probe.guard_poses(q)
+        )
+        < 0.0
+    )
+
+
+def test_the_same_request_gives_the_same_path_after_other_plans(planner):
+    ep, _, est = _blocked()
+    first = planner.plan(ep.q_start, ep.q_goal, est)
+    other, _, other_est = _blocked(key=2)
+    planner.plan(other.q_start, other.q_goal, other_est)
+    again = planner.plan(ep.q_start, ep.q_goal, est)
+    assert first.found and again.found
+    assert np.array_equal(first.waypoints, again.waypoints) and first.checks == again.checks
+
+
+def test_a_goal_inside_the_hazard_is_refused(planner):
+    ep, _, est = _blocked()
+    goal = ep.q_goal.copy()
+    probe = probe_shield()
+    center = probe.guard_poses(goal)[0].center  # the hazard moved onto the goal's gripper
+    inside = dataclasses.replace(
+        est, ellipsoid=est.ellipsoid.transformed(np.eye(3), center - est.ellipsoid.center)
+    )
+    assert planner.plan(ep.q_start, goal, inside).status == "invalid goal"
+
+
+def test_no_path_within_the_budget_falls_back_to_the_tuck_detour():
+    ep, _, est = _blocked()
+    kin = probe_shield().kin
+    starved = JointPathPlanner(
+        DMAP.shield, PlannerConfig(enabled=True, max_checks=10, attempts=1), kin.lower, kin.upper
+    )
+    rec = make_recovery(DMAP, None, PlanWorker(starved, realtime=False))
+    rec.start(ep.q_start, ep.q_goal, est.ellipsoid.center, 0.04, np.zeros(3), est, ep.q_goal)
+    assert rec.planning
+    target = rec.target(ep.q_start)  # the plan lands (off the clock: inline) and found nothing
+    assert not rec.planning and rec.fallbacks == 1 and rec.plans[-1].status == "no path"
+    assert rec.active and rec.waypoints  # the tuck detour runs instead
+    assert np.max(np.abs(target - ep.q_start)) > 0  # and moves the arm toward the tuck pose
+
+
+def test_in_real_time_the_arm_holds_while_the_planner_thread_works(planner):
+    ep, _, est = _blocked()
+    worker = PlanWorker(planner, realtime=True)
+    rec = make_recovery(DMAP, None, worker)
+    rec.start(ep.q_start, ep.q_goal, est.ellipsoid.center, 0.04, np.zeros(3), est, ep.q_goal)
+    held = rec.target(ep.q_start)
+    if worker.busy:  # still planning: the arm holds where it is
+        assert np.array_equal(held, ep.q_start) and rec.planning
+    worker._thread.join(timeout=60)
+    assert not worker.busy
+    nxt = rec.target(ep.q_start)
+    assert not rec.planning and len(rec.plans) == 1
+    assert rec.plans[-1].found == (not rec.fallbacks)
+    assert np.max(np.abs(nxt - ep.q_start)) > 0
