@@ -197,6 +197,7 @@ class Perception:
     camera: object | None  # the camera the tracker reads in the loop
     refused: str | None = None
     frame: object | None = None  # the reset frame the fit came from
+    reacquire: Callable | None = None  # (frame) -> Ellipsoid | None: detection and a fresh fit
 
 
 class SimEpisodeDriver:
@@ -272,10 +273,8 @@ class SimEpisodeDriver:
                 phrase = self.namer.name_hazard(instruction, frame.color)
                 self.tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
             detector = self.detector
+            geoms = [g for g in range(world.model.ngeom) if world.model.geom_bodyid[g] == world.hazard_body]
             if detector is None:
-                geoms = [
-                    g for g in range(world.model.ngeom) if world.model.geom_bodyid[g] == world.hazard_body
-                ]
                 detector = SegmentationOracleDetector(reset_cam.read_segmentation, geoms)
             t0 = time.perf_counter()
             det = select(detector.detect(frame.color, phrase))
@@ -303,7 +302,23 @@ class SimEpisodeDriver:
                 else SimRGBDCamera(world)
             )
             camera.connect()
-        return Perception(fit, tracker, camera, frame=frame)
+
+        def reacquire(latest):
+            """The hazard lost for long: detect it again in the latest frame and fit it afresh."""
+            seg_cam = SimRGBDCamera(world)
+            seg_cam.connect()
+            try:
+                found = detector
+                if self.detector is None:
+                    found = SegmentationOracleDetector(seg_cam.read_segmentation, geoms)
+                t0 = time.perf_counter()
+                again = select(found.detect(latest.color, phrase))
+                self.tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
+                return None if again is None else fit_hazard([(latest, again)]).ellipsoid
+            finally:
+                seg_cam.disconnect()
+
+        return Perception(fit, tracker, camera, frame=frame, reacquire=reacquire)
 
     def _source(self, world: SimWorld, cfg: EpisodeConfig, perception: Perception | None):
         unc = self.dmap.uncertainty if cfg.uncertainty else UncertaintyConfig(enabled=False)
@@ -330,6 +345,7 @@ class SimEpisodeDriver:
             on_update,
             arm_q=world.arm_q,
             on_fault=lambda why: perception_fault(self.tel, why),
+            reacquire=perception.reacquire,
         )
 
     def run(

@@ -161,6 +161,8 @@ class FlowSource:
         on_update=None,
         arm_q: Callable[[], np.ndarray] | None = None,
         on_fault: Callable[[str], None] | None = None,
+        reacquire: Callable[[object], Ellipsoid | None] | None = None,
+        reacquire_every_s: float = 0.5,
     ) -> None:
         self.tracker, self.camera, self.stride = tracker, camera, stride
         self.uncertainty = uncertainty
@@ -173,6 +175,11 @@ class FlowSource:
         self._last_t: float | None = None
         self.faults = 0
         self.accepted = 0  # measurements accepted since the reset
+        # A hazard lost for longer than the radius limit allows is looked for again by detection
+        # and a fresh fit (`reacquire(frame) -> Ellipsoid | None`), at most every reacquire_every_s.
+        self.reacquire, self.reacquire_every_s = reacquire, reacquire_every_s
+        self._last_reacquire_t = -math.inf
+        self.reacquired = 0
 
     def _fault(self, frame) -> str | None:
         """Why this frame cannot be tracked on, or None."""
@@ -190,6 +197,28 @@ class FlowSource:
         )
         self._last_view, self._last_q = view.copy(), q
         return "frozen image: unchanged while the arm moved" if frozen else None
+
+    def _should_reacquire(self, t: float) -> bool:
+        if self.reacquire is None or self.last_accepted_t is None:
+            return False
+        u = self.uncertainty
+        lost_for = t - self.last_accepted_t
+        limit_s = max(0.0, u.max_radius - u.fit_radius) / max(u.max_speed, 1e-3)
+        return lost_for >= limit_s and t - self._last_reacquire_t >= self.reacquire_every_s
+
+    def _reacquire(self, frame) -> bool:
+        """Detect and fit the hazard again; on success the tracker starts over from that fit."""
+        self._last_reacquire_t = frame.timestamp
+        try:
+            fit = self.reacquire(frame)
+            if fit is None:
+                return False
+            self.tracker.reset(frame, fit)
+        except ValueError:  # refused fit, or the hazard outside the image
+            return False
+        self.reacquired += 1
+        self.accepted = 0  # its velocity is unknown again
+        return True
 
     def __call__(self) -> HazardEstimate | None:
         """The estimate from a new frame; None when the camera has no frame newer than the last
@@ -210,6 +239,9 @@ class FlowSource:
                 self.on_fault(fault)
             accepted, velocity = False, self.tracker.velocity
         u = self.uncertainty
+        if not accepted and fault is None and self._should_reacquire(frame.timestamp):
+            accepted = self._reacquire(frame)
+            velocity = self.tracker.velocity
         self.accepted += int(accepted)
         if self.last_accepted_t is None or accepted:
             self.last_accepted_t = frame.timestamp

@@ -179,3 +179,29 @@ def test_hazard_speeds_parse_with_the_offending_value_named():
     for bad, word in (("0.05,fast", "'fast'"), ("0", "0"), ("3", "3")):
         with pytest.raises(ValueError, match=word):
             parse_speeds(bad)
+
+
+def test_a_hazard_lost_past_the_radius_limit_is_detected_again(sequence):
+    frames, fit = sequence
+    calls = []
+
+    def blank(f, i):  # the hazard no longer looks like itself: every measurement is rejected
+        return RGBDFrame(np.zeros_like(f.color), f.depth, 0.25 * i, f.intrinsics, f.extrinsics)
+
+    def reacquire(frame):
+        calls.append(frame.timestamp)
+        return fit if len(calls) > 1 else None  # the first detection finds nothing
+
+    tracker = FlowTracker()
+    tracker.reset(frames[0], fit)
+    src = FlowSource(tracker, _Replay(frames[1:], blank), 5, UncertaintyConfig(), reacquire=reacquire)
+    states = [src() for _ in range(5)]
+    assert [s.stale for s in states[:3]] == [True, True, False]
+    assert states[3].stale and states[3].age_s > 0  # lost, and not yet long enough to look again
+    # 0.5 s lost at 0.5 m/s is past the 150 mm limit: detection runs, finds nothing the first
+    # time, and is tried again no sooner than reacquire_every_s later
+    assert len(calls) == 1 and src.reacquired == 0
+    more = [src() for _ in range(3)]
+    assert len(calls) == 2 and src.reacquired == 1
+    fresh = more[[c.age_s for c in more].index(0.0)]
+    assert fresh.radius == UncertaintyConfig().fit_radius and fresh.stale  # velocity unknown again
