@@ -1,6 +1,7 @@
 # Default: simulated SO-101 and RGB-D camera, every workload on the CPU. This is the `deployed`
 # configuration of `edge-runtime evaluate`: fit + flow, the hazard-velocity term, the hazard's
-# uncertainty margin and stall recovery.
+# uncertainty margin, stall recovery with a planned way around, and the chunk pass (which predicts
+# stalls, so that the planner starts before the arm stops).
 control:
   rate_hz: 20
 arm:
@@ -18,9 +19,10 @@ shield:
   command_limit: 3.0
   hazard_velocity: true
   guards: [gripper, wrist, forearm_distal, forearm_mid, forearm_proximal, upper_arm]
-uncertainty: {}            # defaults: fit radius 10 mm, +20 mm/s of estimate age, at most 30 mm
-recovery: {}               # defaults: stall after 10 steps below 25 % progress; detour via the tuck pose
-# chunk_pass: {}           # correct each chunk before it runs (docs/shield.md, "The chunk pass"); off
+uncertainty: {}            # defaults: fit radius 10 mm, growing at the speed bound (0.5 m/s once stale); hold past 150 mm
+recovery: {}               # defaults: stall after 10 steps below 25 % progress
+planner: {}                # the detour is planned with OMPL (tuck pose if no path); docs/benchmark.md
+chunk_pass: {}             # correct each chunk before it runs, predict stalls (docs/shield.md, "The chunk pass")
 server:
   host: 127.0.0.1
   port: 8000
