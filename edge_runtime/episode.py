@@ -17,6 +17,7 @@ Metrics, the same in `run` and `evaluate`:
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -137,6 +138,7 @@ class EpisodeOutcome:
     plans: int = 0  # planned detours
     planner_fallbacks: int = 0  # plans that found nothing (the tuck detour ran)
     plan_ms: list = field(default_factory=list)  # planning time per plan
+    plan_length_rad: list = field(default_factory=list)  # each found path's joint-space length
     scene: dict = field(default_factory=dict)
     fit_refused: str | None = None
     interrupted: bool = False
@@ -213,8 +215,10 @@ class SimEpisodeDriver:
         detector=None,
         policy_factory: Callable | None = None,
         shield: Shield | None = None,
+        halt: threading.Event | None = None,
     ) -> None:
         self.dmap = dmap
+        self.halt = halt  # the run's stop switch, read by every episode's loop at every step
         self.tel = telemetry or Telemetry()
         self.realtime = realtime
         self.worker = worker
@@ -418,6 +422,7 @@ class SimEpisodeDriver:
                 loop_cfg,
                 worker=self.worker,
                 recovery=recovery,
+                halt=self.halt,
             )
             self.loop = loop
             loop.paused = self.halted
@@ -497,6 +502,7 @@ class SimEpisodeDriver:
             plans=len(recovery.plans) if recovery is not None else 0,
             planner_fallbacks=recovery.fallbacks if recovery is not None else 0,
             plan_ms=[p.ms for p in recovery.plans] if recovery is not None else [],
+            plan_length_rad=[p.length_rad for p in recovery.plans if p.found] if recovery is not None else [],
             scene=ep.describe(),
             fit_refused=perception.refused if perception is not None else None,
             commands=np.array(commands) if keep_commands else None,
@@ -631,7 +637,17 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
             recovery_progress(recovery),
             cfg.prefetch,
         )
-    loop = ControlLoop(rig.arm, run.shield, policy, source, tel, cfg, worker=run.worker, recovery=recovery)
+    loop = ControlLoop(
+        rig.arm,
+        run.shield,
+        policy,
+        source,
+        tel,
+        cfg,
+        worker=run.worker,
+        recovery=recovery,
+        halt=run.halt_switch,
+    )
     run.attach_loop(loop)
     try:
         loop.run(steps)

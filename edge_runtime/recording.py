@@ -227,5 +227,14 @@ class EpisodeRecorder:
         self.stats.frames += 1
 
     def _write_outcome(self, prefix: str, outcome: dict) -> None:
-        text = "\n".join(f"{k}: {v}" for k, v in outcome.items() if not isinstance(v, (dict, list)))
+        def shown(v) -> bool:  # scalars, and short lists of numbers (the planner's per-plan figures)
+            if isinstance(v, list):
+                return len(v) <= 50 and all(isinstance(x, (int, float)) for x in v)
+            return not isinstance(v, dict)
+
+        text = "\n".join(
+            f"{k}: {[round(x, 3) for x in v] if isinstance(v, list) else v}"
+            for k, v in outcome.items()
+            if shown(v)
+        )
         self._rec.log(f"{prefix}/outcome", self._rr.TextDocument(text), static=True)

@@ -11,6 +11,7 @@ Nothing on the step path writes to a file or a log.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -95,8 +96,12 @@ class ControlLoop:
         sleep: Callable[[float], None] = time.sleep,
         worker: PolicyWorker | None = None,
         recovery: StallRecovery | None = None,
+        halt: threading.Event | None = None,
     ) -> None:
+        """`halt`, when set, holds the arm at every step it is set: the run's stop switch, read
+        by this loop directly so that a stop sent while this loop is being built is not lost."""
         self.arm = arm
+        self.halt = halt
         self.shield = shield
         self.hazard_source = hazard_source
         self.telemetry = telemetry
@@ -261,9 +266,10 @@ class ControlLoop:
         held, corrected, min_h, active = False, False, math.nan, False
         self.last_result = None
         t0 = time.perf_counter()
-        if nominal is None or (self.shield is not None and est is None) or self.paused:
+        halted = self.paused or (self.halt is not None and self.halt.is_set())
+        if nominal is None or (self.shield is not None and est is None) or halted:
             held = True
-            if nominal is None and not self.paused:
+            if nominal is None and not halted:
                 tel.count("chunks_late")
                 tel.event("chunk_late", "policy", f"no chunk covers step {step}; holding")
             target = self.last_safe

@@ -50,6 +50,7 @@ class Session:
         self.tel = Telemetry()
         self.stop_event = threading.Event()
         self.halted = False
+        self.halt_switch = threading.Event()  # read by every loop at every step: no stop is lost
         self._driver: SimEpisodeDriver | None = None
         self._rig_loop: ControlLoop | None = None
         self.summaries: list[dict] = []
@@ -118,12 +119,14 @@ class Session:
 
     # control endpoints: stop halts the arm (it holds its last safe command) until resume
     def request_halt(self) -> None:
+        self.halt_switch.set()
         self.halted = True
         if self.loop is not None:
             self.loop.paused = True
         self.tel.set(state="halted")
 
     def request_resume(self) -> None:
+        self.halt_switch.clear()
         self.halted = False
         if self.loop is not None:
             self.loop.paused = False
@@ -251,6 +254,7 @@ class Session:
                 detector=self.model_detector(),
                 policy_factory=self._episode_policy if self.pi05 or self.remote else None,
                 shield=self.shield,
+                halt=self.halt_switch,
             )
         return self._driver
 

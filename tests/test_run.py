@@ -146,3 +146,23 @@ def test_halt_holds_the_arm_until_resume():
     run.request_resume()
     run.run_episode(1)
     assert run.tel.counters["holds"] == horizon and run.tel.counters["steps"] > horizon
+
+
+def test_a_stop_sent_while_the_next_episode_resets_is_not_lost(monkeypatch):
+    """The stop arrives after the episode has read the run's halt state and before its loop exists
+    (during reset-time perception): the loop still holds the arm at every step."""
+    from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
+    from edge_runtime.session import Session
+
+    run = Session(load_device_map(DEVICE_MAPS_DIR / "sim.yaml"), False, 0, None)
+    driver = run.driver
+    perceive = driver._perceive
+
+    def stop_during_reset(*a, **k):
+        run.request_halt()  # what POST /control/stop does, from the server's thread
+        return perceive(*a, **k)
+
+    monkeypatch.setattr(driver, "_perceive", stop_during_reset)
+    summary = run.run_episode(0)
+    c = run.tel.counters
+    assert c["holds"] == c["steps"] == summary["steps"] > 0 and not summary["success"]
