@@ -34,7 +34,7 @@ ARM_BACKENDS = ("sim", "so101")
 CAMERA_BACKENDS = ("sim", "d455")
 ENERGY_SOURCES = ("rapl-psys", "none")
 _DEVICE = r"^(CPU|GPU(\.\d+)?|NPU|AUTO|cpu|gpu(\.\d+)?|npu|auto)$"
-_STRIDE = re.compile(r"^stride\s+(\d+)$")
+_STRIDE = re.compile(r"^stride\s+([0-9]+)$", re.ASCII)  # ASCII digits only: "stride ٥" is no 5
 MAX_STRIDE = 100  # at 20 Hz, one update every 5 s: anything rarer means the hazard is never tracked
 TOP_KEYS = {
     "control",
@@ -401,8 +401,9 @@ def load_device_map(path: str | os.PathLike, check_models: bool = True) -> Devic
         )
     workloads = {name: _workload(path, name, spec, check_models) for name, spec in raw.items()}
 
-    shield_raw = doc.get("shield") or {}
-    if not isinstance(shield_raw, dict):
+    shield_raw = doc.get("shield", {})
+    shield_raw = {} if shield_raw is None else shield_raw  # `shield:` with nothing under it
+    if not isinstance(shield_raw, dict):  # false, 0 and [] are not "the defaults"
         _fail(path, "shield", shield_raw, "expected a mapping")
     if "dt" in shield_raw:
         _fail(
@@ -414,7 +415,11 @@ def load_device_map(path: str | os.PathLike, check_models: bool = True) -> Devic
         # the arm's step guard lets through (it never has to clip a certified command).
         box = math.radians(arm.max_step_deg or 4.0) * rate
         limit = shield_raw.get("command_limit")
-        shield_raw["command_limit"] = box if type(limit) not in (int, float) else min(limit, box)
+        if limit is None:
+            shield_raw["command_limit"] = box
+        elif type(limit) in (int, float):
+            shield_raw["command_limit"] = min(limit, box)
+        # anything else ("fast", true, [1, 2]) is left for ShieldConfig to refuse, by name
     try:
         shield = ShieldConfig.from_dict(shield_raw, where=f"{path}: shield")
     except ValueError as exc:

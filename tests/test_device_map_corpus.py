@@ -3,6 +3,8 @@ line on stderr naming the file (and, where there is one, the key). Nothing is si
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from edge_runtime.cli import main as cli_main
@@ -12,6 +14,11 @@ SIM = (DEVICE_MAPS_DIR / "sim.yaml").read_text()
 BOMB = "a: &a [x, x, x, x, x, x, x, x, x, x]\n" + "".join(
     f"{c}: &{c} [{', '.join([f'*{p}'] * 10)}]\n" for p, c in zip("abcdefgh", "bcdefghi", strict=True)
 )
+
+
+def _shield_as(value: str) -> str:
+    """sim.yaml with its whole shield section replaced by one scalar or list."""
+    return re.sub(r"^shield:\n(?:  .*\n)+", f"shield: {value}\n", SIM, count=1, flags=re.M)
 
 
 def edit(old: str, new: str) -> str:
@@ -157,6 +164,19 @@ CORPUS: dict[str, tuple[bytes | str, str]] = {
     ),
     "recovery speed: .nan": (edit("recovery: {}", "recovery: {speed: .nan}"), "recovery.speed"),
     "recovery tuck: [a]": (edit("recovery: {}", "recovery: {tuck: [a]}"), "recovery.tuck"),
+    "shield: false": (_shield_as("false"), "shield: False: expected a mapping"),
+    "shield: 0": (_shield_as("0"), "shield: 0: expected a mapping"),
+    "shield: []": (_shield_as("[]"), "shield: []: expected a mapping"),
+    "guards repeated": (
+        edit("guards: [gripper, wrist,", "guards: [gripper, gripper, wrist,"),
+        "names gripper more than once",
+    ),
+    "stride in Arabic-Indic digits": (edit("cadence: stride 5", "cadence: \"stride \u0665\""), "cadence"),
+    "planner max_checks: many": (edit("planner: {}", "planner: {max_checks: many}"), "planner.max_checks"),
+    "uncertainty max_speed: -1": (
+        edit("uncertainty: {}", "uncertainty: {max_speed: -1}"),
+        "uncertainty.max_speed: -1",
+    ),
     # -- server
     "port: true": (edit("port: 8000", "port: true"), "server.port: True"),
     "port: eighty": (edit("port: 8000", "port: eighty"), "server.port: 'eighty'"),

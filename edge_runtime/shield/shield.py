@@ -88,6 +88,9 @@ class ShieldConfig:
                 f"(alpha <= {1.0 / self.dt:g} at this rate)"
             )
         object.__setattr__(self, "guards", tuple(self.guards))
+        repeated = sorted({g for g in self.guards if self.guards.count(g) > 1})
+        if repeated:  # the same guard twice is the same row twice, not more protection
+            raise ValueError(f"shield.guards names {', '.join(repeated)} more than once: {list(self.guards)}")
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "shield") -> ShieldConfig:
