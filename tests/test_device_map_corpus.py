@@ -171,7 +171,7 @@ CORPUS: dict[str, tuple[bytes | str, str]] = {
         edit("guards: [gripper, wrist,", "guards: [gripper, gripper, wrist,"),
         "names gripper more than once",
     ),
-    "stride in Arabic-Indic digits": (edit("cadence: stride 5", "cadence: \"stride \u0665\""), "cadence"),
+    "stride in Arabic-Indic digits": (edit("cadence: stride 5", 'cadence: "stride \u0665"'), "cadence"),
     "planner max_checks: many": (edit("planner: {}", "planner: {max_checks: many}"), "planner.max_checks"),
     "uncertainty max_speed: -1": (
         edit("uncertainty: {}", "uncertainty: {max_speed: -1}"),
