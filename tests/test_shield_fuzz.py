@@ -152,3 +152,19 @@ def test_no_failure_policy_sends_outside_the_box(monkeypatch, policy, step):
     result = shield.filter(Q0, np.full(5, 1e5), [HAZARD])
     assert np.all(np.abs(result.command) <= LIMIT)
     assert result.fallback == ("nominal" if policy == "nominal" else "hold")
+
+
+@pytest.mark.parametrize("step", ["compiled", "numpy"])
+def test_inputs_that_are_not_what_they_claim_are_invalid_input_not_exceptions(step):
+    """A Python int past float range, bounds that are no pair, a scalar where one value per hazard
+    is due: the step answers invalid_input (or ignores the bounds) and holds; it never raises."""
+    shield = Shield.for_so101(ShieldConfig(step=step))
+    q = np.array([0.3, 0.2, 0.4, 0.1, 0.0])
+    hazard = [Ellipsoid.sphere([0.3, 0.0, 0.05], 0.03)]
+    target, r = shield.filter_joint_target(q, [10**400, 0, 0, 0, 0], hazard)
+    assert r.status == "invalid_input" and np.array_equal(target, q)
+    target, r = shield.filter_joint_target(q, q, hazard, target_bounds=())
+    assert r.status != "invalid_input" and np.allclose(target, q)  # no bounds to narrow by
+    for kw in ({"hazard_velocities": 0.1}, {"hazard_margins": 0.1}):
+        target, r = shield.filter_joint_target(q, q + 0.01, hazard, **kw)
+        assert r.status == "invalid_input" and np.array_equal(target, q), kw

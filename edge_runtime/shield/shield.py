@@ -467,7 +467,7 @@ class Shield:
             return base + dt * result.command, result
         narrowed = False
         if target_bounds is not None and np.all(np.isfinite(q)):
-            lo, hi = _as_floats(target_bounds[0]), _as_floats(target_bounds[1])
+            lo, hi = _pair(target_bounds)
             if (
                 lo is not None
                 and hi is not None
@@ -493,8 +493,17 @@ def _as_floats(value) -> np.ndarray | None:
     """A float array, or None where the value is not numeric at all (strings, ragged lists)."""
     try:
         return np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: a Python int past float range
         return None
+
+
+def _pair(bounds) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(lower, upper) from a target-bounds argument, or (None, None) when it is not a pair."""
+    try:
+        lo, hi = bounds
+    except (TypeError, ValueError):
+        return None, None
+    return _as_floats(lo), _as_floats(hi)
 
 
 def _finite_rows(values, shape: tuple[int, ...], bound: float) -> bool:
@@ -622,7 +631,7 @@ class _CompiledStep:
         hz = self.hazards
         h_n = shield.n_hazards
         if velocities is not None:
-            if len(velocities) != h_n:
+            if not hasattr(velocities, "__len__") or len(velocities) != h_n:
                 return self._invalid(q, cmd, from_target, t0)
             for j in range(h_n):
                 v = _as_floats(velocities[j])
@@ -630,7 +639,7 @@ class _CompiledStep:
                     return self._invalid(q, cmd, from_target, t0)
                 self._hz_vel[j][:] = v
         if margins is not None:
-            if len(margins) != h_n:
+            if not hasattr(margins, "__len__") or len(margins) != h_n:
                 return self._invalid(q, cmd, from_target, t0)
             for j in range(h_n):
                 m = margins[j]
@@ -643,7 +652,7 @@ class _CompiledStep:
             hz[:, 15] = 0.0
         mode[1] = 0
         if bounds is not None and from_target:
-            lo, hi = _as_floats(bounds[0]), _as_floats(bounds[1])
+            lo, hi = _pair(bounds)
             if lo is not None and hi is not None and lo.shape == hi.shape == (n,):
                 self.bounds[0], self.bounds[1] = lo, hi
                 mode[1] = 1
