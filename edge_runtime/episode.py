@@ -134,16 +134,16 @@ class EpisodeOutcome:
     infeasible_steps: int
     recoveries: int
     steps: int
-    holds: int = 0
-    plans: int = 0  # planned detours
-    planner_fallbacks: int = 0  # plans that found nothing (the tuck detour ran)
-    plan_ms: list = field(default_factory=list)  # planning time per plan
-    plan_length_rad: list = field(default_factory=list)  # each found path's joint-space length
     scene: dict = field(default_factory=dict)
     fit_refused: str | None = None
     interrupted: bool = False
     chunks_corrected: int = 0  # chunks the chunk pass changed
     chunk_pass_ms: list = field(default_factory=list)  # its time per chunk
+    holds: int = 0  # steps held: a fault, a late chunk, or a too-uncertain estimate
+    plans: int = 0  # planned detours
+    planner_fallbacks: int = 0  # plans that found nothing (the tuck detour ran)
+    plan_ms: list = field(default_factory=list)  # planning time per plan
+    plan_length_rad: list = field(default_factory=list)  # each found path's joint-space length
     commands: np.ndarray | None = field(default=None, repr=False)
     log: dict = field(default_factory=dict, repr=False)
 

@@ -49,10 +49,16 @@ def test_every_feasible_episode_has_a_stored_path_that_is_clear_and_reaches_the_
 
 
 def test_scenes_cover_every_type_placement_and_approach_and_move_nothing_into_the_base():
-    from edge_runtime.scenes import APPROACHES, PLACEMENTS, SCENE_TYPES
+    from edge_runtime.scenes import APPROACHES, CLEARANCE_RANGE, PLACEMENTS, SCENE_TYPES
 
     eps = [make_episode(5, key) for key in range(0, 24, 2)]
-    assert [e.scene.kind for e in eps[:3]] == list(SCENE_TYPES)
+    assert [e.scene.clear for e in eps[:6]] == [False, False, True] * 2  # every third is clear
+    blocked = [e for e in eps if not e.scene.clear]
+    assert [e.scene.kind for e in blocked[:3]] == list(SCENE_TYPES)
+    for e in eps:
+        if e.scene.clear:  # beside the gripper's sweep, missed by 1 to 5 cm, moving along it
+            assert CLEARANCE_RANGE[0] <= e.scene.clearance <= CLEARANCE_RANGE[1]
+            assert e.scene.kind == "gripper" and e.approach in ("head-on", "receding")
     assert {e.scene.placement for e in eps} == set(PLACEMENTS)
     assert all(e.scene.placement == "beside" for e in eps if e.scene.kind == "upper_arm")
     assert {e.approach for e in eps} <= set(APPROACHES) and len({e.approach for e in eps}) >= 3
@@ -164,3 +170,17 @@ def test_deployed_recovers_where_the_plain_shield_deadlocks():
     rec = run_episode(1, 2, "stationary", "multilink-oracle-recovery")
     assert not plain.collision and not plain.success
     assert rec.recoveries >= 1 and rec.success and not rec.collision
+
+
+def test_a_clear_scene_is_missed_by_the_unshielded_sweep_and_costs_the_shield_nothing():
+    """Scene 2 of a seed is clear: unshielded, the sweep passes the still hazard without touching
+    it, as its stated clearance says; shielded, the same episode arrives as fast."""
+    from profiling.episodes import run_episode
+
+    ep = make_episode(5, 4)
+    assert ep.scene.clear and 0.01 <= ep.scene.clearance <= 0.05
+    free = run_episode(5, 4, "stationary", "unshielded")
+    assert free.success and not free.collision and not free.contact and free.peak_displacement_mm < 0.1
+    shielded = run_episode(5, 4, "stationary", "deployed")
+    assert shielded.success and not shielded.collision and shielded.recoveries == 0
+    assert shielded.time_to_success_s <= 1.1 * free.time_to_success_s
