@@ -130,8 +130,16 @@ class JointPathPlanner:
         radii = estimate.radius + estimate.growth_mps * aging
         return PredictedHazard(centers, ell.shape_matrix, margin + cfg.clearance + radii)
 
-    def plan(self, q0: np.ndarray, goal: np.ndarray, estimate, deadline_s: float | None = None) -> Plan:
-        """A path from q0 to goal against `estimate` (a HazardEstimate at the time of q0)."""
+    def plan(
+        self,
+        q0: np.ndarray,
+        goal: np.ndarray,
+        estimate,
+        deadline_s: float | None = None,
+        cancelled=lambda: False,
+    ) -> Plan:
+        """A path from q0 to goal against `estimate` (a HazardEstimate at the time of q0);
+        `cancelled()` true ends the planning at once (the episode or the run is ending)."""
         t0 = time.perf_counter()
         cfg = self.config
         q0 = np.clip(np.asarray(q0, dtype=float), self.lower, self.upper)
@@ -149,11 +157,15 @@ class JointPathPlanner:
         used = 0
         for attempt in range(cfg.attempts):  # RRT-Connect's paths vary: keep the shortest
             self.checks = 0
-            found = self._attempt(q0, goal, cfg.seed + attempt, lambda: time.perf_counter() - t0 > limit)
+
+            def late() -> bool:
+                return time.perf_counter() - t0 > limit or cancelled()
+
+            found = self._attempt(q0, goal, cfg.seed + attempt, late)
             used += self.checks
             if found is not None and (best is None or found[1] < best.length_rad):
                 best = Plan("found", found[0], found[1], 0.0, 0)
-            if time.perf_counter() - t0 > limit:
+            if late():
                 break
         ms = (time.perf_counter() - t0) * 1e3
         if best is None:
@@ -207,6 +219,7 @@ class PlanWorker:
         self.planner, self.realtime = planner, realtime
         self._thread: threading.Thread | None = None
         self._result: Plan | None = None
+        self._cancel = threading.Event()
 
     @property
     def busy(self) -> bool:
@@ -219,14 +232,25 @@ class PlanWorker:
             return
         budget = self.planner.config.budget_s
 
+        self._cancel.clear()
+
         def work() -> None:
             try:
-                self._result = self.planner.plan(q0, goal, estimate, deadline_s=budget)
+                self._result = self.planner.plan(q0, goal, estimate, budget, self._cancel.is_set)
             except Exception as exc:  # a planner fault is a failed plan: the detour takes over
                 self._result = Plan(f"error: {type(exc).__name__}: {exc}", None, 0.0, 0.0, 0)
 
-        self._thread = threading.Thread(target=work, name="planner", daemon=True)
+        self._thread = threading.Thread(target=work, name="planner")
         self._thread.start()
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Stop a plan in progress and wait for its thread: OMPL calls back into Python, so the
+        thread must not outlive the episode (or the interpreter)."""
+        self._cancel.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+        self._result = None
 
     def poll(self) -> Plan | None:
         """The finished plan, once (None while planning or when nothing was asked)."""

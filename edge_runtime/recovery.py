@@ -247,6 +247,12 @@ class StallRecovery:
         scale = float(np.max(np.abs(delta))) / (cfg.speed * self.dt)
         return q + (delta / scale if scale > 1.0 else delta)
 
+    def close(self) -> None:
+        """End a plan in progress (the episode is over)."""
+        if self.planner is not None:
+            self.planner.close()
+        self.planning = False
+
     def finish(self) -> None:
         self.waypoints.clear()
         self.planning = False

@@ -395,3 +395,5 @@ class ControlLoop:
 
     def close(self) -> None:
         self.schedule.close()
+        if self.recovery is not None:
+            self.recovery.close()

@@ -112,3 +112,16 @@ def test_in_real_time_the_arm_holds_while_the_planner_thread_works(planner):
     assert not rec.planning and len(rec.plans) == 1
     assert rec.plans[-1].found == (not rec.fallbacks)
     assert np.max(np.abs(nxt - ep.q_start)) > 0
+
+
+def test_closing_the_worker_ends_a_plan_in_progress(planner):
+    """OMPL calls back into Python from the planner thread: an episode that ends (or a run that
+    exits) must stop it and wait for it, never leave it running into the interpreter's exit."""
+    ep, _, est = _blocked()
+    endless = PlannerConfig(enabled=True, budget_s=30.0, max_checks=10**6, attempts=100)
+    slow = JointPathPlanner(DMAP.shield, endless, planner.lower - 0.02, planner.upper + 0.02)
+    worker = PlanWorker(slow, realtime=True)
+    worker.submit(ep.q_start, ep.q_goal, est)
+    thread = worker._thread
+    worker.close(timeout=30)
+    assert not thread.is_alive() and worker.poll() is None
