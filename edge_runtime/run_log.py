@@ -6,6 +6,8 @@ current one) and, inside a long run, the newest `keep_episodes` episode files. E
 written to a temporary name and renamed, so a reader never sees half a log. A log that cannot be
 written (full disk, read-only or missing folder, a file where the folder should be) is a warning
 on stderr, once per kind of failure, and the run goes on: a log is never worth stopping the arm.
+A run killed between the write and the rename leaves its temporary file behind; the next run in
+the same root completes it where it holds a whole log and removes it where it does not.
 """
 
 from __future__ import annotations
@@ -18,7 +20,10 @@ import sys
 import time
 from pathlib import Path
 
+import psutil
+
 RUN_ID = re.compile(r"^\d{8}-\d{6}-\d+$")
+TEMP_FILE = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.tmp$")
 
 
 def write_atomic(path: Path, text: str) -> None:
@@ -51,6 +56,7 @@ class RunLog:
             self._warn("folder", f"cannot create the log folder {self.dir}: {exc}; episodes are not logged")
             self.dir = None
         else:
+            self.recover_killed_writes()
             self.rotate_runs()
 
     @property
@@ -82,6 +88,43 @@ class RunLog:
     def rotate_episodes(self) -> None:
         for old in self.episodes()[: -self.keep_episodes]:
             old.unlink(missing_ok=True)
+
+    def recover_killed_writes(self) -> tuple[int, int]:
+        """Temporary files of writers no longer alive: a whole JSON log is renamed to the name it
+        was written for (where that name is free), anything else is removed. Returns (completed,
+        removed)."""
+        completed = removed = 0
+        try:
+            candidates = [p for run in self.root.iterdir() if run.is_dir() for p in run.glob(".*.tmp")]
+        except OSError as exc:
+            self._warn("recover", f"cannot look for partial logs in {self.root}: {exc}")
+            return 0, 0
+        for tmp in candidates:
+            m = TEMP_FILE.match(tmp.name)
+            if m is None or psutil.pid_exists(int(m["pid"])):
+                continue  # not ours, or its writer is still at work
+            target = tmp.with_name(m["name"])
+            try:
+                json.loads(tmp.read_text(encoding="utf-8"))
+                whole = True
+            except (OSError, ValueError):
+                whole = False
+            try:
+                if whole and not target.exists():
+                    os.replace(tmp, target)
+                    completed += 1
+                else:
+                    tmp.unlink()
+                    removed += 1
+            except OSError as exc:
+                self._warn("recover", f"cannot clear the partial log {tmp}: {exc}")
+        if completed or removed:
+            print(
+                f"edge-runtime run: a killed run left {completed + removed} unfinished log file(s) in "
+                f"{self.root}: {completed} completed, {removed} removed",
+                file=sys.stderr,
+            )
+        return completed, removed
 
     def rotate_runs(self) -> None:
         """Delete all but the newest `keep_runs` run folders (by modification time)."""

@@ -148,6 +148,8 @@ class ControlLoop:
                 tel.record_latency(name, ms)
         tel.count("chunks")
         bad = result.error or (result.actions is not None and not np.all(np.isfinite(result.actions)))
+        if result.error is not None:
+            tel.count("policy_errors")
         if bad:
             tel.event("fault", "policy", result.error or "non-finite actions in chunk")
             result.actions = None

@@ -114,6 +114,7 @@ class Telemetry:
             "contacts": 0,
             "successes": 0,
             "chunks": 0,
+            "policy_errors": 0,  # calls that raised or timed out: no chunk, no server timing
             "chunks_late": 0,
             "recoveries": 0,
         }

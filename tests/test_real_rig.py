@@ -153,23 +153,36 @@ def _run_on_the_bench(tmp_path, monkeypatch, during):
     import edge_runtime.real_rig as real_rig
     from edge_runtime import runner
 
+    # `during` may signal this very process: a SIGTERM that comes after `run` has restored the
+    # handlers must land here, not end pytest (and with it CI).
+    late_signals: list[int] = []
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: late_signals.append(signum))
     with FeetechEmulator(start={2: deg_to_raw(-30), 3: deg_to_raw(40), 5: 2000, 6: 2000}) as emu:
         bench = _RigOnTheBench(tmp_path, emu)
         monkeypatch.setattr(real_rig, "open_rig", bench.open_rig)
+        running = threading.Event()
+        fired = threading.Event()
 
         def watch():
             t_end = time.monotonic() + 120
-            while len(emu.goals) < 20 and time.monotonic() < t_end:  # the loop is driving the arm
-                time.sleep(0.02)
-            during(bench)
+            while running.is_set() and len(emu.goals) < 20 and time.monotonic() < t_end:
+                time.sleep(0.02)  # until the loop drives the arm
+            if running.is_set() and len(emu.goals) >= 20:
+                fired.set()
+                during(bench)
 
+        running.set()
         watcher = threading.Thread(target=watch, daemon=True)
         watcher.start()
         try:
             code = runner.main(["--device-map", str(bench.path), "--no-server", "--episode-s", "60"])
         finally:
+            running.clear()
             bench.close()
             watcher.join(timeout=5)
+            signal.signal(signal.SIGTERM, previous)
+        assert fired.is_set(), f"the run ended (exit {code}) before it sent 20 goals ({len(emu.goals)})"
+        assert not late_signals, "the signal came after the run had ended"
         torque = [emu.torque(i) for i in range(1, 7)]
         # on the wire, after the end: nothing more was sent once torque went off
         last_off = max(t for t, _, value in emu.torque_log if value == 0)
@@ -181,9 +194,10 @@ def test_sigterm_ends_the_run_with_torque_off_on_the_wire(tmp_path, monkeypatch,
     code, torque, late = _run_on_the_bench(
         tmp_path, monkeypatch, lambda bench: os.kill(os.getpid(), signal.SIGTERM)
     )
-    assert code == 128 + signal.SIGTERM
+    out, err = capsys.readouterr()
+    assert code == 128 + signal.SIGTERM, err
     assert torque == [0] * 6 and late == []
-    assert "episodes" in capsys.readouterr().out  # the summary was still written
+    assert "episodes" in out  # the summary was still written
 
 
 def test_a_camera_that_stops_ends_the_run_with_one_line_and_torque_off(tmp_path, monkeypatch, capsys):

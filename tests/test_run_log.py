@@ -2,6 +2,8 @@
 
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -60,3 +62,28 @@ def test_a_log_dir_that_is_a_file_is_a_warning_and_the_run_goes_on(tmp_path, cap
     err = capsys.readouterr().err
     assert code == 0
     assert "warning: cannot create the log folder" in err and "Traceback" not in err
+
+
+def test_a_run_killed_between_write_and_rename_is_cleared_by_the_next_run(tmp_path, spawn):
+    """SIGKILL after a log's bytes are on disk and before its rename: the next run in the same root
+    completes the whole log and removes a partial one."""
+    child_code = (
+        "import os, sys, time\n"
+        "from pathlib import Path\n"
+        "from edge_runtime.run_log import RunLog\n"
+        "log = RunLog(Path(sys.argv[1]))\n"
+        "log.write_episode(0, {'episode': 0})\n"
+        "os.replace = lambda *a: (print('written', flush=True), time.sleep(600))\n"
+        "log.write_episode(1, {'episode': 1})\n"
+    )
+    child = spawn([sys.executable, "-c", child_code, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    assert child.stdout.readline().strip() == "written"
+    child.kill()
+    child.wait(timeout=30)
+    (killed_run,) = tmp_path.iterdir()
+    assert [p.name for p in killed_run.glob(".*.tmp")] == [f".episode_0001.json.{child.pid}.tmp"]
+    (killed_run / f".episode_0002.json.{child.pid}.tmp").write_text('{"episode": 2, "ste')  # cut short
+    log = RunLog(tmp_path)
+    assert sorted(p.name for p in killed_run.iterdir()) == ["episode_0000.json", "episode_0001.json"]
+    assert json.loads((killed_run / "episode_0001.json").read_text()) == {"episode": 1}
+    assert log.recover_killed_writes() == (0, 0)  # nothing left for the run after

@@ -97,7 +97,8 @@ def test_policy_nan_and_exception_lead_to_hold_and_event():
     loop.run(60)
     loop.close()
     kinds = [(e.kind, e.workload) for e in tel.events]
-    assert ("fault", "policy") in kinds
+    assert kinds.count(("fault", "policy")) == 2
+    assert tel.counters["policy_errors"] == 1  # the crash; the NaN chunk was an answer
     assert tel.counters["holds"] > 0 and tel.counters["steps"] == 60
     assert np.all(np.isfinite(loop.last_safe))
 

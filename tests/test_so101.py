@@ -104,6 +104,27 @@ def test_connect_reads_in_degrees_and_the_first_command_starts_from_the_measured
     assert all(emu.torque(i) == 0 for i in range(1, 7))  # torque off on disconnect
 
 
+def test_a_signal_inside_a_bus_transaction_still_turns_torque_off(rig):
+    """Ctrl-C or SIGTERM lands while the loop waits for a servo's answer: the SDK's port stays
+    marked busy, and torque-off must still reach every servo."""
+    emu, cfg = rig
+    arm = SO101Arm(cfg)
+    arm.connect()
+    port = arm.bus.port_handler
+    read = port.readPort
+
+    def interrupted(length):
+        port.readPort = read
+        raise KeyboardInterrupt
+
+    port.readPort = interrupted
+    with pytest.raises(KeyboardInterrupt):
+        arm.get_observation()
+    assert port.is_using  # what the cut transaction left behind
+    arm.disconnect()
+    assert _eventually(lambda: [emu.torque(i) for i in range(1, 7)] == [0] * 6)
+
+
 def test_an_arm_moved_by_hand_does_not_jump_back_when_torque_comes_on(rig):
     emu, cfg = rig
     with SO101Arm(cfg):

@@ -205,6 +205,7 @@ class SO101Arm(Arm):
         over all six, then retries for those that did not confirm."""
         if self.bus is None:
             return
+        self._abandon_transaction()
         failed: dict[str, Exception] = {}
         for retries, motors in ((0, MOTOR_NAMES), (TORQUE_OFF_RETRIES, None)):
             for motor in motors if motors is not None else tuple(failed):
@@ -215,6 +216,18 @@ class SO101Arm(Arm):
                     failed[motor] = exc
         for motor, exc in failed.items():
             log.warning("torque off failed on %s: %s", motor, exc)
+
+    def _abandon_transaction(self) -> None:
+        """A transaction cut short (Ctrl-C or SIGTERM between a packet and its answer) leaves the
+        SDK's port marked busy, and every later write answers "Port is in use": torque would stay on.
+        The loop is the bus's only user, so at torque-off the cut transaction is given up: the busy
+        mark cleared, a half-received answer dropped (as lerobot does on disconnect)."""
+        port = self.bus.port_handler
+        port.is_using = False
+        try:
+            port.ser.reset_input_buffer()
+        except (AttributeError, OSError) as exc:
+            log.warning("clearing %s before torque off: %s", self.config.port, exc)
 
     def _trip(self, why: str) -> None:
         self.faulted = why
