@@ -55,8 +55,13 @@ PATTERN_HELP = {
     "device": "device must be CPU, GPU, GPU.<n>, NPU or AUTO",
     "fallback": "device must be CPU, GPU, GPU.<n>, NPU or AUTO",
     "token_env": "must be the name of an environment variable",
+    "host": "must be a host name or an IP address",
 }
-Text = Annotated[str, Field(min_length=1, max_length=4096)]
+TEXT_HELP = "must not hold control characters (a NUL, an escape, a carriage return)"
+# Free text and paths: no control characters but tab and newline (a NUL would reach the OS as a
+# path or an address and fail far from here).
+Text = Annotated[str, Field(min_length=1, max_length=4096, pattern=r"^[^\x00-\x08\x0b-\x1f\x7f]*$")]
+Host = Annotated[str, Field(min_length=1, max_length=253, pattern=r"^[A-Za-z0-9._:\[\]%-]+$")]
 
 
 class DeviceMapError(ValueError):
@@ -94,7 +99,7 @@ class CameraSection(_Section):
 
 
 class ServerSection(_Section):
-    host: Text = "127.0.0.1"
+    host: Host = "127.0.0.1"
     port: Annotated[int, Field(ge=0, le=65535)] = 8000
     token_env: Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]{0,127}$")] | None = None
     max_streams: Annotated[int, Field(ge=1, le=1000)] = 8
@@ -224,6 +229,22 @@ CADENCES = {
     "flow": ("step", "stride"),
 }
 PATH_OPTIONS = {"model_dir": "model directory", "export": "export directory", "cache_dir": None}
+# What a directory must hold to be the export it is named as (an export written by
+# `edge-runtime export`, or an OpenVINO IR for the namer's VLM); "*.xml": any IR file.
+EXPORT_FILES = {
+    ("detector", "model_dir"): ("manifest.json", "detector.xml"),
+    ("namer", "model_dir"): ("*.xml",),
+    ("policy", "export"): ("manifest.json",),
+}
+
+
+def _missing_export_files(workload: str, option: str, directory: Path) -> list[str]:
+    missing = []
+    for name in EXPORT_FILES.get((workload, option), ()):
+        found = next(directory.glob(name), None) is not None if "*" in name else (directory / name).is_file()
+        if not found:
+            missing.append(name)
+    return missing
 
 
 class WorkloadSection(_Section):
@@ -315,7 +336,7 @@ def _section(path: Path, model: type[_Section], key: str, raw):
             _fail(path, loc, err["input"], f"unknown key; known: {known}")
         if err["type"] == "string_pattern_mismatch":
             field_name = next(str(p) for p in err["loc"] if isinstance(p, str))
-            _fail(path, loc, err["input"], PATTERN_HELP.get(field_name, err["msg"]))
+            _fail(path, loc, err["input"], PATTERN_HELP.get(field_name, TEXT_HELP))
         _fail(path, loc, err["input"], err["msg"])
 
 
@@ -347,8 +368,20 @@ def _workload(path: Path, name: str, raw, check_models: bool) -> WorkloadSpec:
         value = getattr(opts, opt, None)
         if value is not None:
             opts = opts.model_copy(update={opt: _resolve(path, value)})
-            if check_models and what is not None and not Path(getattr(opts, opt)).is_dir():
-                _fail(path, f"{key}.options.{opt}", getattr(opts, opt), f"no such {what}")
+            if check_models and what is not None:
+                directory = Path(getattr(opts, opt))
+                if not directory.is_dir():
+                    _fail(path, f"{key}.options.{opt}", getattr(opts, opt), f"no such {what}")
+                missing = _missing_export_files(name, opt, directory)
+                if missing:
+                    real = directory.resolve()
+                    via = f" (a link to {real})" if real != directory else ""
+                    _fail(
+                        path,
+                        f"{key}.options.{opt}",
+                        getattr(opts, opt),
+                        f"not a {name} export{via}: no {', '.join(missing)} in it",
+                    )
     cadence = _cadence(path, f"{key}.cadence", spec.cadence)
     if cadence.kind not in CADENCES[name]:
         allowed = " or ".join("'stride N'" if c == "stride" else c for c in CADENCES[name])

@@ -649,6 +649,7 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         halt=run.halt_switch,
     )
     run.attach_loop(loop)
+    read_faults = rig.arm.read_faults
     try:
         loop.run(steps)
     finally:
@@ -657,6 +658,10 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         except ArmFault:
             pass
         loop.close()
+        held = rig.arm.read_faults - read_faults
+        if held:
+            tel.count("arm_read_faults", held)
+            tel.event("fault", "arm", f"{held} reads failed or were implausible; the arm held at each")
     tel.count("episodes")
     return {"episode": index, "steps": loop.steps_done, "hazard": phrase}
 

@@ -110,7 +110,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     try:
-        dmap = load_device_map(args.device_map)
+        dmap = load_device_map(args.device_map, check_models=False)
+        if not is_real_rig(dmap):
+            dmap = load_device_map(args.device_map)  # a simulated run refuses a missing export here
+        # on the real rig a missing export is one of the parts `open_rig` lists, all at once
     except DeviceMapError as exc:
         print(f"edge-runtime run: {exc}", file=sys.stderr)
         return 2

@@ -3,7 +3,8 @@
 `yaml.safe_load` alone will recurse until Python's stack runs out on deep nesting, expand an
 anchor bomb into billions of elements for whoever walks the result, and accept keys of any type.
 Here each of those is a `YamlInputError` naming the file and what is wrong (and where: the byte
-offset of a bad byte, the key path of a bad key), found before anything walks the document.
+offset of a bad byte, the key path of a bad key), found before anything walks the document. So is
+a value of a type JSON does not have (a `!!set`, `!!binary`, an unquoted date).
 """
 
 from __future__ import annotations
@@ -30,14 +31,22 @@ _SHORT.maxlist = _SHORT.maxdict = _SHORT.maxtuple = _SHORT.maxset = 4
 _SHORT.maxlevel = 2
 
 
+MERGE_TAG = "tag:yaml.org,2002:merge"
+# What a configuration holds: JSON's types. `!!set`, `!!binary`, `!!omap` and unquoted dates build
+# sets, bytes, tuples and datetimes that no schema here means.
+PLAIN_TYPES = (str, int, float, bool, type(None), list, dict)
+
+
 class _UniqueKeyLoader(yaml.SafeLoader):
-    """safe_load, except that a key given twice in one mapping is an error, not "the last wins"."""
+    """safe_load, except that a key given twice in one mapping is an error, not "the last wins".
+    Merge keys keep YAML's meaning: `{<<: *base, cadence: reset}` overrides the merged cadence."""
 
     def construct_mapping(self, node, deep=False):
         if isinstance(node, yaml.MappingNode):
+            own = [(k, v) for k, v in node.value if k.tag != MERGE_TAG]
             self.flatten_mapping(node)
             seen = set()
-            for key_node, _ in node.value:
+            for key_node, _ in own:
                 key = self.construct_object(key_node, deep=deep)
                 try:
                     duplicate = key in seen
@@ -113,6 +122,12 @@ def _check_tree(path: Path, doc, max_nodes: int) -> None:
         seen += 1
         if seen > max_nodes:
             raise YamlInputError(f"{path}: more than {max_nodes} elements once aliases are expanded")
+        if not isinstance(node, PLAIN_TYPES):
+            at = f" at {where}" if where else ""
+            raise YamlInputError(
+                f"{path}: a {type(node).__name__}{at} ({short(node)}); a configuration holds strings, "
+                "numbers, booleans, lists and mappings (quote a date, write a set as a list)"
+            )
         if isinstance(node, dict):
             for key, value in node.items():
                 if not isinstance(key, str):

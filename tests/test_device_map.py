@@ -80,11 +80,11 @@ def test_real_rig_keys_are_validated(tmp_path):
     text = _rig_map(tmp_path)
     path = tmp_path / "rig.yaml"
     path.write_text(text)
-    rig = load_device_map(path)
+    rig = load_device_map(path, check_models=False)  # the exports are listed by `run`
     assert rig.arm.max_step_deg == 4.0 and rig.camera.wrist == "/dev/video4"
     path.write_text(text.replace("max_step_deg: 4.0", "max_step_deg: -1"))
     with pytest.raises(DeviceMapError, match=r"arm.max_step_deg: -1: Input should be greater than 0"):
-        load_device_map(path)
+        load_device_map(path, check_models=False)
 
 
 def test_inference_options_become_openvino_properties(tmp_path):
@@ -146,3 +146,18 @@ def _write(tmp_path, text: str):
     path = tmp_path / "map.yaml"
     path.write_text(text)
     return path
+
+
+def test_a_merge_key_with_an_override_keeps_yamls_meaning(tmp_path):
+    """`{<<: *base, key: value}`: the key given here wins over the merged one (it is not "given twice")."""
+    text = SIM.replace(
+        "  barrier:  {device: CPU, cadence: step}", "  barrier:  &base {device: CPU, cadence: step}"
+    )
+    text = text.replace(
+        "  flow:     {device: CPU, cadence: stride 5, options: {threads: 1}}",
+        "  flow:     {<<: *base, cadence: stride 3, options: {threads: 1}}",
+    )
+    path = tmp_path / "merged.yaml"
+    path.write_text(text)
+    flow = load_device_map(path).workloads["flow"]
+    assert flow.device == "CPU" and flow.cadence.kind == "stride" and flow.cadence.stride == 3

@@ -177,6 +177,65 @@ CORPUS: dict[str, tuple[bytes | str, str]] = {
         edit("uncertainty: {}", "uncertainty: {max_speed: -1}"),
         "uncertainty.max_speed: -1",
     ),
+    "guards: !!set": (
+        edit("guards: [gripper,", "guards: !!set {gripper: null}\n  x: [gripper,"),
+        "a set at shield.guards",
+    ),
+    "40,000 guards": (
+        edit(
+            "guards: [gripper, wrist, forearm_distal, forearm_mid, forearm_proximal, upper_arm]",
+            "guards: [" + ", ".join(["gripper"] * 40_000) + "]",
+        ),
+        "shield.guards",
+    ),
+    "an unquoted date": (
+        edit("command_limit: 3.0", "command_limit: 2026-12-18"),
+        "a date at shield.command_limit",
+    ),
+    "token_env: !!binary": (
+        edit("token_env: EDGE_RUNTIME_TOKEN", "token_env: !!binary aGk="),
+        "a bytes at server.token_env",
+    ),
+    "merge key twice with an override": (
+        edit(
+            "  barrier:  {device: CPU, cadence: step}",
+            "  barrier:  {<<: {device: CPU}, cadence: step, cadence: step}",
+        ),
+        "key 'cadence' given twice",
+    ),
+    "detector model_dir: /": (
+        edit("{device: CPU, cadence: reset}", "{device: CPU, cadence: reset, options: {model_dir: /}}"),
+        "not a detector export: no manifest.json, detector.xml",
+    ),
+    "pi05 export: a folder without one": (
+        edit("kind: scripted, chunk: 10", "kind: pi05, export: /usr, task: pick"),
+        "not a policy export: no manifest.json",
+    ),
+    "so101 command_limit: fast": (
+        edit("backend: sim\ncamera", "backend: so101\ncamera").replace(
+            "command_limit: 3.0", "command_limit: fast"
+        ),
+        "shield.command_limit: 'fast'",
+    ),
+    "so101 command_limit: true": (
+        edit("backend: sim\ncamera", "backend: so101\ncamera").replace(
+            "command_limit: 3.0", "command_limit: true"
+        ),
+        "shield.command_limit: True",
+    ),
+    "so101 command_limit: [1, 2]": (
+        edit("backend: sim\ncamera", "backend: so101\ncamera").replace(
+            "command_limit: 3.0", "command_limit: [1, 2]"
+        ),
+        "shield.command_limit: [1, 2]",
+    ),
+    "phrase with an escape": (
+        edit(
+            "  namer:    {device: CPU, cadence: reset}",
+            '  namer:    {device: CPU, cadence: reset, options: {phrase: "box\\x1b[2J"}}',
+        ),
+        "workloads.namer.options.phrase",
+    ),
     # -- server
     "port: true": (edit("port: 8000", "port: true"), "server.port: True"),
     "port: eighty": (edit("port: 8000", "port: eighty"), "server.port: 'eighty'"),
@@ -186,6 +245,11 @@ CORPUS: dict[str, tuple[bytes | str, str]] = {
     "max_streams: 0": (edit("port: 8000", "port: 8000\n  max_streams: 0"), "server.max_streams: 0"),
     "docs: 1": (edit("port: 8000", "port: 8000\n  docs: 1"), "server.docs: 1"),
     "host: 5": (edit("host: 127.0.0.1", "host: 5"), "server.host: 5"),
+    "host with a NUL": (
+        edit("host: 127.0.0.1", 'host: "127.0.0.1\\0"'),
+        "server.host: '127.0.0.1\\x00': must be a host",
+    ),
+    "host with a space": (edit("host: 127.0.0.1", "host: 127.0.0.1 evil"), "server.host"),
 }
 
 
@@ -204,4 +268,4 @@ def test_every_malformed_map_is_one_line_and_exit_2(tmp_path, capsys, name):
 
 
 def test_the_corpus_is_large():
-    assert len(CORPUS) >= 82
+    assert len(CORPUS) >= 102

@@ -31,30 +31,44 @@ def test_run_two_episodes_no_realtime(tmp_path, capsys):
 
 def test_real_rig_map_without_hardware_exits_2_naming_every_missing_part(tmp_path, capsys):
     shipped = Path("device_maps/so101-d455.yaml")
-    assert main(["run", "--device-map", str(shipped), "--no-server"]) == 2  # no exports: refused at load
-    err = capsys.readouterr().err.strip().splitlines()
-    assert (
-        len(err) == 1 and "workloads.policy.options.export" in err[0] and "no such export directory" in err[0]
-    )
     text = shipped.read_text()
-    for rel in ("exports/pi05-deployed", "exports/grounding-dino"):  # empty: not a usable export
-        (tmp_path / rel).mkdir(parents=True)
+    (tmp_path / "exports/grounding-dino").mkdir(parents=True)  # a folder, empty: not an export
+    for rel in ("exports/pi05-deployed", "exports/grounding-dino"):
         text = text.replace(rel, str(tmp_path / rel))
     (tmp_path / "device_maps").mkdir()
     rig_map = tmp_path / "device_maps" / "so101-d455.yaml"
     rig_map.write_text(text)
-    assert main(["run", "--device-map", str(rig_map), "--no-server"]) == 2
-    captured = capsys.readouterr()
-    err = captured.err.strip().splitlines()
-    assert "Traceback" not in captured.err
-    header, parts = err[0], err[1:]  # a short list: one missing part per line
-    assert header.endswith(f"the real rig cannot start; {len(parts)} part(s) missing:")
-    assert all(p.startswith("  - ") and len(p) <= 305 for p in parts)
-    line = "\n".join(parts)
-    assert "arm:" in line and "/dev/ttyACM0" in line and "my_so101_follower.json" in line
-    assert "camera:" in line and "serial 000000000000" in line
-    assert "d455_extrinsics.yaml" in line and "/dev/video4" in line
-    assert "detector:" in line and "pi0.5 policy:" in line
+    for dmap in (shipped, rig_map):  # no exports at all; an empty export folder
+        assert main(["run", "--device-map", str(dmap), "--no-server"]) == 2
+        captured = capsys.readouterr()
+        err = captured.err.strip().splitlines()
+        assert "Traceback" not in captured.err
+        header, parts = err[0], err[1:]  # a short list: one missing part per line
+        assert header.endswith(f"the real rig cannot start; {len(parts)} part(s) missing:"), err
+        assert all(p.startswith("  - ") and len(p) <= 305 for p in parts)
+        line = "\n".join(parts)
+        assert "arm:" in line and "/dev/ttyACM0" in line and "my_so101_follower.json" in line
+        assert "camera:" in line and "serial 000000000000" in line
+        assert "d455_extrinsics.yaml" in line and "/dev/video4" in line
+        assert "detector:" in line and "detector.xml" in line
+        assert "pi0.5 policy:" in line and "pi05-deployed" in line
+
+
+def test_a_simulated_run_refuses_a_folder_that_holds_no_export(tmp_path, capsys):
+    """`model_dir: /` or a link to /etc is a directory, but no export: one line at load."""
+    (tmp_path / "etc_link").symlink_to("/etc")
+    sim = Path("device_maps/sim.yaml").read_text()
+    for model_dir, said in (("/", "detector.xml in it"), (tmp_path / "etc_link", "a link to /etc")):
+        bad = tmp_path / "bad.yaml"
+        bad.write_text(
+            sim.replace(
+                "detector: {device: CPU, cadence: reset}",
+                f"detector: {{device: CPU, cadence: reset, options: {{model_dir: {model_dir}}}}}",
+            )
+        )
+        assert main(["run", "--device-map", str(bad), "--no-server", "--episodes", "1"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "workloads.detector.options.model_dir" in err[0] and said in err[0], err
 
 
 def test_run_and_evaluate_write_rerun_recordings_that_read_back(tmp_path, capsys, spawn):

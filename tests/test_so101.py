@@ -188,6 +188,46 @@ def test_a_silent_servo_leads_to_a_hold_then_torque_off(rig, fault):
     arm.disconnect()
 
 
+def test_random_positions_on_one_servo_are_refused_held_and_trip(rig):
+    """Valid packets, wrong values: the elbow's Present_Position reads back at random. No such
+    reading reaches the loop; the arm holds, and a few in a row turn torque off."""
+    emu, cfg = rig
+    arm = SO101Arm(cfg)
+    arm.connect()
+    before = arm.get_observation()
+    emu.set_fault(3, garbage_position=True)
+    seen = []
+    with pytest.raises(ArmFault, match="implausible readings, 3 in a row: elbow_flex read"):
+        for _ in range(200):
+            seen.append(arm.get_observation()["elbow_flex.pos"])
+            arm.send_action({k: before[k] for k in ARM_KEYS})
+    assert arm.readings.refused >= 3
+    # what the loop was given never moved faster than a servo can (the elbow stands still here)
+    assert np.max(np.abs(np.array(seen) - before["elbow_flex.pos"])) <= cfg.reading_slack_deg
+    emu.clear_faults()
+    assert _eventually(lambda: [emu.torque(i) for i in range(1, 7)] == [0] * 6)
+    arm.disconnect()
+
+
+def test_a_noisy_bus_trips_even_while_some_reads_get_through(rig):
+    """A share of the replies is random bytes: each failed read resets nothing, and the good
+    ones in between keep the watchdog from ever timing out; the bus's failure rate trips."""
+    emu, cfg = rig
+    arm = SO101Arm(cfg)
+    arm.connect()
+    for i in range(1, 7):
+        emu.set_fault(i, noise=0.1)  # about half the six-servo reads fail
+    good = 0
+    with pytest.raises(ArmFault, match=r"bus unreliable: \d+ of the last 50 reads"):
+        for _ in range(400):
+            arm.get_observation()
+            good += not arm.watchdog.holding
+    assert good > 0  # the watchdog alone would have seen answers
+    emu.clear_faults()
+    assert _eventually(lambda: [emu.torque(i) for i in range(1, 7)] == [0] * 6)
+    arm.disconnect()
+
+
 def test_a_short_dropout_recovers_without_tripping(rig):
     emu, cfg = rig
     with SO101Arm(cfg) as arm:

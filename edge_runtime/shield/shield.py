@@ -5,13 +5,14 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Strict
+from pydantic import Field, Strict
 
 from ..configuration import bounded, dataclass_from_dict
 from .barrier import max_separation, separation_barriers
@@ -29,6 +30,7 @@ MAX_JOINT_RAD = 100.0
 MAX_COMMAND = 1e6  # rad/s or m/s
 MAX_HAZARD_SPEED = 100.0  # m/s
 MAX_HAZARD_MARGIN = 10.0  # m
+MAX_GUARDS = 64  # an arm's links, with room; each guard is one row per hazard
 
 
 _Rate = bounded(0, 1000, open_lo=True)
@@ -51,7 +53,7 @@ class ShieldConfig:
     hazard_velocity: Annotated[bool, Strict()] = False
     solver: Literal["daqp", "osqp"] = "daqp"
     command_space: Literal["joint-velocity", "ee-twist"] = "joint-velocity"
-    guards: tuple[str, ...] = SO101_DEFAULT_GUARDS
+    guards: Annotated[tuple[str, ...], Field(max_length=MAX_GUARDS)] = SO101_DEFAULT_GUARDS
     pinv_damping: bounded(0, 1) = 1e-3
     # "compiled": the step in one numba pass (step_kernel), joint-velocity command space only;
     # "numpy": the reference path it is tested against (and what ee-twist always runs).
@@ -88,7 +90,9 @@ class ShieldConfig:
                 f"(alpha <= {1.0 / self.dt:g} at this rate)"
             )
         object.__setattr__(self, "guards", tuple(self.guards))
-        repeated = sorted({g for g in self.guards if self.guards.count(g) > 1})
+        if len(self.guards) > MAX_GUARDS:
+            raise ValueError(f"shield.guards names {len(self.guards)} guards; at most {MAX_GUARDS}")
+        repeated = sorted(g for g, n in Counter(self.guards).items() if n > 1)
         if repeated:  # the same guard twice is the same row twice, not more protection
             raise ValueError(f"shield.guards names {', '.join(repeated)} more than once: {list(self.guards)}")
 

@@ -16,6 +16,10 @@ Around the bus sits our own safety layer (`safety.py`), whatever the policy and 
   goes off on every servo that answers and `ArmFault` is raised;
 - every `status_every` reads the servos' Status registers are read; an error bit (voltage, sensor,
   temperature, current, overload) turns torque off and raises `ArmFault`;
+- a reading no servo could have reached since the last good one (`max_speed_deg_s` times the time
+  between them, plus `reading_slack_deg`) is refused and held like a failed read; `implausible_trip`
+  of them in a row trip. So does a bus on which more than `bus_max_failed` of the last
+  `bus_window` reads failed or were refused, even while some get through;
 - torque goes off on disconnect, also when the context manager exits on an exception.
 """
 
@@ -24,6 +28,8 @@ from __future__ import annotations
 import json
 import logging
 import os
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,7 +38,7 @@ import numpy as np
 from hardware.arm import ARM_KEYS, GRIPPER_KEY, Arm
 from hardware.descriptions import SO101_ARM_JOINTS, SO101_GRIPPER_JOINT, so101_mjcf
 
-from .safety import ArmFault, CommandGuard, CommWatchdog
+from .safety import ArmFault, BusHealth, CommandGuard, CommWatchdog, ReadingCheck
 
 log = logging.getLogger(__name__)
 MOTOR_NAMES = (*SO101_ARM_JOINTS, SO101_GRIPPER_JOINT)
@@ -55,6 +61,12 @@ class SO101Config:
     io_timeout_ms: int = 20
     hold_s: float = 0.25
     status_every: int = 10
+    # The STS3215 turns about 270 deg/s unloaded at 12 V; faster than this is no motion but a bad value.
+    max_speed_deg_s: float = 400.0
+    reading_slack_deg: float = 5.0
+    implausible_trip: int = 3
+    bus_window: int = 50
+    bus_max_failed: float = 0.3
 
 
 def lerobot_calibration_dir() -> Path:
@@ -109,13 +121,23 @@ class SO101Arm(Arm):
 
     name = "so101"
 
-    def __init__(self, config: SO101Config, limits_deg: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+    def __init__(
+        self,
+        config: SO101Config,
+        limits_deg: tuple[np.ndarray, np.ndarray] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.config = config
+        self.clock = clock
         lo, hi = limits_deg if limits_deg is not None else model_limits_deg(config.limit_margin_deg)
         lo, hi = np.append(lo, 0.0), np.append(hi, 100.0)
         step = np.append(np.full(len(SO101_ARM_JOINTS), config.max_step_deg), config.gripper_max_step)
         self.guard = CommandGuard(list(MOTOR_NAMES), lo, hi, step)
-        self.watchdog = CommWatchdog(config.hold_s)
+        self.watchdog = CommWatchdog(config.hold_s, clock)
+        self.readings = ReadingCheck(
+            list(SO101_ARM_JOINTS), config.max_speed_deg_s, config.reading_slack_deg, config.implausible_trip
+        )
+        self.bus_health = BusHealth(config.bus_window, config.bus_max_failed)
         self.bus = None
         self._last_obs: dict[str, float] | None = None
         self._reads = 0
@@ -125,6 +147,11 @@ class SO101Arm(Arm):
     @property
     def calibration_path(self) -> Path:
         return (self.config.calibration_dir or lerobot_calibration_dir()) / f"{self.config.id}.json"
+
+    @property
+    def read_faults(self) -> int:
+        """Reads so far that failed or were refused as implausible (each one held the arm)."""
+        return self.bus_health.failed_total
 
     @property
     def is_connected(self) -> bool:
@@ -194,7 +221,12 @@ class SO101Arm(Arm):
             self._torque_off()
             raise ArmUnavailable(f"SO-101 on {self.config.port}: setup failed: {exc}") from None
         self._last_obs = self._as_obs(present)
+        self.readings.start(self._arm_deg(present), self.clock())
         self.watchdog.ok()
+
+    @staticmethod
+    def _arm_deg(values: dict[str, float]) -> np.ndarray:
+        return np.array([values[m] for m in SO101_ARM_JOINTS], float)
 
     @staticmethod
     def _as_obs(values: dict[str, float]) -> dict[str, float]:
@@ -256,11 +288,26 @@ class SO101Arm(Arm):
             if self.config.status_every and self._reads % self.config.status_every == 0:
                 self._check_status()
         except (ConnectionError, OSError) as exc:
-            if self.watchdog.failed(str(exc).strip()):
-                self._trip(f"no answer for {self.config.hold_s:.2f} s ({self.watchdog.last_error})")
-            return dict(self._last_obs)  # stale: the arm holds meanwhile
+            return self._failed_read(str(exc).strip())
+        why = self.readings.check(self._arm_deg(present), self.clock())
+        if why is not None:
+            if self.readings.tripped:
+                self._trip(f"implausible readings, {self.readings.in_a_row} in a row: {why}")
+            return self._failed_read(f"implausible reading: {why}")
+        self.bus_health.record(True)
         self.watchdog.ok()
         self._last_obs = self._as_obs(present)
+        return dict(self._last_obs)
+
+    def _failed_read(self, why: str) -> dict[str, float]:
+        """The last good observation, and the arm holds (no new goal goes out) meanwhile."""
+        if self.bus_health.record(False):
+            self._trip(
+                f"bus unreliable: {self.bus_health.failed()} of the last {self.bus_health.window} reads "
+                f"failed or were refused (last: {why})"
+            )
+        if self.watchdog.failed(why):
+            self._trip(f"no answer for {self.config.hold_s:.2f} s ({self.watchdog.last_error})")
         return dict(self._last_obs)
 
     def _check_status(self) -> None:

@@ -12,7 +12,9 @@ Protocol 0 (half duplex, little-endian words):
   PING 0x01, READ 0x02 [addr, n], WRITE 0x03 [addr, data..], SYNC_READ 0x82 [addr, n, ids..],
   SYNC_WRITE 0x83 [addr, n, (id, data..)..]; id 0xFE broadcasts (ping answers from every servo).
 
-Faults are injected per servo: no reply, a corrupted checksum, an error status, a slow reply.
+Faults are injected per servo: no reply, a corrupted checksum, an error status, a slow reply,
+garbage positions (valid packets whose Present_Position is random) and line noise (a share of the
+replies replaced by random bytes).
 Every goal that reaches a servo is logged (`goals`), so tests check what was on the wire.
 """
 
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import os
 import pty
+import random
 import select
 import sys
 import threading
@@ -57,6 +60,8 @@ class Fault:
     bad_checksum: bool = False
     error_status: int = 0  # an error byte (e.g. ERROR_OVERLOAD) in every status packet
     delay_s: float = 0.0
+    garbage_position: bool = False  # Present_Position reads back as a random count, in a valid packet
+    noise: float = 0.0  # the share of replies replaced on the wire by as many random bytes
 
 
 @dataclass
@@ -126,6 +131,7 @@ class FeetechEmulator:
         self.goals: list[GoalRecord] = []
         self.torque_log: list[tuple[float, int, int]] = []  # (t, id, Torque_Enable value)
         self.packets = 0
+        self._rng = random.Random(0)  # faults draw from it: a run of the emulator is repeatable
         self._lock = threading.Lock()
         self._master, self._slave = pty.openpty()
         tty.setraw(self._slave)
@@ -223,7 +229,17 @@ class FeetechEmulator:
         out = bytearray(packet(servo.servo_id, f.error_status, params))
         if f.bad_checksum:
             out[-1] ^= 0xFF
+        if f.noise and self._rng.random() < f.noise:
+            out = bytearray(self._rng.randbytes(len(out)))
         os.write(self._master, bytes(out))
+
+    def _registers(self, servo: Servo, addr: int, n: int) -> bytes:
+        """What a read of `n` registers at `addr` answers (garbage positions applied)."""
+        data = bytearray(servo.regs[addr : addr + n])
+        if servo.fault.garbage_position and addr <= PRESENT_POSITION < addr + n - 1:
+            off = PRESENT_POSITION - addr
+            data[off : off + 2] = self._rng.randrange(4096).to_bytes(2, "little")
+        return bytes(data)
 
     def _write(self, servo: Servo, addr: int, data: bytes) -> None:
         t = time.monotonic()
@@ -247,7 +263,7 @@ class FeetechEmulator:
                 s = targets[0]
                 s.step()
                 addr, n = params[0], params[1]
-                self._reply(s, bytes(s.regs[addr : addr + n]))
+                self._reply(s, self._registers(s, addr, n))
             elif instr == WRITE:
                 for s in targets:
                     if s is not None:
@@ -260,7 +276,7 @@ class FeetechEmulator:
                     s = self.servos.get(i)
                     if s is not None:
                         s.step()
-                        self._reply(s, bytes(s.regs[addr : addr + n]))
+                        self._reply(s, self._registers(s, addr, n))
             elif instr == SYNC_WRITE:
                 addr, n = params[0], params[1]
                 body = params[2:]

@@ -5,19 +5,22 @@ model's joint limits and at most `max_step` from the previous goal (a longer ste
 as a whole, so its direction is kept), where the first previous goal
 is the position measured at connect (so the first command cannot jump). `CommWatchdog` decides
 what a failed read or write means: hold (the servos keep their last goal) until failures have
-lasted `hold_s`, then trip (the backend turns torque off and raises).
+lasted `hold_s`, then trip (the backend turns torque off and raises). `ReadingCheck` refuses a
+position no servo could have reached since the last good one (a valid packet with a wrong value),
+and `BusHealth` trips on a bus where too many transactions fail, even when some get through.
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
 
 from hardware.arm import ArmFault
 
-__all__ = ["ArmFault", "CommWatchdog", "CommandGuard"]
+__all__ = ["ArmFault", "BusHealth", "CommWatchdog", "CommandGuard", "ReadingCheck"]
 
 
 class CommandGuard:
@@ -86,3 +89,63 @@ class CommWatchdog:
         if self.failing_since is None:
             self.failing_since = now
         return now - self.failing_since >= self.hold_s
+
+
+class ReadingCheck:
+    """Is a position reading physically possible? A servo moves at most `max_speed` (units/s), so
+    between two readings `dt` apart a joint can have moved `max_speed * dt + slack`; the slack
+    covers the encoder's resolution, backlash and when within a transaction each servo sampled.
+    The reference is the last reading that passed, so a loaded host (a longer `dt`) only widens
+    the bound. A reading past it is refused, not averaged in."""
+
+    def __init__(self, names: list[str], max_speed: float, slack: float, trip_after: int) -> None:
+        self.names, self.max_speed, self.slack, self.trip_after = list(names), max_speed, slack, trip_after
+        self.last: np.ndarray | None = None
+        self.last_t = 0.0
+        self.refused = 0
+        self.in_a_row = 0
+
+    def start(self, reading: np.ndarray, t: float) -> None:
+        self.last, self.last_t, self.in_a_row = np.asarray(reading, float).copy(), t, 0
+
+    def check(self, reading: np.ndarray, t: float) -> str | None:
+        """None when `reading` is possible (it becomes the reference); else why not."""
+        if self.last is None:
+            self.start(reading, t)
+            return None
+        bound = self.max_speed * max(t - self.last_t, 0.0) + self.slack
+        jump = np.abs(np.asarray(reading, float) - self.last)
+        worst = int(np.argmax(jump))
+        if not np.isfinite(jump[worst]) or jump[worst] > bound:
+            self.refused += 1
+            self.in_a_row += 1
+            return (
+                f"{self.names[worst]} read {jump[worst]:.1f} deg from its last reading "
+                f"{(t - self.last_t) * 1e3:.0f} ms earlier (at most {bound:.1f} deg is possible)"
+            )
+        self.last[:] = reading
+        self.last_t, self.in_a_row = t, 0
+        return None
+
+    @property
+    def tripped(self) -> bool:
+        return self.in_a_row >= self.trip_after
+
+
+class BusHealth:
+    """The share of failed transactions among the last `window`: a bus that drops or garbles a
+    third of its packets is broken even while the watchdog keeps seeing an answer now and then."""
+
+    def __init__(self, window: int, max_failed: float) -> None:
+        self.window, self.max_failed = window, max_failed
+        self._outcomes: deque[bool] = deque(maxlen=window)
+        self.failed_total = 0
+
+    def record(self, ok: bool) -> bool:
+        """Record one transaction; True when the window is full and too many of it failed."""
+        self._outcomes.append(ok)
+        self.failed_total += not ok
+        return len(self._outcomes) == self.window and self.failed() > self.max_failed * self.window
+
+    def failed(self) -> int:
+        return len(self._outcomes) - sum(self._outcomes)
