@@ -103,6 +103,8 @@ class ServerSection(_Section):
     port: Annotated[int, Field(ge=0, le=65535)] = 8000
     token_env: Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]{0,127}$")] | None = None
     max_streams: Annotated[int, Field(ge=1, le=1000)] = 8
+    max_connections: Annotated[int, Field(ge=16, le=10_000, strict=True)] = 256
+    head_timeout_s: Annotated[float, Field(gt=0, le=300, allow_inf_nan=False)] = 10.0
     docs: bool = False
 
 

@@ -171,7 +171,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         host = args.host or dmap.server.host
         port = dmap.server.port if args.port is None else args.port
-        server = StatusServer(app, host, port)
+        server = StatusServer(app, host, port, dmap.server.max_connections, dmap.server.head_timeout_s)
+        if server.note:
+            print(f"edge-runtime run: status server: {server.note}", file=sys.stderr)
         try:
             server.start()
         except OSError as exc:

@@ -180,3 +180,65 @@ def test_a_stop_sent_while_the_next_episode_resets_is_not_lost(monkeypatch):
     summary = run.run_episode(0)
     c = run.tel.counters
     assert c["holds"] == c["steps"] == summary["steps"] > 0 and not summary["success"]
+
+
+def test_a_run_under_a_1024_file_limit_survives_1100_half_sent_requests(tmp_path, spawn):
+    """1100 clients each send half a request head and wait. The run holds at most its connection
+    cap of them (it closes the longest idle to let a new one in), so the stop is answered, the next
+    episode still opens its files, and the run ends as usual."""
+    import resource
+    import socket
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if hard != resource.RLIM_INFINITY and hard < 1400:
+        pytest.skip(f"this process may open at most {hard} files; the test holds 1100 sockets")
+    resource.setrlimit(resource.RLIMIT_NOFILE, (max(soft, min(4096, hard)), hard))
+
+    def limit_1024() -> None:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (1024, 1024))
+
+    env = {**os.environ, "EDGE_RUNTIME_TOKEN": "t0k"}
+    cmd = [sys.executable, "-m", "edge_runtime.cli", "run", "--episodes", "2", "--port", "0"]
+    proc = spawn(
+        [*cmd, "--log-dir", str(tmp_path), "--serve-after", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        preexec_fn=limit_1024,
+    )
+    url = None
+    t0 = time.time()
+    while url is None and time.time() - t0 < 120:
+        line = proc.stdout.readline()
+        if line.startswith("status: "):
+            url = line.split()[1]
+    assert url, "the status server must come up"
+    port = int(url.rstrip("/").rsplit(":", 1)[1])
+    idle = []
+    try:
+        for _ in range(1100):
+            sock = socket.create_connection(("127.0.0.1", port), timeout=30)
+            sock.sendall(b"GET /status HTTP/1.1\r\nHost: x\r\n")  # and nothing more
+            idle.append(sock)
+
+        def control(action: str) -> tuple[bytes, float]:
+            t = time.monotonic()
+            req = urllib.request.Request(
+                url + f"control/{action}", method="POST", headers={"Authorization": "Bearer t0k"}
+            )
+            with urllib.request.urlopen(req, timeout=30) as answer:
+                return answer.read(), time.monotonic() - t
+
+        body, stop_s = control("stop")
+        assert json.loads(body)["ok"] and stop_s < 5.0, f"the stop took {stop_s:.2f} s"
+        status = json.loads(urllib.request.urlopen(url + "status", timeout=30).read())
+        assert status["state"] == "halted"
+        control("resume")
+        out, err = proc.communicate(timeout=300)
+    finally:
+        for sock in idle:
+            sock.close()
+    assert proc.returncode == 0, err[-2000:]
+    assert "episodes 2" in out
+    assert "Traceback" not in err and len(err.splitlines()) < 20, err[-2000:]

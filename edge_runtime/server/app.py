@@ -298,12 +298,34 @@ def create_app(
 
 
 class StatusServer:
-    """uvicorn in a daemon thread, bound to host:port (127.0.0.1 unless told otherwise)."""
+    """uvicorn in a daemon thread, bound to host:port (127.0.0.1 unless told otherwise), holding at
+    most `max_connections` connections (fewer where the open-file limit needs them for the run) and
+    closing any that sends no request head within `head_timeout_s` (`connections.py`)."""
 
-    def __init__(self, app: FastAPI, host: str = "127.0.0.1", port: int = 8000) -> None:
+    def __init__(
+        self,
+        app: FastAPI,
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        max_connections: int = 256,
+        head_timeout_s: float = 10.0,
+    ) -> None:
         import uvicorn
 
-        self.config = uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False)
+        from .connections import bounded_protocol, connection_cap
+
+        self.max_connections, self.note = connection_cap(max_connections)
+        self.config = uvicorn.Config(
+            app,
+            host=host,
+            port=port,
+            log_level="warning",
+            access_log=False,
+            http=bounded_protocol(self.max_connections, head_timeout_s),
+            # asyncio accepts up to `backlog` sockets before any of them is handed to the protocol
+            # (which closes the surplus): a small one bounds the descriptors a storm can take.
+            backlog=max(8, self.max_connections // 4),
+        )
         self.server = uvicorn.Server(self.config)
         self.thread = threading.Thread(target=self.server.run, name="status-server", daemon=True)
 
