@@ -116,20 +116,25 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
     assert "workloads.barrier.device" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-def test_ctrl_c_and_sigterm_stop_cleanly_with_summary(tmp_path, spawn, sig, code):
+def _start_run(spawn, log_dir, *args: str, **popen) -> tuple[subprocess.Popen, str]:
+    """`edge-runtime run` in a child (token t0k, any free port); returns it and its status URL."""
     env = {**os.environ, "EDGE_RUNTIME_TOKEN": "t0k"}
-    cmd = [sys.executable, "-m", "edge_runtime.cli", "run", "--episodes", "50", "--port", "0"]
-    proc = spawn(
-        [*cmd, "--log-dir", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
-    )
-    url = None
-    t0 = time.time()
-    while url is None and time.time() - t0 < 60:
+    cmd = [sys.executable, "-m", "edge_runtime.cli", "run", "--port", "0", "--log-dir", str(log_dir), *args]
+    proc = spawn(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, **popen)
+    t_end = time.time() + 120
+    while time.time() < t_end:
         line = proc.stdout.readline()
         if line.startswith("status: "):
-            url = line.split()[1]
-    assert url, "the status server must come up"
+            return proc, line.split()[1]
+        if not line and proc.poll() is not None:
+            break
+    proc.kill()  # before reading its stderr to the end
+    raise AssertionError(f"the status server did not come up: {proc.communicate(timeout=30)[1][-2000:]}")
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_ctrl_c_and_sigterm_stop_cleanly_with_summary(tmp_path, spawn, sig, code):
+    proc, url = _start_run(spawn, tmp_path, "--episodes", "50")
     deadline = time.time() + 30
     while time.time() < deadline:
         status = json.loads(urllib.request.urlopen(url + "status").read())
@@ -197,23 +202,7 @@ def test_a_run_under_a_1024_file_limit_survives_1100_half_sent_requests(tmp_path
     def limit_1024() -> None:
         resource.setrlimit(resource.RLIMIT_NOFILE, (1024, 1024))
 
-    env = {**os.environ, "EDGE_RUNTIME_TOKEN": "t0k"}
-    cmd = [sys.executable, "-m", "edge_runtime.cli", "run", "--episodes", "2", "--port", "0"]
-    proc = spawn(
-        [*cmd, "--log-dir", str(tmp_path), "--serve-after", "0"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-        preexec_fn=limit_1024,
-    )
-    url = None
-    t0 = time.time()
-    while url is None and time.time() - t0 < 120:
-        line = proc.stdout.readline()
-        if line.startswith("status: "):
-            url = line.split()[1]
-    assert url, "the status server must come up"
+    proc, url = _start_run(spawn, tmp_path, "--episodes", "2", "--serve-after", "0", preexec_fn=limit_1024)
     port = int(url.rstrip("/").rsplit(":", 1)[1])
     idle = []
     try:
