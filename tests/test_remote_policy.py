@@ -36,6 +36,36 @@ def test_an_answer_that_is_not_timed_actions_is_refused():
         load_answer(pickle.dumps([eval]))
 
 
+def test_an_answer_whose_tensors_would_expand_is_refused_before_they_exist():
+    """Allowed classes only, yet hostile: a 1-value storage viewed as 10**8 values (stride 0)
+    would allocate 800 MB when turned into numbers; the sizes are checked from the pickle."""
+    torch = pytest.importorskip("torch", reason="the answers are pickled torch tensors")
+    import psutil
+
+    from edge_runtime.policy.lerobot_async import MAX_ANSWER_BYTES
+
+    hostile = pickle.dumps([torch.zeros(1).expand(100_000_000)])
+    assert len(hostile) < 4096
+    rss = psutil.Process().memory_info().rss
+    with pytest.raises(pickle.UnpicklingError, match="100000000 values"):
+        load_answer(hostile)
+    assert psutil.Process().memory_info().rss - rss < 50e6
+    with pytest.raises(pickle.UnpicklingError, match=r"stride \(0,\)"):
+        load_answer(pickle.dumps([torch.zeros(1).expand(6)]))
+    with pytest.raises(pickle.UnpicklingError, match="10000 values"):
+        load_answer(pickle.dumps([torch.zeros(10_000)]))
+    with pytest.raises(pickle.UnpicklingError, match="shape"):
+        load_answer(pickle.dumps([torch.zeros(3, 2)]))
+    with pytest.raises(pickle.UnpicklingError, match="stride"):
+        load_answer(pickle.dumps([torch.arange(12.0)[::2]]))
+    with pytest.raises(pickle.UnpicklingError, match="not a list of at most"):
+        load_answer(pickle.dumps([torch.zeros(6)] * 1001))
+    with pytest.raises(pickle.UnpicklingError, match="bytes"):
+        load_answer(b"\x80" * (MAX_ANSWER_BYTES + 1))
+    (ok,) = load_answer(pickle.dumps([torch.arange(6.0)]))
+    assert ok.tolist() == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+
+
 def test_the_remote_map_validates_and_bad_values_name_their_key(tmp_path):
     dmap = load_device_map(DEVICE_MAPS_DIR / "sim-remote.yaml")
     opts = dmap.policy_options

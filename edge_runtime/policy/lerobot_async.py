@@ -10,7 +10,10 @@ lerobot's payloads are pickles, and unpickling runs code. So the server must be 
 side connects to loopback unless told otherwise (reach a GPU machine through an SSH tunnel or with
 TLS credentials, `tls_ca`), and it unpickles the server's answers with an allowlist: lerobot's
 `TimedAction`, torch's tensor rebuild, and tensor storage loaded with `torch.load(weights_only=True)`.
-Anything else in an answer is refused.
+Anything else in an answer is refused. So is an answer past `MAX_ANSWER_BYTES`, a tensor that is
+not a small contiguous vector (a stride-0 view of one value can claim a billion of them, and
+turning it into numbers would allocate them all), and more than `MAX_ACTIONS` actions; all of it
+is checked from the pickle's own arguments, before any tensor exists.
 
 Faults: a server that cannot be reached at start is `RemotePolicyUnavailable` (one line, exit 2);
 one lost mid-run makes calls fail fast while it reconnects with exponential backoff (the loop
@@ -60,10 +63,37 @@ class RemotePolicyOptions:
     backoff_s: tuple[float, float] = (0.25, 8.0)
 
 
+MAX_ANSWER_BYTES = 4 << 20  # a chunk of 50 six-joint actions pickles to a few tens of KB
+MAX_ACTIONS = 1000
+MAX_ACTION_VALUES = 64  # per action: lerobot's SO-101 has 6 joints
+
+
 def _safe_load_storage(data: bytes):
     import torch
 
     return torch.load(io.BytesIO(data), weights_only=True)
+
+
+def _checked_rebuild_tensor(storage, storage_offset, size, stride, *rest):
+    """torch's `_rebuild_tensor_v2`, for a contiguous vector of at most MAX_ACTION_VALUES only."""
+    import torch._utils
+
+    size, stride = tuple(size), tuple(stride)
+    if len(size) != 1 or not all(isinstance(v, int) for v in (storage_offset, *size, *stride)):
+        raise pickle.UnpicklingError(f"the policy server's answer holds a tensor of shape {size}: refused")
+    if not 0 < size[0] <= MAX_ACTION_VALUES:
+        raise pickle.UnpicklingError(
+            f"the policy server's answer holds an action of {size[0]} values "
+            f"(at most {MAX_ACTION_VALUES}): refused"
+        )
+    if stride != (1,):
+        raise pickle.UnpicklingError(
+            f"the policy server's answer holds a tensor with stride {stride} (a view that repeats "
+            "values, or skips them): refused"
+        )
+    if storage_offset < 0 or storage_offset + size[0] > len(storage):
+        raise pickle.UnpicklingError("the policy server's answer holds a tensor past its storage: refused")
+    return torch._utils._rebuild_tensor_v2(storage, storage_offset, size, stride, *rest)
 
 
 class _AnswerUnpickler(pickle.Unpickler):
@@ -75,9 +105,7 @@ class _AnswerUnpickler(pickle.Unpickler):
 
             return TimedAction
         if (module, name) == ("torch._utils", "_rebuild_tensor_v2"):
-            import torch._utils
-
-            return torch._utils._rebuild_tensor_v2
+            return _checked_rebuild_tensor
         if (module, name) == ("torch.storage", "_load_from_bytes"):
             return _safe_load_storage
         if (module, name) == ("collections", "OrderedDict"):
@@ -88,8 +116,18 @@ class _AnswerUnpickler(pickle.Unpickler):
 
 
 def load_answer(data: bytes) -> list:
-    """A `GetActions` payload, unpickled through the allowlist."""
-    return _AnswerUnpickler(io.BytesIO(data)).load()
+    """A `GetActions` payload, unpickled through the allowlist (and the size checks above)."""
+    if len(data) > MAX_ANSWER_BYTES:
+        raise pickle.UnpicklingError(
+            f"the policy server's answer is {len(data)} bytes (at most {MAX_ANSWER_BYTES}): refused"
+        )
+    answer = _AnswerUnpickler(io.BytesIO(data)).load()
+    if not isinstance(answer, list) or len(answer) > MAX_ACTIONS:
+        n = len(answer) if isinstance(answer, list) else type(answer).__name__
+        raise pickle.UnpicklingError(
+            f"the policy server's answer is {n}, not a list of at most {MAX_ACTIONS}"
+        )
+    return answer
 
 
 class LerobotAsyncClient:
@@ -130,11 +168,13 @@ class LerobotAsyncClient:
 
     def _open_channel(self):
         grpc, opts = self._grpc, self.options
+        # gRPC itself refuses a larger message before it is read into memory
+        limits = [("grpc.max_receive_message_length", MAX_ANSWER_BYTES)]
         if opts.tls_ca:
             with open(opts.tls_ca, "rb") as f:
                 creds = grpc.ssl_channel_credentials(root_certificates=f.read())
-            return grpc.secure_channel(opts.server, creds)
-        return grpc.insecure_channel(opts.server)
+            return grpc.secure_channel(opts.server, creds, options=limits)
+        return grpc.insecure_channel(opts.server, options=limits)
 
     def connect(self, timeout_s: float) -> None:
         """Handshake: the server resets, then loads the policy. Raises RemotePolicyUnavailable."""
@@ -217,7 +257,12 @@ class LerobotAsyncClient:
         if (t2 - t0) * 1e3 > opts.staleness_ms:
             age = 1e3 * (t2 - t0)
             raise StaleChunk(f"chunk {age:.0f} ms old > staleness_ms {opts.staleness_ms}: dropped")
-        actions = np.stack([np.asarray(a.get_action().numpy(), dtype=float) for a in timed])
+        vectors = [a.get_action() for a in timed]
+        if len({tuple(v.shape) for v in vectors}) != 1:
+            raise ValueError(
+                f"the server's actions differ in shape: {sorted({tuple(v.shape) for v in vectors})}"
+            )
+        actions = np.stack([np.asarray(v.numpy(), dtype=float) for v in vectors])
         return actions, (t1 - t0) * 1e3, (t2 - t1) * 1e3
 
 
