@@ -231,3 +231,39 @@ def test_a_run_under_a_1024_file_limit_survives_1100_half_sent_requests(tmp_path
     assert proc.returncode == 0, err[-2000:]
     assert "episodes 2" in out
     assert "Traceback" not in err and len(err.splitlines()) < 20, err[-2000:]
+
+
+@pytest.mark.parametrize("phase", ["mid-episode", "during a planned detour"])
+def test_a_stop_mid_episode_or_during_a_detour_holds_every_later_step(monkeypatch, phase):
+    """Key 1 stalls and plans a way around; the stop comes at step 15, or when its plan is ready
+    and the arm is about to follow it. Every step after the stop is a hold."""
+    from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
+    from edge_runtime.session import Session
+
+    run = Session(load_device_map(DEVICE_MAPS_DIR / "sim.yaml"), False, 0, None)
+    tel = run.tel
+    at: dict[str, int] = {}
+    step, event = tel.step, tel.event
+
+    def stop_now() -> None:
+        if not at:
+            run.request_halt()
+            at.update(steps=tel.counters["steps"], holds=tel.counters["holds"])
+
+    def counting_step(*a, **k):
+        step(*a, **k)
+        if phase == "mid-episode" and tel.counters["steps"] == 15:
+            stop_now()
+
+    def watching_event(kind, workload, detail):
+        event(kind, workload, detail)
+        if phase != "mid-episode" and kind == "plan" and "tuck" not in detail:
+            stop_now()
+
+    monkeypatch.setattr(tel, "step", counting_step)
+    monkeypatch.setattr(tel, "event", watching_event)
+    summary = run.run_episode(1)
+    c = tel.counters
+    assert at, f"the {phase} stop never came"
+    assert c["steps"] > at["steps"] + 10 and not summary["success"]
+    assert c["holds"] - at["holds"] >= c["steps"] - at["steps"] - 1  # the step under way may finish
