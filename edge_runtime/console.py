@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -10,6 +11,19 @@ from .telemetry import Telemetry
 
 if TYPE_CHECKING:
     from .session import Session
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Help with each option's default said once: appended where the help does not say it already
+    and the default is a value (not None, not an off switch)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        off = default is None or default is False or default is argparse.SUPPRESS
+        if "default" in text or off or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
 
 
 def status_line(tel: Telemetry, ep: int, total: int, width: int = 80) -> str:

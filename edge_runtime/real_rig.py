@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from hardware.bounded_yaml import clip
 from hardware.calibration.extrinsics import ExtrinsicsError
 from hardware.opencv_camera import ColorCameraUnavailable, OpenCVColorCamera
 from hardware.realsense.d455 import CameraUnavailable, D455Camera, D455Config
@@ -111,6 +110,6 @@ def open_rig(run) -> Rig:
             problems.append(str(exc))
     if problems:
         rig.close()
-        lines = "\n".join(f"  - {clip(p, 300)}" for p in problems)
+        lines = "\n".join(f"  - {' '.join(p.split())}" for p in problems)  # whole, one line each
         raise RigUnavailable(f"the real rig cannot start; {len(problems)} part(s) missing:\n{lines}")
     return rig

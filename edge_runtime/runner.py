@@ -1,12 +1,12 @@
 """`edge-runtime run`: the robot loop with the status server.
 
-On the simulated backends, each episode is a new scene from `scenes` (an SO-101 sweep past a
-moving hazard) under one of the six motion conditions in turn, run by the one episode driver
-(`episode.SimEpisodeDriver`) with the device map's configuration (`deployed` on the default
-map). At reset the namer names the hazard, the detector boxes it in the external camera (oracle
-boxes from the segmentation render, or Grounding DINO when the device map gives a model
-directory), the depth fit makes its ellipsoid, and the flow tracker carries it at the flow
-cadence. In real time, the simulated camera renders in its own thread, like a real camera's stream.
+On the simulated backends (the default), each episode is a new scene: an SO-101 sweep past a
+hazard that stands or moves in one of six ways, in turn, shielded as the device map says
+(`deployed` on the default map). At reset the namer names the hazard, the detector boxes it in
+the external camera (oracle boxes from the simulator's segmentation, or Grounding DINO when the
+device map names an export), the depth fit makes its ellipsoid, and the flow tracker carries it.
+In real time the simulated camera renders in a process of its own, as a real camera streams.
+With arm.backend so101 and camera.backend d455 the same loop drives the real rig.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from pathlib import Path
 
 from hardware.sim.motion import MAX_SPEED, SPEED
 
-from .console import status_line, summary_doc, summary_text
+from .console import HelpFormatter, status_line, summary_doc, summary_text
 from .device_map import DEVICE_MAPS_DIR, DeviceMapError, load_device_map
 from .energy import PowerSampler, open_meter
 from .run_log import RunLog, write_atomic
@@ -55,9 +55,7 @@ def stop_signals_interrupt() -> Iterator[dict]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="edge-runtime run", description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
-    )
+    p = argparse.ArgumentParser(prog="edge-runtime run", description=__doc__, formatter_class=HelpFormatter)
     p.add_argument(
         "--device-map", type=Path, default=DEVICE_MAPS_DIR / "sim.yaml", help="the device map (YAML)"
     )
@@ -65,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episode-s", type=float, default=30.0, help="real rig: seconds per episode")
     p.add_argument("--no-realtime", action="store_true", help="run as fast as possible (sim time only)")
     p.add_argument("--port", type=int, help="status server port (default from the device map; 0: any free)")
-    p.add_argument("--host", help="status server host (default 127.0.0.1)")
+    p.add_argument("--host", help="status server host (default: the device map's, 127.0.0.1)")
     p.add_argument("--no-server", action="store_true", help="do not serve the status dashboard")
     p.add_argument("--seed", type=int, default=0, help="scene seed (the scenes of `evaluate --seed`)")
     p.add_argument(

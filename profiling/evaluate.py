@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edge_runtime.console import HelpFormatter
 from edge_runtime.device_map import load_device_map
 from edge_runtime.scenes import INITS_PER_SCENE, SCENE_KINDS
 from hardware.sim.motion import CONDITIONS, MAX_SPEED, SPEED
@@ -342,7 +343,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="edge-runtime evaluate",
         description=__doc__,
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--conditions", default="all", help=f"comma list of {', '.join(CONDITIONS)}, or all")
     p.add_argument("--configs", default=DEFAULT_CONFIGS, help=f"comma list of {', '.join(CONFIGS)}, or all")
@@ -537,7 +538,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.markdown is not None:
         args.markdown.write_text(text + "\n")
         if len(speeds) > 1:
-            plot_speeds(by_speed, configs, args.markdown.with_suffix(".png"))
+            try:
+                plot_speeds(by_speed, configs, args.markdown.with_suffix(".png"))
+            except ImportError as exc:  # the tables are written; only the picture is missing
+                print(f"evaluate: plot not drawn ({exc}); pip install -e '.[profile]'", file=sys.stderr)
     return 0
 
 

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from edge_runtime.console import HelpFormatter
+
 WORKLOADS = ("barrier", "flow", "policy", "chunk", "planner")
 CPU_ONLY = {
     "barrier": "the barrier QP is microsecond-scale; an accelerator dispatch costs more",
@@ -242,9 +244,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="profile", description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
-    )
+    parser = argparse.ArgumentParser(prog="profile", description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument(
         "--device", default="cpu", choices=("cpu", "gpu", "npu"), help="where the workloads run"
     )

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edge_runtime.console import HelpFormatter
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
 from edge_runtime.episode import loop_config
 from edge_runtime.hazard_sources import HazardEstimate
@@ -198,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m profiling.stopping_distance",
         description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--seed", type=int, default=2040, help="scene seed for the benchmark's clearances")
     p.add_argument("--scenes", type=int, default=12, help="scenes to measure the start clearance on")

@@ -1,10 +1,12 @@
 """Command-line entry points: exit codes and messages."""
 
 import json
+import re
 
 import pytest
 
 from edge_runtime.cli import main as edge_main
+from edge_runtime.console import HelpFormatter
 from edge_runtime.shield import GuardSet
 from profiling.profile import main as profile_main
 
@@ -12,10 +14,11 @@ from profiling.profile import main as profile_main
 @pytest.mark.slow
 def test_guards_command_writes_a_loadable_file(tmp_path, capsys):
     out = tmp_path / "guards.yaml"
-    assert edge_main(["guards", "so101", "--write", "--out", str(out)]) == 0
+    assert edge_main(["guards", "so101", "--out", str(out)]) == 0  # --out alone writes (docs/shield.md)
     gs = GuardSet.load(out)
     assert len(gs.select(["gripper", "wrist", "forearm_distal", "forearm_mid", "forearm_proximal"])) == 5
-    assert "forearm_mid" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "forearm_mid" in printed and f"wrote {out}" in printed
 
 
 def test_guards_command_errors(tmp_path, capsys):
@@ -72,6 +75,9 @@ def test_profile_all_on_cpu_writes_json_markdown_and_plot(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_profile_precision_table_crosses_weights_and_precision(capsys):
+    pytest.importorskip(
+        "torch", reason="the table exports a random-weight pi0.5 with torch (the [export] extra)"
+    )
     args = ["--workload", "policy", "--policy-arch", "tiny", "--weights", "f32,int8", "--precision", "f32"]
     args += ["--no-files"]
     assert profile_main([*args, "--policy-calls", "2", "--json"]) == 0
@@ -117,11 +123,17 @@ def test_every_flag_of_every_command_says_what_it_does():
     parsers = {"run": run_parser(), "evaluate": evaluate_parser(), "profile": profile_parser()}
     parsers.update({name: sub.choices[name] for name in ("export", "guards", "calibrate")})
     for name, parser in parsers.items():
-        assert parser.formatter_class is argparse.ArgumentDefaultsHelpFormatter, name
+        assert parser.formatter_class is HelpFormatter, name
         for action in parser._actions:
             if isinstance(action, argparse._HelpAction) or action.help == argparse.SUPPRESS:
                 continue
             assert action.help and len(action.help) > 3, f"{name} {action.option_strings or action.dest}"
+        text = parser.format_help()
+        # a default said once, never "(default: None)"; no module or class names of ours
+        assert "(default: None)" not in text and "(default: False)" not in text, name
+        assert not re.search(r"\(default[^)]*\)\s*\(default", text), name
+        assert not re.search(r"\b[a-z_]+\.[A-Z][A-Za-z]+(Driver|Episode|Config)\b", text), name
+    assert "(default: 0)" in parsers["run"].format_help()  # --seed: a zero is a value
 
 
 @pytest.mark.parametrize(

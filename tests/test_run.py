@@ -45,13 +45,14 @@ def test_real_rig_map_without_hardware_exits_2_naming_every_missing_part(tmp_pat
         assert "Traceback" not in captured.err
         header, parts = err[0], err[1:]  # a short list: one missing part per line
         assert header.endswith(f"the real rig cannot start; {len(parts)} part(s) missing:"), err
-        assert all(p.startswith("  - ") and len(p) <= 305 for p in parts)
+        assert all(p.startswith("  - ") and not p.endswith("...") for p in parts)  # none cut off
         line = "\n".join(parts)
         assert "arm:" in line and "/dev/ttyACM0" in line and "my_so101_follower.json" in line
         assert "camera:" in line and "serial 000000000000" in line
         assert "d455_extrinsics.yaml" in line and "/dev/video4" in line
         assert "detector:" in line and "detector.xml" in line
         assert "pi0.5 policy:" in line and "pi05-deployed" in line
+        assert "pip install -e '.[robot]'" in line or "lerobot" not in line  # the README's command
 
 
 def test_a_simulated_run_refuses_a_folder_that_holds_no_export(tmp_path, capsys):

@@ -107,7 +107,7 @@ class D455Camera(RGBDCamera):
             import pyrealsense2 as rs
         except ImportError:
             raise CameraUnavailable(
-                "pyrealsense2 is not installed: pip install 'edge-runtime[robot]'"
+                "pyrealsense2 is not installed: pip install -e '.[robot]' (in the edge-runtime checkout)"
             ) from None
         problems = []
         found = connected_devices(rs)

@@ -165,7 +165,8 @@ class SO101Arm(Arm):
             from lerobot.motors.feetech import FeetechMotorsBus, OperatingMode
         except ImportError as exc:
             problems.append(
-                f"lerobot's Feetech bus is not installed ({exc}): pip install 'edge-runtime[robot]'"
+                f"lerobot's Feetech bus is not installed ({exc}): "
+                "pip install -e '.[robot]' (in the edge-runtime checkout)"
             )
         if not Path(self.config.port).exists():
             problems.append(f"serial port {self.config.port} does not exist (is the arm's USB plugged in?)")
