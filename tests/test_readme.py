@@ -15,6 +15,8 @@ def test_the_shield_library_example_runs(capsys):
     out = capsys.readouterr().out
     assert out.startswith("optimal")
     assert "forearm_mid" in out
+    shown = re.search(r"It prints\n\n```text\n(.*?)```", section, re.S).group(1)
+    assert out == shown  # the output the docs explain is the output it gives
 
 
 def test_readme_commands_are_the_ci_commands():
