@@ -105,3 +105,16 @@ def test_mvee_iteration_bound_still_contains(rng):
 def test_mvee_bad_input(points, message):
     with pytest.raises(ValueError, match=message):
         fit_mvee(points)
+
+
+def test_the_fit_on_hull_vertices_is_the_fit_on_every_point(monkeypatch, rng):
+    """The iteration sees only the convex hull's vertices; the ellipsoid is the one of all points."""
+    import edge_runtime.shield.mvee as mvee
+
+    pts = rng.normal(size=(3000, 3)) * [0.04, 0.02, 0.01] + [0.3, 0.0, 0.1]
+    on_hull = mvee.fit_mvee(pts).ellipsoid
+    monkeypatch.setattr(mvee, "HULL_FROM", 10**9)
+    on_all = mvee.fit_mvee(pts).ellipsoid
+    assert np.allclose(on_hull.center, on_all.center, atol=1e-4)
+    assert on_hull.volume == pytest.approx(on_all.volume, rel=1e-3)
+    assert np.all(on_hull.contains(pts, tol=1e-9))  # every point, not only the hull's

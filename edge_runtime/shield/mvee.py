@@ -3,7 +3,10 @@
 Khachiyan's first-order method with Todd-Yildirim away steps, run in the affine hull of
 the points, so planar, collinear and duplicate inputs fit without a singular matrix: the
 missing directions get `min_semi_axis`. The result is scaled so that every input point is
-contained exactly, whatever the tolerance at which the iteration stopped.
+contained exactly, whatever the tolerance at which the iteration stopped. The iteration runs on
+the vertices of the points' convex hull only: the smallest ellipsoid around a set is the smallest
+around its hull, and a depth fit's thousands of points have a few dozen hull vertices (each
+iteration costs a pass over its points).
 """
 
 from __future__ import annotations
@@ -11,8 +14,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import ConvexHull, QhullError
 
 from .ellipsoid import Ellipsoid, proper_rotation
+
+HULL_FROM = 64  # below this many points the iteration is cheap as it is
 
 
 @dataclass(frozen=True)
@@ -58,6 +64,17 @@ def _khachiyan(points: np.ndarray, tol: float, max_iter: int) -> tuple[np.ndarra
     return center, shape, it, converged
 
 
+def _hull_vertices(coords: np.ndarray) -> np.ndarray:
+    """The points on the convex hull of `coords` (full rank in its own dimension), or all of them
+    where there are few or qhull cannot tell (points all but flat)."""
+    if coords.shape[0] < HULL_FROM:
+        return coords
+    try:
+        return coords[ConvexHull(coords).vertices]
+    except (QhullError, ValueError):
+        return coords
+
+
 def fit_mvee(
     points,
     tol: float = 1e-6,
@@ -93,7 +110,7 @@ def fit_mvee(
         rot_low = np.eye(1)
         iterations, converged = 0, True
     else:
-        c_low, shape, iterations, converged = _khachiyan(coords, tol, max_iter)
+        c_low, shape, iterations, converged = _khachiyan(_hull_vertices(coords), tol, max_iter)
         # Exact containment: scale by the largest normalized distance of any point.
         diff = coords - c_low
         worst = float(np.max(np.einsum("ij,jk,ik->i", diff, shape, diff)))
