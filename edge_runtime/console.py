@@ -34,8 +34,9 @@ def status_line(tel: Telemetry, ep: int, total: int, width: int = 80) -> str:
     c = s["counters"]
     h = s["hazard"].get("min_h_m")
     jitter = s["jitter"]["p99_ms"] if s["latency"].get("step") else None
+    state = s["state"] if s["phase"] == "running" else f"{s['state']}: {s['phase']}"
     fields = [
-        f"[{s['state']}] ep {ep}/{total} step {c['steps']}",
+        f"[{state}] ep {ep}/{total} step {c['steps']}",
         f"barrier {b['p50_ms']:.3f}/{b['p99_ms']:.3f} ms" if b else "barrier -",
         f"min h {1e3 * h:.1f} mm" if h is not None and np.isfinite(h) else "min h -",
         f"corrected {c['interventions']} held {c['holds']}",
@@ -103,4 +104,15 @@ def summary_text(run: Session, energy: dict) -> str:
     else:
         lines.append(f"energy: unavailable ({energy['reason']})")
     lines.append(f"resident memory {s['memory']['rss_bytes'] / 2**20:.1f} MiB")
+    lines.append(startup_line(s["startup"]))
     return "\n".join(lines)
+
+
+def startup_line(startup: dict) -> str:
+    """How long the first step took to come, and where that time went (the longest phases)."""
+    first = startup["first_step_s"]
+    if first is None:
+        return "startup: no step was run"
+    phases = sorted(((t, name) for name, t in startup["phases_s"].items() if t >= 0.05), reverse=True)
+    parts = ", ".join(f"{name} {t:.1f} s" for t, name in phases)
+    return f"startup: first step {first:.1f} s after the command started ({parts})"

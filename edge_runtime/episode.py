@@ -368,6 +368,7 @@ class SimEpisodeDriver:
         perception = None
         shield = self.shield_for(cfg)
         if cfg.hazard in ("fit", "flow"):
+            self.tel.enter_phase("fitting the hazard")
             perception = self._perceive(world, cfg)
             if perception.refused is not None:
                 self.tel.event("fault", "perception", f"{perception.refused}; the arm holds this episode")

@@ -18,9 +18,12 @@ import shutil
 import signal
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+import psutil
 
 from hardware.sim.motion import MAX_SPEED, SPEED
 
@@ -115,7 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     except DeviceMapError as exc:
         print(f"edge-runtime run: {exc}", file=sys.stderr)
         return 2
+    launch_s = max(0.0, time.time() - psutil.Process().create_time())  # imports, arguments, the map
     run = Session(dmap, not args.no_realtime, args.seed, RunLog(args.log_dir), args.hazard_speed)
+    run.tel.set(launch_s=launch_s)
     rig = None
     try:
         lines = run.describe_devices()

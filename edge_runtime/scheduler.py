@@ -346,6 +346,7 @@ class ControlLoop:
         """Run `steps` paced steps (or as fast as possible when not realtime)."""
         cfg = self.config
         tel = self.telemetry
+        tel.enter_phase("first chunk")
         q0 = self._read_q()
         if not self.schedule.prime(q0, 0):
             tel.event("fault", "policy", "no first chunk before the episode started; holding")
@@ -358,6 +359,7 @@ class ControlLoop:
         tel.set(deadlines={"period_ms": 1e3 * cfg.period, "barrier_ms": cfg.barrier_deadline_ms})
         if self.shield is not None:
             tel.set(h_rows=self.shield.row_names, shield_margin_m=float(self.shield.config.margin))
+        tel.enter_phase("running")
         start = self.clock()
         prev = None
         for k in range(steps):

@@ -54,6 +54,7 @@ class Session:
         self._driver: SimEpisodeDriver | None = None
         self._rig_loop: ControlLoop | None = None
         self.summaries: list[dict] = []
+        self.tel.enter_phase("loading the arm model")
         self.shield = Shield.for_so101(dmap.shield)  # one model for the whole run; z is reset per episode
         self.flow_threads = dmap.flow_options.apply()  # OpenCV's pool is per process: set it once
         self.worker = PolicyWorker()  # one policy thread for the whole run
@@ -270,8 +271,10 @@ class Session:
     def run_episode(self, index: int) -> dict:
         """Episode `index`: a new scene every episode, the six conditions in turn."""
         release_heap()  # the previous episode's world is gone by now
+        self.tel.enter_phase("making the scene")
         ep = make_episode(self.seed, index * INITS_PER_SCENE, self.hazard_speed)
         condition = CONDITIONS[index % len(CONDITIONS)]
+        self.tel.enter_phase("starting the episode")
         driver = self.driver
         driver.halted = self.halted
         self.tel.set(state="halted" if self.halted else "running")

@@ -134,6 +134,13 @@ class Telemetry:
         self.summary: dict | None = None
         self.workload_energy_j: dict[str, float] = {}
         self.state = "starting"
+        # What the run is doing before its loop steps (`phase`), and how long each phase took until
+        # the first step (`startup_s`): a newcomer sees why the arm has not moved yet.
+        self.phase = "starting"
+        self._phase_t = self._clock()
+        self.startup_s: dict[str, float] = {}
+        self.first_step_s: float | None = None
+        self.launch_s = 0.0  # from the process's start to this object: imports and arguments
         self.devices: dict[str, dict] = {}
         self.energy: dict = {"available": False, "reason": "not measured yet"}
         self.hazard: dict = {}
@@ -222,6 +229,17 @@ class Telemetry:
         with self._lock:
             return {k: h.total_ms for k, h in self.latency.items()}
 
+    def enter_phase(self, phase: str) -> None:
+        """The run moves on to `phase` ("making scene", "fitting hazard", "running", ...); until the
+        first step, the time spent in the phase before is added to `startup_s`."""
+        with self._lock:
+            now = self._clock()
+            if self.first_step_s is None:
+                self.startup_s[self.phase] = self.startup_s.get(self.phase, 0.0) + now - self._phase_t
+                if phase == "running":
+                    self.first_step_s = now - self.started
+            self.phase, self._phase_t = phase, now
+
     def set(self, **fields) -> None:
         with self._lock:
             for k, v in fields.items():
@@ -257,6 +275,11 @@ class Telemetry:
             j50, j99 = self.jitter.percentiles()
             return {
                 "state": self.state,
+                "phase": self.phase,
+                "startup": {
+                    "first_step_s": None if self.first_step_s is None else self.launch_s + self.first_step_s,
+                    "phases_s": {"imports": self.launch_s, **self.startup_s},
+                },
                 "uptime_s": self._clock() - self.started,
                 "devices": dict(self.devices),
                 "latency": {k: h.summary() for k, h in self.latency.items()},

@@ -22,6 +22,7 @@ def test_run_two_episodes_no_realtime(tmp_path, capsys):
     assert code == 0
     assert "episodes 2" in out and "barrier  p50" in out and "energy: unavailable" in out
     assert "oracle boxes from the simulator" in out and "flow     p50" in out
+    assert "startup: first step" in out and "making the scene" in out  # where the wait went
     logs = sorted(tmp_path.glob("*/episode_*.json"))  # runs/<run-id>/
     assert len(logs) == 2
     log = json.loads(logs[0].read_text())

@@ -343,3 +343,31 @@ def test_no_request_the_schema_allows_gets_a_server_error():
     c = TestClient(app)
     for limit in ("-1", "x", "1e9", "99999999999999999999"):
         assert c.get(f"/events?limit={limit}").status_code == 422
+
+
+def test_the_startup_phases_are_shown_until_the_first_step_and_timed():
+    """Before the loop steps, /status and the status line say what the run is doing; the time
+    of each phase until the first step is kept (on an injected clock)."""
+    from edge_runtime.console import startup_line, status_line
+
+    now = [100.0]
+    tel = Telemetry(clock=lambda: now[0])
+    tel.set(launch_s=3.0)
+    for phase, spent in (
+        ("loading the arm model", 2.0),
+        ("making the scene", 5.0),
+        ("fitting the hazard", 1.5),
+    ):
+        tel.enter_phase(phase)
+        assert status_line(tel, 1, 4).startswith(f"[starting: {phase}] ep 1/4 step 0")
+        now[0] += spent
+    tel.enter_phase("running")
+    tel.enter_phase("making the scene")  # the next episode's: no longer startup
+    now[0] += 9.0
+    s = tel.snapshot()
+    assert s["phase"] == "making the scene"
+    assert s["startup"]["first_step_s"] == pytest.approx(3.0 + 8.5)
+    assert s["startup"]["phases_s"]["making the scene"] == pytest.approx(5.0)
+    assert startup_line(s["startup"]).startswith(
+        "startup: first step 11.5 s after the command started (making the scene 5.0 s, imports 3.0 s,"
+    )
