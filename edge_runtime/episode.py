@@ -350,6 +350,7 @@ class SimEpisodeDriver:
             arm_q=world.arm_q,
             on_fault=lambda why: perception_fault(self.tel, why),
             reacquire=perception.reacquire,
+            reacquire_in_background=self.realtime,  # the loop keeps its period while it detects
         )
 
     def run(
@@ -598,6 +599,13 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         if not r.accepted:
             tel.event("flow_hold", "flow", r.reason)
 
+    def reacquire(latest):
+        """The hazard lost for long: the detector again on the latest frame, and a fresh fit."""
+        t0 = time.perf_counter()
+        again = select(rig.detector.detect(latest.color, phrase))
+        tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
+        return None if again is None else fit_hazard([(latest, again)]).ellipsoid
+
     source = FlowSource(
         tracker,
         _Tee(),
@@ -606,6 +614,8 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         on_update,
         arm_q=lambda: loop.q,
         on_fault=lambda why: perception_fault(tel, why),
+        reacquire=reacquire,
+        reacquire_in_background=True,  # a Grounding DINO call takes about half a second
     )
 
     def images() -> list[np.ndarray]:

@@ -26,6 +26,7 @@ dh/dt - d(delta)/dt >= -alpha (h - delta), docs/shield.md).
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated
@@ -163,6 +164,7 @@ class FlowSource:
         on_fault: Callable[[str], None] | None = None,
         reacquire: Callable[[object], Ellipsoid | None] | None = None,
         reacquire_every_s: float = 0.5,
+        reacquire_in_background: bool = False,
     ) -> None:
         self.tracker, self.camera, self.stride = tracker, camera, stride
         self.uncertainty = uncertainty
@@ -177,7 +179,12 @@ class FlowSource:
         self.accepted = 0  # measurements accepted since the reset
         # A hazard lost for longer than the radius limit allows is looked for again by detection
         # and a fresh fit (`reacquire(frame) -> Ellipsoid | None`), at most every reacquire_every_s.
+        # In real time the detection and fit (tens to hundreds of ms) run on a thread of their own
+        # while the loop keeps stepping on the aged estimate; off the clock they run inline, so
+        # that an episode's outcome does not depend on the machine.
         self.reacquire, self.reacquire_every_s = reacquire, reacquire_every_s
+        self.reacquire_in_background = reacquire_in_background
+        self._pending: tuple[object, threading.Thread, dict] | None = None
         self._last_reacquire_t = -math.inf
         self.reacquired = 0
 
@@ -206,19 +213,46 @@ class FlowSource:
         limit_s = max(0.0, u.max_radius - u.fit_radius) / max(u.max_speed, 1e-3)
         return lost_for >= limit_s and t - self._last_reacquire_t >= self.reacquire_every_s
 
-    def _reacquire(self, frame) -> bool:
-        """Detect and fit the hazard again; on success the tracker starts over from that fit."""
-        self._last_reacquire_t = frame.timestamp
+    def _detect_again(self, frame) -> Ellipsoid | None:
         try:
-            fit = self.reacquire(frame)
-            if fit is None:
-                return False
-            self.tracker.reset(frame, fit)
+            return self.reacquire(frame)
         except ValueError:  # refused fit, or the hazard outside the image
+            return None
+
+    def _restart_from(self, frame, fit: Ellipsoid | None) -> bool:
+        """On a fit, the tracker starts over from it (at the frame it was made on)."""
+        if fit is None:
+            return False
+        try:
+            self.tracker.reset(frame, fit)
+        except ValueError:
             return False
         self.reacquired += 1
         self.accepted = 0  # its velocity is unknown again
         return True
+
+    def _reacquire(self, frame) -> bool:
+        """Detect and fit the hazard again, inline (off the clock) or started on a thread; True
+        when the tracker restarted from a fit now."""
+        self._last_reacquire_t = frame.timestamp
+        if not self.reacquire_in_background:
+            return self._restart_from(frame, self._detect_again(frame))
+        if self._pending is None:
+            out: dict = {}
+            worker = threading.Thread(
+                target=lambda: out.update(fit=self._detect_again(frame)), name="hazard-reacquire", daemon=True
+            )
+            worker.start()
+            self._pending = (frame, worker, out)
+        return False
+
+    def _collect_reacquired(self) -> object | None:
+        """The frame of a background fit that has finished and restarted the tracker, else None."""
+        if self._pending is None or self._pending[1].is_alive():
+            return None
+        frame, _, out = self._pending
+        self._pending = None
+        return frame if self._restart_from(frame, out.get("fit")) else None
 
     def __call__(self) -> HazardEstimate | None:
         """The estimate from a new frame; None when the camera has no frame newer than the last
@@ -239,12 +273,16 @@ class FlowSource:
                 self.on_fault(fault)
             accepted, velocity = False, self.tracker.velocity
         u = self.uncertainty
-        if not accepted and fault is None and self._should_reacquire(frame.timestamp):
+        fitted_at = frame.timestamp
+        found = self._collect_reacquired()
+        if found is not None:
+            accepted, velocity, fitted_at = True, self.tracker.velocity, found.timestamp
+        elif not accepted and fault is None and self._should_reacquire(frame.timestamp):
             accepted = self._reacquire(frame)
             velocity = self.tracker.velocity
         self.accepted += int(accepted)
         if self.last_accepted_t is None or accepted:
-            self.last_accepted_t = frame.timestamp
+            self.last_accepted_t = fitted_at
         age = max(0.0, frame.timestamp - self.last_accepted_t)
         if not u.enabled:
             return HazardEstimate(self.tracker.ellipsoid(), velocity if accepted else np.zeros(3))

@@ -2,6 +2,7 @@
 that follows the speed, perception faults as estimate faults, and the loop's hold past the limit."""
 
 import dataclasses
+import threading
 
 import numpy as np
 import pytest
@@ -205,3 +206,38 @@ def test_a_hazard_lost_past_the_radius_limit_is_detected_again(sequence):
     assert len(calls) == 2 and src.reacquired == 1
     fresh = more[[c.age_s for c in more].index(0.0)]
     assert fresh.radius == UncertaintyConfig().fit_radius and fresh.stale  # velocity unknown again
+
+
+def test_in_real_time_the_hazard_is_detected_again_off_the_loop(sequence):
+    """The detection takes as long as it takes on a thread of its own: the loop's calls return at
+    once on the aged estimate, and the fit restarts the tracker from the frame it was made on."""
+    frames, fit = sequence
+    release = threading.Event()
+    seen = []
+
+    def blank(f, i):
+        return RGBDFrame(np.zeros_like(f.color), f.depth, 0.25 * i, f.intrinsics, f.extrinsics)
+
+    def slow_reacquire(frame):
+        seen.append(frame.timestamp)
+        release.wait(30)  # a detector that takes longer than any step
+        return fit
+
+    tracker = FlowTracker()
+    tracker.reset(frames[0], fit)
+    src = FlowSource(
+        tracker,
+        _Replay(frames[1:], blank),
+        5,
+        UncertaintyConfig(),
+        reacquire=slow_reacquire,
+        reacquire_in_background=True,
+    )
+    states = [src() for _ in range(6)]  # lost long enough: the detection has started, and waits
+    assert len(seen) == 1 and src.reacquired == 0 and states[-1].stale and states[-1].age_s > 0.5
+    release.set()
+    src._pending[1].join(30)
+    fresh = src()
+    assert src.reacquired == 1
+    # aged from the frame the fit was made on, not from now and not from the last track
+    assert 0 < fresh.age_s < states[-1].age_s
