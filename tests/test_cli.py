@@ -128,12 +128,14 @@ def test_every_flag_of_every_command_says_what_it_does():
             if isinstance(action, argparse._HelpAction) or action.help == argparse.SUPPRESS:
                 continue
             assert action.help and len(action.help) > 3, f"{name} {action.option_strings or action.dest}"
-        text = parser.format_help()
+        text = " ".join(parser.format_help().split())  # as read, not as wrapped
         # a default said once, never "(default: None)"; no module or class names of ours
         assert "(default: None)" not in text and "(default: False)" not in text, name
         assert not re.search(r"\(default[^)]*\)\s*\(default", text), name
         assert not re.search(r"\b[a-z_]+\.[A-Z][A-Za-z]+(Driver|Episode|Config)\b", text), name
-    assert "(default: 0)" in parsers["run"].format_help()  # --seed: a zero is a value
+    assert "--seed SEED scene seed (the scenes of `evaluate --seed`) (default: 0)" in " ".join(
+        parsers["run"].format_help().split()
+    )  # a zero is a value
 
 
 @pytest.mark.parametrize(
@@ -172,6 +174,7 @@ def test_the_status_line_fits_the_terminal_and_never_says_nan():
     tel.set(state="running")
     first = status_line(tel, 1, 4)
     assert "nan" not in first and len(first) <= 80 and "barrier -" in first
+    tel.enter_phase("running")  # the loop steps
     for _ in range(50):
         tel.record_latency("barrier", 0.123)
         tel.record_latency("step", 2.0)
