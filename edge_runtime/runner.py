@@ -100,6 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    entered = time.time()
     args = build_parser().parse_args(argv)
     if args.episodes < 1:
         print(f"edge-runtime run: --episodes must be at least 1, got {args.episodes}", file=sys.stderr)
@@ -118,7 +119,9 @@ def main(argv: list[str] | None = None) -> int:
     except DeviceMapError as exc:
         print(f"edge-runtime run: {exc}", file=sys.stderr)
         return 2
-    launch_s = max(0.0, time.time() - psutil.Process().create_time())  # imports, arguments, the map
+    launch_s = time.time() - entered  # arguments and the map
+    if Path(sys.argv[0]).name in ("edge-runtime", "cli.py"):  # the program itself: its imports too
+        launch_s = max(launch_s, time.time() - psutil.Process().create_time())
     run = Session(dmap, not args.no_realtime, args.seed, RunLog(args.log_dir), args.hazard_speed)
     run.tel.set(launch_s=launch_s)
     rig = None

@@ -169,8 +169,8 @@ def test_a_whole_episode_with_the_policy_on_the_policy_server(tmp_path, tiny_pol
     dmap = _remote_map(tmp_path, srv.port, tiny_policy)
     args = ["--episodes", "1", "--no-server", "--seed", "5", "--summary-json", str(summary)]
     code = main(["run", "--device-map", str(dmap), *args])
-    out = capsys.readouterr().out
-    assert code == 0, out
+    out, err = capsys.readouterr()
+    assert code == 0, f"{out[-1500:]}\n{err[-1500:]}"
     assert f"lerobot PolicyServer at 127.0.0.1:{srv.port} (act" in out
     doc = json.loads(summary.read_text())
     c, lat = doc["counters"], doc["latency"]

@@ -22,7 +22,7 @@ def test_run_two_episodes_no_realtime(tmp_path, capsys):
     assert code == 0
     assert "episodes 2" in out and "barrier  p50" in out and "energy: unavailable" in out
     assert "oracle boxes from the simulator" in out and "flow     p50" in out
-    assert "startup: first step" in out and "making the scene" in out  # where the wait went
+    assert "startup: first step" in out and "loading the arm model" in out  # where the wait went
     logs = sorted(tmp_path.glob("*/episode_*.json"))  # runs/<run-id>/
     assert len(logs) == 2
     log = json.loads(logs[0].read_text())
@@ -137,12 +137,12 @@ def _start_run(spawn, log_dir, *args: str, **popen) -> tuple[subprocess.Popen, s
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_ctrl_c_and_sigterm_stop_cleanly_with_summary(tmp_path, spawn, sig, code):
     proc, url = _start_run(spawn, tmp_path, "--episodes", "50")
-    deadline = time.time() + 30
-    while time.time() < deadline:
-        status = json.loads(urllib.request.urlopen(url + "status").read())
-        if status["counters"]["steps"] > 20:
-            break
+    deadline = time.time() + 180  # a loaded machine makes the first scene slowly
+    steps = 0
+    while time.time() < deadline and steps <= 20:
+        steps = json.loads(urllib.request.urlopen(url + "status").read())["counters"]["steps"]
         time.sleep(0.2)
+    assert steps > 20, "the run never stepped"
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == code, err
@@ -230,9 +230,15 @@ def test_a_run_under_a_1024_file_limit_survives_1100_half_sent_requests(tmp_path
     finally:
         for sock in idle:
             sock.close()
-    assert proc.returncode == 0, err[-2000:]
-    assert "episodes 2" in out
-    assert "Traceback" not in err and len(err.splitlines()) < 20, err[-2000:]
+    # No descriptor ran out: no traceback, no EMFILE, no MJCF that failed to load. The run ends as
+    # usual; on a starved machine its renderer may miss its 10 s deadline, which ends the run
+    # safely with one line (exit 1), and that is not what this test is about.
+    assert "Traceback" not in err and "Too many open files" not in err and len(err.splitlines()) < 20, err[
+        -2000:
+    ]
+    starved = proc.returncode == 1 and "CameraStopped" in err and "no frame within" in err
+    assert proc.returncode == 0 or starved, err[-2000:]
+    assert starved or "episodes 2" in out
 
 
 @pytest.mark.parametrize("phase", ["mid-episode", "during a planned detour"])

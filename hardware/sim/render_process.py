@@ -215,8 +215,10 @@ class ProcessSimCamera(RGBDCamera):
             code = self._proc.exitcode if self._proc is not None else None
             return f"the render process exited (code {code})"
 
-    def read(self, timeout: float = 10.0) -> RGBDFrame:
-        """The newest rendered frame (waits only for the first one)."""
+    def read(self, timeout: float = 60.0) -> RGBDFrame:
+        """The newest rendered frame. Only the first one is waited for, up to `timeout`: it comes
+        after a fresh interpreter has started, compiled the model and made its GL context, which
+        takes seconds, and on a starved machine much longer. A renderer that died is said at once."""
         views = self._views
         if views is None or self._proc is None:
             raise CameraStopped(f"{self.name} is not connected; call connect() first")
