@@ -53,7 +53,9 @@ def test_real_rig_map_without_hardware_exits_2_naming_every_missing_part(tmp_pat
         assert "d455_extrinsics.yaml" in line and "/dev/video4" in line
         assert "detector:" in line and "detector.xml" in line
         assert "pi0.5 policy:" in line and "pi05-deployed" in line
-        assert "pip install -e '.[robot]'" in line or "lerobot" not in line  # the README's command
+        assert (
+            "edge-runtime[robot]" not in line
+        )  # an install hint is the README's `pip install -e '.[robot]'`
 
 
 def test_a_simulated_run_refuses_a_folder_that_holds_no_export(tmp_path, capsys):
