@@ -13,7 +13,7 @@ workloads:
   policy:   {device: CPU, cadence: chunk, options: {kind: scripted, chunk: 10}}
   barrier:  {device: CPU, cadence: step}
   flow:     {device: CPU, cadence: stride 5, options: {threads: 1}}   # OpenCV threads in the loop process
-  detector: {device: CPU, cadence: reset}
+  detector: {device: CPU, cadence: reset, options: {max_hazards: 2}}   # up to 2 hazards, each fitted and tracked
   namer:    {device: CPU, cadence: reset}
 shield:
   command_limit: 3.0

@@ -66,13 +66,17 @@ def episode_lines(summaries: list[dict]) -> list[str]:
     return lines
 
 
-def summary_doc(run: Session, energy: dict) -> dict:
-    """What `--summary-json` writes: every episode and the per-workload latencies."""
+def summary_doc(run: Session, energy: dict, ended: dict | None = None) -> dict:
+    """What `--summary-json` writes: every episode and the per-workload latencies; `ended`
+    ({"asked": N, "why": reason or None}) says how many episodes were asked for and why the run
+    stopped short of them."""
     s = run.tel.snapshot()
     return {
         "device_map": str(run.dmap.path),
         "seed": run.seed,
         "realtime": run.realtime,
+        "episodes_asked": None if ended is None else ended["asked"],
+        "ended_early": None if ended is None else ended["why"],
         "episodes": run.summaries,
         "counters": s["counters"],
         "latency": s["latency"],
@@ -81,12 +85,22 @@ def summary_doc(run: Session, energy: dict) -> dict:
     }
 
 
-def summary_text(run: Session, energy: dict) -> str:
+def episodes_field(done: int, ended: dict | None) -> str:
+    """ "episodes 3 of 4 (ended early: why)" when the run stopped short: never a silent short count."""
+    if ended is None:
+        return f"episodes {done}"
+    text = f"episodes {done} of {ended['asked']}"
+    if done < ended["asked"] or ended["why"] is not None:
+        text += f" (ended early: {ended['why'] or 'unknown'})"
+    return text
+
+
+def summary_text(run: Session, energy: dict, ended: dict | None = None) -> str:
     s = run.tel.snapshot()
     c = s["counters"]
     lines = [
         *episode_lines(run.summaries),
-        f"episodes {c['episodes']} | collisions {c['collisions']} | contacts {c['contacts']} | "
+        f"{episodes_field(c['episodes'], ended)} | collisions {c['collisions']} | contacts {c['contacts']} | "
         f"successes {c['successes']} | interventions {c['interventions']} of {c['steps']} steps | "
         f"holds {c['holds']} | infeasible {c['infeasible']} | overruns {c['overruns']} | "
         f"late chunks {c['chunks_late']} | recoveries {c['recoveries']}",

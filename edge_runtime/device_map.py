@@ -180,7 +180,11 @@ class PolicyOptions(InferenceOptions):
 
 
 class DetectorOptions(InferenceOptions):
+    """`max_hazards`: how many boxes above the score threshold are kept at reset, each fitted and
+    tracked as a hazard of its own (the shield takes a row per guard and hazard)."""
+
     model_dir: Text | None = None
+    max_hazards: Annotated[int, Field(ge=1, le=8, strict=True)] = 1
 
 
 class FlowOptions(_Section):

@@ -33,6 +33,7 @@ from .hazard_sources import (
     FitTrueMotionSource,
     FlowSource,
     FrozenSource,
+    HazardSet,
     OracleSource,
     UncertaintyConfig,
 )
@@ -192,14 +193,19 @@ class EpisodeMetrics:
 
 @dataclass
 class Perception:
-    """What reset-time perception produced for one episode."""
+    """What reset-time perception produced for one episode: per hazard found (up to the detector's
+    `max_hazards`), a fit, a tracker and a way to detect it again."""
 
-    fit: object | None  # an Ellipsoid, or None when perception refused
-    tracker: object | None
-    camera: object | None  # the camera the tracker reads in the loop
+    fits: list  # Ellipsoids, best detection first; empty when perception refused
+    trackers: list
+    camera: object | None  # the camera the trackers read in the loop
     refused: str | None = None
-    frame: object | None = None  # the reset frame the fit came from
-    reacquire: Callable | None = None  # (frame) -> Ellipsoid | None: detection and a fresh fit
+    frame: object | None = None  # the reset frame the fits came from
+    reacquire: list = field(default_factory=list)  # per hazard, (frame) -> Ellipsoid | None
+
+    @property
+    def fit(self):
+        return self.fits[0] if self.fits else None
 
 
 class SimEpisodeDriver:
@@ -229,18 +235,18 @@ class SimEpisodeDriver:
         self._chunk_passes: dict[int, ChunkPass] = {}
         self._planners: dict[int, JointPathPlanner] = {}
         if shield is not None:  # the run's own shield serves the configuration it was built for
-            self._shields[(shield.config.guards, shield.config.hazard_velocity)] = shield
+            self._shields[(shield.config.guards, shield.config.hazard_velocity, shield.n_hazards)] = shield
         self.loop: ControlLoop | None = None
         self.halted = False
 
-    def shield_for(self, cfg: EpisodeConfig) -> Shield | None:
+    def shield_for(self, cfg: EpisodeConfig, n_hazards: int = 1) -> Shield | None:
         if cfg.hazard is None:
             return None
         base = self.dmap.shield
         sc = replace(base, guards=cfg.guards, hazard_velocity=cfg.hazard_velocity)
-        key = (sc.guards, sc.hazard_velocity)
+        key = (sc.guards, sc.hazard_velocity, n_hazards)
         if key not in self._shields:
-            self._shields[key] = Shield.for_so101(sc)
+            self._shields[key] = Shield.for_so101(sc, n_hazards=n_hazards)
         return self._shields[key]
 
     def chunk_pass_for(self, shield: Shield) -> ChunkPass:
@@ -263,12 +269,15 @@ class SimEpisodeDriver:
         from hardware.sim.camera import SimRGBDCamera
         from hardware.sim.render_process import ProcessSimCamera
 
-        from .perception.detector import SegmentationOracleDetector, select
+        from .perception.detector import SegmentationOracleDetector, select_top
         from .perception.fit import fit_hazard
 
         instruction = self.dmap.namer_options.instruction or "move past the object"
+        k = self.dmap.detector_options.max_hazards
         reset_cam = SimRGBDCamera(world)
         reset_cam.connect()
+        m = world.model
+        groups = [[g for g in range(m.ngeom) if m.geom_bodyid[g] == b] for b in world.hazard_bodies]
         try:
             frame = reset_cam.read()
             phrase = "hazard"
@@ -277,26 +286,27 @@ class SimEpisodeDriver:
                 phrase = self.namer.name_hazard(instruction, frame.color)
                 self.tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
             detector = self.detector
-            geoms = [g for g in range(world.model.ngeom) if world.model.geom_bodyid[g] == world.hazard_body]
             if detector is None:
-                detector = SegmentationOracleDetector(reset_cam.read_segmentation, geoms)
+                detector = SegmentationOracleDetector(reset_cam.read_segmentation, groups)
             t0 = time.perf_counter()
-            det = select(detector.detect(frame.color, phrase))
+            dets = select_top(detector.detect(frame.color, phrase), k)
             self.tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
-            if det is None:
-                return Perception(None, None, None, f"no detection of {phrase!r} at reset")
+            if not dets:
+                return Perception([], [], None, f"no detection of {phrase!r} at reset")
             try:
-                fit = fit_hazard([(frame, det)]).ellipsoid
+                fits = [fit_hazard([(frame, d)]).ellipsoid for d in dets]
             except ValueError as exc:
-                return Perception(None, None, None, str(exc))
-            tracker = None
+                return Perception([], [], None, str(exc))
+            trackers = []
             if cfg.hazard == "flow":
-                tracker = flow_tracker(self.dmap)
-                tracker.reset(frame, fit)
+                for fit in fits:
+                    tracker = flow_tracker(self.dmap)
+                    tracker.reset(frame, fit)
+                    trackers.append(tracker)
         finally:
             reset_cam.disconnect()
         camera = None
-        if tracker is not None:
+        if trackers:
             # Render only as often as the tracker may read (a frame costs ~40 ms here): at the
             # shortest stride the hazard's speed may ask for.
             stride = min(self.dmap.flow_options.min_stride, self.dmap.flow_stride)
@@ -307,51 +317,87 @@ class SimEpisodeDriver:
             )
             camera.connect()
 
-        def reacquire(latest):
-            """The hazard lost for long: detect it again in the latest frame and fit it afresh."""
-            seg_cam = SimRGBDCamera(world)
-            seg_cam.connect()
-            try:
-                found = detector
-                if self.detector is None:
-                    found = SegmentationOracleDetector(seg_cam.read_segmentation, geoms)
-                t0 = time.perf_counter()
-                again = select(found.detect(latest.color, phrase))
-                self.tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
-                return None if again is None else fit_hazard([(latest, again)]).ellipsoid
-            finally:
-                seg_cam.disconnect()
+        def reacquire_for(i: int) -> Callable:
+            def reacquire(latest):
+                """Hazard i lost for long: detect it again in the latest frame and fit it afresh
+                (the oracle: its own body's box; a detector: the box whose fit lies nearest to
+                where the tracker last had it)."""
+                seg_cam = SimRGBDCamera(world)
+                seg_cam.connect()
+                try:
+                    found = detector
+                    if self.detector is None:
+                        found = SegmentationOracleDetector(seg_cam.read_segmentation, [groups[i]])
+                    t0 = time.perf_counter()
+                    again = select_top(found.detect(latest.color, phrase), k)
+                    self.tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
+                    fits_again = [fit_hazard([(latest, d)]).ellipsoid for d in again]
+                    if not fits_again:
+                        return None
+                    last = trackers[i].ellipsoid().center if trackers else fits[i].center
+                    return min(fits_again, key=lambda e: float(np.linalg.norm(e.center - last)))
+                finally:
+                    seg_cam.disconnect()
 
-        return Perception(fit, tracker, camera, frame=frame, reacquire=reacquire)
+            return reacquire
+
+        return Perception(
+            fits, trackers, camera, frame=frame, reacquire=[reacquire_for(i) for i in range(len(fits))]
+        )
 
     def _source(self, world: SimWorld, cfg: EpisodeConfig, perception: Perception | None):
+        """The episode's hazard workload: one source per hazard (the oracle and its kin see every
+        hazard in the world; perception, those it detected), a `HazardSet` when there are several."""
         unc = self.dmap.uncertainty if cfg.uncertainty else UncertaintyConfig(enabled=False)
         radius = unc.fit_radius if unc.enabled else 0.0
-        local = hazard_local_ellipsoid(world.model, world.hazard_body)
-        if cfg.hazard == "oracle":
-            return OracleSource(world, local)
-        if cfg.hazard == "frozen":
-            return FrozenSource(local.transformed(np.eye(3), world.hazard_position()), radius)
-        if cfg.hazard == "fit":
-            return FitTrueMotionSource(world, perception.fit, radius)
+        bodies = world.hazard_bodies
+        if cfg.hazard in ("oracle", "frozen"):
+            sources = []
+            for i, b in enumerate(bodies):
+                local = hazard_local_ellipsoid(world.model, b)
+                if cfg.hazard == "oracle":
+                    sources.append(OracleSource(world, local, i))
+                else:
+                    sources.append(
+                        FrozenSource(local.transformed(np.eye(3), world.hazard_positions()[i]), radius)
+                    )
+        elif cfg.hazard == "fit":
+            # each fit follows the true motion of the hazard body nearest to it at reset
+            starts = world.hazard_positions()
+            sources = [
+                FitTrueMotionSource(
+                    world,
+                    fit,
+                    radius,
+                    int(np.argmin([np.linalg.norm(fit.center[:2] - p[:2]) for p in starts])),
+                )
+                for fit in perception.fits
+            ]
+        else:
 
-        def on_update(r) -> None:
-            if self.loop is not None and self.loop.steps_done > 0:
-                self.tel.record_latency("flow", r.ms)
-            if not r.accepted:
-                self.tel.event("flow_hold", "flow", r.reason)
+            def on_update(r) -> None:
+                if self.loop is not None and self.loop.steps_done > 0:
+                    self.tel.record_latency("flow", r.ms)
+                if not r.accepted:
+                    self.tel.event("flow_hold", "flow", r.reason)
 
-        return FlowSource(
-            perception.tracker,
-            perception.camera,
-            self.dmap.flow_stride,
-            unc,
-            on_update,
-            arm_q=world.arm_q,
-            on_fault=lambda why: perception_fault(self.tel, why),
-            reacquire=perception.reacquire,
-            reacquire_in_background=self.realtime,  # the loop keeps its period while it detects
-        )
+            sources = [
+                FlowSource(
+                    tracker,
+                    perception.camera,
+                    self.dmap.flow_stride,
+                    unc,
+                    on_update,
+                    arm_q=world.arm_q,
+                    on_fault=lambda why: perception_fault(self.tel, why),
+                    reacquire=again,
+                    reacquire_in_background=self.realtime,  # the loop keeps its period while it detects
+                )
+                for tracker, again in zip(perception.trackers, perception.reacquire, strict=True)
+            ]
+        if len(sources) == 1:
+            return sources[0]
+        return HazardSet(sources, perception.camera if perception is not None else None)
 
     def run(
         self,
@@ -367,7 +413,6 @@ class SimEpisodeDriver:
         world = SimWorld(ep.scene.spec, ep.motion(condition))
         world.reset(ep.q_start)
         perception = None
-        shield = self.shield_for(cfg)
         if cfg.hazard in ("fit", "flow"):
             self.tel.enter_phase("fitting the hazard")
             perception = self._perceive(world, cfg)
@@ -375,6 +420,7 @@ class SimEpisodeDriver:
                 self.tel.event("fault", "perception", f"{perception.refused}; the arm holds this episode")
         refused = perception is not None and perception.refused
         source = None if cfg.hazard is None or refused else self._source(world, cfg, perception)
+        shield = self.shield_for(cfg, len(source) if isinstance(source, HazardSet) else 1)
         policy = (
             self.policy_factory(ep, perception.camera if perception else None)
             if self.policy_factory is not None

@@ -10,8 +10,9 @@ Each path is piecewise linear in joint space at the scripted policy's top speed 
 every control step against the hazard's commanded trajectory, until the end effector is within
 2 cm of its goal (an episode ends at success) or the horizon, with two tests at each step:
 - real geometry: MuJoCo's contacts between the robot's collision geoms and the hazard's;
-- guard geometry: every guarded ellipsoid (all six fitted guards) keeps a positive barrier h to the
-  hazard's exact ellipsoid. h at any plane is a lower bound on the distance, so a pass is a proof.
+- guard geometry: every guarded ellipsoid (all six fitted guards) keeps a positive barrier h to
+  every hazard's exact ellipsoid (a still one's where it stands). h at any plane is a lower bound
+  on the distance, so a pass is a proof.
 Every guard must also stay above the table. The first path that passes the guard test is stored
 (`Feasibility.path`); failing that, the first that passes the real test. A pass is then confirmed by
 executing the path in the physics simulator (`execute_path`): a path whose physics run touches or
@@ -91,8 +92,13 @@ class PathChecker:
         self.motion = ep.motion(condition)
         self.local = hazard_local_ellipsoid(world.model, world.hazard_body)
         self.hazard_geoms = {
-            g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] == world.hazard_body
+            g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] in world.hazard_bodies
         }
+        # still hazards stand where the scene put them (this scratch data never moves them)
+        self.still = [
+            (hazard_local_ellipsoid(world.model, b).shape_matrix, np.array([*h.position, h.size[2]]))
+            for b, h in zip(world.hazard_bodies[1:], ep.scene.spec.still, strict=True)
+        ]
         self.shield = probe_shield()
         self.goal = end_effector_position(ep.q_goal)
 
@@ -119,7 +125,7 @@ class PathChecker:
         """(real-geometry clear, guard-geometry clear) until the path reaches the goal."""
         shield = self.shield
         k = len(shield.guards)
-        z = None
+        zs: list[np.ndarray | None] = [None] * (1 + len(self.still))
         real = guard = True
         shape = self.local.shape_matrix
         for i, q in enumerate(path):
@@ -135,13 +141,15 @@ class PathChecker:
                     pos[:, 2]
                     - np.linalg.norm((rot * axes[:, None, :]) @ rot.transpose(0, 2, 1), axis=2)[:, 2]
                 )
-                hc = np.tile(self.motion.position(t), (k, 1))
-                hs = np.broadcast_to(shape, (k, 3, 3))
-                if z is None:
-                    z = np.linalg.solve(inv, (hc - pos)[..., None])[..., 0]
-                    z /= np.linalg.norm(z, axis=1, keepdims=True)
-                z, h = _ascend(pos, inv, hc, hs, z)
-                guard = bool(np.all(h > 0.0) and np.all(bottoms > -0.002))
+                guard = bool(np.all(bottoms > -0.002))
+                for j, (hshape, center) in enumerate([(shape, self.motion.position(t)), *self.still]):
+                    hc = np.tile(center, (k, 1))
+                    hs = np.broadcast_to(hshape, (k, 3, 3))
+                    if zs[j] is None:
+                        z = np.linalg.solve(inv, (hc - pos)[..., None])[..., 0]
+                        zs[j] = z / np.linalg.norm(z, axis=1, keepdims=True)
+                    zs[j], h = _ascend(pos, inv, hc, hs, zs[j])
+                    guard = guard and bool(np.all(h > 0.0))
             if not (real or guard):
                 break
             if np.linalg.norm(end_effector_position(q) - self.goal) < SUCCESS_RADIUS:

@@ -7,7 +7,9 @@ cadence and, between calls, moves the estimate along its velocity and grows its 
 - `OracleSource`: the simulator's exact pose and shape (not deployable; the benchmark's reference);
 - `FrozenSource`: one estimate kept for the whole episode;
 - `FitTrueMotionSource`: the reset-time fit moved by the hazard's true displacement;
-- `FlowSource`: the reset-time fit carried by the optical-flow tracker (what `run` deploys).
+- `FlowSource`: the reset-time fit carried by the optical-flow tracker (what `run` deploys);
+- `HazardSet`: one source per hazard in view (up to the detector's `max_hazards`), one camera
+  frame per call shared by its flow sources; the loop ages each estimate on its own.
 
 Uncertainty (`UncertaintyConfig`): an accepted flow measurement (or the fit, at reset) has radius
 `fit_radius`; from then on the radius grows with the estimate's age, at a rate that bounds how far
@@ -106,18 +108,18 @@ class UncertaintyConfig:
 
 
 class OracleSource:
-    """Exact shape and pose from the simulator, every call."""
+    """Exact shape and pose of hazard `index` (0: the moving one) from the simulator, every call."""
 
     stride = 1
 
-    def __init__(self, world, local: Ellipsoid) -> None:
-        self.world, self.local = world, local
+    def __init__(self, world, local: Ellipsoid, index: int = 0) -> None:
+        self.world, self.local, self.index = world, local, index
 
     def __call__(self) -> HazardEstimate:
-        w = self.world
-        rot = w.data.xmat[w.hazard_body].reshape(3, 3)
-        vel = w.motion.velocity(w.time) if w.carried else np.zeros(3)
-        return HazardEstimate(self.local.transformed(rot, w.hazard_position()), vel)
+        w, i = self.world, self.index
+        rot = w.data.xmat[w.hazard_bodies[i]].reshape(3, 3)
+        vel = w.motion.velocity(w.time) if w.carried and i == 0 else np.zeros(3)
+        return HazardEstimate(self.local.transformed(rot, w.hazard_positions()[i]), vel)
 
 
 class FrozenSource:
@@ -135,14 +137,14 @@ class FitTrueMotionSource:
 
     stride = 1
 
-    def __init__(self, world, fit: Ellipsoid, radius: float = 0.0) -> None:
-        self.world, self.fit, self.radius = world, fit, radius
-        self.start = world.hazard_position()
+    def __init__(self, world, fit: Ellipsoid, radius: float = 0.0, index: int = 0) -> None:
+        self.world, self.fit, self.radius, self.index = world, fit, radius, index
+        self.start = world.hazard_positions()[index]
 
     def __call__(self) -> HazardEstimate:
-        w = self.world
-        vel = w.motion.velocity(w.time) if w.carried else np.zeros(3)
-        moved = self.fit.transformed(np.eye(3), w.hazard_position() - self.start)
+        w, i = self.world, self.index
+        vel = w.motion.velocity(w.time) if w.carried and i == 0 else np.zeros(3)
+        moved = self.fit.transformed(np.eye(3), w.hazard_positions()[i] - self.start)
         return HazardEstimate(moved, vel, self.radius)
 
 
@@ -257,7 +259,10 @@ class FlowSource:
     def __call__(self) -> HazardEstimate | None:
         """The estimate from a new frame; None when the camera has no frame newer than the last
         one (it runs slower than the stride): the loop keeps, and ages, the estimate it has."""
-        frame = self.camera.read()
+        return self.measure(self.camera.read())
+
+    def measure(self, frame) -> HazardEstimate | None:
+        """`__call__` on a frame already read (several hazards share one camera read)."""
         if self._last_t is not None and frame.timestamp <= self._last_t:
             return None
         self._last_t = frame.timestamp
@@ -301,3 +306,29 @@ class FlowSource:
             age,
             stale,
         )
+
+
+class HazardSet:
+    """Several hazards' sources as one workload: a list with one estimate per hazard (None where
+    that hazard has no new measurement). Flow sources on the same camera share one frame per call:
+    a frame costs a read (a render, in simulation), and every tracker must see the same instant."""
+
+    def __init__(self, sources: list, camera=None) -> None:
+        if not sources:
+            raise ValueError("a HazardSet needs at least one source")
+        self.sources, self.camera = list(sources), camera
+        self.stride = min(getattr(s, "stride", 1) for s in self.sources)
+
+    def __len__(self) -> int:
+        return len(self.sources)
+
+    def __call__(self) -> list[HazardEstimate | None]:
+        frame = None
+        out = []
+        for s in self.sources:
+            if isinstance(s, FlowSource) and self.camera is not None and s.camera is self.camera:
+                frame = frame if frame is not None else self.camera.read()
+                out.append(s.measure(frame))
+            else:
+                out.append(s())
+        return out

@@ -99,17 +99,19 @@ class JointPathPlanner:
             np.diag([50.0, 50.0, TABLE_DEPTH]),
             np.array([TABLE_CLEARANCE]),
         )
-        self._hazard: PredictedHazard | None = None
+        self._hazards: list[PredictedHazard] = []
         self._floor = 0.0
         self.checks = 0
 
     def _clearance(self, q: np.ndarray) -> float:
-        """The smallest h less its margin over every guard, time sample and the table (m)."""
-        hz = self._hazard
-        plan = np.broadcast_to(q, (len(hz.centers), self.n))
-        h, _, _ = self.geometry.evaluate(np.ascontiguousarray(plan), hz)
+        """The smallest h less its margin over every guard, hazard, time sample and the table (m)."""
         table, _, _ = self.geometry.evaluate(q[None], self._table)
-        return float(min(np.min(h - hz.margins[:, None]), np.min(table) - TABLE_CLEARANCE))
+        least = float(np.min(table)) - TABLE_CLEARANCE
+        for hz in self._hazards:
+            plan = np.broadcast_to(q, (len(hz.centers), self.n))
+            h, _, _ = self.geometry.evaluate(np.ascontiguousarray(plan), hz)
+            least = min(least, float(np.min(h - hz.margins[:, None])))
+        return least
 
     def _valid(self, state) -> bool:
         self.checks += 1
@@ -138,18 +140,21 @@ class JointPathPlanner:
         deadline_s: float | None = None,
         cancelled=lambda: False,
     ) -> Plan:
-        """A path from q0 to goal against `estimate` (a HazardEstimate at the time of q0);
-        `cancelled()` true ends the planning at once (the episode or the run is ending)."""
+        """A path from q0 to goal against `estimate` (a HazardEstimate at the time of q0, or a
+        list of them, one per hazard); `cancelled()` true ends the planning at once (the episode or
+        the run is ending)."""
         t0 = time.perf_counter()
         cfg = self.config
         q0 = np.clip(np.asarray(q0, dtype=float), self.lower, self.upper)
         goal = np.clip(np.asarray(goal, dtype=float), self.lower, self.upper)
-        self._hazard = self.predicted(estimate, self.margin)
+        estimates = estimate if isinstance(estimate, list | tuple) else [estimate]
+        self._hazards = [self.predicted(e, self.margin) for e in estimates]
+        growth = max(e.growth_mps for e in estimates)
         # The ends may lie closer than the planner's clearance (a stalled arm sits on the shield's
         # boundary): the path then only has to keep what the closer end has. A goal inside the
         # hazard grown by the shield's own margin is one the shield would never let the arm reach.
         start_clear, goal_clear = self._clearance(q0), self._clearance(goal)
-        if goal_clear < -(self.config.clearance + estimate.growth_mps * self.config.horizon_s):
+        if goal_clear < -(self.config.clearance + growth * self.config.horizon_s):
             return Plan("invalid goal", None, 0.0, (time.perf_counter() - t0) * 1e3, 2)
         self._floor = min(0.0, start_clear, goal_clear) - 1e-3
         limit = math.inf if deadline_s is None else deadline_s

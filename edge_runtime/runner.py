@@ -202,10 +202,12 @@ def main(argv: list[str] | None = None) -> int:
     reporter = threading.Thread(target=report, daemon=True)
     reporter.start()
     code = 0
+    ended = {"asked": args.episodes, "why": None}  # why the run ended before its last episode
     with stop_signals_interrupt() as got_signal:
         try:
             for k in range(args.episodes):
                 if run.stop_event.is_set():
+                    ended["why"] = "exit requested over HTTP"
                     break
                 current["ep"] = k + 1
                 if rig is None:
@@ -217,10 +219,14 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt:
             run.request_exit()
             code = 128 + got_signal["signum"] if "signum" in got_signal else 130
+            why = "interrupted (Ctrl-C)" if code == 130 else f"signal {signal.Signals(code - 128).name}"
+            ended["why"] = why
         except FATAL_FAULTS as exc:  # the loop held the arm; torque goes off below
             print(f"\nedge-runtime run: {type(exc).__name__}: {exc}", file=sys.stderr)
             code = 1
+            ended["why"] = f"{type(exc).__name__}: {exc}"
         except Exception as exc:  # a bus write that failed, on the rig: the same clean end
+            ended["why"] = f"{type(exc).__name__}: {exc}"
             if rig is None:
                 raise
             print(f"\nedge-runtime run: {type(exc).__name__}: {exc}", file=sys.stderr)
@@ -242,10 +248,10 @@ def main(argv: list[str] | None = None) -> int:
                     "power_w": reading.watts - meter.idle_w,
                 }
                 run.tel.set(energy=energy)
-            doc = summary_doc(run, energy)
+            doc = summary_doc(run, energy, ended)
             run.tel.set(state="finished", summary=doc)
             print()
-            print(summary_text(run, energy))
+            print(summary_text(run, energy, ended))
             if args.summary_json is not None:
                 try:
                     write_atomic(args.summary_json, json.dumps(doc, indent=2) + "\n")

@@ -30,6 +30,15 @@ Every scene is checked at generation, from both of its initial states, in physic
 scene's unshielded sweep past the still hazard pushes it by at least 1 cm; a clear scene's does
 not touch it.
 
+Two-hazard scenes (`make_scene(..., hazards=2)`) are the same scenes (same draws) with a second,
+still hazard added beside the gripper's sweep, outside or inside its arc, at another point of the
+sweep (before or after the first hazard). The unshielded sweep misses it by 1 to 5 cm, as in a
+clear scene; by up to 10 cm, then 30 cm, where no such spot is in view apart from the first
+hazard; where none is found at all, the scene is drawn anew (it then differs from its one-hazard
+twin). What it tests is that a detour around the moving hazard does not run into the still one.
+It stands at least 12 cm from the first hazard's start, wholly in the external camera's view,
+neither image box's center inside the other's, so that both are detected and fitted apart.
+
 An episode ends at success (as LIBERO's do) or at the horizon: three times the nominal sweep's
 duration (the scripted policy at its top speed), and at least `MIN_HORIZON_S`. Whether a
 collision-free path exists is decided per episode, condition and speed by `edge_runtime.feasibility`.
@@ -44,7 +53,7 @@ import mujoco
 import numpy as np
 
 from hardware.sim.motion import SPEED, HazardMotion
-from hardware.sim.scene import HAZARD_SHAPES, SceneSpec
+from hardware.sim.scene import HAZARD_SHAPES, SceneSpec, StillHazard
 
 from .shield import Ellipsoid, Shield, ShieldConfig, fit_mvee, max_separation
 
@@ -54,6 +63,8 @@ APPROACHES = ("head-on", "receding", "lateral", "crossing")
 SCENE_KINDS = ("blocked", "clear")
 CLEARANCE_RANGE = (0.01, 0.05)  # m: a clear scene's guard-to-hazard gap at closest approach
 INITS_PER_SCENE = 2
+MAX_HAZARDS = 2  # hazards a benchmark scene can hold: the moving one and a still one
+STILL_APART = 0.12  # m: a still hazard's least distance from the moving one's start
 POLICY_SPEED = 0.8  # rad/s, the scripted policy's top joint speed
 MIN_HORIZON_S = 8.0
 DT = 0.05
@@ -76,6 +87,7 @@ class Scene:
     outward: np.ndarray  # (2,) unit radial direction at the hazard, away from the base
     clear: bool = False  # the unshielded sweep misses the hazard
     clearance: float | None = None  # m: a clear scene's smallest guard-to-hazard gap on its sweeps
+    still_clearance: float | None = None  # m: the same gap to the still hazard (two-hazard scenes)
 
     @property
     def scene_kind(self) -> str:
@@ -139,6 +151,7 @@ class Episode:
             "approach": self.approach,
             "hazard_speed": self.speed,
             "hazard_shape": self.scene.spec.hazard_shape,
+            "hazards": self.scene.spec.n_hazards,
             "horizon_s": round(self.horizon_steps * DT, 2),
         } | ({} if self.scene.clearance is None else {"clearance_mm": round(1e3 * self.scene.clearance, 1)})
 
@@ -207,12 +220,24 @@ def scene_layout(scene_id: int) -> tuple[str, str, bool]:
     return kind, placement, False
 
 
-def make_scene(seed: int, scene_id: int) -> Scene:
-    """Deterministic in (seed, scene_id)."""
+def make_scene(seed: int, scene_id: int, hazards: int = 1) -> Scene:
+    """Deterministic in (seed, scene_id); with `hazards=2` the one-hazard scene plus a still one."""
+    if not 1 <= hazards <= MAX_HAZARDS:
+        raise ValueError(f"hazards must be 1 to {MAX_HAZARDS}, got {hazards}")
+    if hazards == 1:
+        return _one_hazard_scene(seed, scene_id)
+    for variant in range(8):  # a scene with no room for a second hazard in view is drawn anew
+        two = _with_still_hazard(_one_hazard_scene(seed, scene_id, variant))
+        if two is not None:
+            return two
+    raise RuntimeError(f"could not place a still hazard in scene {scene_id} for seed {seed}")
+
+
+def _one_hazard_scene(seed: int, scene_id: int, variant: int = 0) -> Scene:
     probe = probe_shield()
     kin = probe.kin
     kind, placement, clear = scene_layout(scene_id)
-    rng = np.random.default_rng([seed, scene_id, 7919])
+    rng = np.random.default_rng([seed, scene_id, 7919] + ([variant] if variant else []))
     for _ in range(5000):
         side = rng.choice([-1.0, 1.0])
         pan0 = side * rng.uniform(0.5, 1.1)
@@ -287,6 +312,93 @@ def make_scene(seed: int, scene_id: int) -> Scene:
     raise RuntimeError(f"could not draw scene {scene_id} ({kind}, {placement}) for seed {seed}")
 
 
+def _with_still_hazard(scene: Scene) -> Scene | None:
+    """The scene plus a still hazard 1 to 5 cm outside the gripper's unshielded sweep (checked in
+    physics from both initial states), elsewhere on the sweep than the first hazard; None when
+    there is no room for one."""
+    probe = probe_shield()
+    rng = np.random.default_rng([scene.seed, scene.scene_id, 7919, 2])
+    first = np.array(scene.spec.hazard_position)
+    first_box = _image_box((*scene.spec.hazard_position, scene.spec.hazard_height), scene.spec.hazard_size)
+    for attempt in range(400):
+        # 1 to 5 cm from the sweep first; where the camera cannot see such a spot apart from the
+        # first hazard, up to 10 cm, then 30 (`Scene.still_clearance` says how far it stands)
+        widest = CLEARANCE_RANGE[1] if attempt < 200 else 2 * CLEARANCE_RANGE[1] if attempt < 300 else 0.3
+        f = rng.uniform(0.05, 0.95)
+        grip = probe.guard_poses(scene.q_start + f * (scene.q_goal - scene.q_start))[0]
+        c = grip.center
+        r_xy = float(np.linalg.norm(c[:2]))
+        if c[2] > 0.3 or r_xy < 0.06:
+            continue
+        radial = np.array([c[0], c[1], 0.0]) / r_xy
+        reach = 1.0 / np.linalg.norm(grip.inverse_shape_matrix @ radial)
+        width = rng.uniform(0.02, 0.035)
+        half_h = float(np.clip((c[2] + 0.05) / 2.0, 0.04, 0.15))
+        side = 1.0 if rng.random() < 0.5 else -1.0  # outside the sweep's arc, or inside it
+        xy = c[:2] + side * (reach + width + rng.uniform(0.02, widest)) * radial[:2]
+        if np.linalg.norm(xy - first) < STILL_APART or np.linalg.norm(xy) < 0.07 + width:
+            continue
+        box = _image_box((xy[0], xy[1], half_h), (width, width, half_h))
+        if box is None or first_box is None or _overlap(box, first_box):
+            continue  # the camera must see both, apart
+        still = StillHazard(
+            str(rng.choice(HAZARD_SHAPES)), (width, width, half_h), (float(xy[0]), float(xy[1]))
+        )
+        hz = Ellipsoid(np.array([xy[0], xy[1], half_h]), np.eye(3), [width * 1.5, width * 1.5, half_h * 1.3])
+        if not (_guards_clear(scene.q_start, hz, 0.03) and _guards_clear(scene.q_goal, hz, 0.03)):
+            continue
+        two = replace(scene, spec=replace(scene.spec, still=(still,)))
+        gap = _direct_sweep_clearance(two, body=1)
+        if gap is not None and CLEARANCE_RANGE[0] <= gap <= widest:
+            return replace(two, still_clearance=gap)
+    return None
+
+
+_CAMERA = None
+
+
+def _image_box(center, half_extents, border: float = 16.0) -> tuple[float, float, float, float] | None:
+    """The external camera's pixel box of an axis-aligned box, or None unless it lies wholly in
+    view with `border` pixels to spare."""
+    global _CAMERA
+    from hardware.sim.camera import SimRGBDCamera
+    from hardware.sim.world import SimWorld
+
+    from .perception.geometry import project
+
+    if _CAMERA is None:  # the camera is fixed in the world: one pose serves every scene
+        world = SimWorld(SceneSpec())
+        world.reset(np.zeros(5))
+        cam = SimRGBDCamera(world)
+        _CAMERA = (cam.intrinsics, cam.extrinsics())
+    intr, ext = _CAMERA
+    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
+    uv, depth = project(np.asarray(center, dtype=float) + signs * np.asarray(half_extents), intr, ext)
+    x0, y0 = uv.min(axis=0)
+    x1, y1 = uv.max(axis=0)
+    if (
+        np.any(depth <= 0.05)
+        or x0 < border
+        or y0 < border
+        or x1 > intr.width - border
+        or y1 > intr.height - border
+    ):
+        return None
+    return float(x0), float(y0), float(x1), float(y1)
+
+
+def _overlap(a, b) -> bool:
+    """Whether either box's center falls in the other box: the fit reads the depth layer at its
+    box's center, so that center must see its own object."""
+
+    def inside(box, x, y) -> bool:
+        return box[0] <= x <= box[2] and box[1] <= y <= box[3]
+
+    return inside(a, 0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3])) or inside(
+        b, 0.5 * (a[0] + a[2]), 0.5 * (a[1] + a[3])
+    )
+
+
 def _direct_sweep_touches(scene: Scene, min_displacement: float = 0.01) -> bool:
     """From both of the scene's initial states, the unshielded sweep pushes the still hazard by at
     least `min_displacement` (run in physics): a clear hit, not a graze that timing decides."""
@@ -307,10 +419,10 @@ def _direct_sweep_touches(scene: Scene, min_displacement: float = 0.01) -> bool:
     return True
 
 
-def _direct_sweep_clearance(scene: Scene) -> float | None:
+def _direct_sweep_clearance(scene: Scene, body: int = 0) -> float | None:
     """A clear scene's check: from both initial states, the smallest barrier h between any guard
-    and the hazard's exact ellipsoid along the unshielded sweep (until the goal is reached), or None
-    when the sweep touches the still hazard in physics."""
+    and hazard `body`'s exact ellipsoid (0: the first hazard, standing still here) along the
+    unshielded sweep (until the goal is reached), or None when the sweep touches a hazard in physics."""
     from hardware.sim.world import SimWorld
 
     from .feasibility import timed_path
@@ -322,14 +434,15 @@ def _direct_sweep_clearance(scene: Scene) -> float | None:
         ep = _episode(scene, key)
         world = SimWorld(scene.spec, ep.motion("stationary"))
         world.reset(ep.q_start)
-        local = hazard_local_ellipsoid(world.model, world.hazard_body)
-        hazard = local.transformed(np.eye(3), world.hazard_position())
+        local = hazard_local_ellipsoid(world.model, world.hazard_bodies[body])
+        hazard = local.transformed(np.eye(3), world.hazard_positions()[body])
         for q in timed_path([ep.q_start, ep.q_goal], 0.0, ep.horizon_steps):
             world.step(q, None, DT)
             for g in probe.guard_poses(q):
                 h = max_separation(g.center, g.shape_matrix, hazard.center, hazard.shape_matrix)[0]
                 gap = min(gap, float(h))
-            if world.hazard_displacement() > 1e-4:
+            # a still hazard settles on the table by about 0.1 mm: its bar is the collision one
+            if world.hazard_displacements()[body] > (1e-4 if body == 0 else 1e-3):
                 world.close()
                 return None
             if np.linalg.norm(end_effector_position(q) - goal) < SUCCESS_RADIUS:
@@ -348,14 +461,14 @@ def _episode(scene: Scene, key: int) -> Episode:
     return Episode(key, scene, q0, approach)
 
 
-_SCENES: dict[tuple[int, int], Scene] = {}
+_SCENES: dict[tuple[int, int, int], Scene] = {}
 
 
-def make_episode(seed: int, key: int, speed: float = SPEED) -> Episode:
-    """Deterministic in (seed, key): the scene from (seed, key // INITS_PER_SCENE); the hazard
-    commanded at `speed` (m/s)."""
+def make_episode(seed: int, key: int, speed: float = SPEED, hazards: int = 1) -> Episode:
+    """Deterministic in (seed, key): the scene from (seed, key // INITS_PER_SCENE) with `hazards`
+    hazards; the (first) hazard commanded at `speed` (m/s)."""
     scene_id = key // INITS_PER_SCENE
-    scene = _SCENES.get((seed, scene_id))
+    scene = _SCENES.get((seed, scene_id, hazards))
     if scene is None:
-        scene = _SCENES.setdefault((seed, scene_id), make_scene(seed, scene_id))
+        scene = _SCENES.setdefault((seed, scene_id, hazards), make_scene(seed, scene_id, hazards))
     return _episode(scene, key).at_speed(speed)

@@ -79,7 +79,10 @@ class ControlLoop:
     """Drives one arm through one episode at a time.
 
     `policy(q) -> (chunk, n)` targets; `hazard_source() -> HazardEstimate` (or a tuple
-    (Ellipsoid, velocity)) is the hazard estimate workload, run every `hazard_stride` steps.
+    (Ellipsoid, velocity)) is the hazard estimate workload, run every `hazard_stride` steps. A
+    source of several hazards (`HazardSet`) returns a list with one entry per hazard, None where
+    that hazard has no new measurement: each estimate ages from its own measurement, and every
+    hazard gets its barrier rows. The one nearest to a guard is the one a detour goes around.
     `shield=None` runs unshielded (the benchmark's baseline; `run` never does). `recovery`, when
     given, replaces the policy's nominal with a detour after a stall (edge_runtime.recovery).
     """
@@ -119,8 +122,9 @@ class ControlLoop:
             worker=worker,
             wait_late_s=0.0 if self.config.realtime else 10.0,
         )
-        self.estimate: HazardEstimate | None = None
-        self._estimate_step = 0
+        self.estimates: list[HazardEstimate] | None = None  # one per hazard, once all are measured
+        self._estimate_steps: list[int] = []
+        self.primary = 0  # the hazard nearest to a guard at the last filtered step
         self._stride = 1
         self.stale_hold = False  # the estimate is too uncertain to follow the policy by
         self._plans_seen = 0
@@ -131,6 +135,11 @@ class ControlLoop:
         self.periods_ms: list[float] = []
         self.steps_done = 0
         self.last_result: ShieldResult | None = None
+
+    @property
+    def estimate(self) -> HazardEstimate | None:
+        """The nearest hazard's last measurement."""
+        return None if self.estimates is None else self.estimates[self.primary]
 
     @property
     def hazard(self) -> Ellipsoid | None:
@@ -169,21 +178,31 @@ class ControlLoop:
     def _update_hazard(self, step: int, record: bool = True) -> None:
         if self.shield is None:
             return  # unshielded (the benchmark's baseline): nothing reads an estimate
-        if self.estimate is not None and step - self._estimate_step < self._stride:
+        held = self.estimates
+        if held is not None and step - min(self._estimate_steps) < self._stride:
             return
         t0 = time.perf_counter()
         try:
-            est = self.hazard_source()
-            if est is None and self.estimate is not None:
-                return  # no new measurement yet: the held estimate ages on
-            if not isinstance(est, HazardEstimate):
-                est = HazardEstimate(est[0], np.asarray(est[1], dtype=float))
-            if not (
-                np.all(np.isfinite(est.ellipsoid.center))
-                and np.all(np.isfinite(est.velocity))
-                and math.isfinite(est.radius)
-            ):
-                raise ValueError("non-finite hazard estimate")
+            got = self.hazard_source()
+            several = isinstance(got, list)
+            got = got if several else [got]
+            if held is not None and len(got) != len(held):
+                raise ValueError(f"{len(got)} hazard estimates after {len(held)}")
+            fresh: list[HazardEstimate | None] = []
+            for est in got:
+                if est is not None and not isinstance(est, HazardEstimate):
+                    est = HazardEstimate(est[0], np.asarray(est[1], dtype=float))
+                if est is not None and not (
+                    np.all(np.isfinite(est.ellipsoid.center))
+                    and np.all(np.isfinite(est.velocity))
+                    and math.isfinite(est.radius)
+                ):
+                    raise ValueError("non-finite hazard estimate")
+                fresh.append(est)
+            if all(e is None for e in fresh) and held is not None:
+                return  # no new measurement yet: the held estimates age on
+            if held is None and any(e is None for e in fresh):
+                return  # not every hazard measured yet: the step holds (no estimate)
         except FATAL_FAULTS as exc:
             self.telemetry.event("fault", "hazard", f"{type(exc).__name__}: {exc}; the loop ends")
             raise
@@ -191,20 +210,35 @@ class ControlLoop:
             self.telemetry.event("fault", "hazard", f"{type(exc).__name__}: {exc}; kept last estimate")
             return
         ms = (time.perf_counter() - t0) * 1e3
-        self.estimate, self._estimate_step = est, step
-        self._stride = self.config.stride_for(est)
+        if held is None:
+            self.estimates, self._estimate_steps = list(fresh), [step] * len(fresh)
+        else:
+            for i, est in enumerate(fresh):
+                if est is not None:
+                    self.estimates[i], self._estimate_steps[i] = est, step
+        self._stride = min(self.config.stride_for(e) for e in self.estimates)
         if not record:  # the reset-time estimate (first frame, fit) is not a loop update
             return
         self.telemetry.record_latency("hazard", ms)
         if self.config.realtime and ms > self.config.hazard_deadline_ms:
             self.telemetry.event("overrun", "hazard", f"{ms:.1f} ms > {self.config.hazard_deadline_ms} ms")
 
-    def current_estimate(self, step: int) -> HazardEstimate | None:
-        """The held estimate at this step: aged (radius grown) and, if configured, extrapolated."""
-        if self.estimate is None:
+    def current_estimates(self, step: int) -> list[HazardEstimate] | None:
+        """Every hazard's held estimate at this step: aged (radius grown) and, if configured,
+        extrapolated from its own measurement."""
+        if self.estimates is None:
             return None
-        elapsed = (step - self._estimate_step) * self.config.period
-        return self.estimate.at(elapsed, self.config.extrapolate)
+        period, ex = self.config.period, self.config.extrapolate
+        return [
+            e.at((step - k) * period, ex) for e, k in zip(self.estimates, self._estimate_steps, strict=True)
+        ]
+
+    def current_estimate(self, step: int) -> HazardEstimate | None:
+        """The nearest hazard's held estimate at this step (see `current_estimates`)."""
+        if self.estimates is None:
+            return None
+        elapsed = (step - self._estimate_steps[self.primary]) * self.config.period
+        return self.estimates[self.primary].at(elapsed, self.config.extrapolate)
 
     def _report_plan(self, step: int) -> None:
         """A plan the recovery took this step: its time, length and outcome to telemetry."""
@@ -244,10 +278,11 @@ class ControlLoop:
         if self.last_safe is None:
             self.last_safe = q.copy()  # the first command starts from the measured position
         self._update_hazard(step)
-        est = self.current_estimate(step)
+        ests = self.current_estimates(step)
         nominal, recovering = self._nominal(step, q)
-        margin_rate = 0.0 if est is None else est.growth_mps
-        if est is not None and est.too_uncertain:
+        uncertain = [i for i, e in enumerate(ests) if e.too_uncertain] if ests is not None else []
+        est = None if ests is None else ests[uncertain[0] if uncertain else self.primary]
+        if uncertain:
             # No cap a moving hazard could outrun: hold still against the largest margin the arm
             # can keep, and let the barrier program back the arm away from it.
             if not self.stale_hold:
@@ -259,8 +294,13 @@ class ControlLoop:
                     f"(last measurement {'rejected' if est.stale else 'old'}); holding until it is measured",
                 )
             self.stale_hold = True
-            est = HazardEstimate(est.ellipsoid, est.velocity, est.max_radius, 0.0, est.max_radius, 0.0, True)
-            margin_rate = 0.0
+            ests = [
+                HazardEstimate(e.ellipsoid, e.velocity, e.max_radius, 0.0, e.max_radius, 0.0, True)
+                if e.too_uncertain
+                else e
+                for e in ests
+            ]
+            est = ests[uncertain[0]]
             if nominal is not None:
                 nominal = self.last_safe
         else:
@@ -283,13 +323,17 @@ class ControlLoop:
                 target, result = self.shield.filter_joint_target(
                     q,
                     nominal,
-                    [est.ellipsoid],
-                    hazard_velocities=[est.velocity],
-                    hazard_margins=[est.radius],
+                    [e.ellipsoid for e in ests],
+                    hazard_velocities=[e.velocity for e in ests],
+                    hazard_margins=[e.radius for e in ests],
                     target_bounds=bounds,
-                    hazard_margin_rates=[margin_rate],
+                    hazard_margin_rates=[e.growth_mps for e in ests],
                 )
                 self.last_result = result
+                k = len(self.shield.guards)
+                if len(ests) > 1 and np.size(result.h) == len(ests) * k and np.all(np.isfinite(result.h)):
+                    self.primary = int(np.argmin(result.h)) // k  # rows are hazard-major
+                    est = ests[self.primary]
                 ms = (time.perf_counter() - t0) * 1e3
                 min_h, corrected, active = result.min_h, result.corrected, bool(result.active.any())
                 if result.status == "invalid_input":
@@ -324,7 +368,10 @@ class ControlLoop:
             if rec.observe(q, want, self.last_safe, active) or predicted:
                 radius = float(np.max(est.ellipsoid.semi_axes[:2])) + est.radius
                 goal = rec.goal if rec.goal is not None else self.schedule.chunk_end()
-                rec.start(q, want, est.ellipsoid.center, radius, est.velocity, est, goal)
+                # the planner keeps clear of every hazard; the tuck detour swings past the nearest
+                rec.start(
+                    q, want, est.ellipsoid.center, radius, est.velocity, est if len(ests) == 1 else ests, goal
+                )
                 tel.count("recoveries")
                 why = "the chunk pass predicts a stall" if predicted else "stalled"
                 how = "planning a way around" if rec.planning else "detour via the tuck pose"
@@ -354,8 +401,9 @@ class ControlLoop:
         if self.recovery is not None:
             self.recovery.reset()
             self._plans_seen = 0
-        if self.hazard is not None and self.shield is not None:
-            self.shield.reset(q0, [self.hazard])  # z at the best planes before the deadline applies
+        if self.estimates is not None and self.shield is not None:
+            # z at the best planes before the deadline applies
+            self.shield.reset(q0, [e.ellipsoid for e in self.estimates])
         tel.set(deadlines={"period_ms": 1e3 * cfg.period, "barrier_ms": cfg.barrier_deadline_ms})
         if self.shield is not None:
             tel.set(h_rows=self.shield.row_names, shield_margin_m=float(self.shield.config.margin))

@@ -41,15 +41,16 @@ def run_episode(
     record: Path | None = None,
     device_map: str | Path | None = None,
     speed: float = SPEED,
+    hazards: int = 1,
 ) -> EpisodeOutcome:
     """One episode under one configuration; `record`: write it to this rerun `.rrd` file;
     `device_map`: the shield, uncertainty, recovery and chunk-pass options (default sim.yaml);
-    `speed`: the hazard's commanded speed (m/s)."""
+    `speed`: the hazard's commanded speed (m/s); `hazards`: 2 adds a still hazard to the scene."""
     drv = driver(device_map)
     configs = benchmark_configs(drv.dmap)
     if config not in configs:
         raise ValueError(f"unknown configuration {config!r}; choose from {', '.join(configs)}")
-    ep = make_episode(seed, key, speed)
+    ep = make_episode(seed, key, speed, hazards)
     if record is None:
         return drv.run(ep, condition, configs[config], keep_log=keep_log)
     from edge_runtime.recording import EpisodeRecorder
@@ -59,11 +60,13 @@ def run_episode(
 
 
 def run_scene_condition(task: tuple) -> tuple[dict, list[EpisodeOutcome]]:
-    seed, key, condition, speed, configs, log_dir, record_dir, device_map = task
-    ep = make_episode(seed, key, speed)
+    seed, key, condition, speed, configs, log_dir, record_dir, device_map, *rest = task
+    hazards = rest[0] if rest else 1
+    ep = make_episode(seed, key, speed, hazards)
     flags = find_path(ep, condition).to_dict()  # searched at this speed
     outcomes = []
     tag = f"{condition}_{key:04d}" if speed == SPEED else f"{condition}_{speed:g}mps_{key:04d}"
+    tag = tag if hazards == 1 else f"{hazards}hz_{tag}"
     for name in configs:
         record = None if record_dir is None else Path(record_dir) / f"{name}_{tag}.rrd"
         r = run_episode(
@@ -75,6 +78,7 @@ def run_scene_condition(task: tuple) -> tuple[dict, list[EpisodeOutcome]]:
             record=record,
             device_map=device_map,
             speed=speed,
+            hazards=hazards,
         )
         if log_dir is not None:
             path = Path(log_dir) / f"{name}_{tag}.json"

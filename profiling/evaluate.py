@@ -362,6 +362,13 @@ def build_parser() -> argparse.ArgumentParser:
         "and results reported, per speed (the paper's setting is 0.05)",
     )
     p.add_argument(
+        "--hazards",
+        type=int,
+        choices=(1, 2),
+        default=1,
+        help="hazards per scene: 2 adds a still hazard beside the sweep to every scene",
+    )
+    p.add_argument(
         "--device-map",
         type=Path,
         help="the shield, uncertainty, recovery and chunk_pass sections to evaluate (default: sim.yaml)",
@@ -491,7 +498,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         device_map = str(args.device_map)
     tasks = [
-        (args.seed, k, c, v, tuple(configs), log_dir, record_dir, device_map)
+        (args.seed, k, c, v, tuple(configs), log_dir, record_dir, device_map, args.hazards)
         for v in speeds
         for k in range(args.episodes)
         for c in conditions
@@ -528,6 +535,7 @@ def main(argv: list[str] | None = None) -> int:
             "seed": args.seed,
             "episodes_per_condition": args.episodes,
             "hazard_speeds": speeds,
+            "hazards": args.hazards,
             "scenes": len({r.scene_id for rs in results.values() for r in rs}),
         }
         if len(speeds) == 1:

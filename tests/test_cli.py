@@ -185,3 +185,14 @@ def test_the_status_line_fits_the_terminal_and_never_says_nan():
         line = status_line(tel, 3, 4, width)
         assert len(line) <= width and "nan" not in line and line.startswith("[running] ep 3/4")
     assert "jitter" not in status_line(tel, 3, 4, width=80)  # the least important field goes first
+
+
+def test_a_run_that_stops_short_says_so_in_its_summary():
+    from edge_runtime.console import episodes_field
+
+    assert episodes_field(4, {"asked": 4, "why": None}) == "episodes 4 of 4"
+    short = episodes_field(3, {"asked": 4, "why": "CameraStopped: no frame within 60.0 s"})
+    assert short == "episodes 3 of 4 (ended early: CameraStopped: no frame within 60.0 s)"
+    assert "ended early: unknown" in episodes_field(3, {"asked": 4, "why": None})  # never silently short
+    # the last episode cut by Ctrl-C is counted, and the run still says it ended early
+    assert "ended early: interrupted" in episodes_field(4, {"asked": 4, "why": "interrupted (Ctrl-C)"})

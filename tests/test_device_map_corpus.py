@@ -92,7 +92,7 @@ CORPUS: dict[str, tuple[bytes | str, str]] = {
         "the barrier runs at step",
     ),
     "detector per step": (
-        edit("{device: CPU, cadence: reset}", "{device: CPU, cadence: step}"),
+        edit("detector: {device: CPU, cadence: reset", "detector: {device: CPU, cadence: step"),
         "the detector runs at reset",
     ),
     "policy at reset": (edit("cadence: chunk", "cadence: reset"), "the policy runs at chunk"),
@@ -122,11 +122,16 @@ CORPUS: dict[str, tuple[bytes | str, str]] = {
         "workloads.policy.options",
     ),
     "detector model_dir missing": (
-        edit(
-            "{device: CPU, cadence: reset}",
-            "{device: CPU, cadence: reset, options: {model_dir: nowhere/gdino}}",
-        ),
+        edit("options: {max_hazards: 2}", "options: {max_hazards: 2, model_dir: nowhere/gdino}"),
         "workloads.detector.options.model_dir",
+    ),
+    "detector max_hazards 0": (
+        edit("options: {max_hazards: 2}", "options: {max_hazards: 0}"),
+        "workloads.detector.options.max_hazards",
+    ),
+    "detector max_hazards as text": (
+        edit("options: {max_hazards: 2}", "options: {max_hazards: two}"),
+        "workloads.detector.options.max_hazards",
     ),
     "pi05 export missing": (
         edit("kind: scripted, chunk: 10", "kind: pi05, export: nowhere/pi05, task: pick"),
@@ -204,7 +209,7 @@ CORPUS: dict[str, tuple[bytes | str, str]] = {
         "key 'cadence' given twice",
     ),
     "detector model_dir: /": (
-        edit("{device: CPU, cadence: reset}", "{device: CPU, cadence: reset, options: {model_dir: /}}"),
+        edit("options: {max_hazards: 2}", "options: {max_hazards: 2, model_dir: /}"),
         "not a detector export: no manifest.json, detector.xml",
     ),
     "pi05 export: a folder without one": (

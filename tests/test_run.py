@@ -66,8 +66,8 @@ def test_a_simulated_run_refuses_a_folder_that_holds_no_export(tmp_path, capsys)
         bad = tmp_path / "bad.yaml"
         bad.write_text(
             sim.replace(
-                "detector: {device: CPU, cadence: reset}",
-                f"detector: {{device: CPU, cadence: reset, options: {{model_dir: {model_dir}}}}}",
+                "options: {max_hazards: 2}",
+                f"options: {{max_hazards: 2, model_dir: {model_dir}}}",
             )
         )
         assert main(["run", "--device-map", str(bad), "--no-server", "--episodes", "1"]) == 2
@@ -148,7 +148,8 @@ def test_ctrl_c_and_sigterm_stop_cleanly_with_summary(tmp_path, spawn, sig, code
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == code, err
-    assert "episodes 1" in out and "barrier" in out  # summary printed, the cut episode counted
+    why = "interrupted (Ctrl-C)" if sig == signal.SIGINT else "signal SIGTERM"
+    assert f"episodes 1 of 50 (ended early: {why})" in out and "barrier" in out  # the cut episode counted
     assert "Traceback" not in err
     log = json.loads(next(tmp_path.glob("*/episode_*.json")).read_text())
     assert log["interrupted"] and 20 < log["steps"] < 160

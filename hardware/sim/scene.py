@@ -1,8 +1,12 @@
-"""Scene description and MJCF assembly: the SO-101 on a table with one hazard object.
+"""Scene description and MJCF assembly: the SO-101 on a table with a hazard object, and
+optionally more, still ones.
 
 The hazard is a free body. Until the robot first touches it, it is carried exactly along its
 commanded trajectory (like a hand-held object); from the first robot contact on it is released
 to physics (gravity, the table, the arm), so that only the robot can displace it from its command.
+Still hazards (`SceneSpec.still`) are free bodies resting on the table from the start. Hazards
+collide with the arm and the table, never with each other: the carried one passes through a still
+one rather than shove it, so a displaced still hazard is always the robot's doing.
 """
 
 from __future__ import annotations
@@ -19,18 +23,45 @@ HAZARD_SHAPES = ("box", "bottle", "mug")
 EXTERNAL_CAMERA = {"pos": (0.55, -0.45, 0.45), "width": 640, "height": 480, "fovy": 58.0}
 
 
+# Collision bits: the arm's geoms are contype 1 / conaffinity 1 in the SO-101 description.
+_TABLE_BITS = (6, 6)  # table: meets both kinds of hazard, not the arm
+_HAZARD_BITS = (2, 3)  # the carried hazard: the arm (1) and the table (2)
+_STILL_BITS = (4, 5)  # a still hazard: the arm (1) and the table (4); never the carried hazard
+
+
+@dataclass(frozen=True)
+class StillHazard:
+    """A hazard that rests where it was put (shape, half extents in m, x and y on the table)."""
+
+    shape: str
+    size: tuple[float, float, float]
+    position: tuple[float, float]
+
+    def __post_init__(self) -> None:
+        _check_shape(self.shape, self.size, "still hazard")
+
+
+def _check_shape(shape: str, size: tuple[float, float, float], what: str) -> None:
+    if shape not in HAZARD_SHAPES:
+        raise ValueError(f"{what} shape {shape!r} unknown; choose one of {HAZARD_SHAPES}")
+    if len(size) != 3 or any(s <= 0 for s in size):
+        raise ValueError(f"{what} size must be three positive half extents, got {size}")
+
+
 @dataclass(frozen=True)
 class SceneSpec:
     hazard_shape: str = "box"
     hazard_size: tuple[float, float, float] = (0.025, 0.025, 0.04)  # half extents (m)
     hazard_position: tuple[float, float] = (0.2, 0.0)  # x, y on the table
     target: tuple[float, float, float] = (0.2, 0.1, 0.1)
+    still: tuple[StillHazard, ...] = ()  # further hazards, bodies "hazard1", "hazard2", ...
 
     def __post_init__(self) -> None:
-        if self.hazard_shape not in HAZARD_SHAPES:
-            raise ValueError(f"hazard_shape {self.hazard_shape!r} unknown; choose one of {HAZARD_SHAPES}")
-        if any(s <= 0 for s in self.hazard_size):
-            raise ValueError(f"hazard_size must be positive, got {self.hazard_size}")
+        _check_shape(self.hazard_shape, self.hazard_size, "hazard")
+
+    @property
+    def n_hazards(self) -> int:
+        return 1 + len(self.still)
 
     @property
     def hazard_height(self) -> float:
@@ -60,7 +91,7 @@ def build_model(scene: SceneSpec) -> mujoco.MjModel:
     table.size = [0.6, 0.6, 0.01]
     table.pos = [0.1, 0.0, -0.01]
     table.rgba = [0.55, 0.45, 0.35, 1]
-    table.contype, table.conaffinity = 2, 2  # the hazard rests on it; the arm does not collide
+    table.contype, table.conaffinity = _TABLE_BITS  # the hazards rest on it; the arm does not collide
 
     light = world.add_light()
     light.pos = [0.2, 0.0, 1.5]
@@ -81,30 +112,11 @@ def build_model(scene: SceneSpec) -> mujoco.MjModel:
     mat.textures = ["", "hazard_label"] + [""] * 8
     mat.texuniform = True
 
-    hz = world.add_body()
-    hz.name = "hazard"
-    hz.pos = [scene.hazard_position[0], scene.hazard_position[1], scene.hazard_height]
-    hz.add_freejoint().name = "hazard_free"
-    sx, sy, sz = scene.hazard_size
-    parts: list[tuple[int, list[float], list[float]]] = []
-    if scene.hazard_shape == "box":
-        parts.append((mujoco.mjtGeom.mjGEOM_BOX, [sx, sy, sz], [0, 0, 0]))
-    elif scene.hazard_shape == "bottle":
-        parts.append((mujoco.mjtGeom.mjGEOM_CYLINDER, [sx, sz * 0.7, 0], [0, 0, -sz * 0.3]))
-        parts.append((mujoco.mjtGeom.mjGEOM_CYLINDER, [sx * 0.4, sz * 0.3, 0], [0, 0, sz * 0.7]))
-    else:  # mug: a cylinder and a handle
-        parts.append((mujoco.mjtGeom.mjGEOM_CYLINDER, [sx, sz, 0], [0, 0, 0]))
-        parts.append((mujoco.mjtGeom.mjGEOM_BOX, [0.006, 0.008, sz * 0.6], [sx + 0.006, 0, 0]))
-    for i, (gtype, size, pos) in enumerate(parts):
-        g = hz.add_geom()
-        g.name = f"hazard_geom{i}"
-        g.type = gtype
-        g.size = size
-        g.pos = pos
-        g.material = "hazard_material"  # a geom rgba would override the material's texture
-        g.mass = 0.15 / len(parts)
-        g.contype, g.conaffinity = 3, 3  # collides with the arm (1) and the table (2)
-        g.friction = [0.6, 0.005, 0.0001]
+    _add_hazard_body(
+        world, "hazard", scene.hazard_shape, scene.hazard_size, scene.hazard_position, _HAZARD_BITS
+    )
+    for i, still in enumerate(scene.still, start=1):
+        _add_hazard_body(world, f"hazard{i}", still.shape, still.size, still.position, _STILL_BITS)
 
     tgt = world.add_site()
     tgt.name = "target"
@@ -124,3 +136,31 @@ def build_model(scene: SceneSpec) -> mujoco.MjModel:
     spec.visual.quality.shadowsize = 0
     spec.visual.quality.offsamples = 0
     return spec.compile()
+
+
+def _add_hazard_body(world, name: str, shape: str, size, position, bits: tuple[int, int]) -> None:
+    """A free body named `name` (joint `name`_free, geoms `name`_geom<i>) standing on the table."""
+    hz = world.add_body()
+    hz.name = name
+    hz.pos = [position[0], position[1], size[2]]
+    hz.add_freejoint().name = f"{name}_free"
+    sx, sy, sz = size
+    parts: list[tuple[int, list[float], list[float]]] = []
+    if shape == "box":
+        parts.append((mujoco.mjtGeom.mjGEOM_BOX, [sx, sy, sz], [0, 0, 0]))
+    elif shape == "bottle":
+        parts.append((mujoco.mjtGeom.mjGEOM_CYLINDER, [sx, sz * 0.7, 0], [0, 0, -sz * 0.3]))
+        parts.append((mujoco.mjtGeom.mjGEOM_CYLINDER, [sx * 0.4, sz * 0.3, 0], [0, 0, sz * 0.7]))
+    else:  # mug: a cylinder and a handle
+        parts.append((mujoco.mjtGeom.mjGEOM_CYLINDER, [sx, sz, 0], [0, 0, 0]))
+        parts.append((mujoco.mjtGeom.mjGEOM_BOX, [0.006, 0.008, sz * 0.6], [sx + 0.006, 0, 0]))
+    for i, (gtype, gsize, pos) in enumerate(parts):
+        g = hz.add_geom()
+        g.name = f"{name}_geom{i}"
+        g.type = gtype
+        g.size = gsize
+        g.pos = pos
+        g.material = "hazard_material"  # a geom rgba would override the material's texture
+        g.mass = 0.15 / len(parts)
+        g.contype, g.conaffinity = bits
+        g.friction = [0.6, 0.005, 0.0001]

@@ -1,4 +1,4 @@
-"""The simulated world: physics stepping, the carried-until-touched hazard, contacts."""
+"""The simulated world: physics stepping, the carried-until-touched hazard, still hazards, contacts."""
 
 from __future__ import annotations
 
@@ -29,9 +29,13 @@ class SimWorld:
         self.hazard_body = m.body("hazard").id
         self.hazard_qadr = m.jnt_qposadr[m.joint("hazard_free").id]
         self.hazard_dadr = m.jnt_dofadr[m.joint("hazard_free").id]
+        # Every hazard body, the carried one first; a still one rests where the scene put it.
+        self.hazard_bodies = [self.hazard_body] + [m.body(f"hazard{i}").id for i in range(1, scene.n_hazards)]
+        self._still_qadr = [m.jnt_qposadr[m.joint(f"hazard{i}_free").id] for i in range(1, scene.n_hazards)]
+        self._still_rest = [np.array([*h.position, h.size[2]]) for h in scene.still]
         self.robot_bodies = {m.body(n).id for n in ROBOT_BODIES}
         # Geom ids, for the per-substep contact check (plain sets: it runs 25 times a step).
-        self._hazard_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] == self.hazard_body}
+        self._hazard_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] in self.hazard_bodies}
         self._robot_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] in self.robot_bodies}
         start = np.array([*scene.hazard_position, scene.hazard_height])
         self.motion = motion or HazardMotion("stationary", start, np.array([1.0, 0.0]))
@@ -98,9 +102,21 @@ class SimWorld:
     def commanded_hazard_position(self) -> np.ndarray:
         return self.motion.position(self.data.time)
 
+    def hazard_positions(self) -> list[np.ndarray]:
+        """Every hazard body's origin, the carried hazard first (`hazard_bodies`' order)."""
+        return [self.hazard_position()] + [self.data.qpos[a : a + 3].copy() for a in self._still_qadr]
+
+    def hazard_displacements(self) -> list[float]:
+        """Per hazard, the sum over axes of |true - commanded| position (m), a still hazard's
+        command being where it was put."""
+        out = [float(np.abs(self.hazard_position() - self.commanded_hazard_position()).sum())]
+        for a, rest in zip(self._still_qadr, self._still_rest, strict=True):
+            out.append(float(np.abs(self.data.qpos[a : a + 3] - rest).sum()))
+        return out
+
     def hazard_displacement(self) -> float:
-        """Sum over axes of |true - commanded| hazard position (m): the collision criterion."""
-        return float(np.abs(self.hazard_position() - self.commanded_hazard_position()).sum())
+        """The most displaced hazard's displacement (m): the collision criterion."""
+        return max(self.hazard_displacements())
 
     def close(self) -> None:
         """Nothing to release: cameras own their renderers (hardware/sim/camera.py)."""

@@ -1,0 +1,119 @@
+"""Several hazards: two-hazard scenes, top-K detection, one estimate per hazard in the loop, and a
+whole deployed episode with both hazards tracked."""
+
+import numpy as np
+import pytest
+
+from edge_runtime.hazard_sources import FrozenSource, HazardEstimate, HazardSet
+from edge_runtime.perception.detector import Detection, select_top
+from edge_runtime.scenes import CLEARANCE_RANGE, hazard_local_ellipsoid, make_episode
+from edge_runtime.scheduler import ControlLoop, LoopConfig
+from edge_runtime.shield import Ellipsoid, Shield
+from edge_runtime.telemetry import Telemetry
+from hardware.sim.arm import SimSO101Arm
+from hardware.sim.world import SimWorld
+
+SEED = 2003
+
+
+def test_a_two_hazard_scene_is_its_one_hazard_twin_plus_a_still_hazard_the_sweep_misses():
+    one, two = make_episode(SEED, 0), make_episode(SEED, 0, hazards=2)
+    spec1, spec2 = one.scene.spec, two.scene.spec
+    assert spec1.n_hazards == 1 and spec2.n_hazards == 2 and two.describe()["hazards"] == 2
+    if spec2.hazard_position == spec1.hazard_position:  # not drawn anew: the same first hazard
+        assert np.array_equal(one.q_start, two.q_start)
+    gap = two.scene.still_clearance
+    assert CLEARANCE_RANGE[0] <= gap <= 0.3
+    still = np.array(spec2.still[0].position)
+    assert np.linalg.norm(still - np.array(spec2.hazard_position)) >= 0.12
+
+
+def test_hazards_meet_the_arm_and_the_table_but_not_each_other():
+    ep = make_episode(SEED, 0, hazards=2)
+    world = SimWorld(ep.scene.spec, ep.motion("stationary"))
+    world.reset(ep.q_start)
+    rest = world.hazard_positions()[1]
+    # carry the moving hazard straight through the still one: the still one must not move
+    a = world.hazard_qadr
+    for t in np.linspace(0.0, 1.0, 40):
+        world.data.qpos[a : a + 3] = (1 - t) * world.hazard_position() + t * rest
+        world.step(ep.q_start, None, 0.05)
+    assert world.hazard_displacements()[1] < 1e-3
+    assert abs(world.hazard_positions()[1][2] - rest[2]) < 1e-3  # still standing on the table
+    assert len(world.hazard_bodies) == 2 and world.hazard_displacement() == max(world.hazard_displacements())
+
+
+def test_select_top_keeps_k_distinct_boxes_above_the_threshold_best_first():
+    dets = [
+        Detection((0, 0, 10, 10), 0.9, "a"),
+        Detection((1, 1, 11, 11), 0.8, "a again"),  # IoU 0.68 with the first: the same object
+        Detection((50, 50, 60, 60), 0.5, "b"),
+        Detection((80, 80, 90, 90), 0.2, "below threshold"),
+        Detection((20, 20, 30, 30), 0.4, "c"),
+    ]
+    assert [d.label for d in select_top(dets, 2)] == ["a", "b"]
+    assert [d.label for d in select_top(dets, 5)] == ["a", "b", "c"]
+    assert select_top(dets, 1, min_score=0.95) == []
+
+
+def _loop(sources, q):
+    ep = make_episode(0, 0)
+    world = SimWorld(ep.scene.spec, ep.motion("stationary"))
+    world.reset(q)
+    arm = SimSO101Arm(world)
+    arm.connect()
+    shield = Shield.for_so101(n_hazards=len(sources))
+    loop = ControlLoop(arm, shield, lambda q: np.tile(q, (10, 1)), HazardSet(sources), Telemetry(),
+                       LoopConfig(realtime=False, background_policy=False))  # fmt: skip
+    return loop, shield, world
+
+
+def test_the_loop_filters_against_every_hazard_and_names_the_nearest_one():
+    ep = make_episode(0, 0)
+    q = ep.q_start
+    shield = Shield.for_so101()
+    near = shield.guard_poses(q)[0].center + np.array([0.0, 0.0, 0.07])
+    far = np.array([0.0, -0.4, 0.05])
+    sources = [
+        FrozenSource(Ellipsoid(far, np.eye(3), [0.02] * 3)),
+        FrozenSource(Ellipsoid(near, np.eye(3), [0.01] * 3)),
+    ]
+    loop, shield2, _ = _loop(sources, q)
+    loop.run(2)
+    res = loop.last_result
+    assert res is not None and len(res.h) == 2 * len(shield2.guards)  # rows for both hazards
+    assert loop.primary == 1 and np.allclose(loop.estimate.ellipsoid.center, near)
+
+
+def test_each_estimate_ages_from_its_own_measurement():
+    class Sometimes:
+        """Measured at the first call only, then no new measurement."""
+
+        stride = 1
+
+        def __init__(self, est):
+            self.est, self.calls = est, 0
+
+        def __call__(self):
+            self.calls += 1
+            return self.est if self.calls == 1 else None
+
+    far = HazardEstimate(Ellipsoid([0.0, -0.4, 0.05], np.eye(3), [0.02] * 3), np.zeros(3), 0.01, 0.1)
+    fresh = HazardEstimate(Ellipsoid([0.0, 0.4, 0.05], np.eye(3), [0.02] * 3), np.zeros(3), 0.01, 0.1)
+    loop, _, _ = _loop([Sometimes(far), FrozenSource(fresh.ellipsoid, 0.01)], make_episode(0, 0).q_start)
+    loop.run(11)
+    aged, kept = loop.current_estimates(10)
+    assert aged.radius == pytest.approx(0.01 + 0.1 * 10 * 0.05)  # ten steps old, growing at 0.1 m/s
+    assert kept.radius == pytest.approx(0.01)  # measured again every step
+
+
+def test_a_deployed_two_hazard_episode_tracks_both_and_touches_neither():
+    from profiling.episodes import driver, run_episode
+
+    r = run_episode(SEED, 0, "orbit25", "deployed", hazards=2)
+    assert r.scene["hazards"] == 2 and not r.fit_refused
+    assert not r.collision and r.peak_displacement_mm < 1.0
+    shields = [s for key, s in driver(None)._shields.items() if key[2] == 2]
+    assert shields and shields[0].n_hazards == 2  # the episode's shield took both hazards
+    world = SimWorld(make_episode(SEED, 0, hazards=2).scene.spec)
+    assert hazard_local_ellipsoid(world.model, world.hazard_bodies[1]).semi_axes.min() > 0
