@@ -612,7 +612,7 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     as the simulated `deployed` configuration; the arm holds its last safe command at the end."""
     from hardware.so101.safety import ArmFault
 
-    from .perception.detector import select
+    from .perception.detector import select_top
     from .perception.fit import fit_hazard
     from .policy.pi05.joint_policy import Pi05JointPolicy
 
@@ -623,14 +623,18 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     t0 = time.perf_counter()
     phrase = namer.name_hazard(dmap.namer_options.instruction or task, frame.color)
     tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
+    k = dmap.detector_options.max_hazards
     t0 = time.perf_counter()
-    det = select(rig.detector.detect(frame.color, phrase))
+    dets = select_top(rig.detector.detect(frame.color, phrase), k)
     tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
-    if det is None:
+    if not dets:
         tel.event("fault", "perception", f"no detection of {phrase!r} at reset; the arm holds")
         return {"episode": index, "steps": 0, "hazard": None}
-    tracker = flow_tracker(dmap)
-    tracker.reset(frame, fit_hazard([(frame, det)]).ellipsoid)
+    trackers = []
+    for det in dets:  # a hazard each: fitted and tracked on its own
+        tracker = flow_tracker(dmap)
+        tracker.reset(frame, fit_hazard([(frame, det)]).ellipsoid)
+        trackers.append(tracker)
     latest = {"rgb": frame.color}
 
     class _Tee:
@@ -645,29 +649,41 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         if not r.accepted:
             tel.event("flow_hold", "flow", r.reason)
 
-    def reacquire(latest):
-        """The hazard lost for long: the detector again on the latest frame, and a fresh fit."""
-        t0 = time.perf_counter()
-        again = select(rig.detector.detect(latest.color, phrase))
-        tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
-        return None if again is None else fit_hazard([(latest, again)]).ellipsoid
+    def reacquire_for(tracker):
+        def reacquire(latest):
+            """The hazard lost for long: the detector again on the latest frame, and a fresh fit
+            of the box whose fit lies nearest to where this hazard's tracker last had it."""
+            t0 = time.perf_counter()
+            again = select_top(rig.detector.detect(latest.color, phrase), k)
+            tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
+            fits = [fit_hazard([(latest, d)]).ellipsoid for d in again]
+            last = tracker.ellipsoid().center
+            return min(fits, key=lambda e: float(np.linalg.norm(e.center - last))) if fits else None
 
-    source = FlowSource(
-        tracker,
-        _Tee(),
-        dmap.flow_stride,
-        dmap.uncertainty,
-        on_update,
-        arm_q=lambda: loop.q,
-        on_fault=lambda why: perception_fault(tel, why),
-        reacquire=reacquire,
-        reacquire_in_background=True,  # a Grounding DINO call takes about half a second
-    )
+        return reacquire
+
+    camera = _Tee()
+    sources = [
+        FlowSource(
+            tracker,
+            camera,
+            dmap.flow_stride,
+            dmap.uncertainty,
+            on_update,
+            arm_q=lambda: loop.q,
+            on_fault=lambda why: perception_fault(tel, why),
+            reacquire=reacquire_for(tracker),
+            reacquire_in_background=True,  # a Grounding DINO call takes about half a second
+        )
+        for tracker in trackers
+    ]
+    source = sources[0] if len(sources) == 1 else HazardSet(sources, camera)
+    shield = run.shield_for(len(sources))
 
     def images() -> list[np.ndarray]:
         return [latest["rgb"]] + ([rig.wrist.read()] if rig.wrist is not None else [])
 
-    kin = run.shield.kin
+    kin = shield.kin
     if run.remote is not None:  # the policy on another machine; the shield stays here
         from .policy.lerobot_async import LerobotAsyncPolicy
 
@@ -679,16 +695,14 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     if dmap.recovery.enabled:
         planner = None
         if dmap.planner.enabled:
-            kin = run.shield.kin
-            planner = PlanWorker(
-                JointPathPlanner(run.shield.config, dmap.planner, kin.lower, kin.upper), True
-            )
-        recovery = make_recovery(dmap, run.shield, planner)
+            kin = shield.kin
+            planner = PlanWorker(JointPathPlanner(shield.config, dmap.planner, kin.lower, kin.upper), True)
+        recovery = make_recovery(dmap, shield, planner)
     passes: list[dict] = []  # the chunk pass's records (bounded by the episode's chunks)
-    if dmap.chunk_pass.enabled and run.shield is not None:
+    if dmap.chunk_pass.enabled and shield is not None:
         policy = ChunkPassPolicy(
             policy,
-            ChunkPass(run.shield.config, dmap.chunk_pass),
+            ChunkPass(shield.config, dmap.chunk_pass),
             lambda: loop,
             passes,
             recovery_progress(recovery),
@@ -696,7 +710,7 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         )
     loop = ControlLoop(
         rig.arm,
-        run.shield,
+        shield,
         policy,
         source,
         tel,

@@ -22,6 +22,7 @@ EXTRAS = {
     "lerobot": "pip install -e '.[robot]'",
     "pyrealsense2": "pip install -e '.[robot]'",
     "rerun": "pip install -e '.[rerun]'",
+    "ray": "pip install -e '.[cluster]'",
     "grpc": "pip install -e '.[remote]'",
     "torchvision": "pip install -e '.[remote]' (lerobot's async inference imports it)",
 }

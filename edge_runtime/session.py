@@ -56,6 +56,7 @@ class Session:
         self.summaries: list[dict] = []
         self.tel.enter_phase("loading the arm model")
         self.shield = Shield.for_so101(dmap.shield)  # one model for the whole run; z is reset per episode
+        self._shields = {1: self.shield}
         self.flow_threads = dmap.flow_options.apply()  # OpenCV's pool is per process: set it once
         self.worker = PolicyWorker()  # one policy thread for the whole run
         self.pi05 = None  # Pi05Runtime when the device map's policy is pi0.5 (compiled once per run)
@@ -262,6 +263,12 @@ class Session:
     @property
     def loop(self) -> ControlLoop | None:
         return self._driver.loop if self._driver is not None else self._rig_loop
+
+    def shield_for(self, n_hazards: int) -> Shield:
+        """The run's shield for an episode with `n_hazards` hazards (each count built once)."""
+        if n_hazards not in self._shields:
+            self._shields[n_hazards] = Shield.for_so101(self.dmap.shield, n_hazards=n_hazards)
+        return self._shields[n_hazards]
 
     def attach_loop(self, loop: ControlLoop) -> None:
         """The real rig's episode loop, so that halt, resume and exit reach it."""

@@ -7,7 +7,6 @@ import importlib.util
 import itertools
 import json
 import sys
-from multiprocessing import Pool
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +17,7 @@ from edge_runtime.scenes import INITS_PER_SCENE, SCENE_KINDS
 from hardware.sim.motion import CONDITIONS, MAX_SPEED, SPEED
 
 from .episodes import CONFIGS, EpisodeOutcome, run_scene_condition
+from .executors import EXECUTORS, run_units
 
 METRICS = ("collision", "contact", "success", "safe_success", "stalled")
 DEFAULT_CONFIGS = "unshielded,multilink-oracle,deployed"
@@ -373,7 +373,20 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         help="the shield, uncertainty, recovery and chunk_pass sections to evaluate (default: sim.yaml)",
     )
-    p.add_argument("--workers", type=int, default=2, help="worker processes")
+    p.add_argument(
+        "--workers", type=int, default=2, help="worker processes (with --executor ray: a local Ray's CPUs)"
+    )
+    p.add_argument(
+        "--executor",
+        choices=EXECUTORS,
+        default="local",
+        help="where the work units run: a local process pool, or Ray (needs the cluster extra)",
+    )
+    p.add_argument(
+        "--address",
+        help="with --executor ray: the cluster to use (ray://HEAD:10001, or auto on a node); "
+        "none starts a local Ray",
+    )
     p.add_argument("--json", type=Path, help="write results JSON here")
     p.add_argument(
         "--markdown",
@@ -473,6 +486,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--workers must be at least 1, got {args.workers}")
         if args.stride < 1:
             raise ValueError(f"--stride must be at least 1, got {args.stride}")
+        if args.address is not None and args.executor != "ray":
+            raise ValueError("--address is for --executor ray")
     except ValueError as exc:
         print(f"edge-runtime evaluate: {exc}", file=sys.stderr)
         return 2
@@ -505,12 +520,16 @@ def main(argv: list[str] | None = None) -> int:
     ]
     results: dict[float, list[EpisodeOutcome]] = {v: [] for v in speeds}
     feasible: dict[float, dict] = {v: {} for v in speeds}
-    with Pool(args.workers) as pool:
-        for i, (flags, outcomes) in enumerate(pool.imap_unordered(run_scene_condition, tasks), 1):
-            v = outcomes[0].scene["hazard_speed"]
-            feasible[v][(outcomes[0].key, outcomes[0].condition)] = flags
-            results[v].extend(outcomes)
-            _progress(i, len(tasks))
+    done: dict[int, tuple] = {}
+    units = run_units(run_scene_condition, tasks, args.executor, args.workers, args.address)
+    for i, (index, unit) in enumerate(units, 1):
+        done[index] = unit
+        _progress(i, len(tasks))
+    for index in sorted(done):  # in task order, whichever finished first
+        flags, outcomes = done[index]
+        v = outcomes[0].scene["hazard_speed"]
+        feasible[v][(outcomes[0].key, outcomes[0].condition)] = flags
+        results[v].extend(outcomes)
     if sys.stderr.isatty():
         print(file=sys.stderr)
     by_speed: dict[str, dict] = {}
@@ -526,6 +545,11 @@ def main(argv: list[str] | None = None) -> int:
         table = markdown(summary, conditions, configs, stats)
         tables.append(table if len(speeds) == 1 else f"## Hazard speed {v:g} m/s\n\n{table}")
     text = "\n\n".join(tables)
+    if args.hazards > 1:
+        text = (
+            f"Every scene holds {args.hazards} hazards: the moving one and a still one beside the sweep "
+            "(docs/benchmark.md); collision counts either.\n\n" + text
+        )
     if len(speeds) > 1:
         text = f"## Against hazard speed\n\n{speed_table(by_speed, configs)}\n\n{text}"
     print(text)

@@ -41,20 +41,27 @@ SIZE, FX = (320, 240), 300.0  # the software camera: 1.3 mm per pixel at the box
 pytestmark = pytest.mark.slow  # minutes of export, install or real-time runs
 
 BOX = (130, 90, 190, 150)  # pixels of the box's top in the camera image
+BOX2 = (30, 20, 70, 60)  # a second, lower box (6 cm) near the image's corner
 
 
 class FixedBox:
     name = "fixed box (test stand-in)"
 
+    def __init__(self, boxes=(BOX,)) -> None:
+        self.boxes = boxes
+
     def detect(self, image, phrase):
-        return [Detection(BOX, 0.9, phrase)]
+        return [Detection(b, 0.9 - 0.1 * i, phrase) for i, b in enumerate(self.boxes)]
 
 
-def _scene():
-    """Camera 0.5 m above the table, looking straight down; a 10 cm box under the image center."""
+def _scene(second: bool = False):
+    """Camera 0.5 m above the table, looking straight down; a 10 cm box under the image center
+    (and a 6 cm one near the corner)."""
     W, H = SIZE
     depth = np.full((H, W), 500, np.uint16)
     depth[BOX[1] : BOX[3], BOX[0] : BOX[2]] = 400
+    if second:
+        depth[BOX2[1] : BOX2[3], BOX2[0] : BOX2[2]] = 440
     color = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)  # texture for the flow
     return depth, color
 
@@ -86,11 +93,32 @@ def test_a_real_rig_episode_runs_perception_pi05_and_the_shield_on_the_emulated_
     assert emu.torque(1) == 0  # the rig closed: torque off
 
 
+def test_a_real_rig_episode_fits_tracks_and_shields_against_two_boxes(tmp_path):
+    start = {1: deg_to_raw(0), 2: deg_to_raw(-30), 3: deg_to_raw(40), 4: deg_to_raw(10), 5: 2000, 6: 2000}
+    with FeetechEmulator(start=start) as emu:
+        bench = _RigOnTheBench(tmp_path, emu, boxes=(BOX, BOX2), max_hazards=2)
+        run = Session(load_device_map(bench.path), realtime=True, seed=0, run_log=None)
+        rig = bench.open_rig(run)
+        try:
+            summary = run_real_episode(run, rig, 0, steps=20)
+            estimates = run.loop.estimates
+            shield = run.loop.shield
+        finally:
+            bench.close()
+            rig.close()
+    assert summary["steps"] == 20 and len(estimates) == 2 and shield.n_hazards == 2
+    tall, low = (e.ellipsoid.center for e in estimates)
+    assert np.allclose(tall, [0.3, 0.0, 0.1], atol=0.01)
+    assert abs(low[2] - 0.06) < 0.01 and np.linalg.norm(low[:2] - tall[:2]) > 0.1  # its own fit, apart
+    assert emu.torque(1) == 0
+
+
 class _RigOnTheBench:
     """The rig of the test above, for `edge-runtime run` itself: `open_rig` is swapped for one that
     connects the emulated arm and the software D455 (nothing else of `run` is replaced)."""
 
-    def __init__(self, tmp_path, emu) -> None:
+    def __init__(self, tmp_path, emu, boxes=(BOX,), max_hazards: int = 1) -> None:
+        self.boxes = boxes
         pose = Extrinsics(np.diag([1.0, -1.0, -1.0]), np.array([0.3, 0.0, 0.5]))
         save_extrinsics(tmp_path / "ext.yaml", "123", pose, "test", 0.0, 0)
         export(
@@ -111,6 +139,7 @@ class _RigOnTheBench:
             f"  policy: {{device: CPU, cadence: chunk, options: {policy}}}\n"
             "  namer: {device: CPU, cadence: reset, options: {phrase: box}}\n"
             "  barrier: {device: CPU, cadence: step}\n  flow: {device: CPU, cadence: stride 5}\n"
+            f"  detector: {{device: CPU, cadence: reset, options: {{max_hazards: {max_hazards}}}}}\n"
         )
         self.streaming = threading.Event()
         self.streaming.set()
@@ -121,7 +150,7 @@ class _RigOnTheBench:
     def open_rig(self, run) -> Rig:
         run.load_policy()
         sw = SoftwareD455(baseline=0.0, width=SIZE[0], height=SIZE[1], fx=FX)
-        depth, color = _scene()
+        depth, color = _scene(second=len(self.boxes) > 1)
 
         def stream():
             while not self._stop.wait(1 / 30):
@@ -140,7 +169,7 @@ class _RigOnTheBench:
         )
         arm = SO101Arm(arm_config(run.dmap))
         arm.connect()
-        return Rig(arm=arm, camera=cam, detector=FixedBox())
+        return Rig(arm=arm, camera=cam, detector=FixedBox(self.boxes))
 
     def close(self) -> None:
         self._stop.set()
