@@ -501,7 +501,8 @@ class SimEpisodeDriver:
                     camera.publish()
                 corrected = loop.last_result is not None and loop.last_result.corrected
                 metrics.step(k, outcome, corrected)
-                self.tel.mark_truth(world.hazard_position())
+                truths = world.hazard_positions()  # the loop's hazards come in the bodies' order
+                self.tel.mark_truth(truths[min(loop.primary, len(truths) - 1)])
                 if keep_commands:
                     commands.append(outcome.target.copy())
                 if log is not None:

@@ -100,18 +100,26 @@ class JointPathPlanner:
             np.array([TABLE_CLEARANCE]),
         )
         self._hazards: list[PredictedHazard] = []
+        self._rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # every row of one check
         self._floor = 0.0
         self.checks = 0
 
+    def _set_hazards(self, hazards: list[PredictedHazard]) -> None:
+        """Every hazard's time samples and the table as the rows of one kernel call per check."""
+        self._hazards = hazards
+        parts = [*hazards, self._table]
+        centers = np.ascontiguousarray(np.vstack([p.centers for p in parts]))
+        shapes = np.ascontiguousarray(
+            np.concatenate([np.broadcast_to(p.shape_matrix, (len(p.centers), 3, 3)) for p in parts])
+        )
+        margins = np.concatenate([p.margins for p in hazards] + [np.array([TABLE_CLEARANCE])])
+        self._rows = (centers, shapes, margins)
+
     def _clearance(self, q: np.ndarray) -> float:
         """The smallest h less its margin over every guard, hazard, time sample and the table (m)."""
-        table, _, _ = self.geometry.evaluate(q[None], self._table)
-        least = float(np.min(table)) - TABLE_CLEARANCE
-        for hz in self._hazards:
-            plan = np.broadcast_to(q, (len(hz.centers), self.n))
-            h, _, _ = self.geometry.evaluate(np.ascontiguousarray(plan), hz)
-            least = min(least, float(np.min(h - hz.margins[:, None])))
-        return least
+        centers, shapes, margins = self._rows
+        h = self.geometry.evaluate_pose(q, centers, shapes)
+        return float(np.min(h - margins[:, None]))
 
     def _valid(self, state) -> bool:
         self.checks += 1
@@ -148,7 +156,7 @@ class JointPathPlanner:
         q0 = np.clip(np.asarray(q0, dtype=float), self.lower, self.upper)
         goal = np.clip(np.asarray(goal, dtype=float), self.lower, self.upper)
         estimates = estimate if isinstance(estimate, list | tuple) else [estimate]
-        self._hazards = [self.predicted(e, self.margin) for e in estimates]
+        self._set_hazards([self.predicted(e, self.margin) for e in estimates])
         growth = max(e.growth_mps for e in estimates)
         # The ends may lie closer than the planner's clearance (a stalled arm sits on the shield's
         # boundary): the path then only has to keep what the closer end has. A goal inside the

@@ -5,10 +5,18 @@ hazard's exact ellipsoid as a tracked estimate (the fit radius and its growth). 
 time p50/p99 (all attempts together, as the recovery waits for it), the share of requests that
 found a path, the validity checks spent, and each found path's joint-space length against the
 direct sweep's (the same max-over-joints measure the recovery's speed cap uses).
+
+Then the question a planner on a thread raises: does the 20 Hz path slow down beside it? OMPL
+calls back into Python for every validity check, so the planner thread competes with the loop for
+the interpreter. The shield's step (the per-step barrier program of the first problem, paced at
+the loop's period) is timed alone and then while the planner thread plans the problems over and
+over, in the same run; reported as p50/p99 of each and the ratio of the p99s.
 """
 
 from __future__ import annotations
 
+import threading
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -17,6 +25,7 @@ from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
 from edge_runtime.hazard_sources import HazardEstimate
 from edge_runtime.planner import JointPathPlanner
 from edge_runtime.scenes import INITS_PER_SCENE, hazard_local_ellipsoid, make_episode, probe_shield
+from edge_runtime.shield import Shield
 from hardware.sim.world import SimWorld
 
 
@@ -65,8 +74,66 @@ def run(n: int, seed: int, progress: Callable[[int, int, str], None]) -> tuple[d
         "length_ratio_p50": float(np.median(ratios)) if ratios else None,
         "length_ratio_max": float(np.max(ratios)) if ratios else None,
     }
+    result["loop"] = step_beside_planner(dmap, planner, cases, progress)
     q0, goal, est = cases[0]
     return result, lambda: planner.plan(q0, goal, est)
+
+
+def step_beside_planner(dmap, planner: JointPathPlanner, cases, progress, steps: int = 200) -> dict:
+    """The shield's step, paced at the loop's period: alone, then with the planner on a thread."""
+    shield = Shield.for_so101(dmap.shield)
+    q0, goal, est = cases[0]
+    target = q0 + np.clip(goal - q0, -0.04, 0.04)  # a step toward the goal, into the hazard
+    period = dmap.period
+
+    def paced(label: str) -> list[float]:
+        shield.reset(q0, [est.ellipsoid])
+        out = []
+        start = time.perf_counter()
+        for k in range(steps):
+            wait = start + k * period - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+            t0 = time.perf_counter()
+            shield.filter_joint_target(
+                q0, target, [est.ellipsoid], hazard_velocities=[est.velocity], hazard_margins=[est.radius]
+            )
+            out.append((time.perf_counter() - t0) * 1e3)
+            if (k + 1) % 50 == 0:
+                progress(k + 1, steps, label)
+        return out
+
+    alone = paced("step alone")
+    stop = threading.Event()
+    plans = [0]
+
+    def plan_over_and_over() -> None:
+        while not stop.is_set():
+            a, b, e = cases[plans[0] % len(cases)]
+            planner.plan(a, b, e, cancelled=stop.is_set)
+            plans[0] += 1
+
+    thread = threading.Thread(target=plan_over_and_over, name="planner", daemon=True)
+    thread.start()
+    try:
+        beside = paced("step beside the planner")
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+
+    def pct(xs: list[float], q: float) -> float:
+        return float(np.percentile(xs, q))
+
+    return {
+        "what": "the barrier program with six guards, paced at the loop's period",
+        "steps": steps,
+        "alone_p50_ms": pct(alone, 50),
+        "alone_p99_ms": pct(alone, 99),
+        "beside_p50_ms": pct(beside, 50),
+        "beside_p99_ms": pct(beside, 99),
+        "p99_ratio": pct(beside, 99) / pct(alone, 99),
+        "plans_meanwhile": plans[0],
+    }
 
 
 def markdown(r: dict) -> str:
@@ -75,7 +142,16 @@ def markdown(r: dict) -> str:
         if r["length_ratio_p50"] is None
         else f"{r['length_ratio_p50']:.2f} (max {r['length_ratio_max']:.2f})"
     )
-    return (
+    text = (
         f"Planner: {r['found']} of {r['n']} blocked scenes planned; {r['checks_p50']:.0f} validity checks "
         f"at the median; path length over the direct sweep's, median {ratio}."
     )
+    loop = r.get("loop")
+    if loop:
+        text += (
+            f"\n\nThe loop's step beside the planner thread ({loop['what']}; {loop['steps']} steps each): "
+            f"p50/p99 {loop['alone_p50_ms']:.3f} / {loop['alone_p99_ms']:.3f} ms alone, "
+            f"{loop['beside_p50_ms']:.3f} / {loop['beside_p99_ms']:.3f} ms while the planner planned "
+            f"{loop['plans_meanwhile']} paths; p99 ratio {loop['p99_ratio']:.2f}."
+        )
+    return text

@@ -125,3 +125,20 @@ def test_closing_the_worker_ends_a_plan_in_progress(planner):
     thread = worker._thread
     worker.close(timeout=30)
     assert not thread.is_alive() and worker.poll() is None
+
+
+def test_the_validity_check_is_the_chunk_pass_geometry_against_every_hazard_and_the_table(planner):
+    """One kernel call per check (kinematics once, no gradients) gives what `evaluate` gives on
+    copies of the pose, over two hazards' time samples and the table."""
+    _, _, est = _blocked()
+    other = HazardEstimate(
+        est.ellipsoid.transformed(np.eye(3), [0.0, 0.12, 0.0]), np.array([0.1, 0.0, 0.0]), 0.01, 0.3
+    )
+    planner._set_hazards([planner.predicted(e, planner.margin) for e in (est, other)])
+    geo = planner.geometry
+    for q in np.random.default_rng(1).uniform(planner.lower, planner.upper, (25, len(planner.lower))):
+        least = np.inf
+        for hz in (*planner._hazards, planner._table):
+            h, _, _ = geo.evaluate(np.ascontiguousarray(np.broadcast_to(q, (len(hz.centers), len(q)))), hz)
+            least = min(least, float(np.min(h - hz.margins[:, None])))
+        assert planner._clearance(q) == pytest.approx(least, abs=1e-12)

@@ -65,24 +65,57 @@ def chunk_barriers(
                 z0, z1, z2 = z[p, 0], z[p, 1], z[p, 2]
             else:
                 z0, z1, z2 = _initial_plane(s, d0, d1, d2)
-            h_c, norm_a, a0, a1, a2, g0, g1, g2, w0, w1, w2 = pair_barrier(s, e, d0, d1, d2, z0, z1, z2)
-            step = 0.5
-            for _ in range(iterations):
-                radial = w0 * z0 + w1 * z1 + w2 * z2
-                u0, u1, u2 = w0 - radial * z0, w1 - radial * z1, w2 - radial * z2
-                un = np.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
-                if un <= 1e-12:
-                    break
-                y0, y1, y2 = z0 + step / un * u0, z1 + step / un * u1, z2 + step / un * u2
-                yn = np.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
-                y0, y1, y2 = y0 / yn, y1 / yn, y2 / yn
-                r = pair_barrier(s, e, d0, d1, d2, y0, y1, y2)
-                if r[0] > h_c:
-                    z0, z1, z2 = y0, y1, y2
-                    h_c, norm_a, a0, a1, a2, g0, g1, g2, w0, w1, w2 = r
-                    step = min(step * 1.5, 1.0)
-                else:
-                    step *= 0.5
+            r, z0, z1, z2 = _best_plane(s, e, d0, d1, d2, z0, z1, z2, iterations)
+            h_c, norm_a, a0, a1, a2, g0, g1, g2, w0, w1, w2 = r
             joint_gradient(norm_a, a0, a1, a2, g0, g1, g2, w0, w1, w2, z0, z1, z2, jac[k], grad[t, k])
             h[t, k] = h_c
             z[p, 0], z[p, 1], z[p, 2] = z0, z1, z2
+
+
+@njit(cache=True, nogil=True)
+def _best_plane(s, e, d0, d1, d2, z0, z1, z2, iterations):
+    """Projected ascent of the pair's barrier over the plane normal z from (z0, z1, z2): the
+    barrier terms at the best plane found, and that plane."""
+    best = pair_barrier(s, e, d0, d1, d2, z0, z1, z2)
+    step = 0.5
+    for _ in range(iterations):
+        w0, w1, w2 = best[8], best[9], best[10]
+        radial = w0 * z0 + w1 * z1 + w2 * z2
+        u0, u1, u2 = w0 - radial * z0, w1 - radial * z1, w2 - radial * z2
+        un = np.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+        if un <= 1e-12:
+            break
+        y0, y1, y2 = z0 + step / un * u0, z1 + step / un * u1, z2 + step / un * u2
+        yn = np.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+        y0, y1, y2 = y0 / yn, y1 / yn, y2 / yn
+        r = pair_barrier(s, e, d0, d1, d2, y0, y1, y2)
+        if r[0] > best[0]:
+            z0, z1, z2 = y0, y1, y2
+            best = r
+            step = min(step * 1.5, 1.0)
+        else:
+            step *= 0.5
+    return best, z0, z1, z2
+
+
+@njit(cache=True, nogil=True)
+def pose_barriers(
+    xpos, xmat, xanchor, xaxis, guard_body, jac_map, guard_geom, hz_center, hz_shape, iterations,
+    h, tmp, pos, inv_shape, jac,
+):  # fmt: skip
+    """One pose (MuJoCo frames xpos, xmat, xanchor, xaxis) against R hazard rows (hz_center[r],
+    hz_shape[r]): h[r, k] at each pair's best plane, searched from its initial plane as
+    `chunk_barriers` does (the same numbers), with the guard frames computed once and no
+    gradients: the planner's validity check."""
+    guard_frames(xpos, xmat, xanchor, xaxis, guard_body, jac_map, guard_geom, tmp, pos, inv_shape, jac)
+    n_guards = guard_body.shape[0]
+    for r in range(hz_center.shape[0]):
+        e = hz_shape[r]
+        for k in range(n_guards):
+            s = inv_shape[k]
+            d0 = hz_center[r, 0] - pos[k, 0]
+            d1 = hz_center[r, 1] - pos[k, 1]
+            d2 = hz_center[r, 2] - pos[k, 2]
+            z0, z1, z2 = _initial_plane(s, d0, d1, d2)
+            best, _, _, _ = _best_plane(s, e, d0, d1, d2, z0, z1, z2, iterations)
+            h[r, k] = best[0]

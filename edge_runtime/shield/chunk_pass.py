@@ -207,6 +207,28 @@ class ChunkPass:
         )  # fmt: skip
         return h, grad, z
 
+    def evaluate_pose(self, q: np.ndarray, centers: np.ndarray, shapes: np.ndarray) -> np.ndarray:
+        """h (R, K) of one pose against R hazard rows (centres (R, 3), shape matrices (R, 3, 3)):
+        the same numbers as `evaluate` of R copies of q, with the kinematics and the guard frames
+        computed once and no gradients (the planner's validity check)."""
+        from . import chunk_kernel
+
+        r_n = len(centers)
+        key = ("pose", r_n)
+        if key not in self._frames:
+            self._frames[key] = np.empty((r_n, self.k))
+        h = self._frames[key]
+        kin = self.shield.kin
+        data = kin.data
+        data.qpos[kin._qpos_adr] = q
+        _mj_kinematics(kin.model, data)
+        body, geom, jac_map = self._geometry
+        chunk_kernel.pose_barriers(
+            data.xpos, data.xmat, data.xanchor, data.xaxis, body, jac_map, geom, centers, shapes,
+            self.config.plane_iterations, h, *self._scratch,
+        )  # fmt: skip
+        return h
+
     def evaluate_numpy(self, waypoints: np.ndarray, hazard: PredictedHazard, z0: np.ndarray | None = None):
         t_n, k = len(waypoints), self.k
         pos = np.empty((t_n, k, 3))
