@@ -18,6 +18,7 @@ from hardware.sim.motion import CONDITIONS, MAX_SPEED, SPEED
 
 from .episodes import CONFIGS, EpisodeOutcome, run_scene_condition
 from .executors import EXECUTORS, run_units
+from .progress import bar
 
 METRICS = ("collision", "contact", "success", "safe_success", "stalled")
 DEFAULT_CONFIGS = "unshielded,multilink-oracle,deployed"
@@ -412,13 +413,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _progress(i: int, total: int) -> None:
-    if sys.stderr.isatty() or i % max(1, total // 10) == 0 or i == total:
-        bar = "#" * int(30 * i / total)
-        end = "" if sys.stderr.isatty() else "\n"
-        print(f"\revaluate [{bar:30s}] {i}/{total} episode-conditions", end=end, file=sys.stderr, flush=True)
-
-
 def parse_speeds(text: str) -> list[float]:
     """`--hazard-speed`: distinct speeds in (0, MAX_SPEED] m/s, in the order given."""
     speeds: list[float] = []
@@ -522,16 +516,15 @@ def main(argv: list[str] | None = None) -> int:
     feasible: dict[float, dict] = {v: {} for v in speeds}
     done: dict[int, tuple] = {}
     units = run_units(run_scene_condition, tasks, args.executor, args.workers, args.address)
-    for i, (index, unit) in enumerate(units, 1):
-        done[index] = unit
-        _progress(i, len(tasks))
+    with bar(len(tasks), "evaluate", "unit") as progress:  # a unit: one episode key, condition and speed
+        for index, unit in units:
+            done[index] = unit
+            progress.update()
     for index in sorted(done):  # in task order, whichever finished first
         flags, outcomes = done[index]
         v = outcomes[0].scene["hazard_speed"]
         feasible[v][(outcomes[0].key, outcomes[0].condition)] = flags
         results[v].extend(outcomes)
-    if sys.stderr.isatty():
-        print(file=sys.stderr)
     by_speed: dict[str, dict] = {}
     tables = []
     for v in speeds:

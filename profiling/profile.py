@@ -26,6 +26,8 @@ import numpy as np
 
 from edge_runtime.console import HelpFormatter
 
+from .progress import Progress
+
 WORKLOADS = ("barrier", "flow", "policy", "chunk", "planner")
 CPU_ONLY = {
     "barrier": "the barrier QP is microsecond-scale; an accelerator dispatch costs more",
@@ -55,11 +57,7 @@ def machine() -> dict:
     return {"cpu": cpu_name(), "python": platform.python_version(), "numpy": np.__version__}
 
 
-def _progress(i: int, n: int, label: str) -> None:
-    """A one-line progress bar on stderr (only on a terminal)."""
-    if sys.stderr.isatty() and (i % max(1, n // 50) == 0 or i == n):
-        bar = "#" * int(30 * i / n)
-        print(f"\r{label:20s} [{bar:30s}] {i}/{n}", end="" if i < n else "\n", file=sys.stderr)
+_progress = Progress()  # one tqdm bar per workload and phase, on stderr
 
 
 def _policy_bench(n: int, seed: int, progress, paced_n: int = 0) -> tuple[dict, Callable[[], object]]:
