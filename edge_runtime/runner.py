@@ -76,6 +76,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="M_PER_S",
         help=f"simulated hazard's speed in every moving condition (m/s, at most {MAX_SPEED:g})",
     )
+    p.add_argument(
+        "--hazards",
+        type=int,
+        choices=(1, 2),
+        default=1,
+        help="simulated scenes: 2 adds a still hazard beside the sweep (both detected, tracked and shielded)",
+    )
     p.add_argument("--summary-json", type=Path, help="write the run's episodes and latencies here")
     p.add_argument(
         "--serve-after",
@@ -122,7 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     launch_s = time.time() - entered  # arguments and the map
     if Path(sys.argv[0]).name in ("edge-runtime", "cli.py"):  # the program itself: its imports too
         launch_s = max(launch_s, time.time() - psutil.Process().create_time())
-    run = Session(dmap, not args.no_realtime, args.seed, RunLog(args.log_dir), args.hazard_speed)
+    run = Session(
+        dmap, not args.no_realtime, args.seed, RunLog(args.log_dir), args.hazard_speed, args.hazards
+    )
     run.tel.set(launch_s=launch_s)
     rig = None
     try:

@@ -41,11 +41,13 @@ class Session:
         seed: int,
         run_log: RunLog | None,
         hazard_speed: float = SPEED,
+        hazards: int = 1,
     ) -> None:
         self.dmap = dmap
         self.realtime = realtime
         self.seed = seed
         self.hazard_speed = hazard_speed  # m/s, the simulated hazard in every moving condition
+        self.hazards = hazards  # simulated scenes: 2 adds a still hazard beside the sweep
         self.run_log = run_log if run_log is not None and run_log.enabled else None
         self.tel = Telemetry()
         self.stop_event = threading.Event()
@@ -279,7 +281,7 @@ class Session:
         """Episode `index`: a new scene every episode, the six conditions in turn."""
         release_heap()  # the previous episode's world is gone by now
         self.tel.enter_phase("making the scene")
-        ep = make_episode(self.seed, index * INITS_PER_SCENE, self.hazard_speed)
+        ep = make_episode(self.seed, index * INITS_PER_SCENE, self.hazard_speed, self.hazards)
         condition = CONDITIONS[index % len(CONDITIONS)]
         self.tel.enter_phase("starting the episode")
         driver = self.driver
