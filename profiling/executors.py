@@ -5,7 +5,9 @@ runs off the clock, so the same task gives the same outcome in any process on an
 executors yield (task index, result) as units finish, in whatever order they finish; the caller
 files each result under its task, so the report does not depend on the executor.
 
-- `local`: `multiprocessing.Pool(workers)` on this machine.
+- `local`: a pool of `workers` processes on this machine, spawned (not forked): a fresh interpreter
+  inherits no renderer, GL context or thread from the caller (a fork after an EGL context exists
+  can hang in the child's first renderer).
 - `ray`: one Ray task per unit (one CPU each). Without an address, a Ray instance of `workers`
   CPUs is started on this machine and stopped at the end; with `--address` (`ray://head:10001`
   for a remote cluster through Ray Client, or `auto` on a cluster node) the units go to that
@@ -14,9 +16,9 @@ files each result under its task, so the report does not depend on the executor.
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from collections.abc import Callable, Iterator, Sequence
-from multiprocessing import Pool
 
 EXECUTORS = ("local", "ray")
 
@@ -29,7 +31,7 @@ def _indexed(fn: Callable, item: tuple[int, tuple]) -> tuple[int, object]:
 def run_local(fn: Callable, tasks: Sequence[tuple], workers: int) -> Iterator[tuple[int, object]]:
     from functools import partial
 
-    with Pool(workers) as pool:
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
         yield from pool.imap_unordered(partial(_indexed, fn), list(enumerate(tasks)))
 
 
