@@ -7,6 +7,7 @@ command, holds and torque-off on each injected fault.
 from __future__ import annotations
 
 import json
+import threading
 import time
 
 import numpy as np
@@ -356,3 +357,18 @@ def test_every_goal_the_shielded_loop_sends_is_the_certified_target(rig):
     assert len(sent) == len(certified) == 40
     assert np.max(np.abs(np.array(sent) - np.array(certified))) < 1e-6
     assert clipped == 0
+
+
+def test_connect_tries_the_motor_check_again_before_calling_a_servo_missing(rig):
+    """The elbow does not answer the first ping: connect waits and checks again, and a servo that
+    never answers is named as unavailable after the last attempt."""
+    emu, cfg = rig
+    emu.set_fault(3, no_reply=True)
+    threading.Timer(0.15, emu.clear_faults).start()  # answers again before the second attempt
+    arm = SO101Arm(cfg)
+    arm.connect()
+    assert arm.is_connected and arm.get_observation()["elbow_flex.pos"] == pytest.approx(30.0, abs=0.5)
+    arm.disconnect()
+    emu.set_fault(3, no_reply=True)
+    with pytest.raises(ArmUnavailable, match=r"after 3 attempts"):
+        SO101Arm(cfg).connect()

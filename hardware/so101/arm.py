@@ -157,6 +157,29 @@ class SO101Arm(Arm):
     def is_connected(self) -> bool:
         return self.bus is not None
 
+    def _open_bus(self, bus_class, motors, calibration, attempts: int = 3, pause_s: float = 0.2):
+        """The bus, connected: its motor check pings every servo once, and one answer lost at
+        connect (a freshly plugged adapter, a busy host) is not yet a missing servo, so the check
+        is tried `attempts` times before the arm is called unavailable."""
+        last = ""
+        for attempt in range(attempts):
+            bus = bus_class(self.config.port, motors, calibration)
+            try:
+                bus.connect()
+                return bus
+            except (ConnectionError, OSError, RuntimeError) as exc:
+                lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
+                last = " ".join(lines)[:300]
+                port = getattr(bus, "port_handler", None)
+                if port is not None:
+                    try:
+                        port.closePort()  # the next attempt opens it afresh
+                    except Exception:  # already closed, or never opened
+                        pass
+                if attempt + 1 < attempts:
+                    time.sleep(pause_s)
+        raise ArmUnavailable(f"SO-101 on {self.config.port}: {last} (after {attempts} attempts)")
+
     def connect(self, torque: bool = True) -> None:
         """Open the bus and take control; `torque=False` only reads (calibration by hand)."""
         problems = []
@@ -185,13 +208,7 @@ class SO101Arm(Arm):
             )
             for i, m in enumerate(MOTOR_NAMES)
         }
-        bus = FeetechMotorsBus(self.config.port, motors, calibration)
-        try:
-            bus.connect()
-        except (ConnectionError, OSError, RuntimeError) as exc:
-            raise ArmUnavailable(
-                f"SO-101 on {self.config.port}: {str(exc).strip().splitlines()[0]}"
-            ) from None
+        bus = self._open_bus(FeetechMotorsBus, motors, calibration)
         self.bus = bus
         try:
             bus.set_timeout(self.config.io_timeout_ms)
