@@ -292,10 +292,16 @@ def test_the_stop_wins_over_a_thousand_stream_clients():
         for _ in range(1000):
             clients.append(_raw_request(server.port, "GET /events HTTP/1.1\r\nHost: x\r\n\r\n"))
         codes = []
-        for sock in clients:  # every client has its answer: 1000 connections are open
+        for sock in clients:
             sock.settimeout(30)
-            codes.append(sock.recv(12)[9:12])
-        assert codes.count(b"200") == 8 and codes.count(b"503") == 992
+            try:
+                codes.append(sock.recv(12)[9:12])
+            except ConnectionResetError:  # closed to make room before its request was read
+                codes.append(b"reset")
+        # A starved server may close a few connections whose requests the kernel still held
+        # (test below), never a stream: exactly 8 streams run and every other client is told.
+        assert codes.count(b"200") == 8 and codes.count(b"503") + codes.count(b"reset") == 992
+        assert codes.count(b"503") >= 900, codes.count(b"reset")
         t0 = time.monotonic()
         stop = _raw_request(
             server.port,
@@ -316,6 +322,58 @@ def test_the_stop_wins_over_a_thousand_stream_clients():
             time.sleep(0.05)
         server.stop()
     assert slots.open == 0
+
+
+def _wait_until(condition, timeout_s: float = 20.0) -> None:
+    t_end = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < t_end, "the server did not get there in time"
+        time.sleep(0.01)
+
+
+def test_room_is_made_from_answered_clients_first_then_half_heads_then_silent_ones():
+    """Past the cap, an idle connection kept alive after its answer goes first, then one that
+    sent part of a head, then one that sent nothing; a client that just arrived is kept."""
+    app = create_app(_telemetry(), None, lambda: None, lambda: None)
+    server = StatusServer(app, "127.0.0.1", 0, max_connections=8, head_timeout_s=60)
+    server.start()
+    held = server.server.server_state.connections
+    socks: dict[str, socket.socket] = {}
+    try:
+        socks["silent"] = socket.create_connection(("127.0.0.1", server.port), timeout=10)
+        _wait_until(lambda: len(held) == 1)
+        for i in range(3):
+            sock = _raw_request(server.port, "GET /status HTTP/1.1\r\nHost: x\r\n\r\n")
+            sock.settimeout(10)
+            assert sock.recv(12).startswith(b"HTTP/1.1 200")
+            socks[f"answered{i}"] = sock
+        for i in range(4):
+            socks[f"half{i}"] = _raw_request(server.port, "GET /status HTTP/1.1\r\nHost:")
+        _wait_until(lambda: len(held) == 8 and sum(c.room_rank == 1 for c in held) == 4)
+
+        def closed(name: str) -> bool:  # reads what is left of its answer, then the end
+            socks[name].settimeout(10)
+            try:
+                while socks[name].recv(65536):
+                    pass
+                return True
+            except TimeoutError:
+                return False
+
+        order = ["answered0", "answered1", "answered2", "half0", "half1", "half2", "half3", "silent"]
+        for n in range(1, len(order) + 1):
+            socks[f"new{n}"] = socket.create_connection(("127.0.0.1", server.port), timeout=10)
+            assert closed(order[n - 1]), f"connection {n} past the cap should close {order[n - 1]}"
+            for kept in order[n:]:
+                socks[kept].settimeout(0.05)
+                try:
+                    assert socks[kept].recv(1, socket.MSG_PEEK) != b"", f"{kept} closed too early"
+                except TimeoutError:
+                    pass
+    finally:
+        for sock in socks.values():
+            sock.close()
+        server.stop()
 
 
 def test_no_request_the_schema_allows_gets_a_server_error():

@@ -4,9 +4,11 @@ uvicorn keeps a connection open for as long as its client takes to send a reques
 accepts as many as the descriptor limit allows, so a thousand idle, half-sent requests leave the
 run without descriptors for its own files. Here each connection waiting for a request head (a new
 one, or one kept alive after a response) is closed after `head_timeout_s`, and past
-`max_connections` the connection idle the longest is closed to make room: a new client (a stop
-request) always gets in, while streams and requests in progress are never cut. `connection_cap`
-keeps a reserve of descriptors for the run under the process's limit.
+`max_connections` an idle one is closed to make room: first one kept alive after its answer, then
+one that sent part of a head, then one that has sent nothing yet, the longest idle first in each.
+A new client (a stop request) always gets in, while streams and requests in progress are never
+cut, and a client whose request the kernel holds unread is reset only when nothing else is left.
+`connection_cap` keeps a reserve of descriptors for the run under the process's limit.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ def bounded_protocol(max_connections: int, head_timeout_s: float) -> type[H11Pro
         def connection_made(self, transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
             self.waiting_since: float | None = time.monotonic()
+            self.room_rank = 2  # 0 kept alive after an answer, 1 part of a head, 2 nothing yet
             self._head_timer = self.loop.call_later(head_timeout_s, self._check_head)
             if len(self.connections) > max_connections:
                 self._make_room()
@@ -58,7 +61,7 @@ def bounded_protocol(max_connections: int, head_timeout_s: float) -> type[H11Pro
             if len(open_) <= max_connections:
                 return
             idle = [c for c in open_ if c is not self and c.waiting_since is not None]
-            victim = min(idle, key=lambda c: c.waiting_since) if idle else self
+            victim = min(idle, key=lambda c: (c.room_rank, c.waiting_since)) if idle else self
             victim.transport.close()
 
         def _check_head(self) -> None:
@@ -73,10 +76,13 @@ def bounded_protocol(max_connections: int, head_timeout_s: float) -> type[H11Pro
             super().data_received(data)
             if self.cycle is not None and not self.cycle.response_complete:
                 self.waiting_since = None  # a request is being answered (or streamed)
+            elif self.room_rank == 2:
+                self.room_rank = 1
 
         def on_response_complete(self) -> None:
             super().on_response_complete()
             self.waiting_since = time.monotonic()
+            self.room_rank = 0
 
         def connection_lost(self, exc) -> None:
             self._head_timer.cancel()
