@@ -124,7 +124,8 @@ class JointPathPlanner:
     def _valid(self, state) -> bool:
         self.checks += 1
         q = np.fromiter((state[i] for i in range(self.n)), float, self.n)
-        return self._clearance(q) >= self._floor
+        centers, shapes, margins = self._rows
+        return self.geometry.pose_is_clear(q, centers, shapes, margins, self._floor)
 
     def predicted(self, estimate, margin: float) -> PredictedHazard:
         """The hazard at `samples` times over the horizon, as the chunk pass predicts it, its margin

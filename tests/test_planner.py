@@ -142,3 +142,7 @@ def test_the_validity_check_is_the_chunk_pass_geometry_against_every_hazard_and_
             h, _, _ = geo.evaluate(np.ascontiguousarray(np.broadcast_to(q, (len(hz.centers), len(q)))), hz)
             least = min(least, float(np.min(h - hz.margins[:, None])))
         assert planner._clearance(q) == pytest.approx(least, abs=1e-12)
+        # The early-stopping check gives the full search's answer on either side of the least h.
+        centers, shapes, margins = planner._rows
+        for floor in (least - 1e-9, least + 1e-9, least - 0.05, least + 0.05, 0.0):
+            assert geo.pose_is_clear(q, centers, shapes, margins, floor) == (least >= floor), floor

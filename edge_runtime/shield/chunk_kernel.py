@@ -119,3 +119,57 @@ def pose_barriers(
             z0, z1, z2 = _initial_plane(s, d0, d1, d2)
             best, _, _, _ = _best_plane(s, e, d0, d1, d2, z0, z1, z2, iterations)
             h[r, k] = best[0]
+
+
+@njit(cache=True, nogil=True)
+def _reaches(s, e, d0, d1, d2, z0, z1, z2, iterations, level):
+    """Whether `_best_plane`'s ascent from (z0, z1, z2) finds h >= level; it stops at the first
+    plane that does. The ascent never lowers h, so the answer is the full search's."""
+    best = pair_barrier(s, e, d0, d1, d2, z0, z1, z2)
+    if best[0] >= level:
+        return True
+    step = 0.5
+    for _ in range(iterations):
+        w0, w1, w2 = best[8], best[9], best[10]
+        radial = w0 * z0 + w1 * z1 + w2 * z2
+        u0, u1, u2 = w0 - radial * z0, w1 - radial * z1, w2 - radial * z2
+        un = np.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+        if un <= 1e-12:
+            return False
+        y0, y1, y2 = z0 + step / un * u0, z1 + step / un * u1, z2 + step / un * u2
+        yn = np.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+        y0, y1, y2 = y0 / yn, y1 / yn, y2 / yn
+        r = pair_barrier(s, e, d0, d1, d2, y0, y1, y2)
+        if r[0] > best[0]:
+            if r[0] >= level:
+                return True
+            z0, z1, z2 = y0, y1, y2
+            best = r
+            step = min(step * 1.5, 1.0)
+        else:
+            step *= 0.5
+    return False
+
+
+@njit(cache=True, nogil=True)
+def pose_clear(
+    xpos, xmat, xanchor, xaxis, guard_body, jac_map, guard_geom, hz_center, hz_shape, margins, floor,
+    iterations, tmp, pos, inv_shape, jac,
+):  # fmt: skip
+    """Whether every pair of `pose_barriers` has h - margins[r] >= floor: the same answer as
+    min(pose_barriers - margins) >= floor, from as few trial planes as prove it (most pairs are
+    far apart and pass at their first plane). The planner's validity check."""
+    guard_frames(xpos, xmat, xanchor, xaxis, guard_body, jac_map, guard_geom, tmp, pos, inv_shape, jac)
+    n_guards = guard_body.shape[0]
+    for r in range(hz_center.shape[0]):
+        e = hz_shape[r]
+        level = margins[r] + floor
+        for k in range(n_guards):
+            s = inv_shape[k]
+            d0 = hz_center[r, 0] - pos[k, 0]
+            d1 = hz_center[r, 1] - pos[k, 1]
+            d2 = hz_center[r, 2] - pos[k, 2]
+            z0, z1, z2 = _initial_plane(s, d0, d1, d2)
+            if not _reaches(s, e, d0, d1, d2, z0, z1, z2, iterations, level):
+                return False
+    return True

@@ -229,6 +229,23 @@ class ChunkPass:
         )  # fmt: skip
         return h
 
+    def pose_is_clear(
+        self, q: np.ndarray, centers: np.ndarray, shapes: np.ndarray, margins: np.ndarray, floor: float
+    ) -> bool:
+        """Whether min over rows and guards of `evaluate_pose(q, ...) - margins[:, None]` is at
+        least `floor`, each pair's plane search stopping once it proves its part."""
+        from . import chunk_kernel
+
+        kin = self.shield.kin
+        data = kin.data
+        data.qpos[kin._qpos_adr] = q
+        _mj_kinematics(kin.model, data)
+        body, geom, jac_map = self._geometry
+        return chunk_kernel.pose_clear(
+            data.xpos, data.xmat, data.xanchor, data.xaxis, body, jac_map, geom, centers, shapes,
+            margins, floor, self.config.plane_iterations, *self._scratch,
+        )  # fmt: skip
+
     def evaluate_numpy(self, waypoints: np.ndarray, hazard: PredictedHazard, z0: np.ndarray | None = None):
         t_n, k = len(waypoints), self.k
         pos = np.empty((t_n, k, 3))
