@@ -263,7 +263,7 @@ class SimEpisodeDriver:
         if key not in self._planners:
             kin = sh.kin
             self._planners[key] = JointPathPlanner(sh.config, self.dmap.planner, kin.lower, kin.upper)
-        return PlanWorker(self._planners[key], self.realtime)
+        return PlanWorker(self._planners[key], self.realtime, DT)
 
     def _perceive(self, world: SimWorld, cfg: EpisodeConfig) -> Perception:
         from hardware.sim.camera import SimRGBDCamera
@@ -697,7 +697,9 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         planner = None
         if dmap.planner.enabled:
             kin = shield.kin
-            planner = PlanWorker(JointPathPlanner(shield.config, dmap.planner, kin.lower, kin.upper), True)
+            planner = PlanWorker(
+                JointPathPlanner(shield.config, dmap.planner, kin.lower, kin.upper), True, DT
+            )
         recovery = make_recovery(dmap, shield, planner)
     passes: list[dict] = []  # the chunk pass's records (bounded by the episode's chunks)
     if dmap.chunk_pass.enabled and shield is not None:

@@ -16,8 +16,10 @@ passes the per-step shield, so the certificate is the shield's, never the plan's
 
 Planning stops after `max_checks` validity checks (the same path on every machine: `evaluate`
 and `run --no-realtime` are reproducible) or, in real time, after `budget_s` of wall time;
-`PlanWorker` runs it in a thread of its own there, so the 20 Hz loop never waits on it. A planner
-that finds nothing gives status "no path" and the recovery falls back to its tuck detour.
+`PlanWorker` runs it in a thread of its own there, so the 20 Hz loop never waits on it, and the arm
+holds until the plan comes. Off the clock the plan is computed at once but handed over only after
+the steps its checks would take at `check_cost_s` each, so the benchmark charges that hold too. A
+planner that finds nothing gives status "no path" and the recovery falls back to its tuck detour.
 """
 
 from __future__ import annotations
@@ -53,6 +55,10 @@ class PlannerConfig:
     samples: count(1, 50) = 4  # times over the horizon
     remeasure_s: bounded(0, 10) = 0.25  # s: a tracked hazard's radius grows at most this long
     resolution: bounded(0, 0.5, open_lo=True) = 0.03  # rad between the states checked on a motion
+    # Off the clock a plan reaches the arm after its checks at this cost each (rounded up to
+    # control steps): the hold a real-time arm has while the planner thread works. The default is
+    # above what `profile --workload planner` measures beside the loop on a 2-core laptop.
+    check_cost_s: bounded(0, 0.01) = 6e-5
     seed: count(0, 2**31 - 1) = 0
 
     @classmethod
@@ -229,11 +235,12 @@ class JointPathPlanner:
 class PlanWorker:
     """Plans off the control thread in real time; inline, and reproducibly, off the clock."""
 
-    def __init__(self, planner: JointPathPlanner, realtime: bool) -> None:
-        self.planner, self.realtime = planner, realtime
+    def __init__(self, planner: JointPathPlanner, realtime: bool, step_s: float = 0.05) -> None:
+        self.planner, self.realtime, self.step_s = planner, realtime, step_s
         self._thread: threading.Thread | None = None
         self._result: Plan | None = None
         self._cancel = threading.Event()
+        self._due = 0  # off the clock: polls left before the plan is handed over
 
     @property
     def busy(self) -> bool:
@@ -243,6 +250,8 @@ class PlanWorker:
         self._result = None
         if not self.realtime:
             self._result = self.planner.plan(q0, goal, estimate)
+            cost = self._result.checks * self.planner.config.check_cost_s
+            self._due = math.ceil(cost / self.step_s - 1e-9)
             return
         budget = self.planner.config.budget_s
 
@@ -265,10 +274,14 @@ class PlanWorker:
             self._thread.join(timeout)
             self._thread = None
         self._result = None
+        self._due = 0
 
     def poll(self) -> Plan | None:
         """The finished plan, once (None while planning or when nothing was asked)."""
         if self.busy:
+            return None
+        if self._due > 0:
+            self._due -= 1
             return None
         result, self._result = self._result, None
         return result

@@ -1,6 +1,7 @@
 """The planned way around: paths clear in physics, the same path every time, the fallbacks."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -92,10 +93,27 @@ def test_no_path_within_the_budget_falls_back_to_the_tuck_detour():
     rec = make_recovery(DMAP, None, PlanWorker(starved, realtime=False))
     rec.start(ep.q_start, ep.q_goal, est.ellipsoid.center, 0.04, np.zeros(3), est, ep.q_goal)
     assert rec.planning
-    target = rec.target(ep.q_start)  # the plan lands (off the clock: inline) and found nothing
+    target = rec.target(ep.q_start)  # 10 checks: the plan lands after one held step
+    assert rec.planning and np.array_equal(target, ep.q_start)
+    target = rec.target(ep.q_start)  # and found nothing
     assert not rec.planning and rec.fallbacks == 1 and rec.plans[-1].status == "no path"
     assert rec.active and rec.waypoints  # the tuck detour runs instead
     assert np.max(np.abs(target - ep.q_start)) > 0  # and moves the arm toward the tuck pose
+
+
+def test_off_the_clock_the_arm_holds_for_the_steps_its_checks_would_take(planner):
+    """The benchmark charges planning: the plan is handed over after checks x check_cost_s."""
+    ep, _, est = _blocked()
+    worker = PlanWorker(planner, realtime=False, step_s=0.05)
+    rec = make_recovery(DMAP, None, worker)
+    rec.start(ep.q_start, ep.q_goal, est.ellipsoid.center, 0.04, np.zeros(3), est, ep.q_goal)
+    held = 0
+    while np.array_equal(rec.target(ep.q_start), ep.q_start) and rec.planning:
+        held += 1
+        assert held < 1000
+    plan = rec.plans[-1]
+    assert plan.found and plan.checks > 1000
+    assert held == math.ceil(plan.checks * planner.config.check_cost_s / 0.05 - 1e-9)
 
 
 def test_in_real_time_the_arm_holds_while_the_planner_thread_works(planner):
