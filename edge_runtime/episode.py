@@ -270,7 +270,7 @@ class SimEpisodeDriver:
         from hardware.sim.render_process import ProcessSimCamera
 
         from .perception.detector import SegmentationOracleDetector, select_top
-        from .perception.fit import fit_hazard
+        from .perception.fit import fit_hazard, nearest_fit
 
         instruction = self.dmap.namer_options.instruction or "move past the object"
         k = self.dmap.detector_options.max_hazards
@@ -331,11 +331,8 @@ class SimEpisodeDriver:
                     t0 = time.perf_counter()
                     again = select_top(found.detect(latest.color, phrase), k)
                     self.tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
-                    fits_again = [fit_hazard([(latest, d)]).ellipsoid for d in again]
-                    if not fits_again:
-                        return None
                     last = trackers[i].ellipsoid().center if trackers else fits[i].center
-                    return min(fits_again, key=lambda e: float(np.linalg.norm(e.center - last)))
+                    return nearest_fit(latest, again, last)
                 finally:
                     seg_cam.disconnect()
 
@@ -614,7 +611,7 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     from hardware.so101.safety import ArmFault
 
     from .perception.detector import select_top
-    from .perception.fit import fit_hazard
+    from .perception.fit import fit_hazard, nearest_fit
     from .policy.pi05.joint_policy import Pi05JointPolicy
 
     dmap, tel = run.dmap, run.tel
@@ -657,9 +654,7 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
             t0 = time.perf_counter()
             again = select_top(rig.detector.detect(latest.color, phrase), k)
             tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
-            fits = [fit_hazard([(latest, d)]).ellipsoid for d in again]
-            last = tracker.ellipsoid().center
-            return min(fits, key=lambda e: float(np.linalg.norm(e.center - last))) if fits else None
+            return nearest_fit(latest, again, tracker.ellipsoid().center)
 
         return reacquire
 

@@ -31,7 +31,7 @@ import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Protocol, runtime_checkable
 
 import numpy as np
 from pydantic import Strict
@@ -308,6 +308,15 @@ class FlowSource:
         )
 
 
+@runtime_checkable
+class FrameMeasured(Protocol):
+    """A source that can measure a frame it is handed (so that several share one camera read)."""
+
+    camera: object
+
+    def measure(self, frame) -> HazardEstimate | None: ...
+
+
 class HazardSet:
     """Several hazards' sources as one workload: a list with one estimate per hazard (None where
     that hazard has no new measurement). Flow sources on the same camera share one frame per call:
@@ -318,6 +327,10 @@ class HazardSet:
             raise ValueError("a HazardSet needs at least one source")
         self.sources, self.camera = list(sources), camera
         self.stride = min(getattr(s, "stride", 1) for s in self.sources)
+        # which sources measure a frame of this camera: decided once, not on the 20 Hz path
+        self._framed = [
+            camera is not None and isinstance(s, FrameMeasured) and s.camera is camera for s in self.sources
+        ]
 
     def __len__(self) -> int:
         return len(self.sources)
@@ -325,8 +338,8 @@ class HazardSet:
     def __call__(self) -> list[HazardEstimate | None]:
         frame = None
         out = []
-        for s in self.sources:
-            if isinstance(s, FlowSource) and self.camera is not None and s.camera is self.camera:
+        for s, framed in zip(self.sources, self._framed, strict=True):
+            if framed:
                 frame = frame if frame is not None else self.camera.read()
                 out.append(s.measure(frame))
             else:

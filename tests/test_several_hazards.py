@@ -117,3 +117,32 @@ def test_a_deployed_two_hazard_episode_tracks_both_and_touches_neither():
     assert shields and shields[0].n_hazards == 2  # the episode's shield took both hazards
     world = SimWorld(make_episode(SEED, 0, hazards=2).scene.spec)
     assert hazard_local_ellipsoid(world.model, world.hazard_bodies[1]).semi_axes.min() > 0
+
+
+def test_reacquisition_fits_the_box_nearest_to_where_the_hazard_was_last_tracked():
+    from edge_runtime.perception.detector import SegmentationOracleDetector
+    from edge_runtime.perception.fit import nearest_fit
+    from hardware.sim.camera import SimRGBDCamera
+
+    ep = make_episode(SEED, 0, hazards=2)
+    world = SimWorld(ep.scene.spec, ep.motion("stationary"))
+    world.reset(ep.q_start)
+    m = world.model
+    groups = [[g for g in range(m.ngeom) if m.geom_bodyid[g] == b] for b in world.hazard_bodies]
+    cam = SimRGBDCamera(world)
+    cam.connect()
+    try:
+        frame = cam.read()
+        boxes = SegmentationOracleDetector(cam.read_segmentation, groups).detect(frame.color, "object")
+    finally:
+        cam.disconnect()
+    assert len(boxes) == 2
+    truths = [np.asarray(p) for p in world.hazard_positions()]
+    for i, truth in enumerate(truths):
+        # where the tracker last had it: a little off the truth
+        fit = nearest_fit(frame, boxes, truth + np.array([0.03, -0.02, 0.0]))
+        other = truths[1 - i]
+        assert np.linalg.norm(fit.center[:2] - truth[:2]) < np.linalg.norm(fit.center[:2] - other[:2])
+    empty = Detection((0.0, 0.0, 2.0, 2.0), 0.99, "a corner with no object")  # refused: too few points
+    assert nearest_fit(frame, [empty, boxes[1]], np.zeros(3)) is not None
+    assert nearest_fit(frame, [empty], np.zeros(3)) is None

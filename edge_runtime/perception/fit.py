@@ -132,6 +132,21 @@ def fit_hazard(views: Sequence[tuple[RGBDFrame, Detection]], config: FitConfig |
     return HazardFit(ell, len(pts), n_raw, float(len(fused)) / max(n_raw, 1), len(views), completion)
 
 
+def nearest_fit(frame: RGBDFrame, detections: Sequence[Detection], near: np.ndarray) -> Ellipsoid | None:
+    """The fit of the detection whose ellipsoid lies nearest to `near` (where a lost hazard was
+    last tracked): reacquisition among several boxes. Boxes the fit refuses are skipped; None when
+    none is left."""
+    fits = []
+    for det in detections:
+        try:
+            fits.append(fit_hazard([(frame, det)]).ellipsoid)
+        except FitRefused:
+            continue
+    if not fits:
+        return None
+    return min(fits, key=lambda e: float(np.linalg.norm(e.center - near)))
+
+
 def complete_back_half(points: np.ndarray, camera_position: np.ndarray) -> np.ndarray:
     """The visible points plus their mirror images through the footprint's estimated vertical axis."""
     ray = np.mean(points[:, :2], axis=0) - np.asarray(camera_position, dtype=float)[:2]
