@@ -48,8 +48,8 @@ class PlannerConfig:
     enabled: Annotated[bool, Strict()] = False
     algorithm: Literal["rrt-connect", "rrt", "kpiece"] = "rrt-connect"
     max_checks: count(10, 1_000_000) = 3000  # per attempt (and as many again to shorten its path)
-    attempts: count(1, 100) = 3  # seeded attempts; the shortest path is kept
-    budget_s: bounded(0, 30, open_lo=True) = 1.0  # real time only: all attempts together
+    attempts: count(1, 100) = 6  # seeded attempts; the shortest path is kept
+    budget_s: bounded(0, 30, open_lo=True) = 1.0  # real time: all attempts together, later ones dropped
     clearance: bounded(0, 0.2) = 0.01  # m, beyond the shield's margin and the uncertainty radius
     horizon_s: bounded(0, 10) = 1.5  # s of the hazard's predicted motion a path is checked against
     samples: count(1, 50) = 4  # times over the horizon
