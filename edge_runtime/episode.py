@@ -37,7 +37,7 @@ from .hazard_sources import (
     OracleSource,
     UncertaintyConfig,
 )
-from .planner import JointPathPlanner, PlanWorker
+from .planner import JointPathPlanner, PlanProcess, PlanWorker
 from .policy.chunk_pass_policy import ChunkPassPolicy
 from .policy.scripted import WaypointPolicy
 from .recovery import RecoveryConfig, StallRecovery
@@ -222,8 +222,10 @@ class SimEpisodeDriver:
         policy_factory: Callable | None = None,
         shield: Shield | None = None,
         halt: threading.Event | None = None,
+        plan_process: Callable[[Shield], PlanProcess] | None = None,
     ) -> None:
         self.dmap = dmap
+        self.plan_process = plan_process  # real time: the run's planner process for a shield
         self.halt = halt  # the run's stop switch, read by every episode's loop at every step
         self.tel = telemetry or Telemetry()
         self.realtime = realtime
@@ -257,8 +259,11 @@ class SimEpisodeDriver:
         return self._chunk_passes[key]
 
     def plan_worker(self, shield: Shield | None) -> PlanWorker:
-        """One planner per shield configuration (OMPL and the compiled geometry are built once)."""
+        """One planner per shield configuration (OMPL and the compiled geometry are built once);
+        in real time the run's planner process where there is one."""
         sh = shield or probe_shield()
+        if self.realtime and self.plan_process is not None:
+            return PlanWorker(None, True, DT, process=self.plan_process(sh))
         key = id(sh)
         if key not in self._planners:
             kin = sh.kin
@@ -691,10 +696,7 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     if dmap.recovery.enabled:
         planner = None
         if dmap.planner.enabled:
-            kin = shield.kin
-            planner = PlanWorker(
-                JointPathPlanner(shield.config, dmap.planner, kin.lower, kin.upper), True, DT
-            )
+            planner = PlanWorker(None, True, DT, process=run.plan_process(shield))
         recovery = make_recovery(dmap, shield, planner)
     passes: list[dict] = []  # the chunk pass's records (bounded by the episode's chunks)
     if dmap.chunk_pass.enabled and shield is not None:

@@ -232,11 +232,127 @@ class JointPathPlanner:
         return waypoints, length
 
 
-class PlanWorker:
-    """Plans off the control thread in real time; inline, and reproducibly, off the clock."""
+def _serve(conn, cancel, shield: ShieldConfig, config: PlannerConfig, lower, upper) -> None:
+    """The planner process: one plan per request (q0, goal, estimates, sent_at), answered with its
+    Plan; the budget counts from when the request was sent (time.monotonic is system-wide)."""
+    planner = JointPathPlanner(shield, config, lower, upper)
+    conn.send("ready")
+    while True:
+        try:
+            request = conn.recv()
+        except (EOFError, OSError):
+            return
+        if request is None:
+            return
+        q0, goal, estimates, sent_at = request
+        budget = config.budget_s - (time.monotonic() - sent_at)
+        try:
+            plan = planner.plan(q0, goal, estimates, max(budget, 0.0), cancel.is_set)
+        except Exception as exc:  # a planner fault is a failed plan: the detour takes over
+            plan = Plan(f"error: {type(exc).__name__}: {exc}", None, 0.0, 0.0, 0)
+        conn.send(plan)
 
-    def __init__(self, planner: JointPathPlanner, realtime: bool, step_s: float = 0.05) -> None:
-        self.planner, self.realtime, self.step_s = planner, realtime, step_s
+
+class PlanProcess:
+    """The planner in a process of its own, for real time. OMPL calls back into Python for every
+    validity check; in a thread of the loop's process those callbacks share its interpreter lock,
+    and the 20 Hz step's p99 grew 3x beside it (`profile --workload planner`). One process serves a
+    whole run (it takes seconds to start: imports, the compiled geometry), one request at a time."""
+
+    def __init__(self, shield: ShieldConfig, config: PlannerConfig, lower: np.ndarray, upper: np.ndarray):
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")  # a fork of a process with a GL context can hang
+        self.config = config
+        self._conn, child = ctx.Pipe()
+        self._cancel = ctx.Event()
+        args = (child, self._cancel, shield, config, np.asarray(lower), np.asarray(upper))
+        self._proc = ctx.Process(target=_serve, args=args, name="planner", daemon=True)
+        self._proc.start()
+        child.close()
+        self._ready = False
+        self._pending = False
+        self.error: str | None = None  # why the process can no longer plan
+
+    def _alive(self) -> bool:
+        if self.error is None and not self._proc.is_alive():
+            self.error = f"the planner process ended (exit code {self._proc.exitcode})"
+        return self.error is None
+
+    def submit(self, q0: np.ndarray, goal: np.ndarray, estimates) -> bool:
+        """Send a request; False when the process cannot take one (it ended, or one is pending)."""
+        if self._pending or not self._alive():
+            return False
+        self._cancel.clear()
+        try:
+            self._conn.send((np.asarray(q0), np.asarray(goal), estimates, time.monotonic()))
+        except (BrokenPipeError, OSError) as exc:
+            self.error = f"the planner process is gone ({type(exc).__name__})"
+            return False
+        self._pending = True
+        return True
+
+    def poll(self, timeout: float = 0.0) -> Plan | None:
+        """The answer to the pending request, if it has come (within `timeout` seconds)."""
+        while self._pending:
+            try:
+                if not self._conn.poll(timeout):
+                    if not self._alive():
+                        self._pending = False
+                        return Plan(f"error: {self.error}", None, 0.0, 0.0, 0)
+                    return None
+                got = self._conn.recv()
+            except (EOFError, OSError):
+                self._alive()
+                self.error = self.error or "the planner process closed its pipe"
+                self._pending = False
+                return Plan(f"error: {self.error}", None, 0.0, 0.0, 0)
+            if got == "ready":
+                self._ready = True
+                continue
+            self._pending = False
+            return got
+        return None
+
+    @property
+    def busy(self) -> bool:
+        return self._pending
+
+    def cancel(self, timeout: float = 10.0) -> None:
+        """End the pending plan and drop its answer."""
+        if self._pending:
+            self._cancel.set()
+            self.poll(timeout)
+            self._pending = False
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the process (and kill it if it does not stop within `timeout`)."""
+        self.cancel(timeout)
+        try:
+            self._conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+        self._proc.join(timeout)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(timeout)
+        self._conn.close()
+
+
+class PlanWorker:
+    """Plans off the control thread in real time (in a `PlanProcess` when given one, else a
+    thread); inline, and reproducibly, off the clock."""
+
+    def __init__(
+        self,
+        planner: JointPathPlanner | None,
+        realtime: bool,
+        step_s: float = 0.05,
+        process: PlanProcess | None = None,
+    ) -> None:
+        if planner is None and process is None:
+            raise ValueError("a PlanWorker needs a planner or a planner process")
+        self.planner, self.realtime, self.step_s, self.process = planner, realtime, step_s, process
         self._thread: threading.Thread | None = None
         self._result: Plan | None = None
         self._cancel = threading.Event()
@@ -244,10 +360,17 @@ class PlanWorker:
 
     @property
     def busy(self) -> bool:
+        if self.realtime and self.process is not None:
+            return self.process.busy
         return self._thread is not None and self._thread.is_alive()
 
     def submit(self, q0: np.ndarray, goal: np.ndarray, estimate) -> None:
         self._result = None
+        if self.realtime and self.process is not None:
+            if not self.process.submit(q0, goal, estimate):
+                why = self.process.error or "a plan is still pending"
+                self._result = Plan(f"error: {why}", None, 0.0, 0.0, 0)
+            return
         if not self.realtime:
             self._result = self.planner.plan(q0, goal, estimate)
             cost = self._result.checks * self.planner.config.check_cost_s
@@ -269,6 +392,8 @@ class PlanWorker:
     def close(self, timeout: float = 10.0) -> None:
         """Stop a plan in progress and wait for its thread: OMPL calls back into Python, so the
         thread must not outlive the episode (or the interpreter)."""
+        if self.process is not None:
+            self.process.cancel(timeout)
         self._cancel.set()
         if self._thread is not None:
             self._thread.join(timeout)
@@ -278,6 +403,8 @@ class PlanWorker:
 
     def poll(self) -> Plan | None:
         """The finished plan, once (None while planning or when nothing was asked)."""
+        if self.realtime and self.process is not None and self._result is None:
+            return self.process.poll()
         if self.busy:
             return None
         if self._due > 0:

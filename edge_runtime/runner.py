@@ -243,6 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             if rig is not None:
                 rig.close()
+            run.close()
             done.set()
             reporter.join(timeout=1.0)
             if sampler is not None:

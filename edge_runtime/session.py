@@ -15,6 +15,7 @@ from hardware.sim.motion import CONDITIONS, SPEED
 from .device_map import DeviceMap, available_devices, policy_threads, resolve
 from .episode import SimEpisodeDriver, deployed_config
 from .memory import limit_arenas, release_heap
+from .planner import PlanProcess
 from .policy.worker import PolicyWorker
 from .run_log import RunLog
 from .scenes import INITS_PER_SCENE, make_episode
@@ -66,7 +67,10 @@ class Session:
         self._namer = None
         self._detector = None
         self.recorder = None  # an EpisodeRecorder when the run writes a rerun recording
+        self._plan_processes: dict[str, PlanProcess] = {}
         limit_arenas()
+        if realtime and dmap.recovery.enabled and dmap.planner.enabled:
+            self.plan_process(self.shield)  # it takes seconds to start: before the first stall
 
     def namer(self):
         """The hazard namer, built once per run (a VLM takes seconds to compile)."""
@@ -246,6 +250,21 @@ class Session:
         kin = self.shield.kin
         return Pi05JointPolicy(self.pi05, task, images, (kin.lower, kin.upper))
 
+    def plan_process(self, shield: Shield) -> PlanProcess:
+        """The run's planner process for this shield's configuration (started once, in real time:
+        its validity checks then never share the loop's interpreter)."""
+        key = repr(shield.config)
+        if key not in self._plan_processes:
+            kin = shield.kin
+            self._plan_processes[key] = PlanProcess(shield.config, self.dmap.planner, kin.lower, kin.upper)
+        return self._plan_processes[key]
+
+    def close(self) -> None:
+        """Stop the planner processes (the run is over)."""
+        for proc in self._plan_processes.values():
+            proc.close()
+        self._plan_processes.clear()
+
     @property
     def driver(self) -> SimEpisodeDriver:
         if self._driver is None:
@@ -259,6 +278,7 @@ class Session:
                 policy_factory=self._episode_policy if self.pi05 or self.remote else None,
                 shield=self.shield,
                 halt=self.halt_switch,
+                plan_process=self.plan_process if self.realtime else None,
             )
         return self._driver
 

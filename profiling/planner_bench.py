@@ -6,11 +6,12 @@ time p50/p99 (all attempts together, as the recovery waits for it), the share of
 found a path, the validity checks spent, and each found path's joint-space length against the
 direct sweep's (the same max-over-joints measure the recovery's speed cap uses).
 
-Then the question a planner on a thread raises: does the 20 Hz path slow down beside it? OMPL
-calls back into Python for every validity check, so the planner thread competes with the loop for
-the interpreter. The shield's step (the per-step barrier program of the first problem, paced at
-the loop's period) is timed alone and then while the planner thread plans the problems over and
-over, in the same run; reported as p50/p99 of each and the ratio of the p99s.
+Then the question a planner beside the loop raises: does the 20 Hz path slow down? OMPL calls
+back into Python for every validity check, so a planner thread competes with the loop for the
+interpreter; the planner process `run` uses does not. The shield's step (the per-step barrier
+program of the first problem, paced at the loop's period) is timed alone, then while a planner
+thread plans the problems over and over, then beside the planner process doing the same, in the
+same run; reported as p50/p99 of each and the ratio of the p99s to the step's alone.
 """
 
 from __future__ import annotations
@@ -18,12 +19,13 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
 from edge_runtime.hazard_sources import HazardEstimate
-from edge_runtime.planner import JointPathPlanner
+from edge_runtime.planner import JointPathPlanner, PlanProcess
 from edge_runtime.scenes import INITS_PER_SCENE, hazard_local_ellipsoid, make_episode, probe_shield
 from edge_runtime.shield import Shield
 from hardware.sim.world import SimWorld
@@ -80,7 +82,8 @@ def run(n: int, seed: int, progress: Callable[[int, int, str], None]) -> tuple[d
 
 
 def step_beside_planner(dmap, planner: JointPathPlanner, cases, progress, steps: int = 200) -> dict:
-    """The shield's step, paced at the loop's period: alone, then with the planner on a thread."""
+    """The shield's step, paced at the loop's period: alone, beside the planner on a thread of
+    this process, and beside the planner in its own process (what `run` uses)."""
     shield = Shield.for_so101(dmap.shield)
     q0, goal, est = cases[0]
     target = q0 + np.clip(goal - q0, -0.04, 0.04)  # a step toward the goal, into the hazard
@@ -103,23 +106,44 @@ def step_beside_planner(dmap, planner: JointPathPlanner, cases, progress, steps:
                 progress(k + 1, steps, label)
         return out
 
+    def beside(label: str, plan_one) -> tuple[list[float], int]:
+        stop = threading.Event()
+        plans = [0]
+
+        def plan_over_and_over() -> None:
+            while not stop.is_set():
+                plan_one(*cases[plans[0] % len(cases)], stop)
+                plans[0] += 1
+
+        thread = threading.Thread(target=plan_over_and_over, name="planner", daemon=True)
+        thread.start()
+        try:
+            return paced(label), plans
+        finally:
+            stop.set()
+            thread.join(timeout=60)
+
     alone = paced("step alone")
-    stop = threading.Event()
-    plans = [0]
-
-    def plan_over_and_over() -> None:
-        while not stop.is_set():
-            a, b, e = cases[plans[0] % len(cases)]
-            planner.plan(a, b, e, cancelled=stop.is_set)
-            plans[0] += 1
-
-    thread = threading.Thread(target=plan_over_and_over, name="planner", daemon=True)
-    thread.start()
+    in_thread, thread_plans = beside(
+        "step beside a planner thread", lambda a, b, e, stop: planner.plan(a, b, e, cancelled=stop.is_set)
+    )
+    kin = shield.kin
+    roomy = replace(dmap.planner, budget_s=30.0)  # every plan runs to its check budget, as inline
+    proc = PlanProcess(dmap.shield, roomy, kin.lower, kin.upper)
     try:
-        beside = paced("step beside the planner")
+        proc.submit(*cases[0])  # started and warm before the timing
+        proc.poll(timeout=300)
+
+        def in_process(a, b, e, stop) -> None:
+            proc.submit(a, b, e)
+            while proc.poll(timeout=0.1) is None and proc.busy:
+                if stop.is_set():
+                    proc.cancel()
+                    return
+
+        in_proc, proc_plans = beside("step beside the planner process", in_process)
     finally:
-        stop.set()
-        thread.join(timeout=30)
+        proc.close()
 
     def pct(xs: list[float], q: float) -> float:
         return float(np.percentile(xs, q))
@@ -129,10 +153,14 @@ def step_beside_planner(dmap, planner: JointPathPlanner, cases, progress, steps:
         "steps": steps,
         "alone_p50_ms": pct(alone, 50),
         "alone_p99_ms": pct(alone, 99),
-        "beside_p50_ms": pct(beside, 50),
-        "beside_p99_ms": pct(beside, 99),
-        "p99_ratio": pct(beside, 99) / pct(alone, 99),
-        "plans_meanwhile": plans[0],
+        "beside_p50_ms": pct(in_thread, 50),
+        "beside_p99_ms": pct(in_thread, 99),
+        "p99_ratio": pct(in_thread, 99) / pct(alone, 99),
+        "plans_meanwhile": thread_plans[0],
+        "beside_process_p50_ms": pct(in_proc, 50),
+        "beside_process_p99_ms": pct(in_proc, 99),
+        "process_p99_ratio": pct(in_proc, 99) / pct(alone, 99),
+        "process_plans_meanwhile": proc_plans[0],
     }
 
 
@@ -149,9 +177,12 @@ def markdown(r: dict) -> str:
     loop = r.get("loop")
     if loop:
         text += (
-            f"\n\nThe loop's step beside the planner thread ({loop['what']}; {loop['steps']} steps each): "
-            f"p50/p99 {loop['alone_p50_ms']:.3f} / {loop['alone_p99_ms']:.3f} ms alone, "
-            f"{loop['beside_p50_ms']:.3f} / {loop['beside_p99_ms']:.3f} ms while the planner planned "
-            f"{loop['plans_meanwhile']} paths; p99 ratio {loop['p99_ratio']:.2f}."
+            f"\n\nThe loop's step beside the planner ({loop['what']}; {loop['steps']} steps each): "
+            f"p50/p99 {loop['alone_p50_ms']:.3f} / {loop['alone_p99_ms']:.3f} ms alone; "
+            f"{loop['beside_p50_ms']:.3f} / {loop['beside_p99_ms']:.3f} ms beside a planner thread in "
+            f"the same process ({loop['plans_meanwhile']} paths meanwhile; p99 ratio "
+            f"{loop['p99_ratio']:.2f}); {loop['beside_process_p50_ms']:.3f} / "
+            f"{loop['beside_process_p99_ms']:.3f} ms beside the planner process `run` uses "
+            f"({loop['process_plans_meanwhile']} paths; p99 ratio {loop['process_p99_ratio']:.2f})."
         )
     return text

@@ -10,7 +10,7 @@ from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
 from edge_runtime.episode import make_recovery
 from edge_runtime.feasibility import timed_path
 from edge_runtime.hazard_sources import HazardEstimate
-from edge_runtime.planner import JointPathPlanner, PlannerConfig, PlanWorker
+from edge_runtime.planner import JointPathPlanner, PlannerConfig, PlanProcess, PlanWorker
 from edge_runtime.scenes import DT, hazard_local_ellipsoid, make_episode, probe_shield
 from edge_runtime.shield import max_separation
 from hardware.sim.world import SimWorld
@@ -164,3 +164,46 @@ def test_the_validity_check_is_the_chunk_pass_geometry_against_every_hazard_and_
         centers, shapes, margins = planner._rows
         for floor in (least - 1e-9, least + 1e-9, least - 0.05, least + 0.05, 0.0):
             assert geo.pose_is_clear(q, centers, shapes, margins, floor) == (least >= floor), floor
+
+
+def test_the_planner_process_gives_the_inline_path_and_ends_cleanly(planner):
+    """In real time the planner runs in a process of its own (its checks never share the loop's
+    interpreter): the same request gives the same path as inline, and a cancelled plan's answer is
+    dropped."""
+    ep, _, est = _blocked()
+    roomy = dataclasses.replace(planner.config, budget_s=30.0)
+    proc = PlanProcess(DMAP.shield, roomy, planner.lower - 0.02, planner.upper + 0.02)
+    try:
+        inline = JointPathPlanner(DMAP.shield, roomy, planner.lower - 0.02, planner.upper + 0.02)
+        expected = inline.plan(ep.q_start, ep.q_goal, est)
+        assert proc.submit(ep.q_start, ep.q_goal, est) and not proc.submit(ep.q_start, ep.q_goal, est)
+        got = proc.poll(timeout=120)
+        assert got is not None and got.found and got.checks == expected.checks
+        assert np.allclose(got.waypoints, expected.waypoints)
+        worker = PlanWorker(None, True, process=proc)
+        rec = make_recovery(DMAP, None, worker)
+        rec.start(ep.q_start, ep.q_goal, est.ellipsoid.center, 0.04, np.zeros(3), est, ep.q_goal)
+        assert rec.planning and worker.busy
+        worker.close(timeout=30)  # the episode ends: the plan is cancelled, its answer dropped
+        assert not worker.busy and worker.poll() is None
+        assert proc.submit(ep.q_start, ep.q_goal, est)  # the process serves the next episode
+        assert proc.poll(timeout=120).found
+    finally:
+        proc.close()
+    assert not proc._proc.is_alive()
+
+
+def test_a_planner_process_that_dies_gives_failed_plans_and_the_tuck_detour(planner):
+    ep, _, est = _blocked()
+    proc = PlanProcess(DMAP.shield, planner.config, planner.lower - 0.02, planner.upper + 0.02)
+    try:
+        proc._proc.kill()
+        proc._proc.join(10)
+        rec = make_recovery(DMAP, None, PlanWorker(None, True, process=proc))
+        rec.start(ep.q_start, ep.q_goal, est.ellipsoid.center, 0.04, np.zeros(3), est, ep.q_goal)
+        target = rec.target(ep.q_start)
+        assert not rec.planning and rec.fallbacks == 1
+        assert rec.plans[-1].status.startswith("error: the planner process ended")
+        assert rec.waypoints and np.max(np.abs(target - ep.q_start)) > 0  # the tuck detour runs
+    finally:
+        proc.close()

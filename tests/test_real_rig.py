@@ -80,6 +80,7 @@ def test_a_real_rig_episode_runs_perception_pi05_and_the_shield_on_the_emulated_
         finally:
             bench.close()
             rig.close()
+            run.close()
         wire = [g for g in emu.goals[since:] if g.servo_id == 1]
     assert summary == {"episode": 0, "steps": 30, "hazard": "box"}
     # The fit put the box where the camera sees it: under the camera, on its top face 10 cm up,
@@ -106,6 +107,7 @@ def test_a_real_rig_episode_fits_tracks_and_shields_against_two_boxes(tmp_path):
         finally:
             bench.close()
             rig.close()
+            run.close()
     assert summary["steps"] == 20 and len(estimates) == 2 and shield.n_hazards == 2
     tall, low = (e.ellipsoid.center for e in estimates)
     assert np.allclose(tall, [0.3, 0.0, 0.1], atol=0.01)
