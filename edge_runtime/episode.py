@@ -1,9 +1,11 @@
-"""The one episode driver: `edge-runtime run` (simulated and real rig) and `edge-runtime evaluate`.
+"""The episode driver: `edge-runtime run` (simulated) and `edge-runtime evaluate`, and the parts the
+real rig's episode (`real_rig.run_real_episode`) is built from.
 
 `SimEpisodeDriver.run` builds the world for an episode and condition, the hazard source of its
 configuration (with the same reset-time perception that `run` uses), the policy and the camera,
 and drives `ControlLoop`: in real time for `run`, off the clock for `evaluate`. `run_real_episode`
-does the same on the real rig's arm and camera. A benchmark configuration (`EpisodeConfig`) is a
+does the same on the real rig's arm and camera, from the same `loop_config`, `make_recovery`,
+`flow_tracker` and chunk pass. A benchmark configuration (`EpisodeConfig`) is a
 hazard source plus shield options; `deployed` is exactly what the default device map runs.
 
 Metrics, the same in `run` and `evaluate`:
@@ -49,9 +51,7 @@ from .shield.guards import SO101_DEFAULT_GUARDS, SO101_EE_GUARDS
 from .telemetry import Telemetry
 
 if TYPE_CHECKING:
-    from .real_rig import Rig
     from .recording import EpisodeRecorder
-    from .session import Session
 
 HAZARD_SOURCES = ("oracle", "frozen", "fit", "flow")
 STALL_STEPS = 20
@@ -610,133 +610,6 @@ def make_recovery(dmap: DeviceMap, shield: Shield | None, planner: PlanWorker | 
     )
 
 
-def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
-    """One episode on the real rig: the same perception, hazard source, shield, recovery and loop
-    as the simulated `deployed` configuration; the arm holds its last safe command at the end."""
-    from hardware.so101.safety import ArmFault
-
-    from .perception.detector import select_top
-    from .perception.fit import fit_hazard, nearest_fit
-    from .policy.pi05.joint_policy import Pi05JointPolicy
-
-    dmap, tel = run.dmap, run.tel
-    task = dmap.policy_options.task
-    frame = rig.camera.read()
-    namer = run.namer()
-    t0 = time.perf_counter()
-    phrase = namer.name_hazard(dmap.namer_options.instruction or task, frame.color)
-    tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
-    k = dmap.detector_options.max_hazards
-    t0 = time.perf_counter()
-    dets = select_top(rig.detector.detect(frame.color, phrase), k)
-    tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
-    if not dets:
-        tel.event("fault", "perception", f"no detection of {phrase!r} at reset; the arm holds")
-        return {"episode": index, "steps": 0, "hazard": None}
-    trackers = []
-    for det in dets:  # a hazard each: fitted and tracked on its own
-        tracker = flow_tracker(dmap)
-        tracker.reset(frame, fit_hazard([(frame, det)]).ellipsoid)
-        trackers.append(tracker)
-    latest = {"rgb": frame.color}
-
-    class _Tee:
-        """The D455 read once per flow update; the policy reads the same frame."""
-
-        def read(self):
-            f = rig.camera.read()
-            latest["rgb"] = f.color
-            return f
-
-    def on_update(r) -> None:
-        if not r.accepted:
-            tel.event("flow_hold", "flow", r.reason)
-
-    def reacquire_for(tracker):
-        def reacquire(latest):
-            """The hazard lost for long: the detector again on the latest frame, and a fresh fit
-            of the box whose fit lies nearest to where this hazard's tracker last had it."""
-            t0 = time.perf_counter()
-            again = select_top(rig.detector.detect(latest.color, phrase), k)
-            tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
-            return nearest_fit(latest, again, tracker.ellipsoid().center)
-
-        return reacquire
-
-    camera = _Tee()
-    sources = [
-        FlowSource(
-            tracker,
-            camera,
-            dmap.flow_stride,
-            dmap.uncertainty,
-            on_update,
-            arm_q=lambda: loop.q,
-            on_fault=lambda why: perception_fault(tel, why),
-            reacquire=reacquire_for(tracker),
-            reacquire_in_background=True,  # a Grounding DINO call takes about half a second
-        )
-        for tracker in trackers
-    ]
-    source = sources[0] if len(sources) == 1 else HazardSet(sources, camera)
-    shield = run.shield_for(len(sources))
-
-    def images() -> list[np.ndarray]:
-        return [latest["rgb"]] + ([rig.wrist.read()] if rig.wrist is not None else [])
-
-    kin = shield.kin
-    if run.remote is not None:  # the policy on another machine; the shield stays here
-        from .policy.lerobot_async import LerobotAsyncPolicy
-
-        policy = LerobotAsyncPolicy(run.remote, task, lambda: latest["rgb"])
-    else:
-        policy = Pi05JointPolicy(run.pi05, task, images, (kin.lower, kin.upper))
-    cfg = loop_config(dmap, True, dmap.flow_stride, dmap.uncertainty.enabled)
-    recovery = None
-    if dmap.recovery.enabled:
-        planner = None
-        if dmap.planner.enabled:
-            planner = PlanWorker(None, True, DT, process=run.plan_process(shield))
-        recovery = make_recovery(dmap, shield, planner)
-    passes: list[dict] = []  # the chunk pass's records (bounded by the episode's chunks)
-    if dmap.chunk_pass.enabled and shield is not None:
-        policy = ChunkPassPolicy(
-            policy,
-            ChunkPass(shield.config, dmap.chunk_pass),
-            lambda: loop,
-            passes,
-            recovery_progress(recovery),
-            cfg.prefetch,
-        )
-    loop = ControlLoop(
-        rig.arm,
-        shield,
-        policy,
-        source,
-        tel,
-        cfg,
-        worker=run.worker,
-        recovery=recovery,
-        halt=run.halt_switch,
-    )
-    run.attach_loop(loop)
-    read_faults = rig.arm.read_faults
-    try:
-        loop.run(steps)
-    finally:
-        try:
-            loop.hold()
-        except ArmFault:
-            pass
-        loop.close()
-        held = rig.arm.read_faults - read_faults
-        if held:
-            tel.count("arm_read_faults", held)
-            tel.event("fault", "arm", f"{held} reads failed or were implausible; the arm held at each")
-    tel.count("episodes")
-    return {"episode": index, "steps": loop.steps_done, "hazard": phrase}
-
-
 def perception_fault(tel: Telemetry, why: str) -> None:
     """A frame the tracker cannot trust: counted, shown in /status, and the estimate goes stale."""
     tel.count("perception_faults")
@@ -769,5 +642,4 @@ __all__ = [
     "SimEpisodeDriver",
     "benchmark_configs",
     "deployed_config",
-    "run_real_episode",
 ]

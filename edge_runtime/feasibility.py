@@ -30,7 +30,14 @@ import numpy as np
 from hardware.sim.world import SimWorld
 
 from .recovery import SO101_TUCK
-from .scenes import DT, POLICY_SPEED, SUCCESS_RADIUS, Episode, end_effector_position, probe_shield
+from .scenes import (
+    DT,
+    SUCCESS_RADIUS,
+    Episode,
+    end_effector_position,
+    probe_shield,
+    timed_path,
+)
 from .shield.barrier import separation_barriers
 
 WAITS_S = (0.0, 1.0, 2.0, 4.0)
@@ -46,18 +53,6 @@ class Feasibility:
 
     def to_dict(self) -> dict:
         return {"real": self.real, "guard": self.guard, "method": self.method}
-
-
-def timed_path(waypoints: list[np.ndarray], wait_s: float, steps: int) -> np.ndarray:
-    """Joint targets per control step: hold, then each segment at the policy's top speed."""
-    out = [waypoints[0]] * round(wait_s / DT)
-    max_step = POLICY_SPEED * DT
-    for a, b in itertools.pairwise(waypoints):
-        n = max(1, int(np.ceil(np.max(np.abs(b - a)) / max_step)))
-        out.extend(a + (b - a) * (i / n) for i in range(1, n + 1))
-    out = out[:steps]
-    out.extend([waypoints[-1]] * (steps - len(out)))
-    return np.array(out)
 
 
 def _candidates(ep: Episode, steps: int):

@@ -3,19 +3,33 @@
 Opening the rig tries every part the device map names (arm, camera, wrist camera, detector,
 pi0.5 export) and, if any is missing, releases what did open (torque off) and reports all of them
 on one line; `run` then exits 2. Episodes on the rig run through the same driver as the
-simulator's (`edge_runtime.episode.run_real_episode`).
+simulator's (`run_real_episode`, below, built from `edge_runtime.episode`'s parts).
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
 
 from hardware.calibration.extrinsics import ExtrinsicsError
 from hardware.opencv_camera import ColorCameraUnavailable, OpenCVColorCamera
 from hardware.realsense.d455 import CameraUnavailable, D455Camera, D455Config
 from hardware.so101.arm import ArmUnavailable, SO101Arm, SO101Config
 from hardware.so101.safety import ArmFault
+
+from .episode import DT, flow_tracker, loop_config, make_recovery, perception_fault, recovery_progress
+from .hazard_sources import FlowSource, HazardSet
+from .planner import PlanWorker
+from .policy.chunk_pass_policy import ChunkPassPolicy
+from .scheduler import ControlLoop
+from .shield.chunk_pass import ChunkPass
+
+if TYPE_CHECKING:
+    from .session import Session
 
 
 class RigUnavailable(RuntimeError):
@@ -113,3 +127,130 @@ def open_rig(run) -> Rig:
         lines = "\n".join(f"  - {' '.join(p.split())}" for p in problems)  # whole, one line each
         raise RigUnavailable(f"the real rig cannot start; {len(problems)} part(s) missing:\n{lines}")
     return rig
+
+
+def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
+    """One episode on the real rig: the same perception, hazard source, shield, recovery and loop
+    as the simulated `deployed` configuration; the arm holds its last safe command at the end."""
+    from hardware.so101.safety import ArmFault
+
+    from .perception.detector import select_top
+    from .perception.fit import fit_hazard, nearest_fit
+    from .policy.pi05.joint_policy import Pi05JointPolicy
+
+    dmap, tel = run.dmap, run.tel
+    task = dmap.policy_options.task
+    frame = rig.camera.read()
+    namer = run.namer()
+    t0 = time.perf_counter()
+    phrase = namer.name_hazard(dmap.namer_options.instruction or task, frame.color)
+    tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
+    k = dmap.detector_options.max_hazards
+    t0 = time.perf_counter()
+    dets = select_top(rig.detector.detect(frame.color, phrase), k)
+    tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
+    if not dets:
+        tel.event("fault", "perception", f"no detection of {phrase!r} at reset; the arm holds")
+        return {"episode": index, "steps": 0, "hazard": None}
+    trackers = []
+    for det in dets:  # a hazard each: fitted and tracked on its own
+        tracker = flow_tracker(dmap)
+        tracker.reset(frame, fit_hazard([(frame, det)]).ellipsoid)
+        trackers.append(tracker)
+    latest = {"rgb": frame.color}
+
+    class _Tee:
+        """The D455 read once per flow update; the policy reads the same frame."""
+
+        def read(self):
+            f = rig.camera.read()
+            latest["rgb"] = f.color
+            return f
+
+    def on_update(r) -> None:
+        if not r.accepted:
+            tel.event("flow_hold", "flow", r.reason)
+
+    def reacquire_for(tracker):
+        def reacquire(latest):
+            """The hazard lost for long: the detector again on the latest frame, and a fresh fit
+            of the box whose fit lies nearest to where this hazard's tracker last had it."""
+            t0 = time.perf_counter()
+            again = select_top(rig.detector.detect(latest.color, phrase), k)
+            tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
+            return nearest_fit(latest, again, tracker.ellipsoid().center)
+
+        return reacquire
+
+    camera = _Tee()
+    sources = [
+        FlowSource(
+            tracker,
+            camera,
+            dmap.flow_stride,
+            dmap.uncertainty,
+            on_update,
+            arm_q=lambda: loop.q,
+            on_fault=lambda why: perception_fault(tel, why),
+            reacquire=reacquire_for(tracker),
+            reacquire_in_background=True,  # a Grounding DINO call takes about half a second
+        )
+        for tracker in trackers
+    ]
+    source = sources[0] if len(sources) == 1 else HazardSet(sources, camera)
+    shield = run.shield_for(len(sources))
+
+    def images() -> list[np.ndarray]:
+        return [latest["rgb"]] + ([rig.wrist.read()] if rig.wrist is not None else [])
+
+    kin = shield.kin
+    if run.remote is not None:  # the policy on another machine; the shield stays here
+        from .policy.lerobot_async import LerobotAsyncPolicy
+
+        policy = LerobotAsyncPolicy(run.remote, task, lambda: latest["rgb"])
+    else:
+        policy = Pi05JointPolicy(run.pi05, task, images, (kin.lower, kin.upper))
+    cfg = loop_config(dmap, True, dmap.flow_stride, dmap.uncertainty.enabled)
+    recovery = None
+    if dmap.recovery.enabled:
+        planner = None
+        if dmap.planner.enabled:
+            planner = PlanWorker(None, True, DT, process=run.plan_process(shield))
+        recovery = make_recovery(dmap, shield, planner)
+    passes: list[dict] = []  # the chunk pass's records (bounded by the episode's chunks)
+    if dmap.chunk_pass.enabled and shield is not None:
+        policy = ChunkPassPolicy(
+            policy,
+            ChunkPass(shield.config, dmap.chunk_pass),
+            lambda: loop,
+            passes,
+            recovery_progress(recovery),
+            cfg.prefetch,
+        )
+    loop = ControlLoop(
+        rig.arm,
+        shield,
+        policy,
+        source,
+        tel,
+        cfg,
+        worker=run.worker,
+        recovery=recovery,
+        halt=run.halt_switch,
+    )
+    run.attach_loop(loop)
+    read_faults = rig.arm.read_faults
+    try:
+        loop.run(steps)
+    finally:
+        try:
+            loop.hold()
+        except ArmFault:
+            pass
+        loop.close()
+        held = rig.arm.read_faults - read_faults
+        if held:
+            tel.count("arm_read_faults", held)
+            tel.event("fault", "arm", f"{held} reads failed or were implausible; the arm held at each")
+    tel.count("episodes")
+    return {"episode": index, "steps": loop.steps_done, "hazard": phrase}

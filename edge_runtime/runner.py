@@ -222,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
                 if rig is None:
                     run.run_episode(k)
                 else:
-                    from .episode import run_real_episode
+                    from .real_rig import run_real_episode
 
                     run_real_episode(run, rig, k, round(args.episode_s * dmap.rate_hz))
         except KeyboardInterrupt:

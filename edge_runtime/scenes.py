@@ -46,6 +46,7 @@ collision-free path exists is decided per episode, condition and speed by `edge_
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, replace
 
@@ -404,8 +405,6 @@ def _direct_sweep_touches(scene: Scene, min_displacement: float = 0.01) -> bool:
     least `min_displacement` (run in physics): a clear hit, not a graze that timing decides."""
     from hardware.sim.world import SimWorld
 
-    from .feasibility import timed_path
-
     for key in range(INITS_PER_SCENE * scene.scene_id, INITS_PER_SCENE * (scene.scene_id + 1)):
         ep = _episode(scene, key)
         world = SimWorld(scene.spec, ep.motion("stationary"))
@@ -424,8 +423,6 @@ def _direct_sweep_clearance(scene: Scene, body: int = 0) -> float | None:
     and hazard `body`'s exact ellipsoid (0: the first hazard, standing still here) along the
     unshielded sweep (until the goal is reached), or None when the sweep touches a hazard in physics."""
     from hardware.sim.world import SimWorld
-
-    from .feasibility import timed_path
 
     probe = probe_shield()
     goal = end_effector_position(scene.q_goal)
@@ -472,3 +469,15 @@ def make_episode(seed: int, key: int, speed: float = SPEED, hazards: int = 1) ->
     if scene is None:
         scene = _SCENES.setdefault((seed, scene_id, hazards), make_scene(seed, scene_id, hazards))
     return _episode(scene, key).at_speed(speed)
+
+
+def timed_path(waypoints: list[np.ndarray], wait_s: float, steps: int) -> np.ndarray:
+    """Joint targets per control step: hold, then each segment at the policy's top speed."""
+    out = [waypoints[0]] * round(wait_s / DT)
+    max_step = POLICY_SPEED * DT
+    for a, b in itertools.pairwise(waypoints):
+        n = max(1, int(np.ceil(np.max(np.abs(b - a)) / max_step)))
+        out.extend(a + (b - a) * (i / n) for i in range(1, n + 1))
+    out = out[:steps]
+    out.extend([waypoints[-1]] * (steps - len(out)))
+    return np.array(out)

@@ -1,6 +1,6 @@
 """A run's state, shared by its episodes: the shield, the policy thread, the telemetry, the models
 built once (namer, detector, pi0.5), halt and resume. The simulated driver (`episode.SimEpisodeDriver`)
-and the real rig's (`episode.run_real_episode`) both work from a `Session`.
+and the real rig's (`real_rig.run_real_episode`) both work from a `Session`.
 """
 
 from __future__ import annotations

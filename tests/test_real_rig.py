@@ -25,11 +25,15 @@ from test_pi05 import train_tokenizer  # noqa: E402
 from test_so101 import deg_to_raw, raw_to_deg, write_calibration  # noqa: E402
 
 from edge_runtime.device_map import load_device_map  # noqa: E402
-from edge_runtime.episode import run_real_episode  # noqa: E402
 from edge_runtime.perception.detector import Detection  # noqa: E402
 from edge_runtime.policy.pi05.config import ServingShape  # noqa: E402
 from edge_runtime.policy.pi05.export import export, random_model  # noqa: E402
-from edge_runtime.real_rig import Rig, arm_config, camera_config  # noqa: E402
+from edge_runtime.real_rig import (  # noqa: E402
+    Rig,
+    arm_config,
+    camera_config,
+    run_real_episode,
+)
 from edge_runtime.session import Session  # noqa: E402
 from hardware.calibration.extrinsics import load_extrinsics, save_extrinsics  # noqa: E402
 from hardware.camera import Extrinsics  # noqa: E402
