@@ -81,7 +81,7 @@ def run(n: int, seed: int, progress: Callable[[int, int, str], None]) -> tuple[d
     return result, lambda: planner.plan(q0, goal, est)
 
 
-def step_beside_planner(dmap, planner: JointPathPlanner, cases, progress, steps: int = 200) -> dict:
+def step_beside_planner(dmap, planner: JointPathPlanner, cases, progress, steps: int = 600) -> dict:
     """The shield's step, paced at the loop's period: alone, beside the planner on a thread of
     this process, and beside the planner in its own process (what `run` uses)."""
     shield = Shield.for_so101(dmap.shield)
