@@ -59,6 +59,10 @@ class PlannerConfig:
     # control steps): the hold a real-time arm has while the planner thread works. The default is
     # above what `profile --workload planner` measures beside the loop on a 2-core laptop.
     check_cost_s: bounded(0, 0.01) = 6e-5
+    # A goal the predicted hazard covers (a receding hazard come to rest near it) is replaced by
+    # the nearest clear pose within this many radians of it (max over joints; 0: refuse such goals).
+    goal_search_rad: bounded(0, 1) = 0.3
+    goal_samples: count(1, 10_000) = 256
     seed: count(0, 2**31 - 1) = 0
 
     @classmethod
@@ -69,13 +73,15 @@ class PlannerConfig:
 @dataclass(frozen=True)
 class Plan:
     """What one planning request gave: status "found", "no path", "invalid goal" or "invalid
-    start"; the path's waypoints (joint targets, start excluded) when found."""
+    start"; the path's waypoints (joint targets, start excluded) when found, and how far its end
+    lies from the goal asked for when that goal was covered by the hazard (rad, max over joints)."""
 
     status: str
     waypoints: np.ndarray | None
     length_rad: float
     ms: float
     checks: int
+    goal_moved_rad: float = 0.0
 
     @property
     def found(self) -> bool:
@@ -169,8 +175,12 @@ class JointPathPlanner:
         # boundary): the path then only has to keep what the closer end has. A goal inside the
         # hazard grown by the shield's own margin is one the shield would never let the arm reach.
         start_clear, goal_clear = self._clearance(q0), self._clearance(goal)
+        asked, moved = goal, 0.0
         if goal_clear < -(self.config.clearance + growth * self.config.horizon_s):
-            return Plan("invalid goal", None, 0.0, (time.perf_counter() - t0) * 1e3, 2)
+            goal = self._clear_goal_near(goal)
+            if goal is None:
+                return Plan("invalid goal", None, 0.0, (time.perf_counter() - t0) * 1e3, 2 + cfg.goal_samples)
+            goal_clear, moved = self._clearance(goal), float(np.max(np.abs(goal - asked)))
         self._floor = min(0.0, start_clear, goal_clear) - 1e-3
         limit = math.inf if deadline_s is None else deadline_s
         best: Plan | None = None
@@ -190,7 +200,24 @@ class JointPathPlanner:
         ms = (time.perf_counter() - t0) * 1e3
         if best is None:
             return Plan("no path", None, 0.0, ms, used)
-        return Plan("found", best.waypoints, best.length_rad, ms, used)
+        return Plan("found", best.waypoints, best.length_rad, ms, used, moved)
+
+    def _clear_goal_near(self, goal: np.ndarray) -> np.ndarray | None:
+        """The pose nearest to `goal` (max over joints) among `goal_samples` seeded samples within
+        `goal_search_rad` of it that clear every predicted hazard with the planner's clearance."""
+        cfg = self.config
+        if cfg.goal_search_rad <= 0:
+            return None
+        rng = np.random.default_rng(cfg.seed)
+        offsets = rng.uniform(-1.0, 1.0, (cfg.goal_samples, self.n))
+        scale = rng.uniform(0.0, 1.0, cfg.goal_samples) ** (1.0 / self.n)  # fill the cube evenly
+        offsets *= (cfg.goal_search_rad * scale / np.max(np.abs(offsets), axis=1))[:, None]
+        candidates = np.clip(goal + offsets, self.lower, self.upper)
+        centers, shapes, margins = self._rows
+        for q in candidates[np.argsort(np.max(np.abs(candidates - goal), axis=1))]:
+            if self.geometry.pose_is_clear(q, centers, shapes, margins, 0.0):
+                return q
+        return None
 
     def _attempt(self, q0: np.ndarray, goal: np.ndarray, seed: int, late) -> tuple[np.ndarray, float] | None:
         """One seeded RRT-Connect run and its shortcutting: (waypoints without the start, length)."""

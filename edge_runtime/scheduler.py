@@ -248,11 +248,13 @@ class ControlLoop:
         tel.record_latency("planner", plan.ms)
         tel.count("plans")
         if plan.found:
+            moved = plan.goal_moved_rad
             tel.event(
                 "plan",
                 "planner",
                 f"step {step}: {len(plan.waypoints)} waypoints, {plan.length_rad:.2f} rad, "
-                f"{plan.ms:.0f} ms, {plan.checks} checks",
+                f"{plan.ms:.0f} ms, {plan.checks} checks"
+                + (f"; to a clear pose {moved:.2f} rad from the covered goal" if moved else ""),
             )
         else:
             tel.count("planner_fallbacks")

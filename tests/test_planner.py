@@ -80,7 +80,25 @@ def test_a_goal_inside_the_hazard_is_refused(planner):
     inside = dataclasses.replace(
         est, ellipsoid=est.ellipsoid.transformed(np.eye(3), center - est.ellipsoid.center)
     )
-    assert planner.plan(ep.q_start, goal, inside).status == "invalid goal"
+    no_search = dataclasses.replace(planner.config, goal_search_rad=0.0)
+    refusing = JointPathPlanner(DMAP.shield, no_search, planner.lower - 0.02, planner.upper + 0.02)
+    assert refusing.plan(ep.q_start, goal, inside).status == "invalid goal"
+
+
+def test_a_covered_goal_is_replaced_by_the_nearest_clear_pose_within_the_search(planner):
+    """A receding hazard that comes to rest by the goal: the plan ends at a clear pose near it."""
+    ep, _, est = _blocked()
+    goal = ep.q_goal.copy()
+    center = probe_shield().guard_poses(goal)[0].center + np.array([0.05, 0.0, 0.0])  # 5 cm off
+    inside = dataclasses.replace(
+        est, ellipsoid=est.ellipsoid.transformed(np.eye(3), center - est.ellipsoid.center)
+    )
+    plan = planner.plan(ep.q_start, goal, inside)
+    assert plan.found and 0.0 < plan.goal_moved_rad <= planner.config.goal_search_rad + 1e-9
+    end = plan.waypoints[-1]
+    assert np.max(np.abs(end - goal)) == pytest.approx(plan.goal_moved_rad)
+    assert planner._clearance(end) >= 0.0  # clear of the hazard with the planner's clearance
+    assert planner._clearance(goal) < 0.0
 
 
 def test_no_path_within_the_budget_falls_back_to_the_tuck_detour():
