@@ -193,7 +193,7 @@ class ChunkPass:
         kin = self.shield.kin
         data, model = kin.data, kin.model
         for t, q in enumerate(waypoints):
-            data.qpos[kin._qpos_adr] = q
+            data.qpos[kin.qpos_adr] = q
             _mj_kinematics(model, data)
             xpos[t], xmat[t], xanchor[t], xaxis[t] = data.xpos, data.xmat, data.xanchor, data.xaxis
         h = np.empty((t_n, self.k))
@@ -220,7 +220,7 @@ class ChunkPass:
         h = self._frames[key]
         kin = self.shield.kin
         data = kin.data
-        data.qpos[kin._qpos_adr] = q
+        data.qpos[kin.qpos_adr] = q
         _mj_kinematics(kin.model, data)
         body, geom, jac_map = self._geometry
         chunk_kernel.pose_barriers(
@@ -238,7 +238,7 @@ class ChunkPass:
 
         kin = self.shield.kin
         data = kin.data
-        data.qpos[kin._qpos_adr] = q
+        data.qpos[kin.qpos_adr] = q
         _mj_kinematics(kin.model, data)
         body, geom, jac_map = self._geometry
         return chunk_kernel.pose_clear(

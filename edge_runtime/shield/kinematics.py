@@ -65,7 +65,7 @@ class ArmKinematics:
         self.model = model if isinstance(model, mujoco.MjModel) else kinematic_model(model)
         self.data = mujoco.MjData(self.model)
         self.joint_names = tuple(joints)
-        self._qpos_adr = np.empty(len(joints), dtype=int)
+        self.qpos_adr = np.empty(len(joints), dtype=int)  # each joint's qpos index in the model
         self._dof_adr = np.empty(len(joints), dtype=int)
         for i, name in enumerate(joints):
             jid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
@@ -76,7 +76,7 @@ class ArmKinematics:
                 int(mujoco.mjtJoint.mjJNT_SLIDE),
             ):
                 raise ValueError(f"joint {name!r} must be a hinge or slide joint")
-            self._qpos_adr[i] = self.model.jnt_qposadr[jid]
+            self.qpos_adr[i] = self.model.jnt_qposadr[jid]
             self._dof_adr[i] = self.model.jnt_dofadr[jid]
         self.lower = np.array([self.model.jnt_range[self._jid(n)][0] for n in joints])
         self.upper = np.array([self.model.jnt_range[self._jid(n)][1] for n in joints])
@@ -101,7 +101,7 @@ class ArmKinematics:
 
     def update(self, q: np.ndarray) -> None:
         """Set the commanded joints and run forward kinematics."""
-        self.data.qpos[self._qpos_adr] = q
+        self.data.qpos[self.qpos_adr] = q
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_comPos(self.model, self.data)
 

@@ -100,7 +100,7 @@ class BarrierProgram:
             self.upper[:n_u] = np.broadcast_to(np.asarray(u_max, dtype=float), (n_u,))
         if np.any(self.lower[:n_u] > self.upper[:n_u]):
             raise ValueError("command bounds: u_min must not exceed u_max")
-        self._box = (self.lower[:n_u].copy(), self.upper[:n_u].copy())
+        self.full_box = (self.lower[:n_u].copy(), self.upper[:n_u].copy())  # the box before any narrowing
         self.sense = np.zeros(n_u + n_rows, dtype=np.int32)
         self.target = np.zeros(self.n_x)
         self.active_tol = active_tol
@@ -172,7 +172,7 @@ class BarrierProgram:
         """For one solve: the command box intersected with [lo, hi]; where the two do not meet,
         [lo, hi] (the arm's own bound) wins, at its entry nearest the configured box."""
         n = self.n_u
-        b_lo, b_hi = self._box
+        b_lo, b_hi = self.full_box
         new_lo, new_hi = np.maximum(b_lo, lo), np.minimum(b_hi, hi)
         empty = new_lo > new_hi
         if np.any(empty):
@@ -182,7 +182,7 @@ class BarrierProgram:
 
     def restore_command_box(self) -> None:
         n = self.n_u
-        self.lower[:n], self.upper[:n] = self._box
+        self.lower[:n], self.upper[:n] = self.full_box
 
     def command_in_box(self, u: np.ndarray) -> bool:
         n, tol = self.n_u, self.feasibility_tol

@@ -581,7 +581,7 @@ class _CompiledStep:
         self._hz_center = [self.hazards[j, 0:3] for j in range(h_n)]
         self._hz_shape = [self.hazards[j, 3:12].reshape(3, 3) for j in range(h_n)]
         self._hz_vel = [self.hazards[j, 12:15] for j in range(h_n)]
-        self.box = np.array(shield.program._box)
+        self.box = np.array(shield.program.full_box)
         self.f = np.zeros(n_x)
         self.zdot = np.zeros((n_rows, 3))
         self.out = np.zeros(step_kernel.out_size(n, n_rows))
@@ -665,7 +665,7 @@ class _CompiledStep:
             self._hz_shape[j][:] = ell.shape_matrix
         if not shield._z_ready and self._valid(q, cmd, from_target):
             shield.reset(q, hazards)  # as the numpy path does: only from a state that will be solved
-        self.qpos[kin._qpos_adr] = q
+        self.qpos[kin.qpos_adr] = q
         self._mj_kinematics(kin.model, kin.data)
         xpos, xmat, xanchor, xaxis = self.mj
         k = self.kernel
