@@ -73,12 +73,15 @@ def chunk_barriers(
 
 
 @njit(cache=True, nogil=True)
-def _best_plane(s, e, d0, d1, d2, z0, z1, z2, iterations):
+def _best_plane(s, e, d0, d1, d2, z0, z1, z2, iterations, level=np.inf):
     """Projected ascent of the pair's barrier over the plane normal z from (z0, z1, z2): the
-    barrier terms at the best plane found, and that plane."""
+    barrier terms at the best plane found, and that plane. It stops early at a plane whose h
+    reaches `level` (the ascent never lowers h, so a proof of h >= level needs no more)."""
     best = pair_barrier(s, e, d0, d1, d2, z0, z1, z2)
     step = 0.5
     for _ in range(iterations):
+        if best[0] >= level:
+            break
         w0, w1, w2 = best[8], best[9], best[10]
         radial = w0 * z0 + w1 * z1 + w2 * z2
         u0, u1, u2 = w0 - radial * z0, w1 - radial * z1, w2 - radial * z2
@@ -122,36 +125,6 @@ def pose_barriers(
 
 
 @njit(cache=True, nogil=True)
-def _reaches(s, e, d0, d1, d2, z0, z1, z2, iterations, level):
-    """Whether `_best_plane`'s ascent from (z0, z1, z2) finds h >= level; it stops at the first
-    plane that does. The ascent never lowers h, so the answer is the full search's."""
-    best = pair_barrier(s, e, d0, d1, d2, z0, z1, z2)
-    if best[0] >= level:
-        return True
-    step = 0.5
-    for _ in range(iterations):
-        w0, w1, w2 = best[8], best[9], best[10]
-        radial = w0 * z0 + w1 * z1 + w2 * z2
-        u0, u1, u2 = w0 - radial * z0, w1 - radial * z1, w2 - radial * z2
-        un = np.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
-        if un <= 1e-12:
-            return False
-        y0, y1, y2 = z0 + step / un * u0, z1 + step / un * u1, z2 + step / un * u2
-        yn = np.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
-        y0, y1, y2 = y0 / yn, y1 / yn, y2 / yn
-        r = pair_barrier(s, e, d0, d1, d2, y0, y1, y2)
-        if r[0] > best[0]:
-            if r[0] >= level:
-                return True
-            z0, z1, z2 = y0, y1, y2
-            best = r
-            step = min(step * 1.5, 1.0)
-        else:
-            step *= 0.5
-    return False
-
-
-@njit(cache=True, nogil=True)
 def pose_clear(
     xpos, xmat, xanchor, xaxis, guard_body, jac_map, guard_geom, hz_center, hz_shape, margins, floor,
     iterations, tmp, pos, inv_shape, jac,
@@ -170,6 +143,7 @@ def pose_clear(
             d1 = hz_center[r, 1] - pos[k, 1]
             d2 = hz_center[r, 2] - pos[k, 2]
             z0, z1, z2 = _initial_plane(s, d0, d1, d2)
-            if not _reaches(s, e, d0, d1, d2, z0, z1, z2, iterations, level):
+            best, _, _, _ = _best_plane(s, e, d0, d1, d2, z0, z1, z2, iterations, level)
+            if best[0] < level:
                 return False
     return True
