@@ -26,7 +26,10 @@ With a planner (`planner` in the device map, edge_runtime/planner.py), the detou
 path instead: from the stalled state to the policy's goal, or to where its chunk was heading,
 planned with OMPL against every guard and the hazard's predicted motion. The arm holds while the
 plan is computed (off the control thread, within a budget); when no path is found it takes the tuck
-detour above, and the fallback is counted.
+detour above, and the fallback is counted. A planned waypoint the arm gets no closer to for
+`replan_steps` (the hazard moved into the path, or turned where the plan extrapolated it straight)
+is planned again from where the arm is, against the hazard as it is now, up to `replans` times per
+recovery; each replan holds the arm as the first plan did and restarts the `max_steps` count.
 
 Another arm needs its own tuck pose: a pose whose guards are all close to the pan axis and high
 above the table (`tuck` in the device map's `recovery` section, radians per joint, null to keep).
@@ -60,6 +63,8 @@ class RecoveryConfig:
     waypoint_tol: bounded(0, 1, open_lo=True) = 0.03
     max_steps: count(1, 100_000) = 100
     cooldown_steps: count(1, 100_000) = 20
+    replan_steps: count(1, 10_000) = 10
+    replans: count(0, 100) = 2
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tuck", tuple(self.tuck))
@@ -67,7 +72,7 @@ class RecoveryConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"recovery.{name} must be a positive number, got {v!r}")
-        for name in ("stall_steps", "max_steps", "cooldown_steps"):
+        for name in ("stall_steps", "max_steps", "cooldown_steps", "replan_steps"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"recovery.{name} must be a positive integer, got {v!r}")
@@ -75,6 +80,8 @@ class RecoveryConfig:
             raise ValueError(f"recovery.progress_min must be in (0, 1), got {self.progress_min!r}")
         if not all(v is None or (isinstance(v, (int, float)) and math.isfinite(v)) for v in self.tuck):
             raise ValueError(f"recovery.tuck must be numbers (rad) or null, got {self.tuck!r}")
+        if not (isinstance(self.replans, int) and self.replans >= 0):
+            raise ValueError(f"recovery.replans must be a non-negative integer, got {self.replans!r}")
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "recovery") -> RecoveryConfig:
@@ -118,6 +125,9 @@ class StallRecovery:
         self.plans: list[Plan] = []  # this episode's plans (bounded by its recoveries)
         self.fallbacks = 0  # plans that found nothing: the tuck detour ran instead
         self.goal: np.ndarray | None = None  # the policy's goal, where known (a planner's target)
+        self._plan_goal: np.ndarray | None = None  # this recovery's planned-for goal
+        self._followed_plan = False  # the waypoints are a plan's (a stuck one is replanned)
+        self.replans = 0  # this recovery's replans
 
     @property
     def active(self) -> bool:
@@ -130,6 +140,8 @@ class StallRecovery:
         self.planning = False
         self.plans = []
         self.fallbacks = 0
+        self.replans = 0
+        self._followed_plan = False
 
     def observe(self, q: np.ndarray, nominal: np.ndarray, sent: np.ndarray, active_rows: bool) -> bool:
         """After a policy step: True when this step completes a stall (a detour should start)."""
@@ -170,8 +182,11 @@ class StallRecovery:
         self.steps_in = 0
         self.stalled_for = 0
         self._best, self._since_best = math.inf, 0
+        self.replans = 0
+        self._followed_plan = False
         if self.planner is not None and estimate is not None and goal is not None:
             self._fallback = (q.copy(), np.array(nominal), hazard_center, hazard_radius, hazard_velocity)
+            self._plan_goal = np.array(goal, dtype=float)
             self.planning = True
             self.waypoints = []
             self.planner.submit(q, goal, estimate)
@@ -211,6 +226,7 @@ class StallRecovery:
         self.planning = False
         self.plans.append(plan)
         self._best, self._since_best = math.inf, 0
+        self._followed_plan = plan.found
         if plan.found:
             self.waypoints = [np.asarray(w, dtype=float) for w in plan.waypoints]
             if self.limits is not None:
@@ -219,9 +235,10 @@ class StallRecovery:
             self.fallbacks += 1
             self._tuck_detour(*self._fallback)
 
-    def target(self, q: np.ndarray) -> np.ndarray:
+    def target(self, q: np.ndarray, estimate=None) -> np.ndarray:
         """The detour's next joint target (speed-capped, toward the current waypoint); the arm
-        holds where it is while a plan is computed."""
+        holds where it is while a plan is computed. `estimate` is the hazard as it is now (one
+        estimate or a list), for a replan when a planned path gets stuck."""
         cfg = self.config
         self.steps_in += 1
         if self.planning:
@@ -235,6 +252,9 @@ class StallRecovery:
                 self._best, self._since_best = gap, 0
             else:
                 self._since_best += 1
+            if self._since_best >= cfg.replan_steps and self._can_replan(estimate):
+                self._replan(q, estimate)
+                return q.copy()
             # reached, or no closer for a second (the barrier program holds it off): move on
             if gap >= cfg.waypoint_tol and self._since_best < 20:
                 break
@@ -246,6 +266,18 @@ class StallRecovery:
         delta = self.waypoints[0] - q
         scale = float(np.max(np.abs(delta))) / (cfg.speed * self.dt)
         return q + (delta / scale if scale > 1.0 else delta)
+
+    def _can_replan(self, estimate) -> bool:
+        return self._followed_plan and estimate is not None and self.replans < self.config.replans
+
+    def _replan(self, q: np.ndarray, estimate) -> None:
+        """A new path from where the arm is held, against the hazard as it is now."""
+        self.replans += 1
+        self.steps_in = 0
+        self.waypoints = []
+        self._best, self._since_best = math.inf, 0
+        self.planning = True
+        self.planner.submit(q, self._plan_goal, estimate)
 
     def close(self) -> None:
         """End a plan in progress (the episode is over)."""

@@ -260,10 +260,18 @@ class ControlLoop:
             tel.count("planner_fallbacks")
             tel.event("plan", "planner", f"step {step}: {plan.status} after {plan.ms:.0f} ms; tuck detour")
 
-    def _nominal(self, step: int, q: np.ndarray) -> tuple[np.ndarray | None, bool]:
+    def _nominal(self, step: int, q: np.ndarray, ests) -> tuple[np.ndarray | None, bool]:
         rec = self.recovery
         if rec is not None and rec.active:
-            target = rec.target(q)
+            # the hazard as it is now, should a planned path get stuck and be planned again
+            now = None if not ests else ests[0] if len(ests) == 1 else ests
+            replans = rec.replans
+            target = rec.target(q, now)
+            if rec.replans > replans:
+                self.telemetry.count("replans")
+                self.telemetry.event(
+                    "recovery", "planner", f"the planned path is held off at step {step}; planning again"
+                )
             if len(rec.plans) > self._plans_seen:
                 self._report_plan(step)
             if rec.active:
@@ -281,7 +289,7 @@ class ControlLoop:
             self.last_safe = q.copy()  # the first command starts from the measured position
         self._update_hazard(step)
         ests = self.current_estimates(step)
-        nominal, recovering = self._nominal(step, q)
+        nominal, recovering = self._nominal(step, q, ests)
         uncertain = [i for i, e in enumerate(ests) if e.too_uncertain] if ests is not None else []
         est = None if ests is None else ests[uncertain[0] if uncertain else self.primary]
         if uncertain:

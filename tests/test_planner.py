@@ -224,3 +224,58 @@ def test_a_planner_process_that_dies_gives_failed_plans_and_the_tuck_detour(plan
         assert rec.waypoints and np.max(np.abs(target - ep.q_start)) > 0  # the tuck detour runs
     finally:
         proc.close()
+
+
+def _quick_recovery(planner, **recovery):
+    """A recovery whose plans land at once (no charged hold), with the recovery options given."""
+    kin = probe_shield().kin
+    quick = JointPathPlanner(
+        DMAP.shield, dataclasses.replace(planner.config, check_cost_s=0.0), kin.lower, kin.upper
+    )
+    worker = PlanWorker(quick, realtime=False)
+    asked = []
+    submit = worker.submit
+    worker.submit = lambda q0, goal, estimate: (asked.append(np.array(q0)), submit(q0, goal, estimate))
+    dmap = dataclasses.replace(DMAP, recovery=dataclasses.replace(DMAP.recovery, **recovery))
+    return make_recovery(dmap, None, worker), asked
+
+
+def test_a_planned_path_the_arm_is_held_off_is_planned_again_from_where_the_arm_is(planner):
+    """The hazard moved into the path: after replan_steps with no progress the recovery asks for
+    a new path from the arm's state against the estimate it is given, up to `replans` times."""
+    ep, _, est = _blocked()
+    rec, asked = _quick_recovery(planner)
+    cfg = rec.config
+    rec.start(ep.q_start, ep.q_goal, est.ellipsoid.center, 0.04, np.zeros(3), est, ep.q_goal)
+    rec.target(ep.q_start, est)
+    assert rec.plans and rec.plans[-1].found and rec.waypoints
+    stuck = ep.q_start + 0.01  # the barrier program holds the arm here
+    steps = 0
+    while rec.replans == 0:
+        target = rec.target(stuck, est)
+        steps += 1
+        assert steps <= cfg.replan_steps + 1
+    assert steps == cfg.replan_steps + 1  # one step to set the best gap, then replan_steps without progress
+    assert rec.planning and np.array_equal(target, stuck)  # the arm holds while the new plan is made
+    assert np.array_equal(asked[-1], stuck) and len(asked) == 2
+    rec.target(stuck, est)
+    assert len(rec.plans) == 2 and rec.plans[-1].found and rec.waypoints
+    for _ in range(200):  # held off for good: replans run out, then waypoints are skipped as before
+        if not rec.active:
+            break
+        rec.target(stuck, est)
+    assert rec.replans == cfg.replans and len(asked) == 1 + cfg.replans
+    assert not rec.active and rec.handed_back
+
+
+def test_no_replan_without_an_estimate_or_with_replans_zero(planner):
+    ep, _, est = _blocked()
+    for recovery, estimate in (({}, None), ({"replans": 0}, est)):
+        rec, asked = _quick_recovery(planner, **recovery)
+        rec.start(ep.q_start, ep.q_goal, est.ellipsoid.center, 0.04, np.zeros(3), est, ep.q_goal)
+        rec.target(ep.q_start, estimate)
+        for _ in range(200):
+            if not rec.active:
+                break
+            rec.target(ep.q_start + 0.01, estimate)
+        assert rec.replans == 0 and len(asked) == 1 and not rec.active
