@@ -23,6 +23,11 @@ def test_readme_commands_are_the_ci_commands():
     ci = (README.parent / ".ci" / "run").read_text()
     assert "pip install -e '.[test]'" in README.read_text() and "pip install -q -e '.[test]'" in ci
     assert "python -m pytest" in ci
+    # the README's command runs first with the test extra only: extras come after it
+    first_test = ci.index("python -m pytest")
+    for extra in ("pip install -q torch", "lerobot==", ".venv-lerobot/bin/pip"):
+        assert ci.index(extra) > first_test, f"{extra} is installed before the first test run"
+    assert ci.index("pip install -q -e '.[test]'") < first_test
 
 
 def _result_files(text: str) -> set[str]:
