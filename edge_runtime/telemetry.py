@@ -49,7 +49,7 @@ class LatencyHistogram:
 
     def summary(self) -> dict:
         p50, p99 = self.percentiles()
-        return {"p50_ms": p50, "p99_ms": p99, "count": self.count}
+        return {"p50_ms": p50, "p99_ms": p99, "count": self.count, "total_ms": self.total_ms}
 
 
 MAX_H_ROWS = 8  # barrier rows kept per step (the SO-101 has five guards and one hazard)

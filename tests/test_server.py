@@ -163,7 +163,8 @@ for (let i = 0; i < d.length; i += 4) {
   const mx = Math.max(d[i], d[i + 1], d[i + 2]), mn = Math.min(d[i], d[i + 1], d[i + 2]);
   if (d[i + 3] > 0 && mx - mn > 60) n++;
 }
-return [u.data[0].length, n, u.series.map(s => s.label), u.axes.map(a => a.label)];
+const legend = [...u.root.querySelectorAll(".u-series .u-value")].map(e => e.textContent);
+return [u.data[0].length, n, u.series.map(s => s.label), u.axes.map(a => a.label), legend];
 """
 
 
@@ -193,11 +194,14 @@ def test_dashboard_draws_every_chart_in_headless_chromium(tmp_path):
                 k: driver.execute_script(INKED, k)
                 for k in ("latency", "loop", "h", "activity", "hazard", "power")
             }
-            if all(points > 2 and inked > 50 for points, inked, _, _ in drawn.values()):
+            if all(points > 2 and inked > 50 for points, inked, *_ in drawn.values()):
                 break
             time.sleep(0.5)
-        for name, (points, inked, labels, axes) in drawn.items():
+        for name, (points, inked, labels, axes, legend) in drawn.items():
             assert points > 2 and inked > 50, f"chart {name} drew no data ({points} points, {inked} px)"
+            # no cursor on the chart: the legend shows the latest time and values, not dashes
+            shown = [v for v in legend if v not in ("", "–", "--")]
+            assert legend and legend[0] in shown and len(shown) > 1, f"chart {name}'s legend shows {legend}"
             assert axes[0] == "time since start (s)" and axes[1], f"chart {name} lacks axis labels"
             assert all(labels[1:]), f"chart {name} has a series without a legend label"
         assert drawn["h"][2][1:] == ["gripper", "wrist", "forearm_a", "forearm_b", "forearm_c", "margin"]
@@ -205,6 +209,14 @@ def test_dashboard_draws_every_chart_in_headless_chromium(tmp_path):
         assert "condition moving" in driver.find_element("id", "episode").text
         assert "barrier" in driver.find_element("id", "energy-table").text
         driver.save_screenshot(str(tmp_path / "dashboard.png"))
+        # without RAPL the energy card says why and splits the workloads' busy time instead
+        tel.set(energy={"available": False, "reason": "no psys zone under /sys/class/powercap"})
+        t0 = time.time()
+        while "busy time" not in driver.find_element("id", "energy-table").text and time.time() - t0 < 10:
+            time.sleep(0.2)
+        table = driver.find_element("id", "energy-table").text
+        assert "busy time" in table and "barrier" in table and "%" in table, table
+        assert "no psys zone" in driver.find_element("id", "energy-status").text
         # the end of a run: the summary shows and stays when the service goes away
         stop.set()
         feeder.join(timeout=5)
