@@ -29,7 +29,8 @@ plan is computed (off the control thread, within a budget); when no path is foun
 detour above, and the fallback is counted. A planned waypoint the arm gets no closer to for
 `replan_steps` (the hazard moved into the path, or turned where the plan extrapolated it straight)
 is planned again from where the arm is, against the hazard as it is now, up to `replans` times per
-recovery; each replan holds the arm as the first plan did and restarts the `max_steps` count.
+recovery (0 by default); each replan holds the arm as the first plan did and restarts the
+`max_steps` count.
 
 Another arm needs its own tuck pose: a pose whose guards are all close to the pan axis and high
 above the table (`tuck` in the device map's `recovery` section, radians per joint, null to keep).
@@ -64,7 +65,7 @@ class RecoveryConfig:
     max_steps: count(1, 100_000) = 100
     cooldown_steps: count(1, 100_000) = 20
     replan_steps: count(1, 10_000) = 10
-    replans: count(0, 100) = 2
+    replans: count(0, 100) = 0  # off: on fresh seed 2069 replanning cost more episodes than it saved
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tuck", tuple(self.tuck))

@@ -244,7 +244,7 @@ def test_a_planned_path_the_arm_is_held_off_is_planned_again_from_where_the_arm_
     """The hazard moved into the path: after replan_steps with no progress the recovery asks for
     a new path from the arm's state against the estimate it is given, up to `replans` times."""
     ep, _, est = _blocked()
-    rec, asked = _quick_recovery(planner)
+    rec, asked = _quick_recovery(planner, replans=2)
     cfg = rec.config
     rec.start(ep.q_start, ep.q_goal, est.ellipsoid.center, 0.04, np.zeros(3), est, ep.q_goal)
     rec.target(ep.q_start, est)
@@ -270,7 +270,7 @@ def test_a_planned_path_the_arm_is_held_off_is_planned_again_from_where_the_arm_
 
 def test_no_replan_without_an_estimate_or_with_replans_zero(planner):
     ep, _, est = _blocked()
-    for recovery, estimate in (({}, None), ({"replans": 0}, est)):
+    for recovery, estimate in (({"replans": 2}, None), ({}, est)):  # the default is 0
         rec, asked = _quick_recovery(planner, **recovery)
         rec.start(ep.q_start, ep.q_goal, est.ellipsoid.center, 0.04, np.zeros(3), est, ep.q_goal)
         rec.target(ep.q_start, estimate)
