@@ -212,10 +212,10 @@ def test_dashboard_draws_every_chart_in_headless_chromium(tmp_path):
         # without RAPL the energy card says why and splits the workloads' busy time instead
         tel.set(energy={"available": False, "reason": "no psys zone under /sys/class/powercap"})
         t0 = time.time()
-        while "busy time" not in driver.find_element("id", "energy-table").text and time.time() - t0 < 10:
+        while "no RAPL" not in driver.find_element("id", "energy-table").text and time.time() - t0 < 10:
             time.sleep(0.2)
         table = driver.find_element("id", "energy-table").text
-        assert "busy time" in table and "barrier" in table and "%" in table, table
+        assert "busy time (s) and share, no RAPL" in table and "barrier" in table and "%" in table, table
         assert "no psys zone" in driver.find_element("id", "energy-status").text
         # the end of a run: the summary shows and stays when the service goes away
         stop.set()
