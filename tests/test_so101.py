@@ -126,6 +126,22 @@ def test_a_signal_inside_a_bus_transaction_still_turns_torque_off(rig):
     assert _eventually(lambda: [emu.torque(i) for i in range(1, 7)] == [0] * 6)
 
 
+def test_an_answer_lost_during_setup_is_retried_not_fatal(rig):
+    """A busy host or a noisy cable loses a servo's answer while the arm is configured: setup is
+    off the 20 Hz path, so the write is sent again (the loop's reads are not retried: they hold)."""
+    emu, cfg = rig
+    emu.set_fault(6, lost_write_replies=cfg.setup_retries)
+    with SO101Arm(cfg) as arm:
+        assert emu.servos[6].fault.lost_write_replies == 0  # every lost answer was met by a retry
+        assert arm.bus.read("D_Coefficient", "gripper", normalize=False) == 32
+        assert all(emu.torque(i) == 1 for i in range(1, 7))
+    emu.set_fault(6, lost_write_replies=1)
+    strict = SO101Config(**{**cfg.__dict__, "setup_retries": 0})
+    with pytest.raises(ArmUnavailable, match="setup failed"):
+        SO101Arm(strict).connect()
+    assert all(emu.torque(i) == 0 for i in range(1, 7))
+
+
 def test_an_arm_moved_by_hand_does_not_jump_back_when_torque_comes_on(rig):
     emu, cfg = rig
     with SO101Arm(cfg):

@@ -59,6 +59,8 @@ class SO101Config:
     gripper_max_step: float = 10.0  # per command, 0..100 units
     limit_margin_deg: float = 2.0
     io_timeout_ms: int = 20
+    # Setup is not on the 20 Hz path: an answer lost there (a busy host) is retried, not fatal.
+    setup_retries: int = 2
     hold_s: float = 0.25
     status_every: int = 10
     # The STS3215 turns about 270 deg/s unloaded at 12 V; faster than this is no motion but a bad value.
@@ -212,26 +214,12 @@ class SO101Arm(Arm):
         self.bus = bus
         try:
             bus.set_timeout(self.config.io_timeout_ms)
-            if not bus.is_calibrated:
-                bus.write_calibration(calibration)  # the file is the reference, as lerobot's follower does
-            # Not lerobot's `torque_disabled()`: it turns torque back on with whatever goal the servos
-            # hold, and an arm moved by hand since then would jump there. The goal is set first.
-            bus.disable_torque()
-            bus.configure_motors()
-            for motor in MOTOR_NAMES:
-                bus.write("Operating_Mode", motor, OperatingMode.POSITION.value)
-                bus.write("P_Coefficient", motor, 16)
-                bus.write("I_Coefficient", motor, 0)
-                bus.write("D_Coefficient", motor, 32)
-            bus.write("Max_Torque_Limit", SO101_GRIPPER_JOINT, 500)
-            bus.write("Protection_Current", SO101_GRIPPER_JOINT, 250)
-            bus.write("Overload_Torque", SO101_GRIPPER_JOINT, 25)
-            present = bus.sync_read("Present_Position")
+            present = self._configure(bus, calibration, OperatingMode.POSITION.value)
             self.passive = not torque
             if torque:
                 self.guard.start(np.array([present[m] for m in MOTOR_NAMES]))
                 bus.sync_write("Goal_Position", present)  # hold where it stands when torque comes on
-                bus.enable_torque()
+                bus.enable_torque(num_retry=self.config.setup_retries)
         except ArmFault:
             self._torque_off()
             raise
@@ -241,6 +229,34 @@ class SO101Arm(Arm):
         self._last_obs = self._as_obs(present)
         self.readings.start(self._arm_deg(present), self.clock())
         self.watchdog.ok()
+
+    def _configure(self, bus, calibration, position_mode: int) -> dict[str, float]:
+        """Write the calibration and the servos' settings, then read where they stand. Every step
+        is idempotent, so a lost answer (lerobot's own calibration and motor setup do not retry)
+        repeats the whole sequence, up to `setup_retries` times."""
+        attempt_max = self.config.setup_retries
+        for attempt in range(attempt_max + 1):
+            try:
+                if not bus.is_calibrated:
+                    bus.write_calibration(calibration)  # the file is the reference, as lerobot's does
+                # Not lerobot's `torque_disabled()`: it turns torque back on with whatever goal the
+                # servos hold, and an arm moved by hand since then would jump there. The goal is set first.
+                bus.disable_torque()
+                bus.configure_motors()
+                for motor in MOTOR_NAMES:
+                    bus.write("Operating_Mode", motor, position_mode)
+                    bus.write("P_Coefficient", motor, 16)
+                    bus.write("I_Coefficient", motor, 0)
+                    bus.write("D_Coefficient", motor, 32)
+                bus.write("Max_Torque_Limit", SO101_GRIPPER_JOINT, 500)
+                bus.write("Protection_Current", SO101_GRIPPER_JOINT, 250)
+                bus.write("Overload_Torque", SO101_GRIPPER_JOINT, 25)
+                return bus.sync_read("Present_Position")
+            except (ConnectionError, OSError, RuntimeError) as exc:
+                if attempt == attempt_max:
+                    raise
+                log.warning("SO-101 setup: %s; trying again (%d of %d)", exc, attempt + 1, attempt_max)
+        raise AssertionError("unreachable")
 
     @staticmethod
     def _arm_deg(values: dict[str, float]) -> np.ndarray:

@@ -62,6 +62,7 @@ class Fault:
     delay_s: float = 0.0
     garbage_position: bool = False  # Present_Position reads back as a random count, in a valid packet
     noise: float = 0.0  # the share of replies replaced on the wire by as many random bytes
+    lost_write_replies: int = 0  # the next N answers to a write are lost; the writes take effect
 
 
 @dataclass
@@ -268,7 +269,11 @@ class FeetechEmulator:
                 for s in targets:
                     if s is not None:
                         self._write(s, params[0], params[1:])
-                        if sid != BROADCAST:
+                        if sid == BROADCAST:
+                            continue
+                        if s.fault.lost_write_replies > 0:
+                            s.fault.lost_write_replies -= 1
+                        else:
                             self._reply(s)
             elif instr == SYNC_READ:
                 addr, n = params[0], params[1]
