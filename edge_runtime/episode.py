@@ -52,6 +52,7 @@ from .telemetry import Telemetry
 
 if TYPE_CHECKING:
     from .recording import EpisodeRecorder
+    from .server.scene_view import SceneView
 
 HAZARD_SOURCES = ("oracle", "frozen", "fit", "flow")
 STALL_STEPS = 20
@@ -223,8 +224,10 @@ class SimEpisodeDriver:
         shield: Shield | None = None,
         halt: threading.Event | None = None,
         plan_process: Callable[[Shield], PlanProcess] | None = None,
+        view: SceneView | None = None,
     ) -> None:
         self.dmap = dmap
+        self.view = view  # the dashboard's camera panel, shown each episode's tracked frames
         self.plan_process = plan_process  # real time: the run's planner process for a shield
         self.halt = halt  # the run's stop switch, read by every episode's loop at every step
         self.tel = telemetry or Telemetry()
@@ -462,6 +465,8 @@ class SimEpisodeDriver:
             recorder.start_episode(index, info, rows, perception.frame if perception is not None else None)
             guard_axes = None if shield is None else np.array([g.local.semi_axes for g in shield.guards])
         arm = SimSO101Arm(world, dt=self.dmap.period)
+        if self.view is not None:
+            self.view.bind_episode(source, shield)
         with arm:
             loop = ControlLoop(
                 arm,
@@ -473,6 +478,7 @@ class SimEpisodeDriver:
                 worker=self.worker,
                 recovery=recovery,
                 halt=self.halt,
+                view=self.view,
             )
             self.loop = loop
             loop.paused = self.halted

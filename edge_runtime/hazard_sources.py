@@ -177,6 +177,7 @@ class FlowSource:
         self._last_view: np.ndarray | None = None
         self._last_q: np.ndarray | None = None
         self._last_t: float | None = None
+        self.last_frame = None  # the newest frame measured (the dashboard's camera panel shows it)
         self.faults = 0
         self.accepted = 0  # measurements accepted since the reset
         # A hazard lost for longer than the radius limit allows is looked for again by detection
@@ -266,6 +267,7 @@ class FlowSource:
         if self._last_t is not None and frame.timestamp <= self._last_t:
             return None
         self._last_t = frame.timestamp
+        self.last_frame = frame
         fault = self._fault(frame)
         if fault is None:
             r = self.tracker.update(frame)
@@ -326,6 +328,7 @@ class HazardSet:
         if not sources:
             raise ValueError("a HazardSet needs at least one source")
         self.sources, self.camera = list(sources), camera
+        self.last_frame = None  # the newest frame of `camera` its sources measured
         self.stride = min(getattr(s, "stride", 1) for s in self.sources)
         # which sources measure a frame of this camera: decided once, not on the 20 Hz path
         self._framed = [
@@ -340,7 +343,8 @@ class HazardSet:
         out = []
         for s, framed in zip(self.sources, self._framed, strict=True):
             if framed:
-                frame = frame if frame is not None else self.camera.read()
+                if frame is None:
+                    frame = self.last_frame = self.camera.read()
                 out.append(s.measure(frame))
             else:
                 out.append(s())

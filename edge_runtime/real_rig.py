@@ -237,7 +237,9 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         worker=run.worker,
         recovery=recovery,
         halt=run.halt_switch,
+        view=run.scene_view,
     )
+    run.scene_view.bind_episode(source, shield)
     run.attach_loop(loop)
     read_faults = rig.arm.read_faults
     try:

@@ -183,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
             run.request_resume,
             max_streams=dmap.server.max_streams,
             docs=dmap.server.docs,
+            scene=run.scene_view,
         )
         host = args.host or dmap.server.host
         port = dmap.server.port if args.port is None else args.port
@@ -278,7 +279,10 @@ def main(argv: list[str] | None = None) -> int:
                     + (f", {len(stats.errors)} write errors: {stats.errors[0]}" if stats.errors else "")
                 )
             if server is not None:
-                run.stop_event.wait(max(0.0, args.serve_after))  # Ctrl-C ends this wait too
+                try:
+                    run.stop_event.wait(max(0.0, args.serve_after))
+                except KeyboardInterrupt:
+                    pass  # Ctrl-C ends the wait: the run is over, the figures are printed
                 server.stop()
     return code
 

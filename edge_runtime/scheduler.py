@@ -15,6 +15,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -27,6 +28,9 @@ from .recovery import StallRecovery
 from .shield import Ellipsoid, Shield
 from .shield.shield import ShieldResult
 from .telemetry import Telemetry
+
+if TYPE_CHECKING:
+    from .server.scene_view import SceneView
 
 FATAL_FAULTS = (ArmFault, CameraStopped)
 
@@ -100,11 +104,14 @@ class ControlLoop:
         worker: PolicyWorker | None = None,
         recovery: StallRecovery | None = None,
         halt: threading.Event | None = None,
+        view: SceneView | None = None,
     ) -> None:
         """`halt`, when set, holds the arm at every step it is set: the run's stop switch, read
-        by this loop directly so that a stop sent while this loop is being built is not lost."""
+        by this loop directly so that a stop sent while this loop is being built is not lost.
+        `view`, when given, is handed every hazard measurement (the dashboard's camera panel)."""
         self.arm = arm
         self.halt = halt
+        self.view = view
         self.shield = shield
         self.hazard_source = hazard_source
         self.telemetry = telemetry
@@ -217,6 +224,8 @@ class ControlLoop:
                 if est is not None:
                     self.estimates[i], self._estimate_steps[i] = est, step
         self._stride = min(self.config.stride_for(e) for e in self.estimates)
+        if self.view is not None and self.q is not None:
+            self.view.offer(step, self.q, self.estimates)
         if not record:  # the reset-time estimate (first frame, fit) is not a loop update
             return
         self.telemetry.record_latency("hazard", ms)

@@ -20,6 +20,7 @@ from .policy.worker import PolicyWorker
 from .run_log import RunLog
 from .scenes import INITS_PER_SCENE, make_episode
 from .scheduler import ControlLoop
+from .server.scene_view import SceneView
 from .shield import Shield
 from .telemetry import Telemetry
 
@@ -51,6 +52,7 @@ class Session:
         self.hazards = hazards  # simulated scenes: 2 adds a still hazard beside the sweep
         self.run_log = run_log if run_log is not None and run_log.enabled else None
         self.tel = Telemetry()
+        self.scene_view = SceneView()  # the dashboard's camera panel
         self.stop_event = threading.Event()
         self.halted = False
         self.halt_switch = threading.Event()  # read by every loop at every step: no stop is lost
@@ -279,6 +281,7 @@ class Session:
                 shield=self.shield,
                 halt=self.halt_switch,
                 plan_process=self.plan_process if self.realtime else None,
+                view=self.scene_view,
             )
         return self._driver
 

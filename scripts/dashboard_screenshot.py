@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     opts.binary_location = shutil.which("chromium") or "/usr/bin/chromium"
     for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"):
         opts.add_argument(flag)
-    opts.add_argument("--window-size=1400,1900")
+    opts.add_argument("--window-size=1400,2300")
     driver = None
     try:
         deadline = time.monotonic() + args.timeout

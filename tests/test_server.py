@@ -12,8 +12,12 @@ from fastapi.testclient import TestClient
 from hypothesis import given
 from prometheus_client.parser import text_string_to_metric_families
 
+from edge_runtime.hazard_sources import HazardEstimate
 from edge_runtime.server.app import SharedSnapshot, StatusServer, bearer_token, create_app
+from edge_runtime.server.scene_view import SceneView
+from edge_runtime.shield import Ellipsoid
 from edge_runtime.telemetry import Telemetry
+from hardware.camera import Extrinsics, Intrinsics, RGBDFrame
 
 
 def _telemetry():
@@ -167,6 +171,21 @@ const legend = [...u.root.querySelectorAll(".u-series .u-value")].map(e => e.tex
 return [u.data[0].length, n, u.series.map(s => s.label), u.axes.map(a => a.label), legend];
 """
 
+# The camera panel's image as the page shows it: its size and its magenta (hazard outline) pixels.
+CAMERA = """
+const img = document.getElementById("camera-image");
+const status = document.getElementById("camera-status").textContent;
+if (!img.complete || !img.naturalWidth) return [0, 0, status];
+const c = document.createElement("canvas");
+c.width = img.naturalWidth; c.height = img.naturalHeight;
+const x = c.getContext("2d");
+x.drawImage(img, 0, 0);
+const d = x.getImageData(0, 0, c.width, c.height).data;
+let n = 0;
+for (let i = 0; i < d.length; i += 4) if (d[i] > 180 && d[i + 1] < 90 && d[i + 2] > 150) n++;
+return [img.naturalWidth, n, status];
+"""
+
 
 @pytest.mark.slow
 @pytest.mark.skipif(shutil.which("chromedriver") is None, reason="Debian chromium-driver not installed")
@@ -179,7 +198,9 @@ def test_dashboard_draws_every_chart_in_headless_chromium(tmp_path):
     (z / "max_energy_range_uj").write_text("262143328850\n")
     tel = Telemetry()
     tel.set(energy={"available": True, "reason": "", "idle_w": 3.0})
-    server = StatusServer(create_app(tel, None, lambda: None, lambda: None, interval=0.2), "127.0.0.1", 0)
+    view = SceneView()
+    app = create_app(tel, None, lambda: None, lambda: None, interval=0.2, scene=view)
+    server = StatusServer(app, "127.0.0.1", 0)
     server.start()
     stop = threading.Event()
     feeder = threading.Thread(target=_feed_like_a_run, args=(tel, stop, powercap), daemon=True)
@@ -188,6 +209,28 @@ def test_dashboard_draws_every_chart_in_headless_chromium(tmp_path):
     try:
         driver.get(f"http://127.0.0.1:{server.port}/")
         assert driver.title == "edge-runtime"
+        # the camera panel says why it is empty, then shows the frame with the hazard drawn on it
+        t0 = time.time()
+        while "no camera frame" not in driver.execute_script(CAMERA)[2] and time.time() - t0 < 10:
+            time.sleep(0.2)
+        assert "no camera frame" in driver.execute_script(CAMERA)[2]
+        frame = RGBDFrame(
+            np.full((240, 320, 3), 90, np.uint8),
+            np.ones((240, 320), np.float32),
+            1.0,
+            Intrinsics(300.0, 300.0, 160.0, 120.0, 320, 240),
+            Extrinsics(np.eye(3), np.zeros(3)),
+        )
+        view.bind(lambda: frame, None)
+        view.offer(
+            5, np.zeros(6), [HazardEstimate(Ellipsoid.sphere([0.0, 0.0, 0.6], 0.05), np.zeros(3), 0.01)]
+        )
+        t0 = time.time()
+        while driver.execute_script(CAMERA)[1] < 50 and time.time() - t0 < 10:
+            time.sleep(0.2)
+        width, magenta, status = driver.execute_script(CAMERA)
+        assert width == 320 and magenta > 50, (width, magenta, status)
+        assert "step 5" in status and "1 hazard" in status
         t0 = time.time()
         while time.time() - t0 < 30:
             drawn = {

@@ -42,3 +42,42 @@ def ray_plane(uv: np.ndarray, intr: Intrinsics, ext: Extrinsics, height: float) 
         raise ValueError("camera ray is parallel to the plane")
     s = (height - ext.translation[2]) / d[2]
     return ext.translation + s * d
+
+
+def project_ellipsoid(
+    center: np.ndarray,
+    rotation: np.ndarray,
+    semi_axes: np.ndarray,
+    intr: Intrinsics,
+    ext: Extrinsics,
+) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """The image outline of an ellipsoid, exactly: (center uv, semi-axes in px, angle in degrees of
+    the first axis from the image x axis), as `cv2.ellipse` takes them. None when the ellipsoid
+    reaches behind the camera's image plane (its outline is then no ellipse).
+
+    The dual quadric Q* = H diag(a^2, -1) H^T maps to the outline's dual conic C* = P Q* P^T
+    (P = K [R^T | -R^T t]); for an ellipse of center c and shape M, C* ~ [[M - c c^T, -c], [-c^T, -1]].
+    """
+    h = np.eye(4)
+    h[:3, :3] = np.asarray(rotation, float)
+    h[:3, 3] = np.asarray(center, float)
+    q_dual = h @ np.diag([*(np.asarray(semi_axes, float) ** 2), -1.0]) @ h.T
+    world_to_cam = np.hstack((ext.rotation.T, -(ext.rotation.T @ ext.translation)[:, None]))
+    p = intr.matrix @ world_to_cam
+    c_dual = p @ q_dual @ p.T
+    # the plane z_cam = 0 through the camera center is the third row of [R^T | -R^T t]: the
+    # ellipsoid lies wholly in front of it when that plane does not cut it (support function)
+    normal, offset = world_to_cam[2, :3], world_to_cam[2, 3]
+    depth = normal @ np.asarray(center, float) + offset
+    reach = np.sqrt(normal @ (h[:3, :3] * np.asarray(semi_axes, float) ** 2) @ h[:3, :3].T @ normal)
+    if not depth > reach:
+        return None
+    c_dual = c_dual / -c_dual[2, 2]
+    uv = -c_dual[:2, 2]
+    shape = c_dual[:2, :2] + np.outer(uv, uv)
+    evals, evecs = np.linalg.eigh((shape + shape.T) / 2)
+    if not np.all(evals > 0):
+        return None
+    axes = np.sqrt(evals[::-1])
+    major = evecs[:, 1]
+    return uv, axes, float(np.degrees(np.arctan2(major[1], major[0])))

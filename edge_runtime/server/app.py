@@ -3,6 +3,8 @@
 GET /status   JSON snapshot (schema in the README)
 GET /metrics  Prometheus text exposition
 GET /events   server-sent events: one snapshot every `interval` seconds
+GET /camera.jpg  the frame the hazard tracker read last, with the hazard estimate and the guard
+      ellipsoids drawn on it (404 before there is one)
 GET /         the dashboard page (uPlot charts, served from the package: no CDN)
 GET /static/  the page's script and style sheet
 POST /control/stop (the arm halts, holding its last safe command) and /control/resume
@@ -26,11 +28,15 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from fastapi import FastAPI, Header, HTTPException, Query
 from fastapi.responses import FileResponse, PlainTextResponse, Response, StreamingResponse
 
 from ..telemetry import BUCKETS_MS, Telemetry
+
+if TYPE_CHECKING:
+    from .scene_view import SceneView
 
 STATIC = Path(__file__).resolve().parent / "static"
 STATIC_FILES = {"uPlot.iife.min.js": "text/javascript", "uPlot.min.css": "text/css"}
@@ -222,6 +228,7 @@ def create_app(
     interval: float = 0.5,
     max_streams: int = 8,
     docs: bool = False,
+    scene: SceneView | None = None,
 ) -> FastAPI:
     app = FastAPI(
         title="edge-runtime",
@@ -270,6 +277,23 @@ def create_app(
                 await asyncio.sleep(interval)
 
         return _CountedStream(stream(), slots.release)
+
+    @app.get("/camera.jpg", responses={200: {"content": {"image/jpeg": {}}}, 404: {}})
+    def camera() -> Response:
+        # a plain def: drawing and encoding run in the thread pool, not on the event loop
+        image = scene.image() if scene is not None else None
+        if image is None:
+            raise HTTPException(
+                404, "no camera frame yet: the run has not measured the hazard on a camera (flow tracking)"
+            )
+        headers = {
+            "Cache-Control": "no-store",
+            "X-Scene-Step": str(image.step),
+            "X-Frame-Timestamp": f"{image.frame_timestamp:.3f}",
+            "X-Hazards-Drawn": str(image.hazards),
+            "X-Guards-Drawn": str(image.guards),
+        }
+        return Response(image.jpeg, media_type="image/jpeg", headers=headers)
 
     @app.get("/")
     async def dashboard() -> FileResponse:
