@@ -32,6 +32,35 @@ def _summary(ep: EntryPoint) -> str:
         return f"(cannot load {ep.value}: {type(exc).__name__})"
 
 
+def _cmd_compile(args: argparse.Namespace) -> int:
+    """Compile every numba kernel into numba's on-disk cache (next to the modules), timing each:
+    a fresh install pays tens of seconds here once instead of in its first run."""
+    import time
+
+    steps = []
+
+    def timed(what: str, build) -> None:
+        t0 = time.perf_counter()
+        build()
+        steps.append((what, time.perf_counter() - t0))
+        print(f"  {what:<26} {steps[-1][1]:6.1f} s", flush=True)
+
+    print("compiling (or loading from numba's cache):")
+    from .shield import Shield
+    from .shield.chunk_pass import ChunkPass
+
+    shield = None
+
+    def build_shield() -> None:
+        nonlocal shield
+        shield = Shield.for_so101()
+
+    timed("shield step", build_shield)
+    timed("chunk pass", lambda: ChunkPass(shield.config))
+    print(f"done in {sum(t for _, t in steps):.1f} s; `edge-runtime run` now loads them in about a second")
+    return 0
+
+
 def _cmd_guards(args: argparse.Namespace) -> int:
     import mujoco
 
@@ -270,6 +299,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", help="output (default: the device map's camera.extrinsics; marker: aruco_marker.png)"
     )
     c.set_defaults(func=_cmd_calibrate)
+
+    k = sub.add_parser(
+        "compile",
+        help="compile the shield's numba kernels once after install (the first run then starts in seconds)",
+        formatter_class=defaults,
+    )
+    k.set_defaults(func=_cmd_compile)
 
     sub.add_parser("run", help="the robot loop with the status server (default: simulated SO-101)")
     for name, ep in sorted(registered_commands().items()):

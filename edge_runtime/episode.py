@@ -51,6 +51,8 @@ from .shield.guards import SO101_DEFAULT_GUARDS, SO101_EE_GUARDS
 from .telemetry import Telemetry
 
 if TYPE_CHECKING:
+    from hardware.sim.render_process import RenderServer
+
     from .recording import EpisodeRecorder
     from .server.scene_view import SceneView
 
@@ -225,8 +227,10 @@ class SimEpisodeDriver:
         halt: threading.Event | None = None,
         plan_process: Callable[[Shield], PlanProcess] | None = None,
         view: SceneView | None = None,
+        render_server: RenderServer | None = None,
     ) -> None:
         self.dmap = dmap
+        self.render_server = render_server  # real time: the run's render process for every episode
         self.view = view  # the dashboard's camera panel, shown each episode's tracked frames
         self.plan_process = plan_process  # real time: the run's planner process for a shield
         self.halt = halt  # the run's stop switch, read by every episode's loop at every step
@@ -282,10 +286,19 @@ class SimEpisodeDriver:
 
         instruction = self.dmap.namer_options.instruction or "move past the object"
         k = self.dmap.detector_options.max_hazards
+        stream = None
+        if cfg.hazard == "flow" and self.realtime:
+            # The loop's camera first: its renderer makes its context (seconds) while the hazard is
+            # fitted here. Render only as often as the tracker may read (a frame costs ~40 ms
+            # here): at the shortest stride the hazard's speed may ask for.
+            stride = min(self.dmap.flow_options.min_stride, self.dmap.flow_stride)
+            stream = ProcessSimCamera(world, fps=1.0 / (stride * self.dmap.period), server=self.render_server)
+            stream.connect()
         reset_cam = SimRGBDCamera(world)
         reset_cam.connect()
         m = world.model
         groups = [[g for g in range(m.ngeom) if m.geom_bodyid[g] == b] for b in world.hazard_bodies]
+        keep_cam = keep_stream = False
         try:
             frame = reset_cam.read()
             phrase = "hazard"
@@ -311,43 +324,48 @@ class SimEpisodeDriver:
                     tracker = flow_tracker(self.dmap)
                     tracker.reset(frame, fit)
                     trackers.append(tracker)
+            # Off the clock the loop renders in this process: with this renderer, since making a
+            # renderer's context (uploading the arm's meshes) takes over a second here.
+            keep_cam = bool(trackers) and not self.realtime
+            keep_stream = bool(trackers)
         finally:
-            reset_cam.disconnect()
-        camera = None
-        if trackers:
-            # Render only as often as the tracker may read (a frame costs ~40 ms here): at the
-            # shortest stride the hazard's speed may ask for.
-            stride = min(self.dmap.flow_options.min_stride, self.dmap.flow_stride)
-            camera = (
-                ProcessSimCamera(world, fps=1.0 / (stride * self.dmap.period))
-                if self.realtime
-                else SimRGBDCamera(world)
-            )
-            camera.connect()
+            if not keep_cam:
+                reset_cam.disconnect()
+            if stream is not None and not keep_stream:
+                stream.disconnect()
+        camera = stream if stream is not None else (reset_cam if keep_cam else None)
 
         def reacquire_for(i: int) -> Callable:
             def reacquire(latest):
                 """Hazard i lost for long: detect it again in the latest frame and fit it afresh
                 (the oracle: its own body's box; a detector: the box whose fit lies nearest to
                 where the tracker last had it)."""
-                seg_cam = SimRGBDCamera(world)
-                seg_cam.connect()
+                found = detector
+                seg_cam = None
+                if self.detector is None:
+                    # Off the clock this runs inline, on the thread that owns the loop's renderer;
+                    # in real time on a thread of its own, which needs a GL context of its own.
+                    seg_cam = reset_cam if keep_cam else SimRGBDCamera(world)
+                    seg_cam.connect()
+                    found = SegmentationOracleDetector(seg_cam.read_segmentation, [groups[i]])
                 try:
-                    found = detector
-                    if self.detector is None:
-                        found = SegmentationOracleDetector(seg_cam.read_segmentation, [groups[i]])
                     t0 = time.perf_counter()
                     again = select_top(found.detect(latest.color, phrase), k)
                     self.tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
                     last = trackers[i].ellipsoid().center if trackers else fits[i].center
                     return nearest_fit(latest, again, last)
                 finally:
-                    seg_cam.disconnect()
+                    if seg_cam is not None and seg_cam is not reset_cam:
+                        seg_cam.disconnect()
 
             return reacquire
 
         return Perception(
-            fits, trackers, camera, frame=frame, reacquire=[reacquire_for(i) for i in range(len(fits))]
+            fits,
+            trackers,
+            camera,
+            frame=frame,
+            reacquire=[reacquire_for(i) for i in range(len(fits))],
         )
 
     def _source(self, world: SimWorld, cfg: EpisodeConfig, perception: Perception | None):
@@ -537,6 +555,8 @@ class SimEpisodeDriver:
             finally:
                 loop.hold()
                 loop.close()
+                if isinstance(source, FlowSource | HazardSet):
+                    source.close()  # a detection still running on its thread renders with ours
                 if camera is not None:
                     camera.disconnect()
         world.close()

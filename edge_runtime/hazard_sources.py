@@ -249,6 +249,13 @@ class FlowSource:
             self._pending = (frame, worker, out)
         return False
 
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Wait for a detection still running on its thread: what it detects in (a renderer, a
+        model) is let go once the episode ends."""
+        if self._pending is not None:
+            self._pending[1].join(timeout=timeout_s)
+            self._pending = None
+
     def _collect_reacquired(self) -> object | None:
         """The frame of a background fit that has finished and restarted the tracker, else None."""
         if self._pending is None or self._pending[1].is_alive():
@@ -337,6 +344,11 @@ class HazardSet:
 
     def __len__(self) -> int:
         return len(self.sources)
+
+    def close(self) -> None:
+        for s in self.sources:
+            if isinstance(s, FlowSource):
+                s.close()
 
     def __call__(self) -> list[HazardEstimate | None]:
         frame = None

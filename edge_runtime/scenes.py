@@ -164,7 +164,8 @@ def probe_shield() -> Shield:
     """A shield with every fitted guard, used only for geometry (never to filter a command)."""
     global _PROBE
     if _PROBE is None:
-        _PROBE = Shield.for_so101(ShieldConfig(guards=ALL_GUARDS))
+        # geometry only: the numpy step, so building it compiles (or loads) no kernel
+        _PROBE = Shield.for_so101(ShieldConfig(guards=ALL_GUARDS, step="numpy"))
     return _PROBE
 
 
@@ -413,6 +414,9 @@ def _direct_sweep_touches(scene: Scene, min_displacement: float = 0.01) -> bool:
         for q in timed_path([ep.q_start, ep.q_goal], 0.0, ep.horizon_steps):
             world.step(q, None, DT)
             peak = max(peak, world.hazard_displacement())
+            if peak >= min_displacement:
+                break  # a running peak: the rest of the sweep cannot undo the hit
+        world.close()
         if peak < min_displacement:
             return False
     return True

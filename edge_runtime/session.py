@@ -71,6 +71,13 @@ class Session:
         self.recorder = None  # an EpisodeRecorder when the run writes a rerun recording
         self._plan_processes: dict[str, PlanProcess] = {}
         limit_arenas()
+        self.render_server = None  # real time in simulation: one render process for the run
+        if realtime and dmap.camera.backend == "sim" and dmap.arm.backend == "sim":
+            from hardware.sim.render_process import RenderServer
+            from hardware.sim.scene import SceneSpec
+
+            self.render_server = RenderServer(warm=SceneSpec())
+            self.render_server.start()  # it starts while the first scene is made
         if realtime and dmap.recovery.enabled and dmap.planner.enabled:
             self.plan_process(self.shield)  # it takes seconds to start: before the first stall
 
@@ -266,6 +273,8 @@ class Session:
         for proc in self._plan_processes.values():
             proc.close()
         self._plan_processes.clear()
+        if self.render_server is not None:
+            self.render_server.close()
 
     @property
     def driver(self) -> SimEpisodeDriver:
@@ -282,6 +291,7 @@ class Session:
                 halt=self.halt_switch,
                 plan_process=self.plan_process if self.realtime else None,
                 view=self.scene_view,
+                render_server=self.render_server,
             )
         return self._driver
 

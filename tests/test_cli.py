@@ -196,3 +196,18 @@ def test_a_run_that_stops_short_says_so_in_its_summary():
     assert "ended early: unknown" in episodes_field(3, {"asked": 4, "why": None})  # never silently short
     # the last episode cut by Ctrl-C is counted, and the run still says it ended early
     assert "ended early: interrupted" in episodes_field(4, {"asked": 4, "why": "interrupted (Ctrl-C)"})
+
+
+def test_compile_builds_every_kernel_and_times_each(capsys):
+    """`edge-runtime compile` (after install) leaves the shield's kernels in numba's cache; its
+    lines name each kernel with the seconds it took."""
+    from numba.core.dispatcher import Dispatcher
+
+    from edge_runtime.shield import chunk_kernel, step_kernel
+
+    assert edge_main(["compile"]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"shield step\s+\d+\.\d s", out) and re.search(r"chunk pass\s+\d+\.\d s", out)
+    for module in (step_kernel, chunk_kernel):
+        kernels = [f for f in vars(module).values() if isinstance(f, Dispatcher)]
+        assert kernels and any(k.signatures for k in kernels), module.__name__  # compiled, not lazy

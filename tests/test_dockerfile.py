@@ -5,6 +5,7 @@ The image itself cannot be built here (no Docker daemon); what it would install 
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -57,12 +58,19 @@ def _python312() -> str | None:
 @pytest.mark.skipif(_python312() is None, reason="no Python 3.12 here")
 def test_project_install_step_resolves_in_a_fresh_python312_venv(tmp_path):
     venv = tmp_path / "venv"
-    subprocess.run([_python312(), "-m", "venv", str(venv)], check=True, timeout=300)
+    # a fresh venv sees no packages from elsewhere: a PYTHONPATH would make pip count them installed
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "PIP_TARGET")}
+    subprocess.run([_python312(), "-m", "venv", str(venv)], check=True, timeout=300, env=env)
     extras = re.search(r'pip install -e "(\.\[[a-z,]+\])"', DOCKERFILE.read_text()).group(1)
     pip = [str(venv / "bin" / "pip"), "install", "--dry-run", "--quiet"]
     report = tmp_path / "r.json"
     done = subprocess.run(
-        [*pip, "--report", str(report), extras], capture_output=True, text=True, cwd=ROOT, timeout=600
+        [*pip, "--report", str(report), extras],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=600,
+        env=env,
     )
     assert done.returncode == 0, done.stderr[-3000:]
     import json

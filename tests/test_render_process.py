@@ -133,3 +133,41 @@ def test_the_renderer_exits_when_the_loop_process_is_gone(spawn, tmp_path):
     finally:
         if not gone():
             os.kill(pid, 9)
+
+
+def test_one_render_server_serves_episode_after_episode():
+    """The run's render process takes each episode's scene as a job: same pixels as in-process,
+    the same process throughout, and one that died is started again by the next episode."""
+    from hardware.sim.render_process import RenderServer
+
+    with RenderServer(warm=SceneSpec()) as server:
+        pids = []
+        for spec in (SceneSpec(), SceneSpec(hazard_position=(0.25, 0.05))):
+            w = SimWorld(spec)
+            w.reset(Q0)
+            local = SimRGBDCamera(w)
+            local.connect()
+            cam = ProcessSimCamera(w, server=server)
+            cam.connect()
+            try:
+                assert np.array_equal(cam.read(timeout=DEADLINE_S).color, local.read().color)
+                pids.append(cam._proc.pid)
+            finally:
+                cam.disconnect()
+                local.disconnect()
+                w.close()
+            assert server.process.is_alive()  # the episode ended, the server did not
+        assert pids[0] == pids[1] == server.process.pid
+        server.process.kill()
+        server.process.join(timeout=DEADLINE_S)
+        w = SimWorld(SceneSpec())
+        w.reset(Q0)
+        cam = ProcessSimCamera(w, server=server)
+        cam.connect()
+        try:
+            cam.read(timeout=DEADLINE_S)
+            assert cam._proc.pid != pids[0] and cam._proc.is_alive()
+        finally:
+            cam.disconnect()
+            w.close()
+    assert server.process is None

@@ -94,7 +94,8 @@ def fit_mvee(
     unique = np.unique(pts, axis=0)
     mean = unique.mean(axis=0)
     centered = unique - mean
-    _, sing, vt = np.linalg.svd(centered, full_matrices=True)
+    # thin unless there are fewer points than dimensions: a full U would be N x N
+    _, sing, vt = np.linalg.svd(centered, full_matrices=centered.shape[0] < 3)
     scale = max(float(sing[0]) if sing.size else 0.0, 1e-12)
     rank = int(np.sum(sing > max(1e-9 * scale, 1e-12)))
     basis = vt.T  # columns: principal directions, the first `rank` span the affine hull

@@ -77,23 +77,59 @@ class _Views:
         self.depth = view("depth", np.float32, (SLOTS, height, width))
 
 
-def _serve(scene, camera: str, shm_name: str, nq: int, height: int, width: int, errors) -> None:
-    """The renderer's process: same scene, newest published state, one frame per new state."""
+def _quiet_renderer() -> None:
+    """The renderer's process settings, before any GL context exists."""
     os.environ["LP_NUM_THREADS"] = str(RENDER_THREADS)  # read when the GL context is created
     try:
         os.nice(RENDER_NICE)
     except OSError:
         pass
+
+
+def _serve(scene, camera: str, shm_name: str, nq: int, height: int, width: int, errors) -> None:
+    """A camera's own renderer process: one episode's scene, then exit."""
+    _quiet_renderer()
+    _render_episode(scene, camera, shm_name, nq, height, width, errors, os.getppid())
+
+
+def _serve_run(jobs, errors, warm) -> None:
+    """The run's renderer process (`RenderServer`): one episode's scene after another, as jobs
+    arrive; the mesh cache and the imports are warm from the start."""
+    _quiet_renderer()
+    import queue
+
+    from .scene import build_model
+
+    parent = os.getppid()
+    if warm is not None:
+        build_model(warm)  # MuJoCo keeps the processed meshes: every later scene compiles in ~0.3 s
+    while os.getppid() == parent:
+        try:
+            job = jobs.get(timeout=0.2)
+        except queue.Empty:
+            continue
+        if job is None:
+            return
+        _render_episode(*job, errors, parent)
+
+
+def _render_episode(scene, camera, shm_name, nq, height, width, errors, parent) -> None:
+    """Render the newest published state of `scene` into the shared block until the camera is
+    disconnected (control[3] set), then acknowledge (control[3] = 2) and let go of the block."""
     import mujoco
 
     from .camera import SimRGBDCamera
     from .scene import build_model
 
-    parent = os.getppid()
-    shm = shared_memory.SharedMemory(name=shm_name)
+    try:
+        shm = shared_memory.SharedMemory(name=shm_name)
+    except FileNotFoundError:
+        return  # the camera was disconnected (its block unlinked) before this job began
     views = _Views(shm.buf, nq, height, width)
     cam = None
     try:
+        if views.control[3] != 0:
+            return  # disconnected while the job waited: no model, no renderer for it
         model = build_model(scene)
         data = mujoco.MjData(model)
         cam = SimRGBDCamera(_StateWorld(model, data), camera)
@@ -130,9 +166,11 @@ def _serve(scene, camera: str, shm_name: str, nq: int, height: int, width: int, 
             views.control[2] += 1
     except Exception as exc:  # reported by the parent's read(); the process then exits
         errors.put(f"{type(exc).__name__}: {exc}")
+        raise SystemExit(1) from None
     finally:
         if cam is not None:
             cam.disconnect()
+        views.control[3] = 2  # done with this block
         views = header = None
         try:
             shm.close()
@@ -140,12 +178,72 @@ def _serve(scene, camera: str, shm_name: str, nq: int, height: int, width: int, 
             pass
 
 
+class RenderServer:
+    """One render process for a whole run, started before the first episode needs it. A fresh
+    interpreter, MuJoCo's mesh processing and the imports take seconds here; paid once, while the
+    first scene is made, instead of at every episode's first frame. Each `ProcessSimCamera` given
+    this server hands it its scene as a job; a server that died is started again by the next one."""
+
+    def __init__(self, warm=None) -> None:
+        self.warm = warm  # a SceneSpec whose model is compiled at start (the arm's meshes)
+        self._ctx = mp.get_context("spawn")
+        self._proc = None
+        self._jobs = None
+        self.errors = None
+
+    @property
+    def process(self):
+        return self._proc
+
+    def start(self) -> None:
+        if self._proc is not None and self._proc.is_alive():
+            return
+        self.close()
+        self._jobs, self.errors = self._ctx.Queue(), self._ctx.Queue()
+        args = (self._jobs, self.errors, self.warm)
+        self._proc = self._ctx.Process(target=_serve_run, args=args, name="sim-render-server", daemon=True)
+        self._proc.start()
+
+    def submit(self, job: tuple) -> None:
+        self.start()
+        self._jobs.put(job)
+
+    def close(self) -> None:
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        if proc.is_alive():
+            self._jobs.put(None)
+            proc.join(timeout=5.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(timeout=5.0)
+        for q in (self._jobs, self.errors):
+            q.close()
+
+    def __enter__(self) -> RenderServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 class ProcessSimCamera(RGBDCamera):
     """A simulated RGB-D camera rendered in a child process at `fps` (simulated seconds)."""
 
-    def __init__(self, world: SimWorld, camera: str = "external", fps: float | None = None) -> None:
+    def __init__(
+        self,
+        world: SimWorld,
+        camera: str = "external",
+        fps: float | None = None,
+        server: RenderServer | None = None,
+    ) -> None:
+        """`server`: render in the run's render process (a job per connect) instead of a process
+        of this camera's own."""
         from .camera import SimRGBDCamera
 
+        self.server = server
         self.world = world
         self.camera = camera
         self.name = f"sim-process-{camera}"
@@ -176,6 +274,12 @@ class ProcessSimCamera(RGBDCamera):
         self._shm = shared_memory.SharedMemory(create=True, size=size)
         self._views = _Views(self._shm.buf, self._nq, self.height, self.width)
         self._views.control[:] = (-1, -1, 0, 0)
+        if self.server is not None:
+            job = (self.world.scene, self.camera, self._shm.name, self._nq, self.height, self.width)
+            self.server.submit(job)
+            self._proc, self._errors = self.server.process, self.server.errors
+            self.publish(force=True)
+            return
         self._errors = ctx.Queue()
         self._proc = ctx.Process(
             target=_serve,
@@ -249,7 +353,12 @@ class ProcessSimCamera(RGBDCamera):
 
     def disconnect(self) -> None:
         proc, self._proc = self._proc, None
-        if proc is not None:
+        if proc is not None and self.server is not None:
+            self._views.control[3] = 1  # the server ends this episode and acknowledges
+            deadline = time.monotonic() + 5.0
+            while self._views.control[3] != 2 and proc.is_alive() and time.monotonic() < deadline:
+                time.sleep(0.005)
+        elif proc is not None:
             self._views.control[3] = 1
             proc.join(timeout=5.0)
             if proc.is_alive():
