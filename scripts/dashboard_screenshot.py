@@ -1,6 +1,6 @@
 """Screenshot of the dashboard during a real `edge-runtime run` (the image in the README).
 
-    python scripts/dashboard_screenshot.py --out docs/img/dashboard.png --episodes 3 --seed 52
+    python scripts/dashboard_screenshot.py --out docs/img/dashboard.png --episodes 3 --seed 53
 
 It starts the run on a free port, opens the page in headless Chromium (Debian's chromium and
 chromium-driver, through selenium), and saves the page once the run has finished and the page
