@@ -142,6 +142,21 @@ def test_an_answer_lost_during_setup_is_retried_not_fatal(rig):
     assert all(emu.torque(i) == 0 for i in range(1, 7))
 
 
+def test_a_late_answer_is_not_taken_for_the_answer_to_the_next_question(rig):
+    """Servos answering after the SDK stopped waiting (a busy host, a slow adapter) leave their
+    packets in the input buffer; the SDK matches answers by servo id only, so the next question
+    would read them: stale Present_Position bytes taken for Status read as error bits."""
+    emu, cfg = rig
+    with SO101Arm(cfg) as arm:
+        emu.set_fault(1, delay_s=0.15)  # servo 1, and so every servo after it, answers late
+        arm.get_observation()  # times out: the arm holds
+        emu.clear_faults()
+        time.sleep(0.3)  # the late answers have arrived by now
+        arm._check_status()
+        assert not arm.faulted and arm.stale_discards >= 1
+        assert arm.get_observation()["shoulder_pan.pos"] == pytest.approx(10, abs=0.2)
+
+
 def test_an_arm_moved_by_hand_does_not_jump_back_when_torque_comes_on(rig):
     emu, cfg = rig
     with SO101Arm(cfg):

@@ -143,6 +143,7 @@ class SO101Arm(Arm):
         self.bus = None
         self._last_obs: dict[str, float] | None = None
         self._reads = 0
+        self.stale_discards = 0  # times late answers were found waiting before a question, and dropped
         self.faulted: str | None = None
         self.passive = False
 
@@ -214,12 +215,8 @@ class SO101Arm(Arm):
         self.bus = bus
         try:
             bus.set_timeout(self.config.io_timeout_ms)
-            present = self._configure(bus, calibration, OperatingMode.POSITION.value)
+            present = self._configure(bus, calibration, OperatingMode.POSITION.value, torque)
             self.passive = not torque
-            if torque:
-                self.guard.start(np.array([present[m] for m in MOTOR_NAMES]))
-                bus.sync_write("Goal_Position", present)  # hold where it stands when torque comes on
-                bus.enable_torque(num_retry=self.config.setup_retries)
         except ArmFault:
             self._torque_off()
             raise
@@ -230,13 +227,15 @@ class SO101Arm(Arm):
         self.readings.start(self._arm_deg(present), self.clock())
         self.watchdog.ok()
 
-    def _configure(self, bus, calibration, position_mode: int) -> dict[str, float]:
-        """Write the calibration and the servos' settings, then read where they stand. Every step
-        is idempotent, so a lost answer (lerobot's own calibration and motor setup do not retry)
-        repeats the whole sequence, up to `setup_retries` times."""
+    def _configure(self, bus, calibration, position_mode: int, torque: bool) -> dict[str, float]:
+        """Write the calibration and the servos' settings, read where they stand and, with
+        `torque`, hold there with torque on. Every step is idempotent (torque goes off first), so a
+        lost answer (lerobot's calibration, motor setup and torque calls do not all retry) repeats
+        the whole sequence, up to `setup_retries` times."""
         attempt_max = self.config.setup_retries
         for attempt in range(attempt_max + 1):
             try:
+                self._discard_stale_input()
                 if not bus.is_calibrated:
                     bus.write_calibration(calibration)  # the file is the reference, as lerobot's does
                 # Not lerobot's `torque_disabled()`: it turns torque back on with whatever goal the
@@ -251,7 +250,12 @@ class SO101Arm(Arm):
                 bus.write("Max_Torque_Limit", SO101_GRIPPER_JOINT, 500)
                 bus.write("Protection_Current", SO101_GRIPPER_JOINT, 250)
                 bus.write("Overload_Torque", SO101_GRIPPER_JOINT, 25)
-                return bus.sync_read("Present_Position")
+                present = bus.sync_read("Present_Position")
+                if torque:
+                    self.guard.start(np.array([present[m] for m in MOTOR_NAMES]))
+                    bus.sync_write("Goal_Position", present)  # hold where it stands when torque comes on
+                    bus.enable_torque()
+                return present
             except (ConnectionError, OSError, RuntimeError) as exc:
                 if attempt == attempt_max:
                     raise
@@ -318,6 +322,7 @@ class SO101Arm(Arm):
             raise ArmFault(f"SO-101 faulted earlier: {self.faulted}")
         self._reads += 1
         try:
+            self._discard_stale_input()
             present = self.bus.sync_read("Present_Position")
             if self.config.status_every and self._reads % self.config.status_every == 0:
                 self._check_status()
@@ -344,7 +349,17 @@ class SO101Arm(Arm):
             self._trip(f"no answer for {self.config.hold_s:.2f} s ({self.watchdog.last_error})")
         return dict(self._last_obs)
 
+    def _discard_stale_input(self) -> None:
+        """Bytes waiting before a question are late answers to an earlier one, and the SDK matches
+        an answer by servo id only (no flush, no length check): read as this question's answer, a
+        late Present_Position would read as Status error bits, or a late Status as a position."""
+        ser = getattr(self.bus.port_handler, "ser", None)
+        if ser is not None and ser.in_waiting:
+            ser.reset_input_buffer()
+            self.stale_discards += 1
+
     def _check_status(self) -> None:
+        self._discard_stale_input()
         status = self.bus.sync_read("Status", normalize=False)
         bad = {m: v for m, v in status.items() if v & sum(1 << b for b in STATUS_BITS)}
         if bad:
