@@ -556,7 +556,7 @@ class SimEpisodeDriver:
                 loop.hold()
                 loop.close()
                 if isinstance(source, FlowSource | HazardSet):
-                    source.close()  # a detection still running on its thread renders with ours
+                    source.close()  # a detection still running on its thread holds this world: wait for it
                 if camera is not None:
                     camera.disconnect()
         world.close()
