@@ -84,6 +84,7 @@ class ArmSection(_Section):
     max_step_deg: Annotated[float, Field(gt=0, le=30, allow_inf_nan=False)] | None = None
     hold_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] | None = None
     io_timeout_ms: Annotated[int, Field(ge=1, le=10_000)] | None = None
+    setup_timeout_ms: Annotated[int, Field(ge=1, le=10_000)] | None = None
 
 
 class CameraSection(_Section):

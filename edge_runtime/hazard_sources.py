@@ -190,6 +190,7 @@ class FlowSource:
         self._pending: tuple[object, threading.Thread, dict] | None = None
         self._last_reacquire_t = -math.inf
         self.reacquired = 0
+        self.implausible_fits = 0  # fresh fits refused: farther than the hazard could have moved
 
     def _fault(self, frame) -> str | None:
         """Why this frame cannot be tracked on, or None."""
@@ -222,9 +223,35 @@ class FlowSource:
         except ValueError:  # refused fit, or the hazard outside the image
             return None
 
+    def _implausible(self, frame, fit: Ellipsoid) -> str | None:
+        """Why a fresh fit cannot be the hazard, or None. Lost for `lost_s`, the hazard is within
+        the fit's error and the stale growth of the estimate it left (max_speed at least); a fit
+        farther away is of something else (an arm link in front of the hazard, a second object),
+        and restarting from it would move the barrier's row off the hazard. The estimate keeps
+        growing instead; as it does, the bound widens, so a hazard that really moved that far is
+        taken back once it could have."""
+        if self.last_accepted_t is None:
+            return None
+        u = self.uncertainty
+        lost_s = max(0.0, frame.timestamp - self.last_accepted_t)
+        reach = 2.0 * u.fit_radius + u.growth(self.tracker.velocity, stale=True) * lost_s
+        jump = float(np.linalg.norm(np.asarray(fit.center) - self.tracker.ellipsoid().center))
+        if jump <= reach:
+            return None
+        return (
+            f"implausible fit: {jump * 1e3:.0f} mm from the estimate lost {lost_s:.2f} s ago "
+            f"(at most {reach * 1e3:.0f} mm is possible)"
+        )
+
     def _restart_from(self, frame, fit: Ellipsoid | None) -> bool:
-        """On a fit, the tracker starts over from it (at the frame it was made on)."""
+        """On a plausible fit, the tracker starts over from it (at the frame it was made on)."""
         if fit is None:
+            return False
+        why = self._implausible(frame, fit)
+        if why is not None:
+            self.implausible_fits += 1
+            if self.on_fault is not None:
+                self.on_fault(why)
             return False
         try:
             self.tracker.reset(frame, fit)

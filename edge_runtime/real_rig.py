@@ -39,7 +39,9 @@ class RigUnavailable(RuntimeError):
 def arm_config(dmap) -> SO101Config:
     a = dmap.arm
     tuning = {
-        k: getattr(a, k) for k in ("max_step_deg", "hold_s", "io_timeout_ms") if getattr(a, k) is not None
+        k: getattr(a, k)
+        for k in ("max_step_deg", "hold_s", "io_timeout_ms", "setup_timeout_ms")
+        if getattr(a, k) is not None
     }
     return SO101Config(
         port=a.port or "/dev/ttyACM0",

@@ -182,20 +182,27 @@ def test_hazard_speeds_parse_with_the_offending_value_named():
             parse_speeds(bad)
 
 
+def _blank(f, i):
+    """The hazard no longer looks like itself: every measurement is rejected (0.25 s a frame)."""
+    return RGBDFrame(np.zeros_like(f.color), f.depth, 0.25 * i, f.intrinsics, f.extrinsics)
+
+
+def _lost_source(frames, fit, **kwargs):
+    """A flow source whose hazard is lost after three frames."""
+    tracker = FlowTracker()
+    tracker.reset(frames[0], fit)
+    return FlowSource(tracker, _Replay(frames[1:], _blank), 5, UncertaintyConfig(), **kwargs)
+
+
 def test_a_hazard_lost_past_the_radius_limit_is_detected_again(sequence):
     frames, fit = sequence
     calls = []
-
-    def blank(f, i):  # the hazard no longer looks like itself: every measurement is rejected
-        return RGBDFrame(np.zeros_like(f.color), f.depth, 0.25 * i, f.intrinsics, f.extrinsics)
 
     def reacquire(frame):
         calls.append(frame.timestamp)
         return fit if len(calls) > 1 else None  # the first detection finds nothing
 
-    tracker = FlowTracker()
-    tracker.reset(frames[0], fit)
-    src = FlowSource(tracker, _Replay(frames[1:], blank), 5, UncertaintyConfig(), reacquire=reacquire)
+    src = _lost_source(frames, fit, reacquire=reacquire)
     states = [src() for _ in range(5)]
     assert [s.stale for s in states[:3]] == [True, True, False]
     assert states[3].stale and states[3].age_s > 0  # lost, and not yet long enough to look again
@@ -215,24 +222,12 @@ def test_in_real_time_the_hazard_is_detected_again_off_the_loop(sequence):
     release = threading.Event()
     seen = []
 
-    def blank(f, i):
-        return RGBDFrame(np.zeros_like(f.color), f.depth, 0.25 * i, f.intrinsics, f.extrinsics)
-
     def slow_reacquire(frame):
         seen.append(frame.timestamp)
         release.wait(30)  # a detector that takes longer than any step
         return fit
 
-    tracker = FlowTracker()
-    tracker.reset(frames[0], fit)
-    src = FlowSource(
-        tracker,
-        _Replay(frames[1:], blank),
-        5,
-        UncertaintyConfig(),
-        reacquire=slow_reacquire,
-        reacquire_in_background=True,
-    )
+    src = _lost_source(frames, fit, reacquire=slow_reacquire, reacquire_in_background=True)
     states = [src() for _ in range(6)]  # lost long enough: the detection has started, and waits
     assert len(seen) == 1 and src.reacquired == 0 and states[-1].stale and states[-1].age_s > 0.5
     release.set()
@@ -241,3 +236,47 @@ def test_in_real_time_the_hazard_is_detected_again_off_the_loop(sequence):
     assert src.reacquired == 1
     # aged from the frame the fit was made on, not from now and not from the last track
     assert 0 < fresh.age_s < states[-1].age_s
+
+
+def test_a_fresh_fit_farther_than_the_hazard_could_move_is_refused_until_it_could(sequence):
+    """A detection of something else (an arm link in front of the hazard, another object) is no
+    reason to move the barrier's row: a fit 0.3 m from the lost estimate is refused while the
+    hazard could not have gone that far at max_speed, then taken once it could have."""
+    frames, fit = sequence
+    far = fit.transformed(np.eye(3), np.array([-0.3, 0.0, 0.0]))
+    faults: list[str] = []
+    src = _lost_source(
+        frames, fit, on_fault=faults.append, reacquire=lambda frame: far, reacquire_every_s=0.25
+    )
+    tracker = src.tracker
+    held = tracker.ellipsoid().center.copy()
+    history = []
+    for _ in range(12):
+        est = src()
+        history.append((src.implausible_fits, src.reacquired, est))
+        if src.reacquired:
+            break
+    refused_at = next(k for k, (n, _, _) in enumerate(history) if n)
+    taken_at = next(k for k, (_, r, _) in enumerate(history) if r)
+    assert refused_at < taken_at  # refused first, while 0.3 m was out of reach ...
+    assert any(f.startswith("implausible fit: ") and "mm is possible" in f for f in faults), faults
+    assert history[refused_at][2].stale and history[refused_at][2].age_s > 0  # the row stayed put
+    assert history[taken_at][2].age_s == 0.0  # ... then taken, once the hazard could have gone there
+    assert np.linalg.norm(held - far.center) > 0.25
+    assert np.allclose(tracker.ellipsoid().center, far.center, atol=0.02)
+
+
+def test_a_fit_the_tracker_cannot_start_from_leaves_it_tracking_what_it_tracked(sequence):
+    """A re-detection outside the image is refused by the tracker, which must go on as before: a
+    half-started tracker (no template) crashed the next update."""
+    frames, fit = sequence
+    tracker = FlowTracker()
+    tracker.reset(frames[0], fit)
+    tracker.update(frames[1])
+    center = tracker.ellipsoid().center.copy()
+    outside = fit.transformed(np.eye(3), np.array([0.0, -1.5, 0.0]))
+    with pytest.raises(ValueError, match=r"outside the image|behind the camera|seed pixels"):
+        tracker.reset(frames[2], outside)
+    assert np.allclose(tracker.ellipsoid().center, center)
+    result = tracker.update(frames[2])
+    assert result.accepted and np.linalg.norm(tracker.ellipsoid().center - center) < 0.05

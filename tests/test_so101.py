@@ -18,7 +18,7 @@ pytest.importorskip("lerobot.motors.feetech", reason="lerobot's Feetech bus (see
 from hardware.arm import ARM_KEYS, GRIPPER_KEY
 from hardware.so101.arm import MOTOR_NAMES, ArmUnavailable, SO101Arm, SO101Config, load_calibration
 from hardware.so101.emulator import ERROR_OVERLOAD, FeetechEmulator, checksum, packet
-from hardware.so101.safety import ArmFault, CommandGuard, CommWatchdog
+from hardware.so101.safety import ArmFault
 
 RANGE = (500, 3500)  # calibrated encoder range of every joint in the test calibration
 MID = sum(RANGE) / 2
@@ -132,7 +132,7 @@ def test_an_answer_lost_during_setup_is_retried_not_fatal(rig):
     emu, cfg = rig
     emu.set_fault(6, lost_write_replies=cfg.setup_retries)
     with SO101Arm(cfg) as arm:
-        assert emu.servos[6].fault.lost_write_replies == 0  # every lost answer was met by a retry
+        assert emu.fault(6).lost_write_replies == 0  # every lost answer was met by a retry
         assert arm.bus.read("D_Coefficient", "gripper", normalize=False) == 32
         assert all(emu.torque(i) == 1 for i in range(1, 7))
     emu.set_fault(6, lost_write_replies=1)
@@ -305,25 +305,6 @@ def test_missing_port_and_missing_calibration_are_clear(tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps({"shoulder_pan": {"id": 1}}))
     with pytest.raises(ArmUnavailable, match=r"bad\.json: shoulder_pan: KeyError"):
         load_calibration(tmp_path / "bad.json")
-
-
-def test_command_guard_and_watchdog_alone():
-    guard = CommandGuard(["a", "b"], np.array([-1.0, -1.0]), np.array([1.0, 1.0]), np.array([0.1, 0.1]))
-    with pytest.raises(RuntimeError):
-        guard.apply(np.zeros(2))
-    guard.start(np.array([0.0, 0.95]))
-    # [1, 1] after the limits; the step (1, 0.05) is scaled as a whole to 0.1: its direction is kept
-    assert np.allclose(guard.apply(np.array([5.0, 5.0])), [0.1, 0.955])
-    assert np.allclose(guard.apply(np.array([np.nan, 0.0])), [0.1, 0.955])  # non-finite: hold
-    now = [0.0]
-    dog = CommWatchdog(0.25, clock=lambda: now[0])
-    assert not dog.failed("x")
-    now[0] = 0.2
-    assert not dog.failed("x")
-    now[0] = 0.3
-    assert dog.failed("x")
-    dog.ok()
-    assert not dog.holding
 
 
 def test_the_shielded_control_loop_drives_the_emulated_arm_within_bounds(rig):

@@ -84,7 +84,18 @@ class FlowTracker:
     # -- reset -----------------------------------------------------------------
 
     def reset(self, frame: RGBDFrame, ellipsoid: Ellipsoid) -> int:
-        """Start tracking `ellipsoid` (the reset fit); returns the number of seeds."""
+        """Start tracking `ellipsoid` (the reset fit); returns the number of seeds. A fit the
+        tracker cannot start from raises ValueError and leaves it tracking what it tracked (a
+        refused re-detection must not leave a half-started tracker behind)."""
+        before = dict(self.__dict__)  # every attribute is rebound, never changed in place
+        try:
+            return self._start(frame, ellipsoid)
+        except ValueError:
+            self.__dict__.clear()
+            self.__dict__.update(before)
+            raise
+
+    def _start(self, frame: RGBDFrame, ellipsoid: Ellipsoid) -> int:
         cfg = self.config
         self.reference = ellipsoid
         self.intr, self.ext = frame.intrinsics, frame.extrinsics

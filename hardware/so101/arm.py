@@ -59,7 +59,9 @@ class SO101Config:
     gripper_max_step: float = 10.0  # per command, 0..100 units
     limit_margin_deg: float = 2.0
     io_timeout_ms: int = 20
-    # Setup is not on the 20 Hz path: an answer lost there (a busy host) is retried, not fatal.
+    # Setup is not on the 20 Hz path: it waits longer for an answer, and one lost there (a busy
+    # host) is retried, not fatal.
+    setup_timeout_ms: int = 100
     setup_retries: int = 2
     hold_s: float = 0.25
     status_every: int = 10
@@ -214,8 +216,9 @@ class SO101Arm(Arm):
         bus = self._open_bus(FeetechMotorsBus, motors, calibration)
         self.bus = bus
         try:
+            bus.set_timeout(self.config.setup_timeout_ms)
+            present, asked = self._configure(bus, calibration, OperatingMode.POSITION.value, torque)
             bus.set_timeout(self.config.io_timeout_ms)
-            present = self._configure(bus, calibration, OperatingMode.POSITION.value, torque)
             self.passive = not torque
         except ArmFault:
             self._torque_off()
@@ -224,14 +227,16 @@ class SO101Arm(Arm):
             self._torque_off()
             raise ArmUnavailable(f"SO-101 on {self.config.port}: setup failed: {exc}") from None
         self._last_obs = self._as_obs(present)
-        self.readings.start(self._arm_deg(present), self.clock())
+        self.readings.start(self._arm_deg(present), asked)
         self.watchdog.ok()
 
-    def _configure(self, bus, calibration, position_mode: int, torque: bool) -> dict[str, float]:
-        """Write the calibration and the servos' settings, read where they stand and, with
-        `torque`, hold there with torque on. Every step is idempotent (torque goes off first), so a
-        lost answer (lerobot's calibration, motor setup and torque calls do not all retry) repeats
-        the whole sequence, up to `setup_retries` times."""
+    def _configure(
+        self, bus, calibration, position_mode: int, torque: bool
+    ) -> tuple[dict[str, float], float]:
+        """Write the calibration and the servos' settings, read where they stand (and when that was
+        asked) and, with `torque`, hold there with torque on. Every step is idempotent (torque goes
+        off first), so a lost answer (lerobot's calibration, motor setup and torque calls do not all
+        retry) repeats the whole sequence, up to `setup_retries` times."""
         attempt_max = self.config.setup_retries
         for attempt in range(attempt_max + 1):
             try:
@@ -250,12 +255,13 @@ class SO101Arm(Arm):
                 bus.write("Max_Torque_Limit", SO101_GRIPPER_JOINT, 500)
                 bus.write("Protection_Current", SO101_GRIPPER_JOINT, 250)
                 bus.write("Overload_Torque", SO101_GRIPPER_JOINT, 25)
+                asked = self.clock()
                 present = bus.sync_read("Present_Position")
                 if torque:
                     self.guard.start(np.array([present[m] for m in MOTOR_NAMES]))
                     bus.sync_write("Goal_Position", present)  # hold where it stands when torque comes on
                     bus.enable_torque()
-                return present
+                return present, asked
             except (ConnectionError, OSError, RuntimeError) as exc:
                 if attempt == attempt_max:
                     raise
@@ -323,12 +329,14 @@ class SO101Arm(Arm):
         self._reads += 1
         try:
             self._discard_stale_input()
+            asked = self.clock()
             present = self.bus.sync_read("Present_Position")
+            answered = self.clock()
             if self.config.status_every and self._reads % self.config.status_every == 0:
                 self._check_status()
         except (ConnectionError, OSError) as exc:
             return self._failed_read(str(exc).strip())
-        why = self.readings.check(self._arm_deg(present), self.clock())
+        why = self.readings.check(self._arm_deg(present), asked, answered)
         if why is not None:
             if self.readings.tripped:
                 self._trip(f"implausible readings, {self.readings.in_a_row} in a row: {why}")

@@ -15,11 +15,13 @@ Protocol 0 (half duplex, little-endian words):
 Faults are injected per servo: no reply, a corrupted checksum, an error status, a slow reply,
 garbage positions (valid packets whose Present_Position is random) and line noise (a share of the
 replies replaced by random bytes).
-Every goal that reaches a servo is logged (`goals`), so tests check what was on the wire.
+Every goal that reaches a servo is logged (`goals`), so tests check what was on the wire. The bus
+runs in a process of its own (`FeetechEmulator` starts it and talks to it through a pipe).
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import pty
 import random
@@ -119,27 +121,22 @@ class Servo:
 
 
 class FeetechEmulator:
-    """Servos with the given ids on a pty; `port` is the path to open. Use as a context manager."""
+    """Servos with the given ids on a pty; `port` is the path to open. Use as a context manager.
+
+    The bus runs in a process of its own, as a real one runs on its own hardware: a thread in the
+    caller's interpreter waits for the interpreter lock, and on a loaded host its answers missed
+    the SDK's 20 ms window while the caller spun in the SDK's receive loop or rendered (a setup
+    failed in CI that way). Faults are set, and what reached the wire is read, through a pipe."""
 
     def __init__(
         self, ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6), start: dict[int, int] | None = None
     ) -> None:
-        self.servos = {i: Servo(i) for i in ids}
-        for i, counts in (start or {}).items():  # power-up: the goal register reads the position
-            self.servos[i].actual = float(counts)
-            self.servos[i].set_word(GOAL_POSITION, counts)
-            self.servos[i].step()
-        self.goals: list[GoalRecord] = []
-        self.torque_log: list[tuple[float, int, int]] = []  # (t, id, Torque_Enable value)
-        self.packets = 0
-        self._rng = random.Random(0)  # faults draw from it: a run of the emulator is repeatable
+        self._ids, self._start = tuple(ids), dict(start or {})
+        self._conn = None
+        self._proc = None
         self._lock = threading.Lock()
-        self._master, self._slave = pty.openpty()
-        tty.setraw(self._slave)
-        self.port = os.ttyname(self._slave)
-        self._stop = threading.Event()
-        self._switch_interval: float | None = None
-        self._thread = threading.Thread(target=self._serve, name="feetech-emulator", daemon=True)
+        self._final: dict | None = None  # the bus as it stood when closed: still readable after
+        self.port = ""
 
     def __enter__(self) -> FeetechEmulator:
         self.start()
@@ -149,29 +146,145 @@ class FeetechEmulator:
         self.close()
 
     def start(self) -> None:
-        # A real servo answers within a millisecond, and the SDK waits only ~34 ms for a status
-        # packet. The host's receive loop spins in Python; at the default 5 ms GIL switch interval
-        # each system call of this thread can wait that long for the GIL, and a few of them miss
-        # the SDK's window. A short interval keeps the emulated bus as prompt as a real one.
-        self._switch_interval = sys.getswitchinterval()
+        ctx = multiprocessing.get_context("spawn")  # no fork of a caller with threads or GL contexts
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_serve_bus, args=(child, self._ids, self._start), name="feetech-emulator", daemon=True
+        )
+        self._proc.start()
+        child.close()
+        if not self._conn.poll(30.0):
+            self.close()
+            raise RuntimeError("the Feetech emulator process did not start within 30 s")
+        self.port = self._conn.recv()
+
+    def close(self) -> None:
+        if self._proc is None:
+            return
+        try:
+            self._final = self._call("snapshot")
+            self._call("stop")
+        except (OSError, EOFError, RuntimeError):
+            pass
+        self._proc.join(timeout=2.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(timeout=2.0)
+        self._conn.close()
+        self._proc = None
+
+    def _call(self, name: str, *args):
+        if self._proc is None:
+            if self._final is not None and name in ("goals", "torque_log", "packets", "torque"):
+                value = self._final[name]
+                return value[args[0]] if args else value
+            raise RuntimeError(f"the Feetech emulator is not running (asked for {name})")
+        with self._lock:
+            self._conn.send((name, args))
+            ok, value = self._conn.recv()
+        if not ok:
+            raise RuntimeError(f"emulator {name}{args}: {value}")
+        return value
+
+    def set_fault(self, servo_id: int, **kwargs) -> None:
+        self._call("set_fault", servo_id, Fault(**kwargs))
+
+    def fault(self, servo_id: int) -> Fault:
+        """The servo's faults as they stand now (a lost-answer count goes down as answers are lost)."""
+        return self._call("fault", servo_id)
+
+    def clear_faults(self) -> None:
+        self._call("clear_faults")
+
+    def present(self, servo_id: int) -> int:
+        return self._call("present", servo_id)
+
+    def move_by_hand(self, servo_id: int, counts: int) -> None:
+        """Torque off, someone moves the joint: the position changes, the goal register does not."""
+        self._call("move_by_hand", servo_id, counts)
+
+    def torque(self, servo_id: int) -> int:
+        return self._call("torque", servo_id)
+
+    @property
+    def goals(self) -> list[GoalRecord]:
+        """Every goal that reached a servo so far, in order."""
+        return self._call("goals")
+
+    @property
+    def torque_log(self) -> list[tuple[float, int, int]]:
+        """(time, servo id, Torque_Enable value) of every torque write so far."""
+        return self._call("torque_log")
+
+    @property
+    def packets(self) -> int:
+        return self._call("packets")
+
+
+def _serve_bus(conn, ids: tuple[int, ...], start: dict[int, int]) -> None:
+    """The emulator process: the bus on its own thread, the caller's requests on this one."""
+    bus = ServoBus(ids, start)
+    bus.start()
+    conn.send(bus.port)
+    try:
+        while True:
+            try:
+                name, args = conn.recv()
+            except (EOFError, OSError):
+                return  # the caller is gone
+            if name == "stop":
+                conn.send((True, None))
+                return
+            try:
+                conn.send((True, getattr(bus, name)(*args)))
+            except Exception as exc:  # told to the caller, who raises it
+                conn.send((False, f"{type(exc).__name__}: {exc}"))
+    finally:
+        bus.close()
+
+
+class ServoBus:
+    """The servos and the wire, in the emulator's process."""
+
+    def __init__(self, ids: tuple[int, ...], start: dict[int, int]) -> None:
+        self.servos = {i: Servo(i) for i in ids}
+        for i, counts in start.items():  # power-up: the goal register reads the position
+            self.servos[i].actual = float(counts)
+            self.servos[i].set_word(GOAL_POSITION, counts)
+            self.servos[i].step()
+        self._goals: list[GoalRecord] = []
+        self._torque_log: list[tuple[float, int, int]] = []
+        self._packets = 0
+        self._rng = random.Random(0)  # faults draw from it: a run of the emulator is repeatable
+        self._lock = threading.Lock()
+        self._master, self._slave = pty.openpty()
+        tty.setraw(self._slave)
+        self.port = os.ttyname(self._slave)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name="feetech-wire", daemon=True)
+
+    def start(self) -> None:
+        # A real servo answers within a millisecond; at the default 5 ms switch interval the
+        # wire's thread could wait that long behind a request from the caller.
         sys.setswitchinterval(1e-4)
         self._thread.start()
 
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
-        if self._switch_interval is not None:
-            sys.setswitchinterval(self._switch_interval)
-            self._switch_interval = None
         for fd in (self._master, self._slave):
             try:
                 os.close(fd)
             except OSError:
                 pass
 
-    def set_fault(self, servo_id: int, **kwargs) -> None:
+    def set_fault(self, servo_id: int, fault: Fault) -> None:
         with self._lock:
-            self.servos[servo_id].fault = Fault(**kwargs)
+            self.servos[servo_id].fault = fault
+
+    def fault(self, servo_id: int) -> Fault:
+        with self._lock:
+            return self.servos[servo_id].fault
 
     def clear_faults(self) -> None:
         with self._lock:
@@ -185,7 +298,6 @@ class FeetechEmulator:
             return s.word(PRESENT_POSITION)
 
     def move_by_hand(self, servo_id: int, counts: int) -> None:
-        """Torque off, someone moves the joint: the position changes, the goal register does not."""
         with self._lock:
             self.servos[servo_id].actual = float(counts)
             self.servos[servo_id].step()
@@ -193,6 +305,26 @@ class FeetechEmulator:
     def torque(self, servo_id: int) -> int:
         with self._lock:
             return self.servos[servo_id].regs[TORQUE_ENABLE]
+
+    def goals(self) -> list[GoalRecord]:
+        with self._lock:
+            return list(self._goals)
+
+    def torque_log(self) -> list[tuple[float, int, int]]:
+        with self._lock:
+            return list(self._torque_log)
+
+    def packets(self) -> int:
+        return self._packets
+
+    def snapshot(self) -> dict:
+        """What the caller may still read once the bus is closed."""
+        return {
+            "goals": self.goals(),
+            "torque_log": self.torque_log(),
+            "packets": self._packets,
+            "torque": {i: self.torque(i) for i in self.servos},
+        }
 
     # --- the wire -----------------------------------------------------------------------------
     def _serve(self) -> None:
@@ -248,12 +380,12 @@ class FeetechEmulator:
         servo.write(addr, data)
         if addr <= GOAL_POSITION < addr + len(data) - 1:
             off = GOAL_POSITION - addr
-            self.goals.append(GoalRecord(t, servo.servo_id, int.from_bytes(data[off : off + 2], "little")))
+            self._goals.append(GoalRecord(t, servo.servo_id, int.from_bytes(data[off : off + 2], "little")))
         if addr <= TORQUE_ENABLE < addr + len(data):
-            self.torque_log.append((t, servo.servo_id, data[TORQUE_ENABLE - addr]))
+            self._torque_log.append((t, servo.servo_id, data[TORQUE_ENABLE - addr]))
 
     def _handle(self, sid: int, instr: int, params: bytes) -> None:
-        self.packets += 1
+        self._packets += 1
         with self._lock:
             targets = list(self.servos.values()) if sid == BROADCAST else [self.servos.get(sid)]
             if instr == PING:

@@ -93,27 +93,33 @@ class CommWatchdog:
 
 class ReadingCheck:
     """Is a position reading physically possible? A servo moves at most `max_speed` (units/s), so
-    between two readings `dt` apart a joint can have moved `max_speed * dt + slack`; the slack
+    between two samples `dt` apart a joint can have moved `max_speed * dt + slack`; the slack
     covers the encoder's resolution, backlash and when within a transaction each servo sampled.
-    The reference is the last reading that passed, so a loaded host (a longer `dt`) only widens
-    the bound. A reading past it is refused, not averaged in."""
+    A servo samples somewhere between the question and its answer, and a loaded host may read an
+    answer long after it came: the longest `dt` two samples can be apart is from asking for the
+    reference to receiving the new reading, and that is the bound (stamping both readings when
+    their answers were read shrinks `dt` whenever the reference's answer was read late, and
+    refuses real motion). The reference is the last reading that passed, so a loaded host only
+    widens the bound. A reading past it is refused, not averaged in."""
 
     def __init__(self, names: list[str], max_speed: float, slack: float, trip_after: int) -> None:
         self.names, self.max_speed, self.slack, self.trip_after = list(names), max_speed, slack, trip_after
         self.last: np.ndarray | None = None
-        self.last_t = 0.0
+        self.last_asked = 0.0
         self.refused = 0
         self.in_a_row = 0
 
-    def start(self, reading: np.ndarray, t: float) -> None:
-        self.last, self.last_t, self.in_a_row = np.asarray(reading, float).copy(), t, 0
+    def start(self, reading: np.ndarray, asked: float) -> None:
+        self.last, self.last_asked, self.in_a_row = np.asarray(reading, float).copy(), asked, 0
 
-    def check(self, reading: np.ndarray, t: float) -> str | None:
-        """None when `reading` is possible (it becomes the reference); else why not."""
+    def check(self, reading: np.ndarray, asked: float, answered: float) -> str | None:
+        """None when `reading` (asked for at `asked`, its answer read at `answered`) is possible
+        (it becomes the reference); else why not."""
         if self.last is None:
-            self.start(reading, t)
+            self.start(reading, asked)
             return None
-        bound = self.max_speed * max(t - self.last_t, 0.0) + self.slack
+        dt = max(answered - self.last_asked, 0.0)
+        bound = self.max_speed * dt + self.slack
         jump = np.abs(np.asarray(reading, float) - self.last)
         worst = int(np.argmax(jump))
         if not np.isfinite(jump[worst]) or jump[worst] > bound:
@@ -121,10 +127,10 @@ class ReadingCheck:
             self.in_a_row += 1
             return (
                 f"{self.names[worst]} read {jump[worst]:.1f} deg from its last reading "
-                f"{(t - self.last_t) * 1e3:.0f} ms earlier (at most {bound:.1f} deg is possible)"
+                f"at most {dt * 1e3:.0f} ms earlier (at most {bound:.1f} deg is possible)"
             )
         self.last[:] = reading
-        self.last_t, self.in_a_row = t, 0
+        self.last_asked, self.in_a_row = asked, 0
         return None
 
     @property
