@@ -146,6 +146,7 @@ class EpisodeOutcome:
     holds: int = 0  # steps held: a fault, a late chunk, or a too-uncertain estimate
     plans: int = 0  # planned detours
     planner_fallbacks: int = 0  # plans that found nothing (the tuck detour ran)
+    goal_waits: int = 0  # holds for a goal the hazard covered, each followed by a new plan
     plan_ms: list = field(default_factory=list)  # planning time per plan
     plan_length_rad: list = field(default_factory=list)  # each found path's joint-space length
     commands: np.ndarray | None = field(default=None, repr=False)
@@ -578,6 +579,7 @@ class SimEpisodeDriver:
             holds=metrics.holds,
             plans=len(recovery.plans) if recovery is not None else 0,
             planner_fallbacks=recovery.fallbacks if recovery is not None else 0,
+            goal_waits=recovery.goal_waits if recovery is not None else 0,
             plan_ms=[p.ms for p in recovery.plans] if recovery is not None else [],
             plan_length_rad=[p.length_rad for p in recovery.plans if p.found] if recovery is not None else [],
             scene=ep.describe(),

@@ -8,7 +8,11 @@ OMPL's RRT-Connect in the arm's joint space; a state is valid when
   hazard's predicted ellipsoid, at `samples` times over `horizon_s`: the centre moved along the
   estimated velocity, the margin grown at the estimate's rate (for `remeasure_s` while the
   hazard is tracked, since a measurement resets it; all along for a stale estimate), plus the
-  shield's margin and `clearance`; ends already closer than that only have to keep what they have;
+  shield's margin and `clearance`; near an end already closer than that (a stalled arm sits on the
+  shield's boundary) the clearance asked for rises from what that end has to the full clearance
+  over `escape_rad` (a funnel: the path leaves the boundary instead of sliding along it, where a
+  hazard moving toward it makes the per-step shield hold the arm off the plan); when no attempt
+  finds a way through the funnel, the later ones ask only what the closer end has, all along;
 - every guard stays above the table (a flat ellipsoid under it, the same barrier).
 Both checks run on the chunk pass's compiled geometry (`ChunkPass.evaluate`). The path is
 shortened by OMPL's simplifier and followed by the recovery at its speed; every waypoint still
@@ -63,6 +67,9 @@ class PlannerConfig:
     # the nearest clear pose within this many radians of it (max over joints; 0: refuse such goals).
     goal_search_rad: bounded(0, 1) = 0.3
     goal_samples: count(1, 10_000) = 256
+    # rad (max over joints) over which a path leaving an end closer than the clearance must regain
+    # it; 0: the whole path only keeps what the closer end has
+    escape_rad: bounded(0, 2) = 0.2
     seed: count(0, 2**31 - 1) = 0
 
     @classmethod
@@ -113,7 +120,9 @@ class JointPathPlanner:
         )
         self._hazards: list[PredictedHazard] = []
         self._rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # every row of one check
-        self._floor = 0.0
+        self._floor = 0.0  # the lowest clearance a state may have (m, below the full clearance)
+        # The funnel: ends closer than the clearance (poses, and what each has); None: flat floor.
+        self._ends: tuple[np.ndarray, np.ndarray] | None = None
         self.checks = 0
 
     def _set_hazards(self, hazards: list[PredictedHazard]) -> None:
@@ -133,11 +142,20 @@ class JointPathPlanner:
         h = self.geometry.evaluate_pose(q, centers, shapes)
         return float(np.min(h - margins[:, None]))
 
+    def _floor_at(self, q: np.ndarray) -> float:
+        """The clearance a state must keep: the flat floor, or inside the funnel what the nearer
+        close end has, rising linearly to the full clearance `escape_rad` away from it."""
+        if self._ends is None:
+            return self._floor
+        poses, levels = self._ends
+        away = np.minimum(np.max(np.abs(poses - q), axis=1) / self.config.escape_rad, 1.0)
+        return float(np.min(levels * (1.0 - away))) - 1e-3
+
     def _valid(self, state) -> bool:
         self.checks += 1
         q = np.fromiter((state[i] for i in range(self.n)), float, self.n)
         centers, shapes, margins = self._rows
-        return self.geometry.pose_is_clear(q, centers, shapes, margins, self._floor)
+        return self.geometry.pose_is_clear(q, centers, shapes, margins, self._floor_at(q))
 
     def predicted(self, estimate, margin: float) -> PredictedHazard:
         """The hazard at `samples` times over the horizon, as the chunk pass predicts it, its margin
@@ -182,6 +200,10 @@ class JointPathPlanner:
                 return Plan("invalid goal", None, 0.0, (time.perf_counter() - t0) * 1e3, 2 + cfg.goal_samples)
             goal_clear, moved = self._clearance(goal), float(np.max(np.abs(goal - asked)))
         self._floor = min(0.0, start_clear, goal_clear) - 1e-3
+        close = [(end, c) for end, c in ((q0, start_clear), (goal, goal_clear)) if c < 0.0]
+        self._ends = None
+        if close and cfg.escape_rad > 0:
+            self._ends = (np.array([e for e, _ in close]), np.array([c for _, c in close]))
         limit = math.inf if deadline_s is None else deadline_s
         best: Plan | None = None
         used = 0
@@ -195,6 +217,8 @@ class JointPathPlanner:
             used += self.checks
             if found is not None and (best is None or found[1] < best.length_rad):
                 best = Plan("found", found[0], found[1], 0.0, 0)
+            if best is None:
+                self._ends = None  # no way through the funnel: the flat floor from now on
             if late():
                 break
         ms = (time.perf_counter() - t0) * 1e3

@@ -30,7 +30,11 @@ detour above, and the fallback is counted. A planned waypoint the arm gets no cl
 `replan_steps` (the hazard moved into the path, or turned where the plan extrapolated it straight)
 is planned again from where the arm is, against the hazard as it is now, up to `replans` times per
 recovery (0 by default); each replan holds the arm as the first plan did and restarts the
-`max_steps` count.
+`max_steps` count. A goal the predicted hazard covers even after the planner's search for a clear
+pose near it (a receding hazard come to rest there) is waited for: the arm holds
+`goal_wait_steps` and the path is planned again against the newest estimate, up to `goal_waits`
+times per recovery, before the tuck detour runs (a hazard that moves on leaves the goal free,
+and the tuck would only take the arm away from it).
 
 Another arm needs its own tuck pose: a pose whose guards are all close to the pan axis and high
 above the table (`tuck` in the device map's `recovery` section, radians per joint, null to keep).
@@ -66,6 +70,8 @@ class RecoveryConfig:
     cooldown_steps: count(1, 100_000) = 20
     replan_steps: count(1, 10_000) = 10
     replans: count(0, 100) = 0  # off: on fresh seed 2069 replanning cost more episodes than it saved
+    goal_wait_steps: count(1, 10_000) = 10  # a covered goal: hold this long, then plan again
+    goal_waits: count(0, 100) = 6  # ... this many times per recovery, then the tuck detour
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tuck", tuple(self.tuck))
@@ -73,7 +79,7 @@ class RecoveryConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"recovery.{name} must be a positive number, got {v!r}")
-        for name in ("stall_steps", "max_steps", "cooldown_steps", "replan_steps"):
+        for name in ("stall_steps", "max_steps", "cooldown_steps", "replan_steps", "goal_wait_steps"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"recovery.{name} must be a positive integer, got {v!r}")
@@ -81,8 +87,10 @@ class RecoveryConfig:
             raise ValueError(f"recovery.progress_min must be in (0, 1), got {self.progress_min!r}")
         if not all(v is None or (isinstance(v, (int, float)) and math.isfinite(v)) for v in self.tuck):
             raise ValueError(f"recovery.tuck must be numbers (rad) or null, got {self.tuck!r}")
-        if not (isinstance(self.replans, int) and self.replans >= 0):
-            raise ValueError(f"recovery.replans must be a non-negative integer, got {self.replans!r}")
+        for name in ("replans", "goal_waits"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 0):
+                raise ValueError(f"recovery.{name} must be a non-negative integer, got {v!r}")
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "recovery") -> RecoveryConfig:
@@ -129,10 +137,13 @@ class StallRecovery:
         self._plan_goal: np.ndarray | None = None  # this recovery's planned-for goal
         self._followed_plan = False  # the waypoints are a plan's (a stuck one is replanned)
         self.replans = 0  # this recovery's replans
+        self.waiting = 0  # steps left to hold for a covered goal before planning again
+        self._goal_waits_left = 0
+        self.goal_waits = 0  # this episode's waits for a covered goal
 
     @property
     def active(self) -> bool:
-        return bool(self.waypoints) or self.planning
+        return bool(self.waypoints) or self.planning or self.waiting > 0
 
     def reset(self) -> None:
         self.waypoints.clear()
@@ -143,6 +154,7 @@ class StallRecovery:
         self.fallbacks = 0
         self.replans = 0
         self._followed_plan = False
+        self.waiting = self.goal_waits = 0
 
     def observe(self, q: np.ndarray, nominal: np.ndarray, sent: np.ndarray, active_rows: bool) -> bool:
         """After a policy step: True when this step completes a stall (a detour should start)."""
@@ -185,6 +197,7 @@ class StallRecovery:
         self._best, self._since_best = math.inf, 0
         self.replans = 0
         self._followed_plan = False
+        self.waiting, self._goal_waits_left = 0, self.config.goal_waits
         if self.planner is not None and estimate is not None and goal is not None:
             self._fallback = (q.copy(), np.array(nominal), hazard_center, hazard_radius, hazard_velocity)
             self._plan_goal = np.array(goal, dtype=float)
@@ -232,6 +245,10 @@ class StallRecovery:
             self.waypoints = [np.asarray(w, dtype=float) for w in plan.waypoints]
             if self.limits is not None:
                 self.waypoints = [np.clip(w, *self.limits) for w in self.waypoints]
+        elif plan.status == "invalid goal" and self._goal_waits_left > 0:
+            self._goal_waits_left -= 1
+            self.goal_waits += 1
+            self.waiting = self.config.goal_wait_steps
         else:
             self.fallbacks += 1
             self._tuck_detour(*self._fallback)
@@ -247,6 +264,11 @@ class StallRecovery:
             if plan is None:
                 return q.copy()
             self._take_plan(plan)
+        if self.waiting > 0:
+            self.waiting -= 1
+            if self.waiting == 0:
+                self._plan_again(q, estimate)
+            return q.copy()
         while self.waypoints:
             gap = float(np.max(np.abs(self.waypoints[0] - q)))
             if gap < self._best - 1e-3:
@@ -271,6 +293,16 @@ class StallRecovery:
     def _can_replan(self, estimate) -> bool:
         return self._followed_plan and estimate is not None and self.replans < self.config.replans
 
+    def _plan_again(self, q: np.ndarray, estimate) -> None:
+        """After a wait for a covered goal: plan against the newest estimate (none: the tuck)."""
+        if estimate is None:
+            self.fallbacks += 1
+            self._tuck_detour(*self._fallback)
+            return
+        self.steps_in = 0
+        self.planning = True
+        self.planner.submit(q, self._plan_goal, estimate)
+
     def _replan(self, q: np.ndarray, estimate) -> None:
         """A new path from where the arm is held, against the hazard as it is now."""
         self.replans += 1
@@ -289,5 +321,6 @@ class StallRecovery:
     def finish(self) -> None:
         self.waypoints.clear()
         self.planning = False
+        self.waiting = 0
         self.cooldown = self.config.cooldown_steps
         self.handed_back = True

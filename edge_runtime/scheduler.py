@@ -265,6 +265,14 @@ class ControlLoop:
                 f"{plan.ms:.0f} ms, {plan.checks} checks"
                 + (f"; to a clear pose {moved:.2f} rad from the covered goal" if moved else ""),
             )
+        elif rec.waiting:
+            tel.count("goal_waits")
+            tel.event(
+                "plan",
+                "planner",
+                f"step {step}: the goal is covered by the hazard ({plan.ms:.0f} ms); "
+                f"holding {rec.waiting} steps, then planning again",
+            )
         else:
             tel.count("planner_fallbacks")
             tel.event("plan", "planner", f"step {step}: {plan.status} after {plan.ms:.0f} ms; tuck detour")

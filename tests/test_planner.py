@@ -1,6 +1,7 @@
 """The planned way around: paths clear in physics, the same path every time, the fallbacks."""
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -226,11 +227,15 @@ def test_a_planner_process_that_dies_gives_failed_plans_and_the_tuck_detour(plan
         proc.close()
 
 
-def _quick_recovery(planner, **recovery):
-    """A recovery whose plans land at once (no charged hold), with the recovery options given."""
+def _quick_recovery(planner, planning=None, **recovery):
+    """A recovery whose plans land at once (no charged hold), with the recovery options given
+    (and the planner's, `planning`)."""
     kin = probe_shield().kin
     quick = JointPathPlanner(
-        DMAP.shield, dataclasses.replace(planner.config, check_cost_s=0.0), kin.lower, kin.upper
+        DMAP.shield,
+        dataclasses.replace(planner.config, check_cost_s=0.0, **(planning or {})),
+        kin.lower,
+        kin.upper,
     )
     worker = PlanWorker(quick, realtime=False)
     asked = []
@@ -279,3 +284,103 @@ def test_no_replan_without_an_estimate_or_with_replans_zero(planner):
                 break
             rec.target(ep.q_start + 0.01, estimate)
         assert rec.replans == 0 and len(asked) == 1 and not rec.active
+
+
+def _stalled_start(planner, est, q, level=-0.004):
+    """The estimate moved toward the gripper at q until q's clearance is `level` (a stalled arm on
+    the shield's boundary: inside the planner's clearance, outside the shield's margin)."""
+    gripper = probe_shield().guard_poses(q)[0].center
+    start = est.ellipsoid.center
+    lo, hi = 0.0, 1.0
+    planner._set_hazards([planner.predicted(est, planner.margin)])
+    for _ in range(40):  # bisection along the line from the hazard to the gripper
+        mid = 0.5 * (lo + hi)
+        moved = dataclasses.replace(
+            est, ellipsoid=est.ellipsoid.transformed(np.eye(3), mid * (gripper - start))
+        )
+        planner._set_hazards([planner.predicted(moved, planner.margin)])
+        lo, hi = (mid, hi) if planner._clearance(q) > level else (lo, mid)
+    return moved
+
+
+def test_a_path_from_the_boundary_regains_the_clearance_within_escape_rad(planner):
+    """A stalled arm sits closer to the hazard than the planner's clearance: the path may start
+    there, but must gain clearance as it leaves, reaching the full clearance escape_rad away (on
+    this scene a flat floor slides along the boundary, 3.6 mm under the funnel)."""
+    ep, _, est = _blocked(key=1)
+    near = _stalled_start(planner, est, ep.q_start)
+    plan = planner.plan(ep.q_start, ep.q_goal, near)
+    start_clear = planner._clearance(ep.q_start)
+    assert plan.found and -0.01 < start_clear < 0.0 and planner._clearance(plan.waypoints[-1]) >= 0.0
+    escape, states = planner.config.escape_rad, [ep.q_start, *plan.waypoints]
+    for a, b in itertools.pairwise(states):
+        for q in a + (b - a) * np.linspace(0.0, 1.0, 40)[:, None]:  # checked every 0.03 rad
+            away = min(float(np.max(np.abs(q - ep.q_start))) / escape, 1.0)
+            assert planner._clearance(q) >= start_clear * (1.0 - away) - 1e-3 - 1.5e-3
+
+
+def test_no_way_through_the_funnel_leaves_the_later_attempts_the_flat_floor(planner, monkeypatch):
+    ep, _, est = _blocked()
+    near = _stalled_start(planner, est, ep.q_start)
+    funnel = JointPathPlanner(DMAP.shield, planner.config, planner.lower - 0.02, planner.upper + 0.02)
+    floors = []
+    attempt = funnel._attempt
+
+    def first_fails(q0, goal, seed, late):
+        floors.append(funnel._ends is not None)
+        return None if len(floors) == 1 else attempt(q0, goal, seed, late)
+
+    monkeypatch.setattr(funnel, "_attempt", first_fails)
+    plan = funnel.plan(ep.q_start, ep.q_goal, near)
+    assert plan.found and floors[0] and not any(floors[1:]) and len(floors) == funnel.config.attempts
+    flat = dataclasses.replace(planner.config, escape_rad=0.0)
+    assert JointPathPlanner(DMAP.shield, flat, planner.lower - 0.02, planner.upper + 0.02)._ends is None
+
+
+def _covering(est, q):
+    """The estimate moved onto the gripper at pose q."""
+    center = probe_shield().guard_poses(q)[0].center
+    return dataclasses.replace(
+        est, ellipsoid=est.ellipsoid.transformed(np.eye(3), center - est.ellipsoid.center)
+    )
+
+
+def _waiting_recovery(planner, **recovery):
+    """No search for a clear pose near a covered goal: the plan says "invalid goal"."""
+    return _quick_recovery(planner, {"goal_search_rad": 0.0}, **recovery)
+
+
+def test_a_covered_goal_is_waited_for_then_planned_again_against_the_newest_estimate(planner):
+    """A receding hazard has come to rest on the goal: the arm holds goal_wait_steps, and the
+    path is planned again against the estimate it is given then (the hazard has moved on)."""
+    ep, _, est = _blocked()
+    covered = _covering(est, ep.q_goal)
+    rec, asked = _waiting_recovery(planner)
+    cfg = rec.config
+    rec.start(ep.q_start, ep.q_goal, covered.ellipsoid.center, 0.04, np.zeros(3), covered, ep.q_goal)
+    held = [rec.target(ep.q_start, covered)]
+    assert rec.plans[-1].status == "invalid goal" and rec.waiting == cfg.goal_wait_steps - 1
+    assert rec.goal_waits == 1 and rec.fallbacks == 0 and rec.active
+    while rec.waiting:
+        held.append(rec.target(ep.q_start, est))  # the hazard left the goal meanwhile
+    assert all(np.array_equal(t, ep.q_start) for t in held)  # the arm held all along
+    assert len(held) == cfg.goal_wait_steps and len(asked) == 2 and rec.planning
+    rec.target(ep.q_start, est)
+    assert rec.plans[-1].found and rec.waypoints and rec.fallbacks == 0
+
+
+def test_a_goal_that_stays_covered_ends_in_the_tuck_detour_after_goal_waits(planner):
+    ep, _, est = _blocked()
+    covered = _covering(est, ep.q_goal)
+    rec, asked = _waiting_recovery(planner, goal_waits=2)
+    rec.start(ep.q_start, ep.q_goal, covered.ellipsoid.center, 0.04, np.zeros(3), covered, ep.q_goal)
+    for _ in range(200):
+        rec.target(ep.q_start, covered)
+        if rec.waypoints:
+            break
+    assert rec.goal_waits == 2 and len(asked) == 3 and rec.fallbacks == 1  # waited twice, then tucked
+    assert [p.status for p in rec.plans] == ["invalid goal"] * 3
+    rec, _ = _waiting_recovery(planner, goal_waits=0)  # 0: the tuck at once, as before
+    rec.start(ep.q_start, ep.q_goal, covered.ellipsoid.center, 0.04, np.zeros(3), covered, ep.q_goal)
+    rec.target(ep.q_start, covered)
+    assert rec.fallbacks == 1 and rec.goal_waits == 0 and rec.waypoints
