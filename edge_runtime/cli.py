@@ -128,7 +128,7 @@ def _export_detector(args: argparse.Namespace) -> int:
         checkpoint = gde.tiny_random_checkpoint(out / "random-checkpoint")
     else:
         checkpoint = Path(args.checkpoint)
-    gde.export(checkpoint, out, tuple(args.image_size), args.text_len)
+    gde.export(checkpoint, out, tuple(args.image_size), args.text_len, progress=True)
     print(f"wrote {out / 'detector.xml'} and {out / 'manifest.json'}")
     return 0
 
@@ -166,7 +166,9 @@ def _export_pi05(args: argparse.Namespace) -> int:
     if stats is None and args.checkpoint:
         stats = next(iter(sorted(Path(args.checkpoint).glob("*normalizer*.safetensors"))), None)
     normalization = px.read_normalizer_stats(stats) if stats is not None else None
-    manifest = px.export(model, Path(args.out), shape, args.weights, source, tokenizer, normalization)
+    manifest = px.export(
+        model, Path(args.out), shape, args.weights, source, tokenizer, normalization, progress=True
+    )
     mib = sum(g["bin_bytes"] for g in manifest["graphs"].values()) / 2**20
     print(
         f"wrote {args.out}: encode/cache/denoise, {shape.cameras} cameras, {shape.text_tokens} text tokens, "

@@ -13,12 +13,12 @@ import numpy as np
 
 from edge_runtime.console import HelpFormatter
 from edge_runtime.device_map import load_device_map
+from edge_runtime.progress import bar
 from edge_runtime.scenes import INITS_PER_SCENE, SCENE_KINDS
 from hardware.sim.motion import CONDITIONS, MAX_SPEED, SPEED
 
 from .episodes import CONFIGS, EpisodeOutcome, run_scene_condition
 from .executors import EXECUTORS, run_units
-from .progress import bar
 
 METRICS = ("collision", "contact", "success", "safe_success", "stalled")
 DEFAULT_CONFIGS = "unshielded,multilink-oracle,deployed"

@@ -25,8 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from edge_runtime.console import HelpFormatter
-
-from .progress import Progress
+from edge_runtime.progress import Progress
 
 WORKLOADS = ("barrier", "flow", "policy", "chunk", "planner")
 CPU_ONLY = {

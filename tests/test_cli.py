@@ -211,3 +211,18 @@ def test_compile_builds_every_kernel_and_times_each(capsys):
     for module in (step_kernel, chunk_kernel):
         kernels = [f for f in vars(module).values() if isinstance(f, Dispatcher)]
         assert kernels and any(k.signatures for k in kernels), module.__name__  # compiled, not lazy
+
+
+def test_a_stage_bar_counts_its_stages_on_stderr_and_is_silent_when_off(capsys):
+    from edge_runtime.progress import Stages
+
+    quiet = Stages(2, "export x", on=False)
+    quiet.done("a")
+    quiet.close()
+    assert capsys.readouterr().err == ""
+    ticks = Stages(2, "export x")
+    ticks.done("first: converted")
+    ticks.done("second: saved")
+    ticks.close()
+    err = capsys.readouterr().err
+    assert "export x: 100%" in err and "2/2" in err and "second: saved" in err

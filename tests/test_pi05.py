@@ -275,6 +275,8 @@ def test_export_cli_random_config_writes_a_manifest(tmp_path):
     assert manifest["shape"] == {"cameras": 3, "text_tokens": 20, "chunk_size": TINY.chunk_size}
     assert manifest["prefix_len"] == 3 * TINY.vision.patches + 20 and manifest["weights"] == "f16"
     assert manifest["graphs"]["cache"]["inputs"]["prefix"] == [1, manifest["prefix_len"], TINY.vlm.width]
+    # the progress bar, on stderr even when piped: every stage of the three graphs, the last one named
+    assert "export pi05: 100%" in done.stderr and "6/6" in done.stderr and "denoise: saved" in done.stderr
     bad = _cli("edge_runtime.cli", "export", "pi05", "--random-config", "huge", "--out", str(out))
     assert bad.returncode == 2 and "unknown random config 'huge'" in bad.stderr
 

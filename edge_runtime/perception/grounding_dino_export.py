@@ -19,6 +19,8 @@ import contextlib
 import json
 from pathlib import Path
 
+from ..progress import Stages
+
 MANIFEST = "manifest.json"
 IMAGE_MEAN = (0.485, 0.456, 0.406)
 IMAGE_STD = (0.229, 0.224, 0.225)
@@ -135,8 +137,11 @@ def tiny_random_checkpoint(out: Path, seed: int = 0) -> Path:
     return out
 
 
-def export(checkpoint: Path, out: Path, image_size=(480, 640), text_len: int = 32) -> Path:
-    """Convert the checkpoint to out/detector.xml (+ tokenizer files and the manifest)."""
+def export(
+    checkpoint: Path, out: Path, image_size=(480, 640), text_len: int = 32, progress: bool = False
+) -> Path:
+    """Convert the checkpoint to out/detector.xml (+ tokenizer files and the manifest); `progress`
+    draws a bar on stderr, one tick per stage (load, convert, save)."""
     import openvino as ov
     import torch
     from transformers import AutoTokenizer, GroundingDinoForObjectDetection
@@ -144,8 +149,10 @@ def export(checkpoint: Path, out: Path, image_size=(480, 640), text_len: int = 3
     checkpoint = Path(checkpoint)
     if not (checkpoint / "config.json").is_file():
         raise FileNotFoundError(f"export detector: no config.json in {checkpoint}")
+    ticks = Stages(3, "export detector", on=progress)
     model = GroundingDinoForObjectDetection.from_pretrained(checkpoint, local_files_only=True).eval()
     tokenizer = AutoTokenizer.from_pretrained(checkpoint, local_files_only=True)
+    ticks.done("loaded")
     h, w = image_size
     enc = tokenizer(["bottle ."], padding="max_length", max_length=text_len, return_tensors="pt")
     example = {
@@ -173,10 +180,13 @@ def export(checkpoint: Path, out: Path, image_size=(480, 640), text_len: int = 3
     out.mkdir(parents=True, exist_ok=True)
     with torch.no_grad(), exportable_ops():
         ov_model = ov.convert_model(Wrapped(model), example_input=example)
+    ticks.done("converted")
     for port, name in zip(ov_model.outputs, ("logits", "pred_boxes"), strict=True):
         port.get_tensor().set_names({name})
     ov.save_model(ov_model, out / "detector.xml", compress_to_fp16=False)
     tokenizer.save_pretrained(out)
+    ticks.done("saved")
+    ticks.close()
     manifest = {
         "kind": "grounding-dino",
         "source": str(checkpoint),

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import torch
 
+from ...progress import Stages
 from .config import NAMED_SPECS, Pi05Spec, ServingShape
 from .model import Pi05Model
 
@@ -120,11 +121,13 @@ def export(
     tokenizer: Path | None = None,
     normalization: dict | None = None,
     around_graph: Callable[[str], contextlib.AbstractContextManager] | None = None,
+    progress: bool = False,
 ) -> dict:
     """Write encode/cache/denoise graphs and manifest.json into `out`; returns the manifest.
 
     `around_graph(name)`, when given, is entered around each graph's conversion: the full-size
-    export uses it to hold only that graph's weights in memory."""
+    export uses it to hold only that graph's weights in memory. `progress` draws a bar on stderr,
+    one tick per graph stage (a full-size export takes minutes)."""
     import openvino as ov
 
     if weights not in WEIGHT_FORMATS:
@@ -138,15 +141,20 @@ def export(
     examples = example_inputs(spec, shape)
     graphs = {}
     t0 = time.perf_counter()
+    stages = 3 if weights == "int8" else 2  # convert, (compress,) save
+    ticks = Stages(len(GRAPHS) * stages, "export pi05", on=progress)
     for which in GRAPHS:
         with around_graph(which) if around_graph is not None else contextlib.nullcontext():
             ov_model = _convert(model, which, examples[which])
+            ticks.done(f"{which}: converted")
             if weights == "int8":
                 import nncf
 
                 ov_model = nncf.compress_weights(ov_model, mode=nncf.CompressWeightsMode.INT8_ASYM)
+                ticks.done(f"{which}: int8 weights")
             xml = out / f"{which}.xml"
             ov.save_model(ov_model, xml, compress_to_fp16=weights == "f16")
+            ticks.done(f"{which}: saved")
             del ov_model
         graphs[which] = {
             "xml": xml.name,
@@ -172,6 +180,7 @@ def export(
         "export_s": round(time.perf_counter() - t0, 2),
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    ticks.close()
     return manifest
 
 

@@ -1,4 +1,4 @@
-"""Progress bars for the long commands (`evaluate`, `profile`), drawn by tqdm on stderr.
+"""Progress bars for the long commands (`evaluate`, `profile`, `export`), drawn by tqdm on stderr.
 
 On a terminal the bar redraws in place; in a log (CI, `nohup`) it writes a line at most every
 30 s, so a 40-minute sweep leaves a few dozen lines, not thousands.
@@ -39,3 +39,20 @@ class Progress:
         if i >= n:
             b.close()
             del self._bars[label]
+
+
+class Stages:
+    """A bar over a fixed number of named stages (an export's graphs); nothing drawn when `on` is
+    false, so library callers get no output."""
+
+    def __init__(self, total: int, desc: str, on: bool = True) -> None:
+        self._bar = bar(total, desc, "stage") if on else None
+
+    def done(self, stage: str) -> None:
+        if self._bar is not None:
+            self._bar.set_postfix_str(stage, refresh=False)
+            self._bar.update(1)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
