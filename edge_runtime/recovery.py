@@ -63,7 +63,10 @@ class RecoveryConfig:
     tuck: Annotated[tuple[bounded(-10, 10) | None, ...], Field(min_length=1, max_length=16)] = SO101_TUCK
     progress_min: bounded(0, 1, open_lo=True) = 0.25
     stall_steps: count(1, 10_000) = 10
-    speed: bounded(0, 10, open_lo=True) = 0.8
+    # rad/s (max over joints), within the SO-101's 4 deg a step at 20 Hz (1.4 rad/s). 1.2, not the
+    # policy's 0.8: on dev seed 3101 (36 episodes) blocked scenes took a median 4.18 s against 4.78 s,
+    # same success, no collision; the shield still filters every step of the detour.
+    speed: bounded(0, 10, open_lo=True) = 1.2
     swing_margin: bounded(0, 3.2, open_lo=True) = 0.3
     waypoint_tol: bounded(0, 1, open_lo=True) = 0.03
     max_steps: count(1, 100_000) = 100

@@ -129,7 +129,7 @@ def test_stall_detection_and_detour_plan():
     bearing = np.arctan2(0.05, 0.25)
     assert swung[0] < bearing - 0.3  # past the hazard's bearing, on the side the policy was turning to
     target = rec.target(q)
-    assert np.max(np.abs(target - q)) <= 0.8 * 0.05 + 1e-12  # speed-capped
+    assert np.max(np.abs(target - q)) <= rec.config.speed * 0.05 + 1e-12  # speed-capped
     # a hazard moving the way the arm swings is swung past where it will be
     rec.start(q, nominal, np.array([0.25, 0.05, 0.05]), 0.03, hazard_velocity=np.array([0.0, -0.05, 0.0]))
     assert rec.waypoints[1][0] < swung[0] - 0.1
