@@ -242,7 +242,7 @@ class SimEpisodeDriver:
         self.detector = detector  # a model detector; None: the simulator's segmentation oracle
         self.policy_factory = policy_factory  # (episode, camera) -> policy; None: scripted waypoints
         self._shields: dict[tuple, Shield] = {}
-        self._chunk_passes: dict[int, ChunkPass] = {}
+        self.chunk_passes: dict[int, ChunkPass] = {}
         self._planners: dict[int, JointPathPlanner] = {}
         if shield is not None:  # the run's own shield serves the configuration it was built for
             self._shields[(shield.config.guards, shield.config.hazard_velocity, shield.n_hazards)] = shield
@@ -262,9 +262,9 @@ class SimEpisodeDriver:
     def chunk_pass_for(self, shield: Shield) -> ChunkPass:
         """One chunk pass per shield configuration (its own kinematics: it runs in the worker)."""
         key = id(shield)
-        if key not in self._chunk_passes:
-            self._chunk_passes[key] = ChunkPass(shield.config, self.dmap.chunk_pass)
-        return self._chunk_passes[key]
+        if key not in self.chunk_passes:
+            self.chunk_passes[key] = ChunkPass(shield.config, self.dmap.chunk_pass)
+        return self.chunk_passes[key]
 
     def plan_worker(self, shield: Shield | None) -> PlanWorker:
         """One planner per shield configuration (OMPL and the compiled geometry are built once);

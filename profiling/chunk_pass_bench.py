@@ -40,14 +40,14 @@ def capture(seed: int, episodes: int) -> tuple[list[tuple], list[float], object]
             return super().correct(q0, targets, estimate)
 
     drv = driver()
-    drv._chunk_passes.clear()
+    drv.chunk_passes.clear()
     original = drv.chunk_pass_for
 
     def recording_pass(shield):
         key = id(shield)
-        if key not in drv._chunk_passes:
-            drv._chunk_passes[key] = Recording(shield.config, drv.dmap.chunk_pass)
-        return drv._chunk_passes[key]
+        if key not in drv.chunk_passes:
+            drv.chunk_passes[key] = Recording(shield.config, drv.dmap.chunk_pass)
+        return drv.chunk_passes[key]
 
     drv.chunk_pass_for = recording_pass
     in_loop: list[float] = []
@@ -57,7 +57,7 @@ def capture(seed: int, episodes: int) -> tuple[list[tuple], list[float], object]
             in_loop.extend(r.chunk_pass_ms)
     finally:
         drv.chunk_pass_for = original
-        drv._chunk_passes.clear()
+        drv.chunk_passes.clear()
     return inputs, in_loop, drv.dmap
 
 

@@ -45,10 +45,10 @@ def run(arch: str, calls: int, seed: int) -> dict:
     rng = (np.full(cp.n, -ACTION_RANGE_RAD), np.full(cp.n, ACTION_RANGE_RAD))
 
     def to_joint(u: np.ndarray) -> np.ndarray:
-        return Pi05JointPolicy._from_unit(u, rng)
+        return Pi05JointPolicy.from_unit(u, rng)
 
     def to_unit(x: np.ndarray) -> np.ndarray:
-        return Pi05JointPolicy._to_unit(x, rng)
+        return Pi05JointPolicy.to_unit(x, rng)
 
     q0 = np.zeros(cp.n)
     plain = to_joint(np.clip(rt.sample(*inputs).actions[:, : cp.n], -1.0, 1.0))

@@ -238,7 +238,7 @@ def precision_table(
     for w, p in pairs:
         rss0 = _rss_mib()
         rt = Pi05Runtime(_export_dir(config, w, seed, arch), device=device, steps=steps, precision=p)
-        actual = {_type_name(c.get_property("INFERENCE_PRECISION_HINT")) for c in rt._compiled.values()}
+        actual = {_type_name(c.get_property("INFERENCE_PRECISION_HINT")) for c in rt.compiled.values()}
         for _ in range(WARMUP):
             actions = rt.sample(*same).actions
         runtimes[(w, p)] = rt

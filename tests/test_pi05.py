@@ -357,7 +357,7 @@ def test_device_map_threads_and_precision_reach_openvinos_compiled_model(exports
 
     opts = PolicyOptions(kind="pi05", threads=1, streams=1, precision="f32")
     rt = Pi05Runtime(exports["deployed"], properties=opts.openvino_properties("CPU"))
-    for compiled in rt._compiled.values():
+    for compiled in rt.compiled.values():
         assert int(compiled.get_property("INFERENCE_NUM_THREADS")) == 1
         assert int(compiled.get_property("NUM_STREAMS")) == 1
         assert str(compiled.get_property("INFERENCE_PRECISION_HINT")) in ("f32", "<Type: 'float32'>")

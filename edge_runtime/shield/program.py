@@ -146,7 +146,7 @@ class BarrierProgram:
     def solve(self) -> QPSolution:
         t0 = time.perf_counter()
         x, status, iters = self.backend.solve(self)
-        if x is not None and not self._meets_constraints(self.A, x):
+        if x is not None and not self.meets_constraints(self.A, x):
             x, status = None, SolveStatus.SOLVER_ERROR
             self.backend.reset()
         solve_ms = (time.perf_counter() - t0) * 1e3
@@ -156,7 +156,7 @@ class BarrierProgram:
         active = (self.A @ x - self.lower[n:]) <= self.active_tol
         return QPSolution(x[:n].copy(), x[n:].reshape(-1, 3).copy(), status, active, solve_ms, iters)
 
-    def _meets_constraints(self, a: np.ndarray, x: np.ndarray) -> bool:
+    def meets_constraints(self, a: np.ndarray, x: np.ndarray) -> bool:
         """x is finite, inside the command box and on the right side of every row `a`."""
         n, tol = self.n_u, self.feasibility_tol
         if not (np.all(np.isfinite(x)) and self.command_in_box(x[:n])):
@@ -204,7 +204,7 @@ class BarrierProgram:
         target = np.concatenate((self.target, np.zeros(p)))
         # Slacks need no bound: a negative one would only tighten its row and add cost.
         x, status, iters = solve_dense(hdiag, target, a, self.upper, self.lower, self.sense)
-        if x is not None and not self._meets_constraints(a, x):
+        if x is not None and not self.meets_constraints(a, x):
             x, status = None, SolveStatus.SOLVER_ERROR
         solve_ms = (time.perf_counter() - t0) * 1e3
         if x is None:

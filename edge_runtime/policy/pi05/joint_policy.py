@@ -48,12 +48,14 @@ class Pi05JointPolicy:
             raise Pi05RuntimeError(f"the model's {runtime.spec.max_action_dim} action dims < {self.n} joints")
 
     @staticmethod
-    def _to_unit(x: np.ndarray, bounds: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    def to_unit(x: np.ndarray, bounds: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """Joint values to the model's [-1, 1] range (the guidance benchmark maps through it too)."""
         lo, hi = bounds
         return 2.0 * (x - lo) / np.maximum(hi - lo, 1e-9) - 1.0
 
     @staticmethod
-    def _from_unit(u: np.ndarray, bounds: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    def from_unit(u: np.ndarray, bounds: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """The model's [-1, 1] actions back to joint values."""
         lo, hi = bounds
         return (u + 1.0) * 0.5 * (hi - lo) + lo
 
@@ -77,17 +79,17 @@ class Pi05JointPolicy:
             cp.project,
             q,
             hazard,
-            lambda u: self._from_unit(u, self._action),
-            lambda x: self._to_unit(x, self._action),
+            lambda u: self.from_unit(u, self._action),
+            lambda x: self.to_unit(x, self._action),
             self.n,
             cp.config.flow_times,
         )
 
     def __call__(self, q: np.ndarray, estimate=None) -> PolicyChunk:
         """`estimate`: the hazard to guide against (only with a guiding chunk pass)."""
-        state = np.clip(self._to_unit(np.asarray(q, dtype=float), self._state), -1.0, 1.0)
+        state = np.clip(self.to_unit(np.asarray(q, dtype=float), self._state), -1.0, 1.0)
         guide = self.guide(q, estimate) if self.guided and estimate is not None else None
         chunk = self.runtime(Pi05Observation(self.images(), state, self.task), guide=guide)
         self.last_guidance = guide.record if guide is not None else None
-        targets = self._from_unit(np.clip(chunk.actions[:, : self.n], -1.0, 1.0), self._action)
+        targets = self.from_unit(np.clip(chunk.actions[:, : self.n], -1.0, 1.0), self._action)
         return PolicyChunk(targets, chunk.timing)

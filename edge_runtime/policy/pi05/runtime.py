@@ -124,12 +124,12 @@ class Pi05Runtime:
                 config["INFERENCE_PRECISION_HINT"] = pinned
         self.properties = dict(config)
         t0 = time.perf_counter()
-        self._compiled = {
+        self.compiled = {  # by graph name; profile reads the precision each one was compiled at
             name: core.compile_model(str(self.directory / g["xml"]), device, config)
             for name, g in self.manifest["graphs"].items()
         }
         self.compile_s = time.perf_counter() - t0
-        self._req = {name: c.create_infer_request() for name, c in self._compiled.items()}
+        self._req = {name: c.create_infer_request() for name, c in self.compiled.items()}
         tok = self.manifest.get("tokenizer")
         self.tokenizer = PromptTokenizer(self.directory / tok, self.shape.text_tokens) if tok else None
         self._rng = np.random.default_rng(seed)

@@ -4,7 +4,7 @@
 
 `problem` is the program's persistent buffers (Hessian diagonal, target, rows, bounds). An adapter
 reports what its solver says, mapped to `SolveStatus`; the program then accepts x only after its
-own residual check (`BarrierProgram._meets_constraints`).
+own residual check (`BarrierProgram.meets_constraints`).
 """
 
 from __future__ import annotations
