@@ -87,6 +87,19 @@ class StaleFramePolicy:
         return self.last
 
 
+def missing_pyrealsense2(exc: ImportError) -> str:
+    """What to install when pyrealsense2 does not import: the wheel, or the system library it
+    loads (the wheel is there but libusb, which it links against, is not: a bare Debian)."""
+    text = str(exc)
+    if ".so" in text:
+        lib = text.split(":", 1)[0].strip()
+        return (
+            f"pyrealsense2 is installed but cannot load {lib} ({text}): install it "
+            "(Debian/Ubuntu: sudo apt-get install libusb-1.0-0)"
+        )
+    return "pyrealsense2 is not installed: pip install -e '.[robot]' (in the edge-runtime checkout)"
+
+
 class D455Camera(RGBDCamera):
     """lerobot-shaped camera: connect, read, disconnect; a context manager."""
 
@@ -105,10 +118,8 @@ class D455Camera(RGBDCamera):
         """Open the streams; `require_extrinsics=False` is for calibrating them."""
         try:
             import pyrealsense2 as rs
-        except ImportError:
-            raise CameraUnavailable(
-                "pyrealsense2 is not installed: pip install -e '.[robot]' (in the edge-runtime checkout)"
-            ) from None
+        except ImportError as exc:
+            raise CameraUnavailable(missing_pyrealsense2(exc)) from None
         problems = []
         found = connected_devices(rs)
         if self.config.serial not in {s for _, s in found}:
