@@ -47,6 +47,7 @@ from .scenes import DT, SUCCESS_RADIUS, Episode, end_effector_position, hazard_l
 from .scheduler import ControlLoop, LoopConfig, StepOutcome
 from .shield import Shield
 from .shield.chunk_pass import ChunkPass
+from .shield.guard_poser import GuardPoser
 from .shield.guards import SO101_DEFAULT_GUARDS, SO101_EE_GUARDS
 from .telemetry import Telemetry
 
@@ -244,6 +245,7 @@ class SimEpisodeDriver:
         self._shields: dict[tuple, Shield] = {}
         self.chunk_passes: dict[int, ChunkPass] = {}
         self._planners: dict[int, JointPathPlanner] = {}
+        self._poser: GuardPoser | None = None
         if shield is not None:  # the run's own shield serves the configuration it was built for
             self._shields[(shield.config.guards, shield.config.hazard_velocity, shield.n_hazards)] = shield
         self.loop: ControlLoop | None = None
@@ -258,6 +260,14 @@ class SimEpisodeDriver:
         if key not in self._shields:
             self._shields[key] = Shield.for_so101(sc, n_hazards=n_hazards)
         return self._shields[key]
+
+    def guard_poser(self) -> GuardPoser:
+        """The device map's guards (the arm as the fit leaves it out, whichever guards a benchmark
+        configuration shields), posed off the loop's kinematics: the hazard is fitted before the
+        loop runs, and reacquired on a thread of its own in real time."""
+        if self._poser is None:
+            self._poser = GuardPoser.of(Shield.for_so101(self.dmap.shield))
+        return self._poser
 
     def chunk_pass_for(self, shield: Shield) -> ChunkPass:
         """One chunk pass per shield configuration (its own kinematics: it runs in the worker)."""
@@ -275,7 +285,9 @@ class SimEpisodeDriver:
         key = id(sh)
         if key not in self._planners:
             kin = sh.kin
-            self._planners[key] = JointPathPlanner(sh.config, self.dmap.planner, kin.lower, kin.upper)
+            self._planners[key] = JointPathPlanner(
+                sh.config, self.dmap.planner, kin.lower, kin.upper, self.dmap.recovery.speed
+            )
         return PlanWorker(self._planners[key], self.realtime, DT)
 
     def _perceive(self, world: SimWorld, cfg: EpisodeConfig) -> Perception:
@@ -315,8 +327,10 @@ class SimEpisodeDriver:
             self.tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
             if not dets:
                 return Perception([], [], None, f"no detection of {phrase!r} at reset")
+            poser = self.guard_poser()
             try:
-                fits = [fit_hazard([(frame, d)]).ellipsoid for d in dets]
+                arm = poser.ellipsoids(world.arm_q())  # the arm's own pixels are left out
+                fits = [fit_hazard([(frame, d)], arm=arm).ellipsoid for d in dets]
             except ValueError as exc:
                 return Perception([], [], None, str(exc))
             trackers = []
@@ -341,6 +355,7 @@ class SimEpisodeDriver:
                 """Hazard i lost for long: detect it again in the latest frame and fit it afresh
                 (the oracle: its own body's box; a detector: the box whose fit lies nearest to
                 where the tracker last had it)."""
+                arm = poser.ellipsoids(world.arm_q())  # first: the arm as the frame saw it
                 found = detector
                 seg_cam = None
                 if self.detector is None:
@@ -354,7 +369,7 @@ class SimEpisodeDriver:
                     again = select_top(found.detect(latest.color, phrase), k)
                     self.tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
                     last = trackers[i].ellipsoid().center if trackers else fits[i].center
-                    return nearest_fit(latest, again, last)
+                    return nearest_fit(latest, again, last, arm)
                 finally:
                     if seg_cam is not None and seg_cam is not reset_cam:
                         seg_cam.disconnect()
@@ -475,7 +490,9 @@ class SimEpisodeDriver:
         infeasible0 = shield.stats.infeasible if shield is not None else 0
         commands: list[np.ndarray] = []
         log = (
-            {"true": [], "commanded": [], "estimated": [], "radius": [], "targets": []} if keep_log else None
+            {k: [] for k in ("true", "commanded", "estimated", "radius", "targets", "q", "nominal", "h_min")}
+            if keep_log
+            else None
         )
         camera = perception.camera if perception is not None else None
         if recorder is not None:
@@ -541,6 +558,10 @@ class SimEpisodeDriver:
                     )
                     log["radius"].append(None if est is None else round(est.radius, 5))
                     log["targets"].append(outcome.target.tolist())
+                    log["q"].append(np.round(world.arm_q(), 5).tolist())
+                    result = loop.last_result
+                    log["nominal"].append(None if result is None else np.round(result.nominal, 5).tolist())
+                    log["h_min"].append(None if result is None else round(result.min_h, 5))
                 if recorder is not None:
                     record_step(k, outcome)
                 if on_step is not None:

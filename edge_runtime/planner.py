@@ -99,8 +99,15 @@ class JointPathPlanner:
     """RRT-Connect (or RRT, KPIECE) over the arm's joints against the predicted hazard."""
 
     def __init__(
-        self, shield: ShieldConfig, config: PlannerConfig, lower: np.ndarray, upper: np.ndarray
+        self,
+        shield: ShieldConfig,
+        config: PlannerConfig,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        follow_speed: float | None = None,
     ) -> None:
+        """`follow_speed` (rad/s, max over joints) is how fast the recovery follows a path: with it
+        the attempts stop once one no longer pays for itself (below); None runs every attempt."""
         from ompl import base as ob
         from ompl import geometric as og
         from ompl import util as ou
@@ -112,6 +119,7 @@ class JointPathPlanner:
         self.lower = np.asarray(lower, dtype=float) + 0.02
         self.upper = np.asarray(upper, dtype=float) - 0.02
         self.n = len(self.lower)
+        self.follow_speed = follow_speed
         self._ob, self._og, self._ou = ob, og, ou
         self._table = PredictedHazard(
             np.array([[0.0, 0.0, -TABLE_DEPTH]]),
@@ -215,16 +223,27 @@ class JointPathPlanner:
 
             found = self._attempt(q0, goal, cfg.seed + attempt, late)
             used += self.checks
-            if found is not None and (best is None or found[1] < best.length_rad):
+            before = math.inf if best is None else best.length_rad
+            if found is not None and found[1] < before:
                 best = Plan("found", found[0], found[1], 0.0, 0)
             if best is None:
                 self._ends = None  # no way through the funnel: the flat floor from now on
-            if late():
+            if late() or self._unpaid(before, best, self.checks):
                 break
         ms = (time.perf_counter() - t0) * 1e3
         if best is None:
             return Plan("no path", None, 0.0, ms, used)
         return Plan("found", best.waypoints, best.length_rad, ms, used, moved)
+
+    def _unpaid(self, before: float, best: Plan | None, checks: int) -> bool:
+        """Whether the attempt just made shortened the best path by less time, at `follow_speed`,
+        than its checks cost at `check_cost_s` (the arm holds while they run): the next attempt
+        is then not expected to pay for itself either. The first path found always gets a second
+        attempt to compare with."""
+        if self.follow_speed is None or best is None or not math.isfinite(before):
+            return False
+        saved_s = (before - best.length_rad) / self.follow_speed
+        return saved_s < checks * self.config.check_cost_s
 
     def _clear_goal_near(self, goal: np.ndarray) -> np.ndarray | None:
         """The pose nearest to `goal` (max over joints) among `goal_samples` seeded samples within
@@ -283,10 +302,10 @@ class JointPathPlanner:
         return waypoints, length
 
 
-def _serve(conn, cancel, shield: ShieldConfig, config: PlannerConfig, lower, upper) -> None:
+def _serve(conn, cancel, shield: ShieldConfig, config: PlannerConfig, lower, upper, follow_speed) -> None:
     """The planner process: one plan per request (q0, goal, estimates, sent_at), answered with its
     Plan; the budget counts from when the request was sent (time.monotonic is system-wide)."""
-    planner = JointPathPlanner(shield, config, lower, upper)
+    planner = JointPathPlanner(shield, config, lower, upper, follow_speed)
     conn.send("ready")
     while True:
         try:
@@ -310,14 +329,21 @@ class PlanProcess:
     and the 20 Hz step's p99 grew 3x beside it (`profile --workload planner`). One process serves a
     whole run (it takes seconds to start: imports, the compiled geometry), one request at a time."""
 
-    def __init__(self, shield: ShieldConfig, config: PlannerConfig, lower: np.ndarray, upper: np.ndarray):
+    def __init__(
+        self,
+        shield: ShieldConfig,
+        config: PlannerConfig,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        follow_speed: float | None = None,
+    ):
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")  # a fork of a process with a GL context can hang
         self.config = config
         self._conn, child = ctx.Pipe()
         self._cancel = ctx.Event()
-        args = (child, self._cancel, shield, config, np.asarray(lower), np.asarray(upper))
+        args = (child, self._cancel, shield, config, np.asarray(lower), np.asarray(upper), follow_speed)
         self._proc = ctx.Process(target=_serve, args=args, name="planner", daemon=True)
         self._proc.start()
         child.close()

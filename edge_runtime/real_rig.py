@@ -27,6 +27,7 @@ from .planner import PlanWorker
 from .policy.chunk_pass_policy import ChunkPassPolicy
 from .scheduler import ControlLoop
 from .shield.chunk_pass import ChunkPass
+from .shield.guard_poser import GuardPoser
 
 if TYPE_CHECKING:
     from .session import Session
@@ -154,10 +155,13 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     if not dets:
         tel.event("fault", "perception", f"no detection of {phrase!r} at reset; the arm holds")
         return {"episode": index, "steps": 0, "hazard": None}
+    poser = GuardPoser.of(run.shield_for(1))  # the arm's own pixels are left out of each fit
+    obs = rig.arm.get_observation()
+    arm = poser.ellipsoids(np.radians([obs[key] for key in rig.arm.joint_keys]))
     trackers = []
     for det in dets:  # a hazard each: fitted and tracked on its own
         tracker = flow_tracker(dmap)
-        tracker.reset(frame, fit_hazard([(frame, det)]).ellipsoid)
+        tracker.reset(frame, fit_hazard([(frame, det)], arm=arm).ellipsoid)
         trackers.append(tracker)
     latest = {"rgb": frame.color}
 
@@ -177,10 +181,11 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         def reacquire(latest):
             """The hazard lost for long: the detector again on the latest frame, and a fresh fit
             of the box whose fit lies nearest to where this hazard's tracker last had it."""
+            arm = poser.ellipsoids(loop.q)  # first: the arm as the frame saw it
             t0 = time.perf_counter()
             again = select_top(rig.detector.detect(latest.color, phrase), k)
             tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
-            return nearest_fit(latest, again, tracker.ellipsoid().center)
+            return nearest_fit(latest, again, tracker.ellipsoid().center, arm)
 
         return reacquire
 

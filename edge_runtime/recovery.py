@@ -135,6 +135,7 @@ class StallRecovery:
         self.planning = False  # a plan was asked for and has not come back yet
         self._fallback: tuple | None = None  # the tuck detour's arguments, should the plan fail
         self.plans: list[Plan] = []  # this episode's plans (bounded by its recoveries)
+        self.taken: str | None = None  # what was done with the last plan: "followed", "wait", "tuck"
         self.fallbacks = 0  # plans that found nothing: the tuck detour ran instead
         self.goal: np.ndarray | None = None  # the policy's goal, where known (a planner's target)
         self._plan_goal: np.ndarray | None = None  # this recovery's planned-for goal
@@ -154,6 +155,7 @@ class StallRecovery:
         self.handed_back = False
         self.planning = False
         self.plans = []
+        self.taken = None
         self.fallbacks = 0
         self.replans = 0
         self._followed_plan = False
@@ -245,14 +247,17 @@ class StallRecovery:
         self._best, self._since_best = math.inf, 0
         self._followed_plan = plan.found
         if plan.found:
+            self.taken = "followed"
             self.waypoints = [np.asarray(w, dtype=float) for w in plan.waypoints]
             if self.limits is not None:
                 self.waypoints = [np.clip(w, *self.limits) for w in self.waypoints]
         elif plan.status == "invalid goal" and self._goal_waits_left > 0:
+            self.taken = "wait"
             self._goal_waits_left -= 1
             self.goal_waits += 1
             self.waiting = self.config.goal_wait_steps
         else:
+            self.taken = "tuck"
             self.fallbacks += 1
             self._tuck_detour(*self._fallback)
 
@@ -302,13 +307,16 @@ class StallRecovery:
             self.fallbacks += 1
             self._tuck_detour(*self._fallback)
             return
-        self.steps_in = 0
-        self.planning = True
-        self.planner.submit(q, self._plan_goal, estimate)
+        self._submit(q, estimate)
 
     def _replan(self, q: np.ndarray, estimate) -> None:
         """A new path from where the arm is held, against the hazard as it is now."""
         self.replans += 1
+        self._submit(q, estimate)
+
+    def _submit(self, q: np.ndarray, estimate) -> None:
+        """Ask for a path from q to this recovery's goal; the arm holds until it comes, and the
+        `max_steps` count starts over."""
         self.steps_in = 0
         self.waypoints = []
         self._best, self._since_best = math.inf, 0

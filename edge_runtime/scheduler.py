@@ -256,7 +256,7 @@ class ControlLoop:
         plan = rec.plans[-1]
         tel.record_latency("planner", plan.ms)
         tel.count("plans")
-        if plan.found:
+        if rec.taken == "followed":
             moved = plan.goal_moved_rad
             tel.event(
                 "plan",
@@ -265,13 +265,13 @@ class ControlLoop:
                 f"{plan.ms:.0f} ms, {plan.checks} checks"
                 + (f"; to a clear pose {moved:.2f} rad from the covered goal" if moved else ""),
             )
-        elif rec.waiting:
+        elif rec.taken == "wait":
             tel.count("goal_waits")
             tel.event(
                 "plan",
                 "planner",
                 f"step {step}: the goal is covered by the hazard ({plan.ms:.0f} ms); "
-                f"holding {rec.waiting} steps, then planning again",
+                f"holding {rec.config.goal_wait_steps} steps, then planning again",
             )
         else:
             tel.count("planner_fallbacks")

@@ -265,7 +265,9 @@ class Session:
         key = repr(shield.config)
         if key not in self._plan_processes:
             kin = shield.kin
-            self._plan_processes[key] = PlanProcess(shield.config, self.dmap.planner, kin.lower, kin.upper)
+            self._plan_processes[key] = PlanProcess(
+                shield.config, self.dmap.planner, kin.lower, kin.upper, self.dmap.recovery.speed
+            )
         return self._plan_processes[key]
 
     def close(self) -> None:

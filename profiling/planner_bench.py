@@ -53,7 +53,7 @@ def problems(seed: int, count: int) -> list[tuple[np.ndarray, np.ndarray, Hazard
 def run(n: int, seed: int, progress: Callable[[int, int, str], None]) -> tuple[dict, Callable[[], object]]:
     dmap = load_device_map(DEVICE_MAPS_DIR / "sim.yaml")
     kin = probe_shield().kin
-    planner = JointPathPlanner(dmap.shield, dmap.planner, kin.lower, kin.upper)
+    planner = JointPathPlanner(dmap.shield, dmap.planner, kin.lower, kin.upper, dmap.recovery.speed)
     cases = problems(seed, n)
     ms, checks, ratios, found = [], [], [], 0
     for i, (q0, goal, est) in enumerate(cases, 1):
@@ -129,7 +129,7 @@ def step_beside_planner(dmap, planner: JointPathPlanner, cases, progress, steps:
     )
     kin = shield.kin
     roomy = replace(dmap.planner, budget_s=30.0)  # every plan runs to its check budget, as inline
-    proc = PlanProcess(dmap.shield, roomy, kin.lower, kin.upper)
+    proc = PlanProcess(dmap.shield, roomy, kin.lower, kin.upper, dmap.recovery.speed)
     try:
         proc.submit(*cases[0])  # started and warm before the timing
         proc.poll(timeout=300)

@@ -8,6 +8,7 @@ from edge_runtime.perception.fit import FitConfig, FitRefused, fit_hazard
 from edge_runtime.perception.flow import FlowTracker
 from edge_runtime.perception.geometry import back_project, project, ray_plane
 from edge_runtime.perception.namer import ConfiguredNamer, NamerUnavailable, VlmNamer
+from edge_runtime.shield import Ellipsoid
 from hardware.camera import Extrinsics, Intrinsics, RGBDFrame
 from profiling.perception_report import rendered_sequence, track_episode
 
@@ -60,6 +61,30 @@ def test_fit_recovers_the_box_top_and_rejects_planted_outliers():
         assert fit.ellipsoid.center[2] == pytest.approx(0.1, abs=5e-3)
     assert np.allclose(noisy.ellipsoid.semi_axes, clean.ellipsoid.semi_axes, atol=3e-3)
     assert noisy.kept_fraction < 1.0 and noisy.views == 1
+
+
+def test_the_arm_in_front_of_the_hazard_is_left_out_of_the_fit():
+    """A link at the hazard's depth inside its box (the arm reaching past it) is fitted as part of
+    the hazard unless its guard ellipsoid is given: then its pixels are dropped first."""
+    frame, det = _box_scene()
+    depth = frame.depth.copy()
+    strip = np.array([[0.02, 0.062, 0.1], [0.08, 0.076, 0.1]])  # 1.4 cm wide, 1.2 cm beside the box
+    uv, _ = project(strip, INTR, frame.extrinsics)
+    (u0, v1), (u1, v0) = np.round(uv).astype(int)
+    depth[v0:v1, u0:u1] = 0.9
+    seen = RGBDFrame(frame.color, depth, 0.0, INTR, frame.extrinsics)
+    box = Detection((det.box[0], v0 - 10, det.box[2], det.box[3]), 0.9, "box")  # holds both
+    link = Ellipsoid(np.array([0.05, 0.069, 0.1]), np.eye(3), np.array([0.035, 0.008, 0.02]))
+    merged = fit_hazard([(seen, box)]).ellipsoid
+    assert merged.center[1] > 0.02 + 0.008  # the link pulled the fit off the box
+    alone = fit_hazard([(seen, box)], arm=[link]).ellipsoid
+    assert np.allclose(alone.center[:2], [0.05, 0.02], atol=4e-3)
+    assert np.allclose(alone.semi_axes, fit_hazard([(frame, det)]).ellipsoid.semi_axes, atol=3e-3)
+    # the pad (1 cm) grows the guard: one 4 mm short of the link's edges still takes all of it
+    short = Ellipsoid(link.center, np.eye(3), link.semi_axes - [0.0, 0.004, 0.0])
+    assert np.allclose(fit_hazard([(seen, box)], arm=[short]).ellipsoid.center[:2], [0.05, 0.02], atol=4e-3)
+    unpadded = fit_hazard([(seen, box)], FitConfig(arm_pad=0.0), arm=[short]).ellipsoid
+    assert unpadded.center[1] > alone.center[1] + 3e-3  # without the pad the link's edges stay in
 
 
 def test_fit_fuses_two_views():

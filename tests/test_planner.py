@@ -384,3 +384,45 @@ def test_a_goal_that_stays_covered_ends_in_the_tuck_detour_after_goal_waits(plan
     rec.start(ep.q_start, ep.q_goal, covered.ellipsoid.center, 0.04, np.zeros(3), covered, ep.q_goal)
     rec.target(ep.q_start, covered)
     assert rec.fallbacks == 1 and rec.goal_waits == 0 and rec.waypoints
+
+
+def _attempts_seen(planner, monkeypatch) -> list[tuple[int, float | None]]:
+    """Each attempt's checks (search and shortcutting) and its path's length (None: no path)."""
+    seen = []
+    attempt = planner._attempt
+
+    def recorded(q0, goal, seed, late):
+        found = attempt(q0, goal, seed, late)
+        seen.append((planner.checks, None if found is None else found[1]))
+        return found
+
+    monkeypatch.setattr(planner, "_attempt", recorded)
+    return seen
+
+
+@pytest.mark.parametrize("speed", [0.3, 1.2, 50.0])
+def test_attempts_stop_once_one_no_longer_pays_for_its_checks(planner, monkeypatch, speed):
+    """With the recovery's speed the planner stops after the first attempt that shortened the
+    best path by less time than its checks cost (the arm holds while they run)."""
+    ep, _, est = _blocked()
+    every = JointPathPlanner(DMAP.shield, planner.config, planner.lower - 0.02, planner.upper + 0.02)
+    seen_all = _attempts_seen(every, monkeypatch)
+    full = every.plan(ep.q_start, ep.q_goal, est)
+    assert full.found and len(seen_all) == planner.config.attempts  # no speed: every attempt runs
+    expected, best = len(seen_all), math.inf
+    for i, (checks, length) in enumerate(seen_all, 1):
+        before = best
+        best = min(best, math.inf if length is None else length)
+        if math.isfinite(before) and (before - best) / speed < checks * planner.config.check_cost_s:
+            expected = i
+            break
+    paying = JointPathPlanner(
+        DMAP.shield, planner.config, planner.lower - 0.02, planner.upper + 0.02, follow_speed=speed
+    )
+    seen = _attempts_seen(paying, monkeypatch)
+    plan = paying.plan(ep.q_start, ep.q_goal, est)
+    assert len(seen) == expected and seen == seen_all[:expected]  # the same attempts, cut short
+    assert plan.found and plan.checks == sum(c for c, _ in seen) <= full.checks
+    assert plan.length_rad == min(length for _, length in seen if length is not None) >= full.length_rad
+    if speed == 50.0:  # a saved radian is worth almost nothing: the second attempt is the last
+        assert len(seen) == 2 and plan.checks < full.checks

@@ -17,8 +17,9 @@ from edge_runtime.hazard_sources import HazardEstimate
 from edge_runtime.perception.geometry import project, project_ellipsoid
 from edge_runtime.scenes import hazard_local_ellipsoid, make_episode
 from edge_runtime.server.app import create_app
-from edge_runtime.server.scene_view import GuardPoser, SceneView
+from edge_runtime.server.scene_view import SceneView
 from edge_runtime.shield import Shield
+from edge_runtime.shield.guard_poser import GuardPoser
 from edge_runtime.telemetry import Telemetry
 from hardware.camera import Extrinsics, Intrinsics
 from hardware.sim.camera import SimRGBDCamera

@@ -2,6 +2,9 @@
 minimum-volume enclosing ellipsoid.
 
 Filters, in order, for each view:
+0. the arm itself, where its guard ellipsoids at the frame's joint state are given: depth pixels
+   inside a guard grown by `arm_pad` are dropped before anything else (a self-filter: a link in
+   front of the hazard would otherwise set the box's depth layer, and the fit would be the arm);
 1. workspace: above the table plane and within reach of the base;
 2. outliers: only the depth layer of the box's center (drops background and foreground seen
    through the box), then points far from the median (a MAD bound);
@@ -29,7 +32,7 @@ from hardware.camera import RGBDFrame
 
 from ..shield import Ellipsoid, fit_mvee
 from .detector import Detection
-from .geometry import back_project, clip_box
+from .geometry import back_project, back_project_pixels, clip_box
 
 
 class FitRefused(ValueError):
@@ -48,6 +51,7 @@ class FitConfig:
     min_voxel_points: int = 2
     min_points: int = 50
     complete_back: bool = True
+    arm_pad: float = 0.01  # m: the guards grown by this much when the arm's pixels are dropped
 
 
 @dataclass(frozen=True)
@@ -60,24 +64,39 @@ class HazardFit:
     completion_m: float = 0.0  # how far back-half completion moved the center
 
 
-def _view_points(frame: RGBDFrame, det: Detection, cfg: FitConfig) -> tuple[np.ndarray, int]:
+def without_arm(frame: RGBDFrame, box, arm: Sequence[Ellipsoid], pad: float) -> np.ndarray:
+    """The frame's depth with the pixels of `box` whose points lie inside any of the arm's guard
+    ellipsoids (each semi-axis grown by `pad`) made invalid (0)."""
+    pts, rows, cols = back_project_pixels(frame.depth, frame.intrinsics, frame.extrinsics, box)
+    inside = np.zeros(len(pts), dtype=bool)
+    for guard in arm:
+        inside |= guard.inflated(pad).contains(pts)
+    depth = frame.depth.copy()
+    depth[rows[inside], cols[inside]] = 0.0
+    return depth
+
+
+def _view_points(
+    frame: RGBDFrame, det: Detection, cfg: FitConfig, arm: Sequence[Ellipsoid] = ()
+) -> tuple[np.ndarray, int]:
     h, w = frame.depth.shape
     x0, y0, x1, y1 = clip_box(det.box, w, h)
     if x1 - x0 < 2 or y1 - y0 < 2:
         raise FitRefused(f"box {tuple(det.box)} is empty or outside the {w}x{h} image")
-    patch = frame.depth[y0:y1, x0:x1]
+    depth = without_arm(frame, (x0, y0, x1, y1), arm, cfg.arm_pad) if arm else frame.depth
+    patch = depth[y0:y1, x0:x1]
     valid = np.isfinite(patch) & (patch > 0)
     if not valid.any():
         raise FitRefused(f"box {tuple(det.box)} has no valid depth")
     # Depth layer of the box center (the middle half of the box).
     cy0, cy1 = y0 + (y1 - y0) // 4, y1 - (y1 - y0) // 4
     cx0, cx1 = x0 + (x1 - x0) // 4, x1 - (x1 - x0) // 4
-    center = frame.depth[cy0:cy1, cx0:cx1]
+    center = depth[cy0:cy1, cx0:cx1]
     center = center[np.isfinite(center) & (center > 0)]
     if center.size == 0:
         raise FitRefused(f"box {tuple(det.box)} has no valid depth near its center")
     d0 = float(np.median(center))
-    layer = frame.depth.copy()
+    layer = depth.copy()
     layer[~(np.abs(layer - d0) <= cfg.depth_band)] = 0.0
     pts = back_project(layer, frame.intrinsics, frame.extrinsics, (x0, y0, x1, y1))
     n_raw = int(valid.sum())
@@ -105,14 +124,19 @@ def voxel_filter(points: np.ndarray, voxel: float, min_points: int) -> np.ndarra
     return sums[keep] / counts[keep, None]
 
 
-def fit_hazard(views: Sequence[tuple[RGBDFrame, Detection]], config: FitConfig | None = None) -> HazardFit:
-    """Fuse every (frame, selected detection) view into one MVEE hazard ellipsoid."""
+def fit_hazard(
+    views: Sequence[tuple[RGBDFrame, Detection]],
+    config: FitConfig | None = None,
+    arm: Sequence[Ellipsoid] = (),
+) -> HazardFit:
+    """Fuse every (frame, selected detection) view into one MVEE hazard ellipsoid; `arm`: the
+    guard ellipsoids at the frames' joint state, whose pixels are left out."""
     cfg = config or FitConfig()
     if not views:
         raise FitRefused("no view with a detection to fit")
     clouds, n_raw = [], 0
     for frame, det in views:
-        pts, raw = _view_points(frame, det, cfg)
+        pts, raw = _view_points(frame, det, cfg, arm)
         clouds.append(pts)
         n_raw += raw
     fused = np.vstack(clouds)
@@ -132,14 +156,16 @@ def fit_hazard(views: Sequence[tuple[RGBDFrame, Detection]], config: FitConfig |
     return HazardFit(ell, len(pts), n_raw, float(len(fused)) / max(n_raw, 1), len(views), completion)
 
 
-def nearest_fit(frame: RGBDFrame, detections: Sequence[Detection], near: np.ndarray) -> Ellipsoid | None:
+def nearest_fit(
+    frame: RGBDFrame, detections: Sequence[Detection], near: np.ndarray, arm: Sequence[Ellipsoid] = ()
+) -> Ellipsoid | None:
     """The fit of the detection whose ellipsoid lies nearest to `near` (where a lost hazard was
-    last tracked): reacquisition among several boxes. Boxes the fit refuses are skipped; None when
-    none is left."""
+    last tracked): reacquisition among several boxes, the arm's own pixels (`arm`, as in
+    `fit_hazard`) left out. Boxes the fit refuses are skipped; None when none is left."""
     fits = []
     for det in detections:
         try:
-            fits.append(fit_hazard([(frame, det)]).ellipsoid)
+            fits.append(fit_hazard([(frame, det)], arm=arm).ellipsoid)
         except FitRefused:
             continue
     if not fits:

@@ -9,6 +9,13 @@ from hardware.camera import Extrinsics, Intrinsics
 
 def back_project(depth: np.ndarray, intr: Intrinsics, ext: Extrinsics, box=None) -> np.ndarray:
     """Base-frame points (N, 3) of the valid depth pixels, inside `box` (x0, y0, x1, y1) if given."""
+    return back_project_pixels(depth, intr, ext, box)[0]
+
+
+def back_project_pixels(
+    depth: np.ndarray, intr: Intrinsics, ext: Extrinsics, box=None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`back_project`'s points with the image row and column each came from."""
     h, w = depth.shape
     x0, y0, x1, y1 = (0, 0, w, h) if box is None else clip_box(box, w, h)
     patch = depth[y0:y1, x0:x1]
@@ -16,7 +23,7 @@ def back_project(depth: np.ndarray, intr: Intrinsics, ext: Extrinsics, box=None)
     z = patch[vs, us].astype(float)
     u, v = us + x0, vs + y0
     cam = np.column_stack(((u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z))
-    return cam @ ext.rotation.T + ext.translation
+    return cam @ ext.rotation.T + ext.translation, v, u
 
 
 def clip_box(box, width: int, height: int) -> tuple[int, int, int, int]:

@@ -12,40 +12,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import cv2
-import mujoco
 import numpy as np
 
 from ..perception.geometry import project_ellipsoid
+from ..shield.guard_poser import GuardPoser
 
 # Colours none of the simulated objects has (the hazard is red, the goal marker green, the arm yellow).
 HAZARD_RGB = (255, 0, 220)  # magenta
 UNCERTAIN_RGB = (255, 255, 255)  # white: an estimate too uncertain to move by, the arm holds
 GUARD_RGB = (0, 200, 255)  # cyan
-
-
-class GuardPoser:
-    """The guards' world poses at a joint state, on a MjData of its own: the shield's kinematics
-    belong to the loop thread and cannot be updated from the server's."""
-
-    def __init__(self, model: mujoco.MjModel, qpos_adr: np.ndarray, guards: Sequence) -> None:
-        self.model, self.data = model, mujoco.MjData(model)
-        self.qpos_adr = np.asarray(qpos_adr, dtype=int)
-        self.bodies = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, g.body) for g in guards]
-        self.local = [g.local for g in guards]
-
-    @classmethod
-    def of(cls, shield) -> GuardPoser:
-        return cls(shield.kin.model, shield.kin.qpos_adr, shield.guards)
-
-    def poses(self, q: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """(center, rotation, semi-axes) of every guard, world frame."""
-        self.data.qpos[self.qpos_adr] = q
-        mujoco.mj_kinematics(self.model, self.data)
-        out = []
-        for b, loc in zip(self.bodies, self.local, strict=True):
-            xmat = self.data.xmat[b].reshape(3, 3)
-            out.append((self.data.xpos[b] + xmat @ loc.center, xmat @ loc.rotation, loc.semi_axes))
-        return out
 
 
 @dataclass(frozen=True)
