@@ -32,7 +32,10 @@ COPY edge_runtime ./edge_runtime
 COPY hardware ./hardware
 COPY profiling ./profiling
 COPY device_maps ./device_maps
-RUN pip install -e ".[openvino,robot]"
+# Then the shield's numba kernels into numba's cache beside the modules, once, at build time: a
+# container's first run starts in seconds instead of compiling them.
+RUN pip install -e ".[openvino,robot]" \
+    && edge-runtime compile
 
 ENTRYPOINT ["edge-runtime"]
 # The status server binds 127.0.0.1, as everywhere: publish it on purpose, with

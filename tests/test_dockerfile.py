@@ -77,3 +77,18 @@ def test_project_install_step_resolves_in_a_fresh_python312_venv(tmp_path):
 
     names = {i["metadata"]["name"].lower() for i in json.loads(report.read_text())["install"]}
     assert {"edge-runtime", "lerobot", "feetech-servo-sdk", "pyrealsense2", "openvino"} <= names
+
+
+def test_the_image_compiles_the_kernels_at_build_time(capsys):
+    """`edge-runtime compile` runs after the project is installed (it needs it) and before the
+    entrypoint, so no container compiles numba kernels on its first run."""
+    from edge_runtime.cli import main as edge_main
+
+    text = DOCKERFILE.read_text().replace("\\\n", " ")  # continuation lines joined
+    runs = re.findall(r"^RUN (.+)$", text, re.M)
+    steps = [step.strip() for run in runs for step in run.split("&&")]
+    install = next(i for i, step in enumerate(steps) if step.startswith('pip install -e "'))
+    assert "edge-runtime compile" in steps[install + 1 :], steps
+    with pytest.raises(SystemExit) as done:
+        edge_main(["compile", "--help"])  # a real subcommand
+    assert done.value.code == 0 and "usage: edge-runtime compile" in capsys.readouterr().out
