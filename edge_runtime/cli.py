@@ -14,6 +14,7 @@ from importlib.metadata import EntryPoint, entry_points
 
 from .console import HelpFormatter
 from .extras import run_command
+from .robots import so101_shield
 
 COMMAND_GROUP = "edge_runtime.commands"
 
@@ -46,17 +47,16 @@ def _cmd_compile(args: argparse.Namespace) -> int:
         print(f"  {what:<26} {steps[-1][1]:6.1f} s", flush=True)
 
     print("compiling (or loading from numba's cache):")
-    from .shield import Shield
     from .shield.chunk_pass import ChunkPass
 
     shield = None
 
     def build_shield() -> None:
         nonlocal shield
-        shield = Shield.for_so101()
+        shield = so101_shield()
 
     timed("shield step", build_shield)
-    timed("chunk pass", lambda: ChunkPass(shield.config))
+    timed("chunk pass", lambda: ChunkPass(shield.config, None, shield.robot))
     print(f"done in {sum(t for _, t in steps):.1f} s; `edge-runtime run` now loads them in about a second")
     return 0
 

@@ -24,9 +24,9 @@ from hardware.descriptions import SO101_GUARDS_FILE
 from .hazard_sources import UncertaintyConfig
 from .planner import PlannerConfig
 from .recovery import RecoveryConfig
+from .robots import load_guards
 from .shield import ShieldConfig
 from .shield.chunk_pass import ChunkPassConfig
-from .shield.guards import GuardSet
 
 WORKLOADS = ("policy", "detector", "namer", "barrier", "flow")
 REQUIRED_WORKLOADS = ("policy", "barrier")
@@ -465,7 +465,7 @@ def load_device_map(path: str | os.PathLike, check_models: bool = True) -> Devic
     except ValueError as exc:
         raise DeviceMapError(clip(str(exc), 400)) from None
     try:
-        GuardSet.load(SO101_GUARDS_FILE).select(shield.guards)
+        load_guards(SO101_GUARDS_FILE).select(shield.guards)
     except ValueError as exc:
         _fail(path, "shield.guards", list(shield.guards), clip(str(exc), 300))
     sections = {}

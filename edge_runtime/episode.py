@@ -43,6 +43,7 @@ from .planner import JointPathPlanner, PlanProcess, PlanWorker
 from .policy.chunk_pass_policy import ChunkPassPolicy
 from .policy.scripted import WaypointPolicy
 from .recovery import RecoveryConfig, StallRecovery
+from .robots import so101_shield
 from .scenes import DT, SUCCESS_RADIUS, Episode, end_effector_position, hazard_local_ellipsoid, probe_shield
 from .scheduler import ControlLoop, LoopConfig, StepOutcome
 from .shield import Shield
@@ -258,7 +259,7 @@ class SimEpisodeDriver:
         sc = replace(base, guards=cfg.guards, hazard_velocity=cfg.hazard_velocity)
         key = (sc.guards, sc.hazard_velocity, n_hazards)
         if key not in self._shields:
-            self._shields[key] = Shield.for_so101(sc, n_hazards=n_hazards)
+            self._shields[key] = so101_shield(sc, n_hazards=n_hazards)
         return self._shields[key]
 
     def guard_poser(self) -> GuardPoser:
@@ -266,14 +267,14 @@ class SimEpisodeDriver:
         configuration shields), posed off the loop's kinematics: the hazard is fitted before the
         loop runs, and reacquired on a thread of its own in real time."""
         if self._poser is None:
-            self._poser = GuardPoser.of(Shield.for_so101(self.dmap.shield))
+            self._poser = GuardPoser.of(so101_shield(self.dmap.shield))
         return self._poser
 
     def chunk_pass_for(self, shield: Shield) -> ChunkPass:
         """One chunk pass per shield configuration (its own kinematics: it runs in the worker)."""
         key = id(shield)
         if key not in self.chunk_passes:
-            self.chunk_passes[key] = ChunkPass(shield.config, self.dmap.chunk_pass)
+            self.chunk_passes[key] = ChunkPass(shield.config, self.dmap.chunk_pass, shield.robot)
         return self.chunk_passes[key]
 
     def plan_worker(self, shield: Shield | None) -> PlanWorker:

@@ -39,8 +39,10 @@ import numpy as np
 from pydantic import Strict
 
 from .configuration import bounded, count, dataclass_from_dict
+from .robots import so101
 from .shield import ShieldConfig
 from .shield.chunk_pass import ChunkPass, ChunkPassConfig, PredictedHazard
+from .shield.robot import RobotModel
 
 ALGORITHMS = ("rrt-connect", "rrt", "kpiece")
 TABLE_DEPTH = 5.0  # m: the table as a flat ellipsoid whose top is the table plane
@@ -105,16 +107,19 @@ class JointPathPlanner:
         lower: np.ndarray,
         upper: np.ndarray,
         follow_speed: float | None = None,
+        robot: RobotModel | None = None,
     ) -> None:
         """`follow_speed` (rad/s, max over joints) is how fast the recovery follows a path: with it
-        the attempts stop once one no longer pays for itself (below); None runs every attempt."""
+        the attempts stop once one no longer pays for itself (below); None runs every attempt.
+        `robot`: the arm (the SO-101 by default)."""
         from ompl import base as ob
         from ompl import geometric as og
         from ompl import util as ou
 
         ou.setLogLevel(ou.LogLevel.LOG_WARN)
         self.config = config
-        self.geometry = ChunkPass(shield, ChunkPassConfig())  # its compiled kinematics and barrier
+        # the chunk pass's compiled kinematics and barrier
+        self.geometry = ChunkPass(shield, ChunkPassConfig(), robot or so101())
         self.margin = shield.margin
         self.lower = np.asarray(lower, dtype=float) + 0.02
         self.upper = np.asarray(upper, dtype=float) - 0.02

@@ -228,7 +228,7 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     if dmap.chunk_pass.enabled and shield is not None:
         policy = ChunkPassPolicy(
             policy,
-            ChunkPass(shield.config, dmap.chunk_pass),
+            ChunkPass(shield.config, dmap.chunk_pass, shield.robot),
             lambda: loop,
             passes,
             recovery_progress(recovery),

@@ -56,6 +56,7 @@ import numpy as np
 from hardware.sim.motion import SPEED, HazardMotion
 from hardware.sim.scene import HAZARD_SHAPES, SceneSpec, StillHazard
 
+from .robots import so101_shield
 from .shield import Ellipsoid, Shield, ShieldConfig, fit_mvee, max_separation
 
 SCENE_TYPES = ("gripper", "forearm", "upper_arm")
@@ -165,7 +166,7 @@ def probe_shield() -> Shield:
     global _PROBE
     if _PROBE is None:
         # geometry only: the numpy step, so building it compiles (or loads) no kernel
-        _PROBE = Shield.for_so101(ShieldConfig(guards=ALL_GUARDS, step="numpy"))
+        _PROBE = so101_shield(ShieldConfig(guards=ALL_GUARDS, step="numpy"))
     return _PROBE
 
 

@@ -17,6 +17,7 @@ from .episode import SimEpisodeDriver, deployed_config
 from .memory import limit_arenas, release_heap
 from .planner import PlanProcess
 from .policy.worker import PolicyWorker
+from .robots import so101_shield
 from .run_log import RunLog
 from .scenes import INITS_PER_SCENE, make_episode
 from .scheduler import ControlLoop
@@ -60,7 +61,7 @@ class Session:
         self._rig_loop: ControlLoop | None = None
         self.summaries: list[dict] = []
         self.tel.enter_phase("loading the arm model")
-        self.shield = Shield.for_so101(dmap.shield)  # one model for the whole run; z is reset per episode
+        self.shield = so101_shield(dmap.shield)  # one model for the whole run; z is reset per episode
         self._shields = {1: self.shield}
         self.flow_threads = dmap.flow_options.apply()  # OpenCV's pool is per process: set it once
         self.worker = PolicyWorker()  # one policy thread for the whole run
@@ -304,7 +305,7 @@ class Session:
     def shield_for(self, n_hazards: int) -> Shield:
         """The run's shield for an episode with `n_hazards` hazards (each count built once)."""
         if n_hazards not in self._shields:
-            self._shields[n_hazards] = Shield.for_so101(self.dmap.shield, n_hazards=n_hazards)
+            self._shields[n_hazards] = so101_shield(self.dmap.shield, n_hazards=n_hazards)
         return self._shields[n_hazards]
 
     def attach_loop(self, loop: ControlLoop) -> None:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from edge_runtime.robots import so101_shield
 from edge_runtime.shield import Ellipsoid, Shield, ShieldConfig
 from edge_runtime.shield.barrier import max_separation
 
@@ -90,10 +91,10 @@ def run(
     from .cvxpy_reference import CvxpyBarrierQP
 
     config = ShieldConfig(command_limit=3.0, solver="daqp")
-    ours = Shield.for_so101(config)
-    numpy_path = Shield.for_so101(ShieldConfig(command_limit=3.0, solver="daqp", step="numpy"))
-    osqp = Shield.for_so101(ShieldConfig(command_limit=3.0, solver="osqp"))
-    ref_shield = Shield.for_so101(ShieldConfig(command_limit=3.0, solver="daqp", step="numpy"))
+    ours = so101_shield(config)
+    numpy_path = so101_shield(ShieldConfig(command_limit=3.0, solver="daqp", step="numpy"))
+    osqp = so101_shield(ShieldConfig(command_limit=3.0, solver="osqp"))
+    ref_shield = so101_shield(ShieldConfig(command_limit=3.0, solver="daqp", step="numpy"))
     reference = CvxpyBarrierQP(ref_shield.program)
     samples = sample_states(ours, n + warmup, seed)
 

@@ -20,6 +20,8 @@ from dataclasses import replace
 
 import numpy as np
 
+from edge_runtime.robots import so101
+
 CONDITIONS = ("stationary", "shuttle300", "escape150")
 TARGET_P99_MS = 5.0
 PI05_CHUNK = 50
@@ -46,7 +48,7 @@ def capture(seed: int, episodes: int) -> tuple[list[tuple], list[float], object]
     def recording_pass(shield):
         key = id(shield)
         if key not in drv.chunk_passes:
-            drv.chunk_passes[key] = Recording(shield.config, drv.dmap.chunk_pass)
+            drv.chunk_passes[key] = Recording(shield.config, drv.dmap.chunk_pass, shield.robot)
         return drv.chunk_passes[key]
 
     drv.chunk_pass_for = recording_pass
@@ -81,8 +83,8 @@ def run(
     if not inputs:
         raise RuntimeError(f"no chunk reached the chunk pass in {episodes} episodes of seed {seed}")
     config = replace(dmap.chunk_pass, enabled=True)
-    compiled = ChunkPass(dmap.shield, replace(config, kernel="compiled"))
-    reference = ChunkPass(dmap.shield, replace(config, kernel="numpy"))
+    compiled = ChunkPass(dmap.shield, replace(config, kernel="compiled"), so101())
+    reference = ChunkPass(dmap.shield, replace(config, kernel="numpy"), so101())
     # pi0.5-sized chunks: the waypoint policy's 50-step plan from each state, towards its own end
     long_inputs = []
     for q0, targets, est in inputs:

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from edge_runtime.robots import so101
+
 from .policy_bench import DEFAULT_ARCH, _export_dir, _inputs, _pct
 
 ACTION_RANGE_RAD = 1.0
@@ -38,7 +40,7 @@ def run(arch: str, calls: int, seed: int) -> dict:
     from edge_runtime.shield.chunk_pass import ChunkPass, ChunkPassConfig
 
     dmap = load_device_map(DEVICE_MAPS_DIR / "sim.yaml")
-    cp = ChunkPass(dmap.shield, ChunkPassConfig(enabled=True, guidance=True))
+    cp = ChunkPass(dmap.shield, ChunkPassConfig(enabled=True, guidance=True), so101())
     steps = SERVING_CONFIGS["deployed"]["steps"]
     rt = Pi05Runtime(_export_dir("deployed", "f32", seed, arch), precision="f32", steps=steps)
     inputs = _inputs(rt, seed)

@@ -26,8 +26,8 @@ import numpy as np
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
 from edge_runtime.hazard_sources import HazardEstimate
 from edge_runtime.planner import JointPathPlanner, PlanProcess
+from edge_runtime.robots import so101_shield
 from edge_runtime.scenes import INITS_PER_SCENE, hazard_local_ellipsoid, make_episode, probe_shield
-from edge_runtime.shield import Shield
 from hardware.sim.world import SimWorld
 
 
@@ -84,7 +84,7 @@ def run(n: int, seed: int, progress: Callable[[int, int, str], None]) -> tuple[d
 def step_beside_planner(dmap, planner: JointPathPlanner, cases, progress, steps: int = 600) -> dict:
     """The shield's step, paced at the loop's period: alone, beside the planner on a thread of
     this process, and beside the planner in its own process (what `run` uses)."""
-    shield = Shield.for_so101(dmap.shield)
+    shield = so101_shield(dmap.shield)
     q0, goal, est = cases[0]
     target = q0 + np.clip(goal - q0, -0.04, 0.04)  # a step toward the goal, into the hazard
     period = dmap.period

@@ -89,8 +89,8 @@ def _barrier_bench(n: int, seed: int, progress, paced_n: int = 300) -> tuple[dic
     from . import barrier_bench
 
     result = barrier_bench.run(n=n, seed=seed, progress=progress, paced_n=paced_n)
-    sample = barrier_bench.sample_states(barrier_bench.Shield.for_so101(), 1, seed)[0]
-    shield = barrier_bench.Shield.for_so101(barrier_bench.ShieldConfig(command_limit=3.0))
+    sample = barrier_bench.sample_states(barrier_bench.so101_shield(), 1, seed)[0]
+    shield = barrier_bench.so101_shield(barrier_bench.ShieldConfig(command_limit=3.0))
     shield.reset(sample.q, [sample.hazard])
     return result, lambda: shield.filter(sample.q, sample.u_nom, [sample.hazard])
 

@@ -7,6 +7,7 @@ import pytest
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
 from edge_runtime.hazard_sources import HazardEstimate
 from edge_runtime.policy.scripted import WaypointPolicy
+from edge_runtime.robots import so101
 from edge_runtime.scenes import hazard_local_ellipsoid, make_episode
 from edge_runtime.shield import Ellipsoid
 from edge_runtime.shield.chunk_pass import ChunkPass, ChunkPassConfig
@@ -24,7 +25,7 @@ def setting():
         np.eye(3), world.hazard_position()
     )
     world.close()
-    cp = ChunkPass(dmap.shield)
+    cp = ChunkPass(dmap.shield, None, so101())
     plan = WaypointPolicy(ep.q_goal, dt=dmap.period, chunk=60)(ep.q_start).actions
     return cp, plan, HazardEstimate(hazard, np.zeros(3), radius=0.01), ep
 
@@ -93,7 +94,7 @@ def test_a_moving_hazard_is_predicted_along_its_velocity(setting):
     yielded = cp.correct(q0, chunk, coming)
     assert np.linalg.norm(coming.velocity) > cp.config.steer_max_speed
     assert yielded.status == "yield" and yielded.min_margin_before < 0 and not yielded.changed
-    fast = ChunkPass(cp.shield.config, ChunkPassConfig(steer_max_speed=10.0))
+    fast = ChunkPass(cp.shield.config, ChunkPassConfig(steer_max_speed=10.0), so101())
     assert fast.correct(q0, chunk, coming).status == "corrected"
 
 
@@ -116,7 +117,7 @@ def test_the_compiled_geometry_is_the_numpy_reference(setting):
     """Kinematics, best planes and gradients of the compiled kernel against the numpy path, cold
     and warm-started, on a stretch of the sweep that passes the hazard."""
     cp, plan, est, _ = setting
-    ref = ChunkPass(cp.shield.config, ChunkPassConfig(kernel="numpy"))
+    ref = ChunkPass(cp.shield.config, ChunkPassConfig(kernel="numpy"), so101())
     moving = HazardEstimate(est.ellipsoid, np.array([0.05, -0.02, 0.01]), radius=0.01, growth_mps=0.02)
     hazard = cp.predict(moving, len(plan))
     assert np.ptp(hazard.centers[:, 0]) > 0 and np.all(np.diff(hazard.margins) > 0)

@@ -7,7 +7,7 @@ import pytest
 
 from edge_runtime.cli import main as edge_main
 from edge_runtime.console import HelpFormatter
-from edge_runtime.shield import GuardSet
+from edge_runtime.robots import load_guards
 from profiling.profile import main as profile_main
 
 
@@ -15,7 +15,7 @@ from profiling.profile import main as profile_main
 def test_guards_command_writes_a_loadable_file(tmp_path, capsys):
     out = tmp_path / "guards.yaml"
     assert edge_main(["guards", "so101", "--out", str(out)]) == 0  # --out alone writes (docs/shield.md)
-    gs = GuardSet.load(out)
+    gs = load_guards(out)
     assert len(gs.select(["gripper", "wrist", "forearm_distal", "forearm_mid", "forearm_proximal"])) == 5
     printed = capsys.readouterr().out
     assert "forearm_mid" in printed and f"wrote {out}" in printed

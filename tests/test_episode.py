@@ -10,8 +10,9 @@ from edge_runtime.feasibility import execute_path, find_path
 from edge_runtime.hazard_sources import HazardEstimate
 from edge_runtime.policy.worker import ChunkSchedule
 from edge_runtime.recovery import RecoveryConfig, StallRecovery
+from edge_runtime.robots import so101_shield
 from edge_runtime.scenes import make_episode
-from edge_runtime.shield import Ellipsoid, Shield, ShieldConfig, max_separation
+from edge_runtime.shield import Ellipsoid, ShieldConfig, max_separation
 from hardware.sim.motion import CONDITIONS
 from profiling.episodes import run_episode
 
@@ -72,7 +73,7 @@ def test_scenes_cover_every_type_placement_and_approach_and_move_nothing_into_th
 
 def _drive_into_sphere(hazard_velocity: bool, speed_hazard: float, margin: float = 0.0):
     """Kinematic closed loop: the gripper driven at 0.2 m/s into a 30 mm sphere (q += dt u)."""
-    shield = Shield.for_so101(ShieldConfig(command_space="joint-velocity", hazard_velocity=hazard_velocity))
+    shield = so101_shield(ShieldConfig(command_space="joint-velocity", hazard_velocity=hazard_velocity))
     q = np.array([0.0, 0.3, 0.3, 0.6, 0.0])
     shield.kin.update(q)
     ee, _, jac = shield.kin.end_effector()

@@ -74,3 +74,14 @@ def test_the_import_graph_has_no_circles():
 def test_a_circle_is_found():
     assert _circle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]
     assert _circle({"a": {"b"}, "b": set()}) is None
+
+
+def test_the_shield_imports_nothing_from_hardware():
+    """The shield is a library for any arm: a robot's model, joints and guards are passed in
+    (`RobotModel`); only `edge_runtime.robots` reads them from `hardware`'s descriptions."""
+    graph = import_graph()
+    shield = {m: targets for m, targets in graph.items() if m.startswith("edge_runtime.shield")}
+    assert len(shield) >= 10 and "edge_runtime.shield.robot" in shield
+    reaching = {m: sorted(t for t in targets if t.startswith("hardware")) for m, targets in shield.items()}
+    assert not any(reaching.values()), {m: t for m, t in reaching.items() if t}
+    assert any(t.startswith("hardware") for t in graph["edge_runtime.robots"])  # the graph sees them

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from conftest import rotvec_matrix
 
-from edge_runtime.shield import GuardSet, Shield
+from edge_runtime.robots import load_guards, so101_shield
 from edge_runtime.shield.command_space import EndEffectorTwistSpace
 from edge_runtime.shield.guards import SO101_GUARD_SPECS, fit_guards, link_points
 from edge_runtime.shield.kinematics import ArmKinematics, FramePoint
@@ -26,7 +26,7 @@ def kin():
 
 @pytest.fixture(scope="module")
 def guard_set():
-    return GuardSet.load(SO101_GUARDS_FILE)
+    return load_guards(SO101_GUARDS_FILE)
 
 
 def _random_q(kin, rng):
@@ -129,18 +129,18 @@ def test_fit_is_reproducible_from_the_model(guard_set):
 
 def test_guard_file_errors(tmp_path, guard_set):
     with pytest.raises(FileNotFoundError, match="guard file not found"):
-        GuardSet.load(tmp_path / "missing.yaml")
+        load_guards(tmp_path / "missing.yaml")
     bad = tmp_path / "bad.yaml"
     bad.write_text("guards: [unclosed")
     with pytest.raises(ValueError, match="not valid YAML"):
-        GuardSet.load(bad)
+        load_guards(bad)
     bad.write_text("version: 1\nrobot: so101\n")
     with pytest.raises(ValueError, match="missing key 'guards'"):
-        GuardSet.load(bad)
+        load_guards(bad)
     text = guard_set.to_yaml().replace("semi_axes: [", "semi_axes: [-", 1)
     bad.write_text(text)
     with pytest.raises(ValueError, match=r"guards\[0\].*semi_axes must lie in"):
-        GuardSet.load(bad)
+        load_guards(bad)
     with pytest.raises(ValueError, match="unknown guard"):
         guard_set.select(["elbow_of_nowhere"])
 
@@ -161,7 +161,7 @@ def test_model_errors(tmp_path, monkeypatch):
 
 
 def test_guard_poses_follow_the_links():
-    shield = Shield.for_so101()
+    shield = so101_shield()
     q = np.zeros(5)
     before = shield.guard_poses(q)
     q2 = q.copy()

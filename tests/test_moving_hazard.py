@@ -9,8 +9,9 @@ import pytest
 
 from edge_runtime.hazard_sources import FlowSource, HazardEstimate, UncertaintyConfig
 from edge_runtime.perception.flow import FlowTracker
+from edge_runtime.robots import so101_shield
 from edge_runtime.scheduler import LoopConfig
-from edge_runtime.shield import Ellipsoid, Shield, ShieldConfig, max_separation
+from edge_runtime.shield import Ellipsoid, ShieldConfig, max_separation
 from hardware.camera import RGBDFrame
 from profiling.evaluate import parse_speeds
 from profiling.perception_report import rendered_sequence
@@ -49,7 +50,7 @@ def test_the_stride_follows_the_hazard_speed():
 
 @pytest.mark.parametrize("compiled", [True, False])
 def test_a_growing_margin_enters_the_row_as_rate_over_alpha(compiled):
-    shield = Shield.for_so101(ShieldConfig(step="compiled" if compiled else "numpy"))
+    shield = so101_shield(ShieldConfig(step="compiled" if compiled else "numpy"))
     q = np.array([0.3, 0.2, 0.4, 0.1, 0.0])
     target = q + np.array([0.04, 0.03, -0.02, 0.0, 0.0])
     hazard = Ellipsoid.sphere(shield.guard_poses(q)[0].center + np.array([0.09, 0.0, 0.0]), 0.03)
@@ -78,7 +79,7 @@ def _approach(rates: bool, speed: float = 0.3, steps: int = 14) -> float:
     policy holds still; the shield (with or without the margin's growth in its row) may move it.
     Returns the smallest true separation (barrier h at the best plane) over the approach."""
     unc = UncertaintyConfig()
-    shield = Shield.for_so101(ShieldConfig(guards=("gripper", "wrist", "forearm_distal")))
+    shield = so101_shield(ShieldConfig(guards=("gripper", "wrist", "forearm_distal")))
     q = np.array([0.0, 0.6, 0.6, 0.2, 0.0])
     gripper = shield.guard_poses(q)[0].center
     direction = np.array([-1.0, 0.0, 0.0])

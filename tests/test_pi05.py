@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from edge_runtime.robots import so101
+
 torch = pytest.importorskip("torch")
 ov = pytest.importorskip("openvino")
 
@@ -397,7 +399,7 @@ def guided_setting(exports):
     from edge_runtime.shield.chunk_pass import ChunkPass, ChunkPassConfig
 
     dmap = load_device_map(DEVICE_MAPS_DIR / "sim.yaml")
-    cp = ChunkPass(dmap.shield, ChunkPassConfig(enabled=True, guidance=True))
+    cp = ChunkPass(dmap.shield, ChunkPassConfig(enabled=True, guidance=True), so101())
     rt = Pi05Runtime(exports["deployed"], precision="f32", steps=10)
     frame = np.random.default_rng(5).integers(0, 255, (96, 128, 3), dtype=np.uint8)
     action_range = (np.full(cp.n, -1.0), np.full(cp.n, 1.0))

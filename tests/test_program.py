@@ -3,21 +3,22 @@
 import numpy as np
 import pytest
 
-from edge_runtime.shield import BarrierProgram, BarrierRow, Ellipsoid, Shield, ShieldConfig
+from edge_runtime.robots import so101_shield
+from edge_runtime.shield import BarrierProgram, BarrierRow, Ellipsoid, ShieldConfig
 from profiling.barrier_bench import sample_states
 from profiling.cvxpy_reference import CvxpyBarrierQP
 
 
 @pytest.fixture(scope="module")
 def samples():
-    return sample_states(Shield.for_so101(ShieldConfig(command_limit=3.0)), 40, seed=7)
+    return sample_states(so101_shield(ShieldConfig(command_limit=3.0)), 40, seed=7)
 
 
 @pytest.mark.parametrize("solver", ["daqp", "osqp"])
 @pytest.mark.parametrize("space", ["joint-velocity", "ee-twist"])
 def test_program_matches_cvxpy_oracle(samples, solver, space):
-    shield = Shield.for_so101(ShieldConfig(command_limit=3.0, solver=solver, command_space=space))
-    oracle_shield = Shield.for_so101(ShieldConfig(command_limit=3.0, command_space=space))
+    shield = so101_shield(ShieldConfig(command_limit=3.0, solver=solver, command_space=space))
+    oracle_shield = so101_shield(ShieldConfig(command_limit=3.0, command_space=space))
     oracle = CvxpyBarrierQP(oracle_shield.program, eps=1e-9)
     rng = np.random.default_rng(3)
     n_active = 0
@@ -39,7 +40,7 @@ def test_program_matches_cvxpy_oracle(samples, solver, space):
 
 
 def test_all_inactive_returns_the_nominal_command():
-    shield = Shield.for_so101(ShieldConfig(command_limit=3.0))
+    shield = so101_shield(ShieldConfig(command_limit=3.0))
     q = np.zeros(5)
     far = Ellipsoid.sphere([0.0, 0.6, 0.3], 0.03)
     u = np.array([0.1, -0.2, 0.1, 0.05, 0.0])
@@ -61,7 +62,7 @@ def _infeasible_rows(shield):
 
 @pytest.mark.parametrize("policy", ["nominal", "hold", "least-violation"])
 def test_infeasible_program_follows_the_named_policy(policy):
-    shield = Shield.for_so101(ShieldConfig(command_limit=1.0, failure_policy=policy))
+    shield = so101_shield(ShieldConfig(command_limit=1.0, failure_policy=policy))
     u_nom = np.array([-0.5, 0.2, 0.1, 0.0, 0.3])
     a_u, a_z, bias = _infeasible_rows(shield)
     shield.program.load(u_nom, np.zeros((5, 3)), a_u, a_z, bias)
@@ -98,7 +99,7 @@ def test_program_rows_interface_stacks_rows():
     ],
 )
 def test_non_finite_or_misshapen_input_holds(q, u):
-    shield = Shield.for_so101()
+    shield = so101_shield()
     hz = Ellipsoid.sphere([0.2, 0.0, 0.1], 0.03)
     r = shield.filter(q, u, [hz])
     assert r.status == "invalid_input" and r.fallback == "hold"
@@ -107,7 +108,7 @@ def test_non_finite_or_misshapen_input_holds(q, u):
 
 
 def test_joint_target_adapter_holds_on_nan_target():
-    shield = Shield.for_so101()
+    shield = so101_shield()
     q = np.zeros(5)
     target, r = shield.filter_joint_target(
         q, np.array([0.1, np.nan, 0, 0, 0]), [Ellipsoid.sphere([0, 0.6, 0.3], 0.03)]
@@ -139,6 +140,6 @@ def test_config_from_dict_names_unknown_keys():
 
 
 def test_hazard_count_mismatch_is_an_error():
-    shield = Shield.for_so101()
+    shield = so101_shield()
     with pytest.raises(ValueError, match="1 hazard"):
         shield.filter(np.zeros(5), np.zeros(5), [Ellipsoid.sphere([0.2, 0, 0.1], 0.03)] * 2)

@@ -15,10 +15,10 @@ from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
 from edge_runtime.episode import SimEpisodeDriver, deployed_config
 from edge_runtime.hazard_sources import HazardEstimate
 from edge_runtime.perception.geometry import project, project_ellipsoid
+from edge_runtime.robots import so101_shield
 from edge_runtime.scenes import hazard_local_ellipsoid, make_episode
 from edge_runtime.server.app import create_app
 from edge_runtime.server.scene_view import SceneView
-from edge_runtime.shield import Shield
 from edge_runtime.shield.guard_poser import GuardPoser
 from edge_runtime.telemetry import Telemetry
 from hardware.camera import Extrinsics, Intrinsics
@@ -95,7 +95,7 @@ def test_the_hazard_outline_covers_the_rendered_hazard(rendered):
 
 
 def test_the_guard_poser_agrees_with_the_shield():
-    shield = Shield.for_so101()
+    shield = so101_shield()
     poser = GuardPoser.of(shield)
     rng = np.random.default_rng(3)
     for _ in range(5):
@@ -112,7 +112,7 @@ def _magenta(rgb: np.ndarray) -> np.ndarray:
 
 def test_an_offer_is_drawn_once_and_served_as_jpeg(rendered):
     world, frame, hazard, _ = rendered
-    shield = Shield.for_so101()
+    shield = so101_shield()
     view = SceneView()
     assert view.image() is None  # nothing offered yet
     client = TestClient(create_app(Telemetry(), None, lambda: None, lambda: None, scene=view))

@@ -7,9 +7,9 @@ import pytest
 
 from edge_runtime.policy.scripted import WaypointPolicy
 from edge_runtime.policy.worker import ChunkSchedule
+from edge_runtime.robots import so101_shield
 from edge_runtime.scenes import hazard_local_ellipsoid, make_episode
 from edge_runtime.scheduler import ControlLoop, LoopConfig
-from edge_runtime.shield import Shield
 from edge_runtime.telemetry import Telemetry
 from hardware.sim.arm import SimSO101Arm
 from hardware.sim.world import SimWorld
@@ -33,7 +33,7 @@ def _setup(policy_wrap=None, hazard_wrap=None, **cfg):
     tel = Telemetry()
     loop = ControlLoop(
         arm,
-        Shield.for_so101(),
+        so101_shield(),
         policy_wrap(policy) if policy_wrap else policy,
         hazard_wrap(hazard) if hazard_wrap else hazard,
         tel,

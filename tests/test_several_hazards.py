@@ -6,9 +6,10 @@ import pytest
 
 from edge_runtime.hazard_sources import FrozenSource, HazardEstimate, HazardSet
 from edge_runtime.perception.detector import Detection, select_top
+from edge_runtime.robots import so101_shield
 from edge_runtime.scenes import CLEARANCE_RANGE, hazard_local_ellipsoid, make_episode
 from edge_runtime.scheduler import ControlLoop, LoopConfig
-from edge_runtime.shield import Ellipsoid, Shield
+from edge_runtime.shield import Ellipsoid
 from edge_runtime.telemetry import Telemetry
 from hardware.sim.arm import SimSO101Arm
 from hardware.sim.world import SimWorld
@@ -62,7 +63,7 @@ def _loop(sources, q):
     world.reset(q)
     arm = SimSO101Arm(world)
     arm.connect()
-    shield = Shield.for_so101(n_hazards=len(sources))
+    shield = so101_shield(n_hazards=len(sources))
     loop = ControlLoop(arm, shield, lambda q: np.tile(q, (10, 1)), HazardSet(sources), Telemetry(),
                        LoopConfig(realtime=False, background_policy=False))  # fmt: skip
     return loop, shield, world
@@ -71,7 +72,7 @@ def _loop(sources, q):
 def test_the_loop_filters_against_every_hazard_and_names_the_nearest_one():
     ep = make_episode(0, 0)
     q = ep.q_start
-    shield = Shield.for_so101()
+    shield = so101_shield()
     near = shield.guard_poses(q)[0].center + np.array([0.0, 0.0, 0.07])
     far = np.array([0.0, -0.4, 0.05])
     sources = [

@@ -12,6 +12,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from edge_runtime.robots import so101_shield
 from edge_runtime.shield import Ellipsoid, Shield, ShieldConfig
 from edge_runtime.shield.program import QPSolution, SolveStatus
 from edge_runtime.shield.shield import STATUSES
@@ -59,7 +60,7 @@ def _ellipsoid_or_none(params):
 @pytest.fixture(scope="module", params=["daqp", "osqp"])
 def shields(request):
     cfg = ShieldConfig(command_limit=LIMIT, solver=request.param, hazard_velocity=True)
-    return Shield.for_so101(cfg), Shield.for_so101(cfg)
+    return so101_shield(cfg), so101_shield(cfg)
 
 
 def _assert_sound(command: np.ndarray, status: str, n: int, arm_box=None) -> None:
@@ -125,7 +126,7 @@ def test_filter_joint_target_survives_any_numbers(shields, q, target, hazard, lo
 
 
 def test_a_nan_in_the_program_resets_z_and_holds():
-    shield = Shield.for_so101(ShieldConfig(command_limit=LIMIT))
+    shield = so101_shield(ShieldConfig(command_limit=LIMIT))
     shield.reset(Q0, [HAZARD])
     shield.z[0] = np.nan  # what an overflow inside the barrier would leave
     _, result = shield.filter_joint_target(Q0, Q0 + 0.05, [HAZARD])
@@ -139,7 +140,7 @@ def test_a_nan_in_the_program_resets_z_and_holds():
 @pytest.mark.parametrize("policy", ["least-violation", "nominal", "hold"])
 def test_no_failure_policy_sends_outside_the_box(monkeypatch, policy, step):
     """Every solve fails, the relaxed one too, and the nominal is 1e16: nothing leaves the box."""
-    shield = Shield.for_so101(ShieldConfig(command_limit=LIMIT, failure_policy=policy, step=step))
+    shield = so101_shield(ShieldConfig(command_limit=LIMIT, failure_policy=policy, step=step))
     shield.reset(Q0, [HAZARD])
     rows = len(shield.row_names)
 
@@ -158,7 +159,7 @@ def test_no_failure_policy_sends_outside_the_box(monkeypatch, policy, step):
 def test_inputs_that_are_not_what_they_claim_are_invalid_input_not_exceptions(step):
     """A Python int past float range, bounds that are no pair, a scalar where one value per hazard
     is due: the step answers invalid_input (or ignores the bounds) and holds; it never raises."""
-    shield = Shield.for_so101(ShieldConfig(step=step))
+    shield = so101_shield(ShieldConfig(step=step))
     q = np.array([0.3, 0.2, 0.4, 0.1, 0.0])
     hazard = [Ellipsoid.sphere([0.3, 0.0, 0.05], 0.03)]
     target, r = shield.filter_joint_target(q, [10**400, 0, 0, 0, 0], hazard)

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from edge_runtime.robots import so101_shield
 from edge_runtime.shield import Ellipsoid, Shield, ShieldConfig, max_separation
 
 
@@ -14,7 +15,7 @@ def _min_true_distance(shield: Shield, q: np.ndarray, hazard: Ellipsoid) -> floa
 
 
 def _drive(shield: Shield | None, steps: int, hazard_at, u_nom: np.ndarray, q0: np.ndarray):
-    probe = Shield.for_so101()
+    probe = so101_shield()
     q = q0.copy()
     worst = np.inf
     for t in range(steps):
@@ -31,7 +32,7 @@ def _drive(shield: Shield | None, steps: int, hazard_at, u_nom: np.ndarray, q0: 
 @pytest.fixture(scope="module")
 def scene():
     """Pan the arm so that the forearm sweeps through a hazard placed on its path."""
-    probe = Shield.for_so101()
+    probe = so101_shield()
     q0 = np.array([-0.7, -0.3, 0.6, 0.3, 0.0])
     u_nom = np.array([0.9, 0.0, 0.0, 0.0, 0.0])
     q_end = q0 + 30 * 0.05 * u_nom
@@ -44,7 +45,7 @@ def test_unshielded_motion_hits_and_shield_keeps_clear(scene):
     q0, hazard, u_nom = scene
     unshielded = _drive(None, 30, lambda t: hazard, u_nom, q0)
     assert unshielded < -0.02, "scene must collide without the shield"
-    shield = Shield.for_so101(ShieldConfig(command_limit=3.0))
+    shield = so101_shield(ShieldConfig(command_limit=3.0))
     shielded = _drive(shield, 30, lambda t: hazard, u_nom, q0)
     # Sample-and-hold at 20 Hz allows millimetres of overshoot; the guards carry a 5 mm fit
     # margin over the link geometry, so the link itself stays clear.
@@ -53,7 +54,7 @@ def test_unshielded_motion_hits_and_shield_keeps_clear(scene):
 
 
 def test_hazard_velocity_term_reacts_earlier_to_an_approaching_hazard():
-    probe = Shield.for_so101()
+    probe = so101_shield()
     q0 = np.array([0.0, -0.3, 0.6, 0.3, 0.0])
     gripper = probe.guard_poses(q0)[0]
     start = gripper.center + np.array([0.0, 0.25, 0.0])
@@ -64,7 +65,7 @@ def test_hazard_velocity_term_reacts_earlier_to_an_approaching_hazard():
 
     results = {}
     for use in (False, True):
-        shield = Shield.for_so101(ShieldConfig(command_limit=3.0, hazard_velocity=use))
+        shield = so101_shield(ShieldConfig(command_limit=3.0, hazard_velocity=use))
         q = q0.copy()
         worst = np.inf
         for t in range(30):

@@ -13,6 +13,8 @@ import time
 import numpy as np
 import pytest
 
+from edge_runtime.robots import so101_shield
+
 pytest.importorskip("lerobot.motors.feetech", reason="lerobot's Feetech bus (see README: Real robot)")
 
 from hardware.arm import ARM_KEYS, GRIPPER_KEY
@@ -311,7 +313,6 @@ def test_the_shielded_control_loop_drives_the_emulated_arm_within_bounds(rig):
     """The whole control path on the wire: scheduler -> shield -> SO101Arm -> lerobot -> servos."""
     from edge_runtime.policy.scripted import WaypointPolicy
     from edge_runtime.scheduler import ControlLoop, LoopConfig
-    from edge_runtime.shield import Shield
     from edge_runtime.shield.ellipsoid import Ellipsoid
     from edge_runtime.telemetry import Telemetry
 
@@ -321,7 +322,7 @@ def test_the_shielded_control_loop_drives_the_emulated_arm_within_bounds(rig):
         since = len(emu.goals)
         goal = np.radians([60.0, 40.0, -50.0, 30.0, 20.0])  # far from the start: the step bound matters
         loop = ControlLoop(
-            arm, Shield.for_so101(), WaypointPolicy(goal, max_speed=3.0), lambda: (far, np.zeros(3)),
+            arm, so101_shield(), WaypointPolicy(goal, max_speed=3.0), lambda: (far, np.zeros(3)),
             Telemetry(), LoopConfig(realtime=False, background_policy=False),
         )  # fmt: skip
         loop.run(40)
@@ -341,13 +342,13 @@ def test_every_goal_the_shielded_loop_sends_is_the_certified_target(rig):
     Needs the whole runtime (DAQP), so CI's lerobot-0.6 pass skips it by its name ("shielded")."""
     from edge_runtime.policy.scripted import WaypointPolicy
     from edge_runtime.scheduler import ControlLoop, LoopConfig
-    from edge_runtime.shield import Shield, ShieldConfig
+    from edge_runtime.shield import ShieldConfig
     from edge_runtime.shield.ellipsoid import Ellipsoid
     from edge_runtime.telemetry import Telemetry
 
     _, cfg = rig
     hazard = Ellipsoid(np.array([0.15, 0.2, 0.1]), np.eye(3), np.array([0.03, 0.03, 0.08]))
-    shield = Shield.for_so101(ShieldConfig(command_limit=3.0))  # 8.6 deg a step: wider than the arm's 4
+    shield = so101_shield(ShieldConfig(command_limit=3.0))  # 8.6 deg a step: wider than the arm's 4
     certified, sent = [], []
     filter_joint_target = shield.filter_joint_target
 

@@ -6,14 +6,15 @@ import numpy as np
 import pytest
 from conftest import random_rotation
 
+from edge_runtime.robots import so101_shield
 from edge_runtime.shield import Ellipsoid, Shield, ShieldConfig
 from profiling.barrier_bench import sample_states
 
 
 def _pair(**options) -> tuple[Shield, Shield]:
     n_hazards = options.pop("n_hazards", 1)
-    compiled = Shield.for_so101(ShieldConfig(step="compiled", **options), n_hazards=n_hazards)
-    reference = Shield.for_so101(ShieldConfig(step="numpy", **options), n_hazards=n_hazards)
+    compiled = so101_shield(ShieldConfig(step="compiled", **options), n_hazards=n_hazards)
+    reference = so101_shield(ShieldConfig(step="numpy", **options), n_hazards=n_hazards)
     assert compiled.implementation == "compiled" and reference.implementation == "numpy"
     return compiled, reference
 
@@ -73,7 +74,7 @@ def test_compiled_step_matches_the_numpy_path_over_whole_sequences(options):
 
 def test_jacobians_from_joint_anchors_equal_mujocos():
     """The kernel's Jacobians (from xanchor/xaxis) against mj_jac at each guard's centre."""
-    shield = Shield.for_so101(ShieldConfig(step="compiled", guards=("gripper", "wrist", "upper_arm")))
+    shield = so101_shield(ShieldConfig(step="compiled", guards=("gripper", "wrist", "upper_arm")))
     kernel = shield._kernel
     rng = np.random.default_rng(3)
     hazard = Ellipsoid.sphere((0.3, 0.2, 0.1), 0.03)
@@ -150,7 +151,7 @@ def test_bad_per_hazard_inputs_are_rejected_like_the_numpy_path():
 
 def test_the_compiled_step_is_ready_before_the_first_loop_step():
     """Construction compiles (or loads) both kernels and sets the DAQP workspace up."""
-    shield = Shield.for_so101(ShieldConfig(step="compiled"))
+    shield = so101_shield(ShieldConfig(step="compiled"))
     kernel = shield._kernel.kernel
     assert kernel.prepare_step.signatures and kernel.accept_solution.signatures
     assert shield.program.backend._model is not None
@@ -158,13 +159,13 @@ def test_the_compiled_step_is_ready_before_the_first_loop_step():
 
 
 def test_ee_twist_runs_the_numpy_step():
-    shield = Shield.for_so101(ShieldConfig(command_space="ee-twist"))
+    shield = so101_shield(ShieldConfig(command_space="ee-twist"))
     assert shield.implementation == "numpy"
 
 
 def test_kernel_state_does_not_leak_into_the_program_box():
     """After a narrowed compiled step, the program's box is the configured one again."""
-    shield = Shield.for_so101(ShieldConfig(command_limit=3.0))
+    shield = so101_shield(ShieldConfig(command_limit=3.0))
     q = np.array([0.0, -0.5, 0.5, 0.3, 0.0])
     hazard = [Ellipsoid.sphere((0.3, 0.0, 0.1), 0.03)]
     shield.filter_joint_target(q, q + 0.01, hazard, target_bounds=(q - 0.001, q + 0.001))

@@ -6,6 +6,7 @@ from .guards import GuardedEllipsoid, GuardSet, GuardSpec, fit_guards
 from .kinematics import ArmKinematics
 from .mvee import MVEEFit, fit_mvee
 from .program import BarrierProgram, BarrierRow, QPSolution
+from .robot import RobotModel
 from .shield import Shield, ShieldConfig, ShieldResult
 
 __all__ = [
@@ -19,6 +20,7 @@ __all__ = [
     "GuardedEllipsoid",
     "MVEEFit",
     "QPSolution",
+    "RobotModel",
     "Shield",
     "ShieldConfig",
     "ShieldResult",

@@ -54,6 +54,7 @@ from pydantic import Strict
 
 from ..configuration import bounded, count, dataclass_from_dict
 from .barrier import separation_barriers
+from .robot import RobotModel
 from .shield import Shield, ShieldConfig, kernel_geometry
 
 _INF = 1e30
@@ -135,9 +136,11 @@ class PredictedHazard:
 class ChunkPass:
     """Corrects joint-target chunks of one arm against one hazard estimate."""
 
-    def __init__(self, shield_config: ShieldConfig, config: ChunkPassConfig | None = None) -> None:
+    def __init__(
+        self, shield_config: ShieldConfig, config: ChunkPassConfig | None, robot: RobotModel
+    ) -> None:
         # Its own model and data: it runs in the policy worker while the step runs in the loop.
-        self.shield = Shield.for_so101(replace(shield_config, step="numpy"))
+        self.shield = Shield.for_robot(robot, replace(shield_config, step="numpy"))
         self.config = config or ChunkPassConfig()
         kin = self.shield.kin
         self.n, self.dt = kin.n, shield_config.dt

@@ -17,8 +17,6 @@ import numpy as np
 import yaml
 from scipy.spatial import ConvexHull, QhullError
 
-from hardware.bounded_yaml import read_yaml_mapping
-
 from .ellipsoid import Ellipsoid
 from .mvee import fit_mvee
 
@@ -108,25 +106,21 @@ class GuardSet:
         Path(path).write_text(self.to_yaml())
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> GuardSet:
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"guard file not found: {path}")
-        doc = read_yaml_mapping(path, ("version", "robot", "guards"))  # a YamlInputError is a ValueError
-        if doc["version"] != GUARD_FILE_VERSION:
-            raise ValueError(f"{path}: version {doc['version']!r} unsupported (want 1)")
-        if not isinstance(doc["guards"], list) or not doc["guards"]:
-            raise ValueError(f"{path}: key 'guards' must be a non-empty list")
+    def from_document(cls, doc: dict, where: str) -> GuardSet:
+        """A guard file's parsed document (`to_yaml`'s layout); `where` names it in errors."""
+        if doc.get("version") != GUARD_FILE_VERSION:
+            raise ValueError(f"{where}: version {doc.get('version')!r} unsupported (want 1)")
+        if not isinstance(doc.get("guards"), list) or not doc["guards"]:
+            raise ValueError(f"{where}: key 'guards' must be a non-empty list")
         guards = []
         for i, entry in enumerate(doc["guards"]):
-            where = f"{path}: guards[{i}]"
+            at = f"{where}: guards[{i}]"
             if not isinstance(entry, dict) or "name" not in entry or "body" not in entry:
-                raise ValueError(f"{where}: needs 'name' and 'body'")
-            guards.append(
-                GuardedEllipsoid(str(entry["name"]), str(entry["body"]), Ellipsoid.from_dict(entry, where))
-            )
+                raise ValueError(f"{at}: needs 'name' and 'body'")
+            ellipsoid = Ellipsoid.from_dict(entry, at)
+            guards.append(GuardedEllipsoid(str(entry["name"]), str(entry["body"]), ellipsoid))
         return cls(
-            robot=str(doc["robot"]),
+            robot=str(doc.get("robot", "")),
             guards=guards,
             model_sha256=str(doc.get("model_sha256", "")),
             margin=float(doc.get("margin_m", 0.0)),

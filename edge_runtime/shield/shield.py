@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
@@ -18,9 +16,10 @@ from ..configuration import bounded, dataclass_from_dict
 from .barrier import max_separation, separation_barriers
 from .command_space import EndEffectorTwistSpace, JointVelocitySpace
 from .ellipsoid import Ellipsoid
-from .guards import SO101_DEFAULT_GUARDS, GuardedEllipsoid, GuardSet
+from .guards import SO101_DEFAULT_GUARDS, GuardedEllipsoid
 from .kinematics import ArmKinematics, FramePoint
 from .program import FAILURE_POLICIES, SOLVERS, BarrierProgram, QPSolution, SolveStatus
+from .robot import RobotModel
 
 COMMAND_SPACES = ("joint-velocity", "ee-twist")
 STEPS = ("compiled", "numpy")
@@ -196,6 +195,7 @@ class Shield:
         self._guard_of_row = np.tile(np.arange(k), n_hazards)
         self._loaded_finite = True
         self.stats = ShieldStats()
+        self.robot: RobotModel | None = None  # what `for_robot` built it from (a twin needs it)
         self.implementation = (
             "compiled" if cfg.step == "compiled" and cfg.command_space == "joint-velocity" else "numpy"
         )
@@ -204,25 +204,13 @@ class Shield:
             self._kernel = _CompiledStep(self)
 
     @classmethod
-    def for_so101(
-        cls,
-        config: ShieldConfig | None = None,
-        guard_file: str | os.PathLike | None = None,
-        model_path: str | os.PathLike | None = None,
-        n_hazards: int = 1,
-    ) -> Shield:
-        """The SO-101 shield from its MuJoCo model and the committed guard file."""
-        from hardware.descriptions import (
-            SO101_ARM_JOINTS,
-            SO101_EE_SITE,
-            SO101_GUARDS_FILE,
-            so101_mjcf,
-        )
-
+    def for_robot(cls, robot: RobotModel, config: ShieldConfig | None = None, n_hazards: int = 1) -> Shield:
+        """The shield of an arm described by `robot` (its model, joints and fitted guards)."""
         config = config or ShieldConfig()
-        guard_set = GuardSet.load(Path(guard_file) if guard_file else SO101_GUARDS_FILE)
-        kin = ArmKinematics(so101_mjcf(model_path), SO101_ARM_JOINTS, SO101_EE_SITE)
-        return cls(kin, guard_set.select(config.guards), config, n_hazards)
+        kin = ArmKinematics(robot.mjcf, robot.joints, robot.ee_site)
+        shield = cls(kin, robot.guards.select(config.guards), config, n_hazards)
+        shield.robot = robot
+        return shield
 
     # -- geometry -----------------------------------------------------------------
 
