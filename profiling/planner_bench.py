@@ -65,8 +65,8 @@ def run(n: int, seed: int, progress: Callable[[int, int, str], None]) -> tuple[d
             ratios.append(plan.length_rad / float(np.max(np.abs(goal - q0))))
         progress(i, len(cases), "planner")
     result = {
-        "implementation": f"OMPL {dmap.planner.algorithm}, {dmap.planner.attempts} seeded attempts, "
-        f"at most {dmap.planner.max_checks} checks each",
+        "implementation": f"OMPL {dmap.planner.algorithm}, up to {dmap.planner.attempts} seeded attempts "
+        f"(until one no longer pays), at most {dmap.planner.max_checks} checks each",
         "p50_ms": float(np.percentile(ms, 50)),
         "p99_ms": float(np.percentile(ms, 99)),
         "n": len(ms),
