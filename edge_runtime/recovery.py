@@ -135,11 +135,11 @@ class StallRecovery:
         self.planning = False  # a plan was asked for and has not come back yet
         self._fallback: tuple | None = None  # the tuck detour's arguments, should the plan fail
         self.plans: list[Plan] = []  # this episode's plans (bounded by its recoveries)
-        self.taken: str | None = None  # what was done with the last plan: "followed", "wait", "tuck"
+        # what this recovery did with its last plan: "followed" (a stuck one is replanned), "wait", "tuck"
+        self.taken: str | None = None
         self.fallbacks = 0  # plans that found nothing: the tuck detour ran instead
         self.goal: np.ndarray | None = None  # the policy's goal, where known (a planner's target)
         self._plan_goal: np.ndarray | None = None  # this recovery's planned-for goal
-        self._followed_plan = False  # the waypoints are a plan's (a stuck one is replanned)
         self.replans = 0  # this recovery's replans
         self.waiting = 0  # steps left to hold for a covered goal before planning again
         self._goal_waits_left = 0
@@ -158,7 +158,6 @@ class StallRecovery:
         self.taken = None
         self.fallbacks = 0
         self.replans = 0
-        self._followed_plan = False
         self.waiting = self.goal_waits = 0
 
     def observe(self, q: np.ndarray, nominal: np.ndarray, sent: np.ndarray, active_rows: bool) -> bool:
@@ -201,7 +200,7 @@ class StallRecovery:
         self.stalled_for = 0
         self._best, self._since_best = math.inf, 0
         self.replans = 0
-        self._followed_plan = False
+        self.taken = None
         self.waiting, self._goal_waits_left = 0, self.config.goal_waits
         if self.planner is not None and estimate is not None and goal is not None:
             self._fallback = (q.copy(), np.array(nominal), hazard_center, hazard_radius, hazard_velocity)
@@ -245,7 +244,6 @@ class StallRecovery:
         self.planning = False
         self.plans.append(plan)
         self._best, self._since_best = math.inf, 0
-        self._followed_plan = plan.found
         if plan.found:
             self.taken = "followed"
             self.waypoints = [np.asarray(w, dtype=float) for w in plan.waypoints]
@@ -299,7 +297,7 @@ class StallRecovery:
         return q + (delta / scale if scale > 1.0 else delta)
 
     def _can_replan(self, estimate) -> bool:
-        return self._followed_plan and estimate is not None and self.replans < self.config.replans
+        return self.taken == "followed" and estimate is not None and self.replans < self.config.replans
 
     def _plan_again(self, q: np.ndarray, estimate) -> None:
         """After a wait for a covered goal: plan against the newest estimate (none: the tuck)."""
