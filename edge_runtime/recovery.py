@@ -8,7 +8,11 @@ every command of the detour, so the certificate is unchanged.
 
 Detection: a barrier row is active and the filtered step achieves less than `progress_min` of the
 nominal step (its projection on the nominal direction; negative when pushed back), for
-`stall_steps` consecutive steps.
+`stall_steps` consecutive steps; or, over the last `stall_window` steps, the arm achieved less than
+`progress_min` of the progress they asked for in all, with a row active on at least half of them.
+The window catches a crawl: a hazard circling beside the arm lets a step through now and then,
+which restarts the consecutive count, while the arm creeps on at a fraction of the policy's speed
+until the episode runs out.
 
 The detour, each leg at `speed` (rad/s, max over joints):
 1. tuck: the joints that `tuck` names go to the tuck pose (upright, close to the base); the pan and
@@ -63,6 +67,7 @@ class RecoveryConfig:
     tuck: Annotated[tuple[bounded(-10, 10) | None, ...], Field(min_length=1, max_length=16)] = SO101_TUCK
     progress_min: bounded(0, 1, open_lo=True) = 0.25
     stall_steps: count(1, 10_000) = 10
+    stall_window: count(0, 10_000) = 20  # steps (1 s at 20 Hz); 0: consecutive steps only
     # rad/s (max over joints), within the SO-101's 4 deg a step at 20 Hz (1.4 rad/s). 1.2, not the
     # policy's 0.8: on dev seed 3101 (36 episodes) blocked scenes took a median 4.18 s against 4.78 s,
     # same success, no collision; the shield still filters every step of the detour.
@@ -90,7 +95,7 @@ class RecoveryConfig:
             raise ValueError(f"recovery.progress_min must be in (0, 1), got {self.progress_min!r}")
         if not all(v is None or (isinstance(v, (int, float)) and math.isfinite(v)) for v in self.tuck):
             raise ValueError(f"recovery.tuck must be numbers (rad) or null, got {self.tuck!r}")
-        for name in ("replans", "goal_waits"):
+        for name in ("replans", "goal_waits", "stall_window"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise ValueError(f"recovery.{name} must be a non-negative integer, got {v!r}")
@@ -127,6 +132,9 @@ class StallRecovery:
         self._since_best = 0
         self.waypoints: list[np.ndarray] = []
         self.stalled_for = 0
+        # the last stall_window steps: the progress each asked for and made, and whether a row held
+        self._window = np.zeros((max(config.stall_window, 1), 3))
+        self._filled = 0
         self.cooldown = 0
         self.steps_in = 0
         self.recoveries = 0
@@ -151,7 +159,7 @@ class StallRecovery:
 
     def reset(self) -> None:
         self.waypoints.clear()
-        self.stalled_for = self.cooldown = self.steps_in = 0
+        self.stalled_for = self.cooldown = self.steps_in = self._filled = 0
         self.handed_back = False
         self.planning = False
         self.plans = []
@@ -169,12 +177,29 @@ class StallRecovery:
             return False
         want = nominal - q
         norm2 = float(want @ want)
-        if not active_rows or norm2 < (0.05 * self.config.speed * self.dt) ** 2:
-            self.stalled_for = 0
+        if norm2 < (0.05 * self.config.speed * self.dt) ** 2:  # at the policy's target: no stall
+            self.stalled_for = self._filled = 0
             return False
         progress = float((sent - q) @ want) / norm2
-        self.stalled_for = self.stalled_for + 1 if progress < self.config.progress_min else 0
-        return self.stalled_for >= self.config.stall_steps
+        if not active_rows:
+            self.stalled_for = 0
+        else:
+            self.stalled_for = self.stalled_for + 1 if progress < self.config.progress_min else 0
+        if self.stalled_for >= self.config.stall_steps:
+            return True
+        return self._crawling(math.sqrt(norm2), min(progress, 1.0), active_rows)
+
+    def _crawling(self, asked: float, progress: float, active_rows: bool) -> bool:
+        """Add this step to the window; True when the full window made too little progress."""
+        n = self.config.stall_window
+        if n == 0:
+            return False
+        self._window[self._filled % n] = asked, progress * asked, active_rows
+        self._filled += 1
+        if self._filled < n:
+            return False
+        asked_sum, made, rows = self._window.sum(axis=0)
+        return rows >= 0.5 * n and made < self.config.progress_min * asked_sum
 
     @property
     def ready(self) -> bool:
@@ -197,7 +222,7 @@ class StallRecovery:
         ends, if that is farther along."""
         self.recoveries += 1
         self.steps_in = 0
-        self.stalled_for = 0
+        self.stalled_for = self._filled = 0
         self._best, self._since_best = math.inf, 0
         self.replans = 0
         self.taken = None

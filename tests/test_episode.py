@@ -136,6 +136,33 @@ def test_stall_detection_and_detour_plan():
     assert rec.waypoints[1][0] < swung[0] - 0.1
 
 
+def _crawl(config: RecoveryConfig, through_every: int, steps: int, rows_every: int = 1) -> int | None:
+    """Feed a crawl: every `through_every`th step passes whole, the rest are held back to 10 %;
+    a row is active on every `rows_every`th step. The step at which a stall is declared, or None."""
+    rec = StallRecovery(config, 5, 0.05)
+    q = np.array([0.5, 0.4, 0.6, 0.3, 0.0])
+    nominal = q + np.array([0.04, 0.0, 0.0, 0.0, 0.0])
+    for k in range(steps):
+        sent = nominal if k % through_every == 0 else q + 0.1 * (nominal - q)
+        if rec.observe(q, nominal, sent, k % rows_every == 0):
+            return k
+    return None
+
+
+def test_a_crawl_the_consecutive_count_misses_is_a_stall_over_the_window():
+    """A circling hazard lets one step in five through: the consecutive count restarts each time,
+    while the arm makes a fraction of the progress asked for until the episode runs out."""
+    window = RecoveryConfig(enabled=True, stall_steps=10, stall_window=20, progress_min=0.3)
+    consecutive = RecoveryConfig(enabled=True, stall_steps=10, stall_window=0, progress_min=0.3)
+    # one step in five through: (1 + 4 * 0.1) / 5 = 28 % of the progress asked for, under 30 %
+    assert _crawl(consecutive, 5, 200) is None
+    assert _crawl(window, 5, 200) == 19  # the first full window
+    # one in three through: 40 %, progress enough
+    assert _crawl(window, 3, 200) is None
+    # rows active on under half the window's steps: the shield is not what holds the arm
+    assert _crawl(window, 5, 200, rows_every=3) is None
+
+
 def test_the_so101_pan_turns_clockwise_and_recovery_knows_it():
     from edge_runtime.episode import pan_frame
     from edge_runtime.scenes import end_effector_position
