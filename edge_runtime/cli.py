@@ -57,6 +57,18 @@ def _cmd_compile(args: argparse.Namespace) -> int:
 
     timed("shield step", build_shield)
     timed("chunk pass", lambda: ChunkPass(shield.config, None, shield.robot))
+    from .runner import DEFAULT_EPISODES
+    from .scene_cache import cache_dir
+    from .scenes import cached_scene
+
+    where = cache_dir()
+    if where is None:
+        print("  scenes                     skipped (EDGE_RUNTIME_CACHE=off)")
+    else:  # the default `run`'s scenes, drawn once (edge_runtime/scene_cache.py)
+        timed(
+            f"scenes of a default run ({DEFAULT_EPISODES})",
+            lambda: [cached_scene(0, i) for i in range(DEFAULT_EPISODES)],
+        )
     print(f"done in {sum(t for _, t in steps):.1f} s; `edge-runtime run` now loads them in about a second")
     return 0
 
@@ -304,7 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     k = sub.add_parser(
         "compile",
-        help="compile the shield's numba kernels once after install (the first run then starts in seconds)",
+        help="compile the shield's numba kernels and draw a default run's scenes once after install"
+        " (the first run then starts in seconds)",
         formatter_class=defaults,
     )
     k.set_defaults(func=_cmd_compile)

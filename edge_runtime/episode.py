@@ -43,7 +43,7 @@ from .planner import JointPathPlanner, PlanProcess, PlanWorker
 from .policy.chunk_pass_policy import ChunkPassPolicy
 from .policy.scripted import WaypointPolicy
 from .recovery import RecoveryConfig, StallRecovery
-from .robots import so101_shield
+from .robots import so101, so101_shield
 from .scenes import DT, SUCCESS_RADIUS, Episode, end_effector_position, hazard_local_ellipsoid, probe_shield
 from .scheduler import ControlLoop, LoopConfig, StepOutcome
 from .shield import Shield
@@ -267,7 +267,7 @@ class SimEpisodeDriver:
         configuration shields), posed off the loop's kinematics: the hazard is fitted before the
         loop runs, and reacquired on a thread of its own in real time."""
         if self._poser is None:
-            self._poser = GuardPoser.of(so101_shield(self.dmap.shield))
+            self._poser = GuardPoser.for_robot(so101(), self.dmap.shield.guards)
         return self._poser
 
     def chunk_pass_for(self, shield: Shield) -> ChunkPass:

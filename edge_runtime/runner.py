@@ -35,6 +35,7 @@ from .scheduler import FATAL_FAULTS
 from .session import HardwareUnavailable, Session, is_real_rig
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+DEFAULT_EPISODES = 4
 
 
 @contextmanager
@@ -62,7 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--device-map", type=Path, default=DEVICE_MAPS_DIR / "sim.yaml", help="the device map (YAML)"
     )
-    p.add_argument("--episodes", type=int, default=4, help="episodes to run (a new scene each)")
+    p.add_argument(
+        "--episodes", type=int, default=DEFAULT_EPISODES, help="episodes to run (a new scene each)"
+    )
     p.add_argument("--episode-s", type=float, default=30.0, help="real rig: seconds per episode")
     p.add_argument("--no-realtime", action="store_true", help="run as fast as possible (sim time only)")
     p.add_argument("--port", type=int, help="status server port (default from the device map; 0: any free)")

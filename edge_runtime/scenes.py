@@ -57,6 +57,7 @@ from hardware.sim.motion import SPEED, HazardMotion
 from hardware.sim.scene import HAZARD_SHAPES, SceneSpec, StillHazard
 
 from .robots import so101_shield
+from .scene_cache import SceneCache, cache_dir
 from .shield import Ellipsoid, Shield, ShieldConfig, fit_mvee, max_separation
 
 SCENE_TYPES = ("gripper", "forearm", "upper_arm")
@@ -464,16 +465,28 @@ def _episode(scene: Scene, key: int) -> Episode:
 
 
 _SCENES: dict[tuple[int, int, int], Scene] = {}
+_DISK: SceneCache | None = None
+
+
+def cached_scene(seed: int, scene_id: int, hazards: int = 1) -> Scene:
+    """`make_scene`, kept for the process and on disk (edge_runtime/scene_cache.py)."""
+    global _DISK
+    scene = _SCENES.get((seed, scene_id, hazards))
+    if scene is not None:
+        return scene
+    if _DISK is None or _DISK.directory != cache_dir():
+        _DISK = SceneCache(Scene, cache_dir())
+    scene = _DISK.get(seed, scene_id, hazards)
+    if scene is None:
+        scene = make_scene(seed, scene_id, hazards)
+        _DISK.put(scene, hazards)
+    return _SCENES.setdefault((seed, scene_id, hazards), scene)
 
 
 def make_episode(seed: int, key: int, speed: float = SPEED, hazards: int = 1) -> Episode:
     """Deterministic in (seed, key): the scene from (seed, key // INITS_PER_SCENE) with `hazards`
     hazards; the (first) hazard commanded at `speed` (m/s)."""
-    scene_id = key // INITS_PER_SCENE
-    scene = _SCENES.get((seed, scene_id, hazards))
-    if scene is None:
-        scene = _SCENES.setdefault((seed, scene_id, hazards), make_scene(seed, scene_id, hazards))
-    return _episode(scene, key).at_speed(speed)
+    return _episode(cached_scene(seed, key // INITS_PER_SCENE, hazards), key).at_speed(speed)
 
 
 def timed_path(waypoints: list[np.ndarray], wait_s: float, steps: int) -> np.ndarray:

@@ -2,6 +2,10 @@ import os
 import subprocess
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless software rendering; before mujoco loads
+if "EDGE_RUNTIME_CACHE" not in os.environ:  # the tests' scenes in a folder of their own, not ~/.cache
+    import tempfile
+
+    os.environ["EDGE_RUNTIME_CACHE"] = tempfile.mkdtemp(prefix="edge-runtime-test-cache-")
 
 import numpy as np
 import pytest

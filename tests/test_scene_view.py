@@ -94,9 +94,17 @@ def test_the_hazard_outline_covers_the_rendered_hazard(rendered):
     assert mask.sum() > 100 and inside.mean() > 0.98
 
 
-def test_the_guard_poser_agrees_with_the_shield():
-    shield = so101_shield()
-    poser = GuardPoser.of(shield)
+@pytest.mark.parametrize("made", ["of a shield", "for a robot"])
+def test_the_guard_poser_agrees_with_the_shield(made):
+    from edge_runtime.robots import so101
+    from edge_runtime.shield import ShieldConfig
+
+    shield = so101_shield(ShieldConfig(guards=("gripper", "forearm_mid", "upper_arm")))
+    poser = (
+        GuardPoser.of(shield)
+        if made == "of a shield"
+        else GuardPoser.for_robot(so101(), shield.config.guards)
+    )
     rng = np.random.default_rng(3)
     for _ in range(5):
         q = rng.uniform(shield.kin.lower, shield.kin.upper)

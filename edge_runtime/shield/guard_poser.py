@@ -13,6 +13,8 @@ import mujoco
 import numpy as np
 
 from .ellipsoid import Ellipsoid
+from .kinematics import ArmKinematics
+from .robot import RobotModel
 
 
 class GuardPoser:
@@ -27,6 +29,12 @@ class GuardPoser:
     @classmethod
     def of(cls, shield) -> GuardPoser:
         return cls(shield.kin.model, shield.kin.qpos_adr, shield.guards)
+
+    @classmethod
+    def for_robot(cls, robot: RobotModel, guards: Sequence[str]) -> GuardPoser:
+        """The named guards of `robot`, without building a shield (no program, no kernel)."""
+        kin = ArmKinematics(robot.mjcf, robot.joints, robot.ee_site)
+        return cls(kin.model, kin.qpos_adr, robot.guards.select(tuple(guards)))
 
     def poses(self, q: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """(center, rotation, semi-axes) of every guard, world frame."""
