@@ -27,7 +27,7 @@ WORKDIR /app
 # torch (for lerobot's motor bus) from PyTorch's CPU index: the CUDA build would add ~4 GB.
 RUN pip install --index-url https://download.pytorch.org/whl/cpu "torch==2.11.*"
 
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md bounded_yaml.py ./
 COPY edge_runtime ./edge_runtime
 COPY hardware ./hardware
 COPY profiling ./profiling

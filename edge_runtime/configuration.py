@@ -13,7 +13,7 @@ from typing import Annotated, TypeVar
 
 from pydantic import Field, TypeAdapter, ValidationError
 
-from hardware.bounded_yaml import clip, short
+from bounded_yaml import clip, short
 
 T = TypeVar("T")
 

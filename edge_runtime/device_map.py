@@ -18,7 +18,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from hardware.bounded_yaml import YamlInputError, clip, read_yaml, short
+from bounded_yaml import YamlInputError, clip, read_yaml, short
 from hardware.descriptions import SO101_GUARDS_FILE
 
 from .hazard_sources import UncertaintyConfig

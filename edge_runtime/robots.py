@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from hardware.bounded_yaml import read_yaml_mapping
+from bounded_yaml import read_yaml_mapping
 from hardware.descriptions import SO101_ARM_JOINTS, SO101_EE_SITE, SO101_GUARDS_FILE, so101_mjcf
 
 from .shield import Shield, ShieldConfig

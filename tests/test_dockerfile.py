@@ -36,9 +36,18 @@ def test_image_python_matches_the_lerobot_it_installs_and_extras_exist():
     pyproject = (ROOT / "pyproject.toml").read_text()
     for extra in extras:
         assert re.search(rf"^{extra} = \[", pyproject, re.M), extra
-    for path in re.findall(r"^COPY (\S+) ", text, re.M):
-        for p in path.split():
-            assert (ROOT / p).exists(), p
+    copied = [p for line in re.findall(r"^COPY (.+)$", text, re.M) for p in line.split()[:-1]]
+    for p in copied:
+        assert (ROOT / p).exists(), p
+
+    # everything the project installs is in the image: its packages and its top-level modules
+    def listed(key: str) -> list[str]:  # a one-line TOML list of strings (tomllib is 3.11+)
+        return re.findall(r'"([^"]+)"', re.search(rf"^{key} = \[(.*)\]", pyproject, re.M).group(1))
+
+    wanted = [f"{m}.py" for m in listed("py-modules")] + [p.rstrip("*") for p in listed("include")]
+    assert "bounded_yaml.py" in wanted
+    for item in wanted:
+        assert item in copied, f"the Dockerfile does not COPY {item}"
 
 
 def _python312() -> str | None:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("edge_runtime", "hardware")
+MODULES = ("bounded_yaml",)  # top-level modules of the project
 
 
 def _module_of(path: Path) -> str:
@@ -24,6 +25,7 @@ def _resolve(module: str, is_package: bool, node: ast.ImportFrom) -> str:
 
 def import_graph() -> dict[str, set[str]]:
     files = {p: _module_of(p) for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py")}
+    files.update({ROOT / f"{m}.py": m for m in MODULES})
     modules = {m.removesuffix(".__init__"): p for p, m in files.items()}
     graph: dict[str, set[str]] = {}
     for path, name in files.items():
@@ -85,3 +87,23 @@ def test_the_shield_imports_nothing_from_hardware():
     reaching = {m: sorted(t for t in targets if t.startswith("hardware")) for m, targets in shield.items()}
     assert not any(reaching.values()), {m: t for m, t in reaching.items() if t}
     assert any(t.startswith("hardware") for t in graph["edge_runtime.robots"])  # the graph sees them
+
+
+def _reach(graph: dict[str, set[str]], start: str) -> set[str]:
+    seen, todo = set(), [start]
+    while todo:
+        for t in graph[todo.pop()] - seen:
+            seen.add(t)
+            todo.append(t)
+    return seen
+
+
+def test_nothing_the_shield_imports_reaches_hardware():
+    """Not even through a helper: the shield package, and all it imports in turn, can be used
+    without the devices' code (the YAML reader both use is a module of its own)."""
+    graph = import_graph()
+    for module in [m for m in graph if m.startswith("edge_runtime.shield")]:
+        reached = sorted(t for t in _reach(graph, module) if t.startswith("hardware"))
+        assert not reached, f"{module} reaches {reached}"
+    assert "bounded_yaml" in _reach(graph, "edge_runtime.shield.shield")  # the closure is read
+    assert any(t.startswith("hardware") for t in _reach(graph, "edge_runtime.session"))

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from hardware.bounded_yaml import YamlInputError, read_yaml_mapping
+from bounded_yaml import YamlInputError, read_yaml_mapping
 from hardware.camera import Extrinsics
 
 
