@@ -23,10 +23,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-import psutil
-
 from hardware.sim.motion import MAX_SPEED, SPEED
 
+from . import IMPORTED_AT
 from .console import HelpFormatter, status_line, summary_doc, summary_text
 from .device_map import DEVICE_MAPS_DIR, DeviceMapError, load_device_map
 from .energy import PowerSampler, open_meter
@@ -109,6 +108,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def launch_seconds(entered: float, program: str) -> float:
+    """Seconds from the start of this program's work to now: from `main` when called as a library,
+    from the package's first import when it is the `edge-runtime` program itself (its imports
+    count then). Not the process's start time: `bash -c '...; exec edge-runtime run'` keeps the
+    shell's process, and with it the time of everything the shell ran first."""
+    since = entered
+    if Path(program).name in ("edge-runtime", "cli.py"):
+        since = min(since, IMPORTED_AT)
+    return time.time() - since
+
+
 def main(argv: list[str] | None = None) -> int:
     entered = time.time()
     args = build_parser().parse_args(argv)
@@ -129,9 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     except DeviceMapError as exc:
         print(f"edge-runtime run: {exc}", file=sys.stderr)
         return 2
-    launch_s = time.time() - entered  # arguments and the map
-    if Path(sys.argv[0]).name in ("edge-runtime", "cli.py"):  # the program itself: its imports too
-        launch_s = max(launch_s, time.time() - psutil.Process().create_time())
+    launch_s = launch_seconds(entered, sys.argv[0])
     run = Session(
         dmap, not args.no_realtime, args.seed, RunLog(args.log_dir), args.hazard_speed, args.hazards
     )

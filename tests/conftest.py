@@ -3,9 +3,12 @@ import subprocess
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless software rendering; before mujoco loads
 if "EDGE_RUNTIME_CACHE" not in os.environ:  # the tests' scenes in a folder of their own, not ~/.cache
+    import atexit
+    import shutil
     import tempfile
 
     os.environ["EDGE_RUNTIME_CACHE"] = tempfile.mkdtemp(prefix="edge-runtime-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["EDGE_RUNTIME_CACHE"], ignore_errors=True)
 
 import numpy as np
 import pytest

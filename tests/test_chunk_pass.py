@@ -204,3 +204,45 @@ def test_a_plan_parked_on_the_margin_still_starts_a_detour():
     blocked = [p["step"] for p in r.log["chunk_pass"] if p["blocked"]]
     starts = [e.detail for e in driver().tel.events if e.kind == "recovery" and "predicts" in e.detail]
     assert blocked and starts and f"at step {blocked[0]};" in starts[-1]
+
+
+WARM_PROBE = """
+import numpy as np
+from edge_runtime.shield import chunk_kernel
+from edge_runtime.planner import JointPathPlanner, PlannerConfig
+from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
+from edge_runtime.hazard_sources import HazardEstimate
+from edge_runtime.scenes import hazard_local_ellipsoid, make_episode, probe_shield
+from hardware.sim.world import SimWorld
+
+def signatures():
+    return {(n, s) for n in ("chunk_barriers", "pose_barriers", "pose_clear")
+            for s in getattr(chunk_kernel, n).signatures}
+
+dmap = load_device_map(DEVICE_MAPS_DIR / "sim.yaml")
+kin = probe_shield().kin
+planner = JointPathPlanner(dmap.shield, PlannerConfig(enabled=True), kin.lower, kin.upper)
+warm = signatures()
+ep = make_episode(5, 0)
+world = SimWorld(ep.scene.spec)
+world.reset(ep.q_start)
+ell = hazard_local_ellipsoid(world.model, world.hazard_body).transformed(np.eye(3), world.hazard_position())
+est = HazardEstimate(ell, np.zeros(3), 0.01, 0.02)
+assert planner.plan(ep.q_start, ep.q_goal, est).found
+cp = planner.geometry
+cp.evaluate(np.linspace(ep.q_start, ep.q_goal, 8), cp.predict(est, 8))
+print(len(warm), len(signatures() - warm))
+"""
+
+
+@pytest.mark.slow
+def test_building_the_pass_compiles_every_kernel_signature_the_planner_and_chunks_call():
+    """`edge-runtime compile` builds a chunk pass to fill numba's cache: a signature first met in
+    a plan (a strided shape stack, the pose checks) would compile for seconds in the first run."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", WARM_PROBE], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    warm, new = map(int, proc.stdout.split())
+    assert warm >= 4 and new == 0, proc.stdout

@@ -278,3 +278,22 @@ def test_a_stop_mid_episode_or_during_a_detour_holds_every_later_step(monkeypatc
     assert at, f"the {phase} stop never came"
     assert c["steps"] > at["steps"] + 10 and not summary["success"]
     assert c["holds"] - at["holds"] >= c["steps"] - at["steps"] - 1  # the step under way may finish
+
+
+def test_the_startup_figure_does_not_count_what_a_shell_ran_before_exec():
+    """`bash -c 'sleep; exec edge-runtime ...'` keeps the shell's process and its start time: the
+    figure starts at the package's import, so the shell's sleep is not counted as imports."""
+    snippet = (
+        "import time; from edge_runtime.runner import launch_seconds; "
+        "print(launch_seconds(time.time(), 'edge-runtime'), launch_seconds(time.time(), 'python'))"
+    )
+    proc = subprocess.run(
+        ["bash", "-c", f'sleep 8; exec "{sys.executable}" -c "{snippet}"'],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    program, library = map(float, proc.stdout.split())
+    assert 0 < program < 8  # the imports, not the shell's 8 s before them
+    assert 0 <= library < program  # as a library: from main's call only

@@ -159,7 +159,13 @@ class ChunkPass:
         if self.config.kernel == "compiled":  # load the compiled kernel now, not on the first chunk
             q = np.clip(np.zeros(self.n), self.lower, self.upper)
             far = PredictedHazard(np.array([[5.0, 5.0, 5.0]]), np.eye(3) * 0.01, np.array([self.margin]))
+            # every signature the runtime calls with: a one-waypoint chunk broadcasts its shapes to a
+            # contiguous array, a longer one to a strided one; the planner's pose checks
             self.evaluate(q[None], far)
+            self.evaluate(np.repeat(q[None], 2, axis=0), far)
+            shapes = np.repeat(far.shape_matrix[None], 1, axis=0)
+            self.evaluate_pose(q, far.centers, shapes)
+            self.pose_is_clear(q, far.centers, shapes, far.margins, 0.0)
 
     # -- geometry --------------------------------------------------------------------------
 
