@@ -162,7 +162,8 @@ class ChunkPass:
             # every signature the runtime calls with: a one-waypoint chunk broadcasts its shapes to a
             # contiguous array, a longer one to a strided one; the planner's pose checks
             self.evaluate(q[None], far)
-            self.evaluate(np.repeat(q[None], 2, axis=0), far)
+            far2 = PredictedHazard(np.repeat(far.centers, 2, axis=0), far.shape_matrix, np.repeat(far.margins, 2))
+            self.evaluate(np.repeat(q[None], 2, axis=0), far2)
             shapes = np.repeat(far.shape_matrix[None], 1, axis=0)
             self.evaluate_pose(q, far.centers, shapes)
             self.pose_is_clear(q, far.centers, shapes, far.margins, 0.0)
