@@ -49,6 +49,8 @@ class HazardEstimate:
     max_radius: float = math.inf  # m: past this the estimate is too uncertain to move by
     age_s: float = 0.0  # how old the underlying measurement was when this estimate was made
     stale: bool = False  # the last measurement was rejected: the radius grows at the worst case
+    drift: np.ndarray | None = None  # m/s: mean motion over the recent track (None: the velocity)
+    spread: float = 0.0  # m: how far the recent track strayed from that mean motion
 
     def at(self, elapsed_s: float, extrapolate: bool) -> HazardEstimate:
         """The estimate `elapsed_s` after it was made: center moved along the velocity (if asked),
@@ -64,7 +66,23 @@ class HazardEstimate:
             self.max_radius,
             0.0,
             self.stale,
+            self.drift,
+            self.spread,
         )
+
+    def course(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where the hazard is expected at `times` (s from now) over a horizon longer than a step:
+        centres (T, 3) along the mean motion of the recent track, and how much wider than the
+        estimate's radius each must be (T,). The velocity is the hazard's motion now: followed for
+        a second, a circling hazard's tangent leaves its circle, and a shuttling one's passes the
+        end it will turn at. The mean motion does not; the track's spread about it, reached at the
+        rate the velocity leaves it, covers the turns it averages out."""
+        times = np.asarray(times, dtype=float)
+        c = self.ellipsoid.center
+        if self.drift is None:
+            return c[None] + times[:, None] * self.velocity[None], np.zeros(len(times))
+        leave = float(np.linalg.norm(np.asarray(self.velocity) - self.drift))
+        return c[None] + times[:, None] * self.drift[None], np.minimum(self.spread, leave * times)
 
     def current_radius(self, elapsed_s: float = 0.0) -> float:
         return float(self.radius + self.growth_mps * (self.age_s + max(0.0, elapsed_s)))
@@ -82,29 +100,129 @@ class UncertaintyConfig:
     speed_error: bounded(0, 10) = 0.5  # the velocity estimate's error, as a share of the speed
     max_speed: bounded(0, 5) = 0.5  # m/s: the fastest the hazard may move (growth once stale)
     max_radius: bounded(0, 1) = 0.15  # m: past this the arm holds
+    # measurements whose prediction errors bound the growth (0: the speed_error model alone)
+    innovation_window: Annotated[int, Strict()] = 3
+    # s of accepted measurements the planner's and chunk pass's course is the mean motion of (0: the velocity)
+    course_window_s: bounded(0, 10) = 0.5
     extrapolate: Annotated[bool, Strict()] = (
         True  # move the center along the velocity estimate between updates
     )
 
     def __post_init__(self) -> None:
-        for name, hi in (("fit_radius", 0.5), ("growth_mps", 2), ("speed_error", 10), ("max_speed", 5)):
+        for name, hi in (
+            ("fit_radius", 0.5),
+            ("growth_mps", 2),
+            ("speed_error", 10),
+            ("max_speed", 5),
+            ("course_window_s", 10),
+        ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= hi):
                 raise ValueError(f"uncertainty.{name} must be a number in [0, {hi}], got {v!r}")
         if not (isinstance(self.max_radius, (int, float)) and 0 < self.max_radius <= 1):
             raise ValueError(f"uncertainty.max_radius must be in (0, 1] m, got {self.max_radius!r}")
+        w = self.innovation_window
+        if not (isinstance(w, int) and not isinstance(w, bool) and 0 <= w <= 1000):
+            raise ValueError(f"uncertainty.innovation_window must be an integer in [0, 1000], got {w!r}")
 
-    def growth(self, velocity: np.ndarray, stale: bool) -> float:
+    def growth(self, velocity: np.ndarray, stale: bool, innovation_mps: float = 0.0) -> float:
         """How fast the radius grows (m/s) for an estimate with this velocity. A stale estimate's
-        center is not moved along its velocity, so its radius must cover the whole speed."""
+        center is not moved along its velocity, so its radius must cover the whole speed.
+        `innovation_mps` is how fast the recent predictions went wrong (`InnovationBound`): a
+        hazard that turns or brakes outruns a velocity error taken as a share of its speed."""
         speed = float(np.linalg.norm(velocity))
         moved = self.extrapolate and not stale
         rate = self.growth_mps + self.speed_error * speed + (0.0 if moved else speed)
+        rate = max(rate, self.growth_mps + innovation_mps)
         return max(rate, self.max_speed) if stale else rate
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "uncertainty") -> UncertaintyConfig:
         return dataclass_from_dict(cls, data, where)
+
+
+class InnovationBound:
+    """The largest recent prediction error of the estimate, as a rate (m/s).
+
+    Each accepted measurement is compared with where the previous estimate put the hazard at that
+    moment (moved along its velocity when the loop extrapolates); the error over the time between
+    them is how fast that prediction went wrong. The largest of the last `window` is the rate the
+    radius must grow at to have covered them: for a hazard on a straight line it is the noise,
+    for one that circles or turns it is the turn the velocity cannot predict (a 25 mm circle at
+    0.5 m/s turns a radian per 50 ms step; its centre leaves the straight line by 23 mm)."""
+
+    def __init__(self, window: int) -> None:
+        self.rates = np.zeros(max(window, 1))
+        self.window = window
+        self._n = 0
+        self._last: tuple[np.ndarray, np.ndarray, float] | None = None  # centre, velocity, time
+
+    def clear(self) -> None:
+        """Forget the history (a fresh fit: its error is the fit's, not a prediction's)."""
+        self.rates[:] = 0.0
+        self._n = 0
+        self._last = None
+
+    def update(
+        self, center: np.ndarray, velocity: np.ndarray, t: float, extrapolated: bool, score: bool = True
+    ) -> float:
+        """Add the accepted measurement at time t (its centre, and the tracker's velocity after
+        it); the bound after it. `extrapolated`: the loop moves an estimate along its velocity
+        between measurements. The prediction is scored whether or not the estimate was stale (a
+        stale one moved nowhere and grew at the speed bound instead), so that the first tracked
+        estimate has a history; `score=False` only keeps the measurement (the first after a fit,
+        whose velocity is not yet known). After a rejected measurement (`gap`) nothing is scored."""
+        if self.window == 0:
+            return 0.0
+        if self._last is not None and score:
+            c0, v0, t0 = self._last
+            dt = t - t0
+            if dt > 0:
+                err = center - c0 - (v0 * dt if extrapolated else 0.0)
+                self.rates[self._n % self.window] = math.sqrt(float(err @ err)) / dt
+                self._n += 1
+        self._last = (np.array(center, dtype=float), np.array(velocity, dtype=float), t)
+        return self.rate
+
+    def gap(self) -> None:
+        """A measurement was rejected: the held estimate is no prediction to score."""
+        self._last = None
+
+    @property
+    def rate(self) -> float:
+        return float(self.rates.max()) if self.window else 0.0
+
+
+class TrackCourse:
+    """The recent accepted centres of one hazard: their mean motion and spread (`HazardEstimate.course`)."""
+
+    def __init__(self, window_s: float, capacity: int = 64) -> None:
+        self.window_s = window_s
+        self.times = np.full(capacity, -math.inf)
+        self.centers = np.zeros((capacity, 3))
+        self._n = 0
+
+    def clear(self) -> None:
+        self.times[:] = -math.inf
+        self._n = 0
+
+    def add(self, t: float, center: np.ndarray) -> tuple[np.ndarray | None, float]:
+        """Add an accepted centre; (mean velocity, spread) over the window up to t, or (None, 0)
+        when the window holds too little track (under half of it) to average."""
+        if self.window_s <= 0:
+            return None, 0.0
+        i = self._n % len(self.times)
+        self.times[i], self.centers[i] = t, center
+        self._n += 1
+        inside = self.times >= t - self.window_s - 1e-9
+        first = int(np.argmin(np.where(inside, self.times, math.inf)))
+        span = t - self.times[first]
+        if span < 0.5 * self.window_s:
+            return None, 0.0
+        drift = (self.centers[i] - self.centers[first]) / span
+        line = self.centers[i][None] + (self.times[inside] - t)[:, None] * drift[None]
+        spread = float(np.sqrt(np.max(np.sum((self.centers[inside] - line) ** 2, axis=1))))
+        return drift, spread
 
 
 class OracleSource:
@@ -191,6 +309,8 @@ class FlowSource:
         self._last_reacquire_t = -math.inf
         self.reacquired = 0
         self.implausible_fits = 0  # fresh fits refused: farther than the hazard could have moved
+        self.innovation = InnovationBound(uncertainty.innovation_window)
+        self.course = TrackCourse(uncertainty.course_window_s)
 
     def _fault(self, frame) -> str | None:
         """Why this frame cannot be tracked on, or None."""
@@ -259,6 +379,8 @@ class FlowSource:
             return False
         self.reacquired += 1
         self.accepted = 0  # its velocity is unknown again
+        self.innovation.clear()
+        self.course.clear()
         return True
 
     def _reacquire(self, frame) -> bool:
@@ -332,15 +454,28 @@ class FlowSource:
         stale = not accepted or self.accepted < 3
         # A held estimate has no fresh velocity: extrapolating an old one would compound the error,
         # so it moves nowhere and its radius grows at the worst case (with the old speed in it).
-        growth = u.growth(velocity, stale)
+        ellipsoid = self.tracker.ellipsoid()
+        moved = np.zeros(3) if stale else velocity
+        drift, spread = None, 0.0
+        if accepted:
+            innovation = self.innovation.update(
+                ellipsoid.center, velocity, frame.timestamp, u.extrapolate, score=self.accepted >= 2
+            )
+            drift, spread = self.course.add(frame.timestamp, ellipsoid.center)
+        else:
+            self.innovation.gap()
+            innovation = self.innovation.rate
+        growth = u.growth(velocity, stale, innovation)
         return HazardEstimate(
-            self.tracker.ellipsoid(),
-            np.zeros(3) if stale else velocity,
+            ellipsoid,
+            moved,
             u.fit_radius,
             growth,
             u.max_radius,
             age,
             stale,
+            None if stale or not u.extrapolate else drift,
+            0.0 if stale or not u.extrapolate else spread,
         )
 
 

@@ -5,8 +5,9 @@ recovery asks this planner for a path from the arm's state to the policy's goal 
 policy's, or the end of the policy's current chunk when the goal is not known). The planner is
 OMPL's RRT-Connect in the arm's joint space; a state is valid when
 - every guard keeps a positive barrier h (a lower bound on the distance: a pass is a proof) to the
-  hazard's predicted ellipsoid, at `samples` times over `horizon_s`: the centre moved along the
-  estimated velocity, the margin grown at the estimate's rate (for `remeasure_s` while the
+  hazard's predicted ellipsoid, at `samples` times over `horizon_s`: the centre on the estimate's
+  course (`HazardEstimate.course`: the recent track's mean motion, widened by its spread; the
+  velocity when there is no track), the margin grown at the estimate's rate (for `remeasure_s` while the
   hazard is tracked, since a measurement resets it; all along for a stale estimate), plus the
   shield's margin and `clearance`; near an end already closer than that (a stalled arm sits on the
   shield's boundary) the clearance asked for rises from what that end has to the full clearance
@@ -176,12 +177,11 @@ class JointPathPlanner:
         cfg = self.config
         times = np.linspace(0.0, cfg.horizon_s, cfg.samples)
         ell = estimate.ellipsoid
-        v = np.asarray(estimate.velocity, dtype=float)
-        centers = ell.center[None] + times[:, None] * v[None]
+        centers, wider = estimate.course(times)  # the recent track's mean motion and its spread
         # A tracked hazard is measured again within `remeasure_s` (the flow stride), which resets
         # its radius; a stale one's radius keeps growing.
         aging = times if estimate.stale else np.minimum(times, cfg.remeasure_s)
-        radii = estimate.radius + estimate.growth_mps * aging
+        radii = estimate.radius + wider + estimate.growth_mps * aging
         return PredictedHazard(centers, ell.shape_matrix, margin + cfg.clearance + radii)
 
     def plan(

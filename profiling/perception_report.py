@@ -17,7 +17,7 @@ from edge_runtime.perception.fit import FitRefused, fit_hazard
 from edge_runtime.perception.flow import FlowConfig, FlowTracker
 from edge_runtime.scenes import INITS_PER_SCENE, hazard_local_ellipsoid, make_episode
 from hardware.sim.camera import SimRGBDCamera
-from hardware.sim.motion import CONDITIONS
+from hardware.sim.motion import CONDITIONS, SPEED
 from hardware.sim.world import SimWorld
 
 STEPS = 100
@@ -28,9 +28,9 @@ def hazard_geoms(world: SimWorld) -> list[int]:
     return [g for g in range(world.model.ngeom) if world.model.geom_bodyid[g] == world.hazard_body]
 
 
-def _reset_view(seed: int, key: int, condition: str):
+def _reset_view(seed: int, key: int, condition: str, speed: float = SPEED):
     """The episode's world at reset, a connected camera, its first frame and the oracle box."""
-    ep = make_episode(seed, key)
+    ep = make_episode(seed, key, speed=speed)
     world = SimWorld(ep.scene.spec, ep.motion(condition))
     world.reset(ep.q_start)
     cam = SimRGBDCamera(world)
@@ -86,9 +86,9 @@ def track_episode(
         world.close()
 
 
-def rendered_sequence(seed: int, key: int, condition: str, count: int, stride: int = 5):
+def rendered_sequence(seed: int, key: int, condition: str, count: int, stride: int = 5, speed: float = SPEED):
     """Frames at the flow cadence (arm held at its start pose) and the reset fit."""
-    ep, world, cam, frame, det = _reset_view(seed, key, condition)
+    ep, world, cam, frame, det = _reset_view(seed, key, condition, speed)
     frames = [frame]
     fit = fit_hazard([(frame, det)]).ellipsoid
     for _ in range(count):

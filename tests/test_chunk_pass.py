@@ -118,7 +118,9 @@ def test_the_compiled_geometry_is_the_numpy_reference(setting):
     and warm-started, on a stretch of the sweep that passes the hazard."""
     cp, plan, est, _ = setting
     ref = ChunkPass(cp.shield.config, ChunkPassConfig(kernel="numpy"), so101())
-    moving = HazardEstimate(est.ellipsoid, np.array([0.05, -0.02, 0.01]), radius=0.01, growth_mps=0.02)
+    moving = HazardEstimate(
+        est.ellipsoid, np.array([0.05, -0.02, 0.01]), radius=0.01, growth_mps=0.02, stale=True
+    )  # stale: its radius grows all along the chunk (a tracked one's stops at the next measurement)
     hazard = cp.predict(moving, len(plan))
     assert np.ptp(hazard.centers[:, 0]) > 0 and np.all(np.diff(hazard.margins) > 0)
     h, grad, z = cp.evaluate(plan, hazard)

@@ -182,6 +182,10 @@ CORPUS: dict[str, tuple[bytes | str, str]] = {
         edit("uncertainty: {}", "uncertainty: {max_speed: -1}"),
         "uncertainty.max_speed: -1",
     ),
+    "uncertainty innovation_window: 2.5": (
+        edit("uncertainty: {}", "uncertainty: {innovation_window: 2.5}"),
+        "uncertainty.innovation_window",
+    ),
     "guards: !!set": (
         edit("guards: [gripper,", "guards: !!set {gripper: null}\n  x: [gripper,"),
         "a set at shield.guards",

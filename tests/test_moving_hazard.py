@@ -2,16 +2,24 @@
 that follows the speed, perception faults as estimate faults, and the loop's hold past the limit."""
 
 import dataclasses
+import itertools
 import threading
 
 import numpy as np
 import pytest
 
-from edge_runtime.hazard_sources import FlowSource, HazardEstimate, UncertaintyConfig
+from edge_runtime.hazard_sources import (
+    FlowSource,
+    HazardEstimate,
+    InnovationBound,
+    TrackCourse,
+    UncertaintyConfig,
+)
 from edge_runtime.perception.flow import FlowTracker
 from edge_runtime.robots import so101_shield
 from edge_runtime.scheduler import LoopConfig
 from edge_runtime.shield import Ellipsoid, ShieldConfig, max_separation
+from edge_runtime.shield.chunk_pass import PredictedHazard
 from hardware.camera import RGBDFrame
 from profiling.evaluate import parse_speeds
 from profiling.perception_report import rendered_sequence
@@ -281,3 +289,88 @@ def test_a_fit_the_tracker_cannot_start_from_leaves_it_tracking_what_it_tracked(
     assert np.allclose(tracker.ellipsoid().center, center)
     result = tracker.update(frames[2])
     assert result.accepted and np.linalg.norm(tracker.ellipsoid().center - center) < 0.05
+
+
+def test_the_innovation_bound_is_the_largest_recent_prediction_error_rate():
+    b = InnovationBound(3)
+    v = np.array([0.1, 0.0, 0.0])
+    assert b.update(np.zeros(3), v, 0.0, extrapolated=True) == 0.0  # nothing to score yet
+    assert b.update(np.array([0.005, 0, 0]), v, 0.05, True) == pytest.approx(0.0)  # on the line
+    assert b.update(np.array([0.010, 0.002, 0]), v, 0.10, True) == pytest.approx(0.002 / 0.05)
+    b.gap()  # a rejected measurement: the held estimate predicted nothing
+    assert b.update(np.array([0.5, 0, 0]), v, 0.15, True) == pytest.approx(0.04)
+    assert b.update(np.array([0.6, 0, 0]), v, 0.20, True, score=False) == pytest.approx(0.04)  # kept only
+    assert b.update(np.array([0.6, 0, 0]), v, 0.25, False) == pytest.approx(0.04)  # not moved: exact
+    assert b.update(np.array([0.61, 0, 0]), v, 0.30, True) == pytest.approx(0.005 / 0.05)
+    for t in (0.35, 0.40, 0.45):  # three exact predictions push the old errors out of the window
+        b.update(np.array([0.61 + (t - 0.30) * 0.1, 0, 0]), v, t, True)
+    assert b.rate == pytest.approx(0.0, abs=1e-9)
+    assert InnovationBound(0).update(np.ones(3), v, 1.0, True) == 0.0  # off
+    with pytest.raises(ValueError, match=r"uncertainty\.innovation_window"):
+        UncertaintyConfig(innovation_window=True)
+
+
+def test_the_radius_covers_where_a_circling_hazard_is_measured_next():
+    """A 25 mm circle at 0.5 m/s turns a radian per 50 ms step: the velocity cannot predict the
+    turn, and a radius grown at a share of the speed falls behind it. The growth is raised to
+    the recent prediction errors, so each estimate's radius one step on covers the next
+    measurement (flow on rendered frames, one per step)."""
+    frames, fit = rendered_sequence(3101, 0, "orbit25", count=16, stride=1, speed=0.5)
+    tracker = FlowTracker(dataclasses.replace(FlowTracker().config, max_speed=0.6))
+    tracker.reset(frames[0], fit)
+    source = FlowSource(tracker, _Replay(frames[1:]), 1, UncertaintyConfig())
+    estimates = [source() for _ in frames[1:]]
+    assert all(e is not None for e in estimates) and source.accepted == len(estimates)
+    misses, covered = [], 0
+    for prev, nxt in itertools.pairwise(estimates):
+        if prev.stale:
+            continue
+        ahead = prev.at(0.05, extrapolate=True)
+        miss = float(np.linalg.norm(nxt.ellipsoid.center - ahead.ellipsoid.center))
+        covered += 1
+        if miss > ahead.radius:
+            misses.append((round(1e3 * miss), round(1e3 * ahead.radius)))
+    assert covered >= 10 and not misses, misses
+    # the speed-share model alone would not have covered it
+    plain = UncertaintyConfig(innovation_window=0)
+    speed = float(np.linalg.norm(estimates[-2].velocity))
+    step_error = float(
+        np.linalg.norm(estimates[-1].ellipsoid.center - estimates[-2].at(0.05, True).ellipsoid.center)
+    )
+    assert plain.fit_radius + plain.growth(estimates[-2].velocity, False) * 0.05 < step_error, speed
+
+
+def test_the_course_follows_a_straight_hazard_and_averages_a_circling_one():
+    dt = 0.05
+    line, circle = TrackCourse(0.5), TrackCourse(0.5)
+    v = np.array([0.3, 0.0, 0.0])
+    w, r = 12.0, 0.025  # 0.3 m/s on a 25 mm circle
+    for k in range(12):
+        t = k * dt
+        drift, spread = line.add(t, v * t)
+        around = circle.add(t, r * np.array([np.cos(w * t), np.sin(w * t), 0.0]))
+        if k < 5:  # under half the window of track: no mean yet
+            assert drift is None and around == (None, 0.0)
+    np.testing.assert_allclose(drift, v, atol=1e-9)
+    assert spread == pytest.approx(0.0, abs=1e-9)
+    c_drift, c_spread = around
+    assert np.linalg.norm(c_drift) < 0.1 and r < c_spread <= 2 * r + 1e-9  # about the circle, not along it
+    # followed for 1.5 s, the tangent is 0.45 m off the circle; the course stays within its spread
+    t_end = 11 * dt
+    tangent = r * w * np.array([-np.sin(w * t_end), np.cos(w * t_end), 0.0])
+    now = r * np.array([np.cos(w * t_end), np.sin(w * t_end), 0.0])
+    est = HazardEstimate(Ellipsoid.sphere(now, 0.03), tangent, 0.01, drift=c_drift, spread=c_spread)
+    times = np.linspace(0.0, 1.5, 4)
+    centers, wider = est.course(times)
+    assert wider[0] == 0.0 and wider[-1] == pytest.approx(c_spread)
+    assert np.all(np.linalg.norm(centers, axis=1) <= 0.1 * np.abs(times) + r + 1e-9)
+    plain = HazardEstimate(Ellipsoid.sphere(now, 0.03), tangent, 0.01)  # no track: the velocity
+    np.testing.assert_allclose(plain.course(times)[0], now + times[:, None] * tangent)
+
+
+def test_a_tracked_estimate_grows_in_the_chunk_only_until_it_is_measured_again():
+    est = HazardEstimate(Ellipsoid.sphere([0.2, 0.0, 0.05], 0.03), np.zeros(3), 0.01, 0.4)
+    tracked = PredictedHazard.along(est, 10, 0.05, 0.02, remeasure_s=0.25)
+    stale = PredictedHazard.along(dataclasses.replace(est, stale=True), 10, 0.05, 0.02, remeasure_s=0.25)
+    np.testing.assert_allclose(tracked.margins[4:], 0.02 + 0.01 + 0.4 * 0.25)
+    np.testing.assert_allclose(stale.margins, 0.02 + 0.01 + 0.4 * 0.05 * np.arange(1, 11))

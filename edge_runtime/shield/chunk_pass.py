@@ -45,6 +45,7 @@ version (`kernel="numpy"`) stays as the reference the tests compare it against.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, replace
 from typing import Annotated, Literal
@@ -77,6 +78,7 @@ class ChunkPassConfig:
     steer_max_speed: bounded(0, 10) = 0.025  # m/s: a hazard faster than this is yielded to (brake only)
     guidance: Annotated[bool, Strict()] = False
     flow_times: tuple[bounded(0, 1), bounded(0, 1)] = (0.3, 0.6)
+    remeasure_s: bounded(0, 10) = 0.25  # s: a tracked hazard's predicted radius grows at most this long
 
     def __post_init__(self) -> None:
         if self.kernel not in ("compiled", "numpy"):
@@ -120,15 +122,20 @@ class PredictedHazard:
     margins: np.ndarray
 
     @classmethod
-    def along(cls, estimate, n_waypoints: int, dt: float, margin: float) -> PredictedHazard:
+    def along(
+        cls, estimate, n_waypoints: int, dt: float, margin: float, remeasure_s: float = math.inf
+    ) -> PredictedHazard:
         """Waypoint t (0-based) is reached (t + 1) periods after the estimate's time: its centre
-        moved along the velocity (`HazardEstimate.at` with extrapolation), its radius grown."""
+        on the estimate's course (`HazardEstimate.course`: the mean motion of the recent track,
+        else the velocity), its radius grown with the course's spread. A tracked estimate is
+        measured again within `remeasure_s`, which resets its radius: it grows at most that long
+        (a stale one grows all the way)."""
         ell = estimate.ellipsoid
         elapsed = dt * np.arange(1, n_waypoints + 1)
-        velocity = np.asarray(estimate.velocity, dtype=float)
-        centers = ell.center[None] + elapsed[:, None] * velocity[None]
+        centers, wider = estimate.course(elapsed)
+        aging = elapsed if estimate.stale else np.minimum(elapsed, remeasure_s)
         radii = np.minimum(
-            estimate.max_radius, estimate.radius + estimate.growth_mps * (estimate.age_s + elapsed)
+            estimate.max_radius, estimate.radius + wider + estimate.growth_mps * (estimate.age_s + aging)
         )
         return cls(centers, ell.shape_matrix, margin + radii)
 
@@ -162,7 +169,9 @@ class ChunkPass:
             # every signature the runtime calls with: a one-waypoint chunk broadcasts its shapes to a
             # contiguous array, a longer one to a strided one; the planner's pose checks
             self.evaluate(q[None], far)
-            far2 = PredictedHazard(np.repeat(far.centers, 2, axis=0), far.shape_matrix, np.repeat(far.margins, 2))
+            far2 = PredictedHazard(
+                np.repeat(far.centers, 2, axis=0), far.shape_matrix, np.repeat(far.margins, 2)
+            )
             self.evaluate(np.repeat(q[None], 2, axis=0), far2)
             shapes = np.repeat(far.shape_matrix[None], 1, axis=0)
             self.evaluate_pose(q, far.centers, shapes)
@@ -278,7 +287,7 @@ class ChunkPass:
     # -- the pass --------------------------------------------------------------------------
 
     def predict(self, estimate, n_waypoints: int) -> PredictedHazard:
-        return PredictedHazard.along(estimate, n_waypoints, self.dt, self.margin)
+        return PredictedHazard.along(estimate, n_waypoints, self.dt, self.margin, self.config.remeasure_s)
 
     def correct(self, q0: np.ndarray, targets: np.ndarray, estimate) -> ChunkPassResult:
         """The chunk `targets` (T, n), planned from the measured `q0`, against `estimate` (a
