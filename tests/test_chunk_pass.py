@@ -248,3 +248,14 @@ def test_building_the_pass_compiles_every_kernel_signature_the_planner_and_chunk
     assert proc.returncode == 0, proc.stderr[-2000:]
     warm, new = map(int, proc.stdout.split())
     assert warm >= 4 and new == 0, proc.stdout
+
+
+def test_a_hazard_row_short_of_the_waypoints_is_refused_not_read_past(setting):
+    """The compiled kernel indexes the hazard per waypoint without bounds checks: a prediction
+    for fewer waypoints than the chunk would be read past its end."""
+    cp, plan, est, _ = setting
+    short = cp.predict(est, 3)
+    with pytest.raises(ValueError, match=r"5 waypoints need hazard centres \(5, 3\)"):
+        cp.evaluate(plan[:5], short)
+    with pytest.raises(ValueError, match="planes"):
+        cp.evaluate(plan[:3], short, np.zeros((2, 3)))

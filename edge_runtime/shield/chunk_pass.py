@@ -205,6 +205,12 @@ class ChunkPass:
         from . import chunk_kernel
 
         t_n = len(waypoints)
+        if hazard.centers.shape != (t_n, 3) or (z0 is not None and np.shape(z0) != (t_n * self.k, 3)):
+            # the compiled kernel indexes these per waypoint without bounds checks
+            raise ValueError(
+                f"chunk pass: {t_n} waypoints need hazard centres ({t_n}, 3) and planes ({t_n * self.k}, 3), "
+                f"got {hazard.centers.shape} and {None if z0 is None else np.shape(z0)}"
+            )
         if t_n not in self._frames:
             d = self.shield.kin.data
             self._frames[t_n] = tuple(np.empty((t_n, *a.shape)) for a in (d.xpos, d.xmat, d.xanchor, d.xaxis))
