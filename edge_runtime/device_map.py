@@ -468,6 +468,11 @@ def load_device_map(path: str | os.PathLike, check_models: bool = True) -> Devic
         load_guards(SO101_GUARDS_FILE).select(shield.guards)
     except ValueError as exc:
         _fail(path, "shield.guards", list(shield.guards), clip(str(exc), 300))
+    # A tracked hazard's predicted radius (the chunk pass's, the planner's) grows only until its
+    # next measurement: by default the flow cadence's longest stride, a still hazard's.
+    flow = workloads.get("flow")
+    longest = flow.cadence.stride if flow is not None and flow.cadence.kind == "stride" else 1
+    remeasure_s = longest / float(rate)
     sections = {}
     for key, cls in (
         ("recovery", RecoveryConfig),
@@ -478,10 +483,11 @@ def load_device_map(path: str | os.PathLike, check_models: bool = True) -> Devic
         raw = doc.get(key)
         if raw is not None and not isinstance(raw, dict):
             _fail(path, key, raw, "expected a mapping")
+        data = {"enabled": True, **raw} if raw is not None else {"enabled": False}
+        if key in ("chunk_pass", "planner"):
+            data.setdefault("remeasure_s", remeasure_s)
         try:
-            sections[key] = cls.from_dict(
-                {"enabled": True, **raw} if raw is not None else {"enabled": False}, where=f"{path}: {key}"
-            )
+            sections[key] = cls.from_dict(data, where=f"{path}: {key}")
         except ValueError as exc:
             raise DeviceMapError(clip(str(exc), 400)) from None
     server = _section(path, ServerSection, "server", doc.get("server"))

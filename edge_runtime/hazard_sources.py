@@ -461,7 +461,8 @@ class FlowSource:
             innovation = self.innovation.update(
                 ellipsoid.center, velocity, frame.timestamp, u.extrapolate, score=self.accepted >= 2
             )
-            drift, spread = self.course.add(frame.timestamp, ellipsoid.center)
+            if u.extrapolate:  # the course is only used along with the velocity
+                drift, spread = self.course.add(frame.timestamp, ellipsoid.center)
         else:
             self.innovation.gap()
             innovation = self.innovation.rate

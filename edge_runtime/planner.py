@@ -60,7 +60,9 @@ class PlannerConfig:
     clearance: bounded(0, 0.2) = 0.01  # m, beyond the shield's margin and the uncertainty radius
     horizon_s: bounded(0, 10) = 1.5  # s of the hazard's predicted motion a path is checked against
     samples: count(1, 50) = 4  # times over the horizon
-    remeasure_s: bounded(0, 10) = 0.25  # s: a tracked hazard's radius grows at most this long
+    # s: a tracked hazard's radius grows at most this long (a device map's default: the flow
+    # cadence's longest stride)
+    remeasure_s: bounded(0, 10) = 0.25
     resolution: bounded(0, 0.5, open_lo=True) = 0.03  # rad between the states checked on a motion
     # Off the clock a plan reaches the arm after its checks at this cost each (rounded up to
     # control steps): the hold a real-time arm has while the planner thread works. The default is
@@ -176,13 +178,7 @@ class JointPathPlanner:
         grown at the estimate's rate plus the planner's clearance."""
         cfg = self.config
         times = np.linspace(0.0, cfg.horizon_s, cfg.samples)
-        ell = estimate.ellipsoid
-        centers, wider = estimate.course(times)  # the recent track's mean motion and its spread
-        # A tracked hazard is measured again within `remeasure_s` (the flow stride), which resets
-        # its radius; a stale one's radius keeps growing.
-        aging = times if estimate.stale else np.minimum(times, cfg.remeasure_s)
-        radii = estimate.radius + wider + estimate.growth_mps * aging
-        return PredictedHazard(centers, ell.shape_matrix, margin + cfg.clearance + radii)
+        return PredictedHazard.at_times(estimate, times, margin + cfg.clearance, cfg.remeasure_s)
 
     def plan(
         self,

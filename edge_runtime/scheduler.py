@@ -46,7 +46,8 @@ class LoopConfig:
     prefetch: int = 4
     extrapolate: bool = False  # move the held hazard estimate along its velocity between updates
     # The hazard stride adapts to the estimate: `hazard_stride` steps while the hazard is still,
-    # fewer as it moves, so that it travels at most `hazard_travel` m between measurements, never
+    # fewer as it moves, so that it travels at most `hazard_travel` m between measurements (at its
+    # estimated speed, or the radius's growth where that is faster), never
     # below `hazard_min_stride`; a stale estimate is measured at the shortest stride.
     hazard_min_stride: int = 1
     hazard_travel: float = 0.0125
@@ -59,7 +60,10 @@ class LoopConfig:
         shortest = max(1, min(self.hazard_min_stride, longest))
         if estimate.stale:
             return shortest
-        steps = self.hazard_travel / max(1e-9, float(np.linalg.norm(estimate.velocity)) * self.period)
+        # The velocity is smoothed: at a turn it falls towards zero while the hazard still moves at
+        # full speed. The radius's growth (which carries the recent prediction errors) does not.
+        speed = max(float(np.linalg.norm(estimate.velocity)), estimate.growth_mps)
+        steps = self.hazard_travel / max(1e-9, speed * self.period)
         return max(shortest, min(longest, int(steps + 1e-9)))
 
 

@@ -161,3 +161,25 @@ def test_a_merge_key_with_an_override_keeps_yamls_meaning(tmp_path):
     path.write_text(text)
     flow = load_device_map(path).workloads["flow"]
     assert flow.device == "CPU" and flow.cadence.kind == "stride" and flow.cadence.stride == 3
+
+
+def test_a_tracked_hazards_remeasure_time_follows_the_flow_cadence(tmp_path):
+    """The chunk pass and the planner let a tracked hazard's radius grow until its next measurement:
+    the flow's longest stride, unless the map names a time of its own."""
+    dmap = load_device_map(DEVICE_MAPS_DIR / "sim.yaml")
+    assert dmap.chunk_pass.remeasure_s == pytest.approx(5 * 0.05)
+    assert dmap.planner.remeasure_s == pytest.approx(5 * 0.05)
+    faster = tmp_path / "faster.yaml"
+    faster.write_text(
+        SIM.replace("cadence: stride 5", "cadence: stride 2").replace("rate_hz: 20", "rate_hz: 25")
+    )
+    dmap = load_device_map(faster)
+    assert dmap.chunk_pass.remeasure_s == pytest.approx(2 / 25) and dmap.planner.remeasure_s == pytest.approx(
+        2 / 25
+    )
+    named = tmp_path / "named.yaml"
+    named.write_text(SIM.replace("planner: {}", "planner: {remeasure_s: 0.4}"))
+    dmap = load_device_map(named)
+    assert dmap.planner.remeasure_s == pytest.approx(0.4) and dmap.chunk_pass.remeasure_s == pytest.approx(
+        0.25
+    )

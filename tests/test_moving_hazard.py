@@ -52,6 +52,11 @@ def test_the_stride_follows_the_hazard_speed():
     assert stride(0.1) == 2
     assert stride(0.3) == 1 and stride(2.0) == 1
     assert stride(0.0, stale=True) == 1  # a lost track is looked for at every step
+    # At a shuttle's turn the smoothed velocity falls to nearly nothing while the hazard still
+    # moves at full speed; the radius's growth (the recent prediction errors) keeps the stride short.
+    turning = HazardEstimate(ell, np.array([0.02, 0.0, 0.0]), 0.01, growth_mps=0.5)
+    assert cfg.stride_for(turning) == 1
+    assert cfg.stride_for(HazardEstimate(ell, np.zeros(3), 0.01, growth_mps=0.02)) == 5  # the floor alone
     slow_camera = dataclasses.replace(cfg, hazard_min_stride=3)
     assert slow_camera.stride_for(HazardEstimate(ell, np.array([0.5, 0, 0]))) == 3
 

@@ -12,7 +12,7 @@ from edge_runtime.episode import make_recovery
 from edge_runtime.hazard_sources import HazardEstimate
 from edge_runtime.planner import JointPathPlanner, PlannerConfig, PlanProcess, PlanWorker
 from edge_runtime.scenes import DT, hazard_local_ellipsoid, make_episode, probe_shield, timed_path
-from edge_runtime.shield import max_separation
+from edge_runtime.shield import Ellipsoid, max_separation
 from hardware.sim.world import SimWorld
 
 DMAP = load_device_map(DEVICE_MAPS_DIR / "sim.yaml")
@@ -426,3 +426,20 @@ def test_attempts_stop_once_one_no_longer_pays_for_its_checks(planner, monkeypat
     assert plan.length_rad == min(length for _, length in seen if length is not None) >= full.length_rad
     if speed == 50.0:  # a saved radian is worth almost nothing: the second attempt is the last
         assert len(seen) == 2 and plan.checks < full.checks
+
+
+def test_the_planner_predicts_the_hazard_as_the_chunk_pass_does_from_the_estimates_age(planner):
+    """Both ask `PredictedHazard.at_times`: the planner at its horizon's samples, with its clearance;
+    an estimate already aged when the plan starts has grown by then."""
+    from edge_runtime.shield.chunk_pass import PredictedHazard
+
+    est = HazardEstimate(Ellipsoid.sphere([0.2, 0.0, 0.05], 0.03), np.zeros(3), 0.01, 0.4, age_s=0.2)
+    cfg = planner.config
+    times = np.linspace(0.0, cfg.horizon_s, cfg.samples)
+    expected = 0.02 + cfg.clearance + 0.01 + 0.4 * (0.2 + np.minimum(times, cfg.remeasure_s))
+    np.testing.assert_allclose(planner.predicted(est, 0.02).margins, expected)
+    chunk = PredictedHazard.along(est, 10, 0.05, 0.02, remeasure_s=cfg.remeasure_s)
+    waypoints = 0.05 * np.arange(1, 11)
+    np.testing.assert_allclose(
+        chunk.margins, 0.02 + 0.01 + 0.4 * (0.2 + np.minimum(waypoints, cfg.remeasure_s))
+    )

@@ -78,7 +78,9 @@ class ChunkPassConfig:
     steer_max_speed: bounded(0, 10) = 0.025  # m/s: a hazard faster than this is yielded to (brake only)
     guidance: Annotated[bool, Strict()] = False
     flow_times: tuple[bounded(0, 1), bounded(0, 1)] = (0.3, 0.6)
-    remeasure_s: bounded(0, 10) = 0.25  # s: a tracked hazard's predicted radius grows at most this long
+    # s: a tracked hazard's predicted radius grows at most this long (a device map's default: the
+    # flow cadence's longest stride)
+    remeasure_s: bounded(0, 10) = 0.25
 
     def __post_init__(self) -> None:
         if self.kernel not in ("compiled", "numpy"):
@@ -122,22 +124,28 @@ class PredictedHazard:
     margins: np.ndarray
 
     @classmethod
+    def at_times(
+        cls, estimate, times: np.ndarray, margin: float, remeasure_s: float = math.inf, cap: float = math.inf
+    ) -> PredictedHazard:
+        """The hazard `times` (s) after the estimate's time: centres on its course
+        (`HazardEstimate.course`: the mean motion of the recent track, else the velocity), radii
+        grown with the course's spread and the estimate's growth, at most `cap`. A tracked estimate
+        is measured again within `remeasure_s`, which resets its radius: it grows at most that long
+        (a stale one grows all the way)."""
+        times = np.asarray(times, dtype=float)
+        centers, wider = estimate.course(times)
+        aging = times if estimate.stale else np.minimum(times, remeasure_s)
+        radii = np.minimum(cap, estimate.radius + wider + estimate.growth_mps * (estimate.age_s + aging))
+        return cls(centers, estimate.ellipsoid.shape_matrix, margin + radii)
+
+    @classmethod
     def along(
         cls, estimate, n_waypoints: int, dt: float, margin: float, remeasure_s: float = math.inf
     ) -> PredictedHazard:
-        """Waypoint t (0-based) is reached (t + 1) periods after the estimate's time: its centre
-        on the estimate's course (`HazardEstimate.course`: the mean motion of the recent track,
-        else the velocity), its radius grown with the course's spread. A tracked estimate is
-        measured again within `remeasure_s`, which resets its radius: it grows at most that long
-        (a stale one grows all the way)."""
-        ell = estimate.ellipsoid
-        elapsed = dt * np.arange(1, n_waypoints + 1)
-        centers, wider = estimate.course(elapsed)
-        aging = elapsed if estimate.stale else np.minimum(elapsed, remeasure_s)
-        radii = np.minimum(
-            estimate.max_radius, estimate.radius + wider + estimate.growth_mps * (estimate.age_s + aging)
-        )
-        return cls(centers, ell.shape_matrix, margin + radii)
+        """A chunk's hazard: waypoint t (0-based) is reached (t + 1) periods after the estimate's
+        time; past the estimate's `max_radius` the arm holds, so no radius is wider."""
+        times = dt * np.arange(1, n_waypoints + 1)
+        return cls.at_times(estimate, times, margin, remeasure_s, estimate.max_radius)
 
 
 class ChunkPass:
