@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from bounded_yaml import YamlInputError, clip, read_yaml, short
 from hardware.descriptions import SO101_GUARDS_FILE
 
-from .hazard_sources import UncertaintyConfig
+from .hazard_estimate import UncertaintyConfig
 from .planner import PlannerConfig
 from .recovery import RecoveryConfig
 from .robots import load_guards

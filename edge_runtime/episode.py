@@ -31,14 +31,8 @@ from hardware.sim.arm import SimSO101Arm
 from hardware.sim.world import SimWorld
 
 from .device_map import DeviceMap
-from .hazard_sources import (
-    FitTrueMotionSource,
-    FlowSource,
-    FrozenSource,
-    HazardSet,
-    OracleSource,
-    UncertaintyConfig,
-)
+from .hazard_estimate import UncertaintyConfig
+from .hazard_sources import FitTrueMotionSource, FlowSource, FrozenSource, HazardSet, OracleSource
 from .planner import JointPathPlanner, PlanProcess, PlanWorker
 from .policy.chunk_pass_policy import ChunkPassPolicy
 from .policy.scripted import WaypointPolicy

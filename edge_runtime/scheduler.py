@@ -22,7 +22,7 @@ import numpy as np
 from hardware.arm import Arm, ArmFault
 from hardware.camera import CameraStopped
 
-from .hazard_sources import HazardEstimate
+from .hazard_estimate import HazardEstimate
 from .policy.worker import ChunkResult, ChunkSchedule, PolicyWorker
 from .recovery import StallRecovery
 from .shield import Ellipsoid, Shield

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-from edge_runtime.hazard_sources import HazardEstimate
+from edge_runtime.hazard_estimate import HazardEstimate
 from edge_runtime.policy.scripted import WaypointPolicy
 from edge_runtime.robots import so101
 from edge_runtime.scenes import hazard_local_ellipsoid, make_episode
@@ -213,7 +213,7 @@ import numpy as np
 from edge_runtime.shield import chunk_kernel
 from edge_runtime.planner import JointPathPlanner, PlannerConfig
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-from edge_runtime.hazard_sources import HazardEstimate
+from edge_runtime.hazard_estimate import HazardEstimate
 from edge_runtime.scenes import hazard_local_ellipsoid, make_episode, probe_shield
 from hardware.sim.world import SimWorld
 

@@ -7,7 +7,7 @@ import pytest
 
 from edge_runtime.cli import main as cli_main
 from edge_runtime.feasibility import execute_path, find_path
-from edge_runtime.hazard_sources import HazardEstimate
+from edge_runtime.hazard_estimate import HazardEstimate
 from edge_runtime.policy.worker import ChunkSchedule
 from edge_runtime.recovery import RecoveryConfig, StallRecovery
 from edge_runtime.robots import so101_shield

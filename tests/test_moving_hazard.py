@@ -8,13 +8,8 @@ import threading
 import numpy as np
 import pytest
 
-from edge_runtime.hazard_sources import (
-    FlowSource,
-    HazardEstimate,
-    InnovationBound,
-    TrackCourse,
-    UncertaintyConfig,
-)
+from edge_runtime.hazard_estimate import HazardEstimate, InnovationBound, TrackCourse, UncertaintyConfig
+from edge_runtime.hazard_sources import FlowSource
 from edge_runtime.perception.flow import FlowTracker
 from edge_runtime.robots import so101_shield
 from edge_runtime.scheduler import LoopConfig

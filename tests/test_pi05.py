@@ -393,7 +393,7 @@ def guided_setting(exports):
     no checkpoint statistics the action range stands in for them: +-1 rad here, so that random
     actions stay inside the arm's limits with room for a detour."""
     from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-    from edge_runtime.hazard_sources import HazardEstimate
+    from edge_runtime.hazard_estimate import HazardEstimate
     from edge_runtime.policy.pi05.joint_policy import Pi05JointPolicy
     from edge_runtime.shield import Ellipsoid
     from edge_runtime.shield.chunk_pass import ChunkPass, ChunkPassConfig

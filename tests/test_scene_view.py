@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
 from edge_runtime.episode import SimEpisodeDriver, deployed_config
-from edge_runtime.hazard_sources import HazardEstimate
+from edge_runtime.hazard_estimate import HazardEstimate
 from edge_runtime.perception.geometry import project, project_ellipsoid
 from edge_runtime.robots import so101_shield
 from edge_runtime.scenes import hazard_local_ellipsoid, make_episode

@@ -177,7 +177,7 @@ def test_telemetry_is_bounded(n):
 def test_an_estimate_too_uncertain_to_move_by_holds_the_arm_until_it_is_measured():
     """A lost track whose radius passes the limit: the loop stops following the policy (the shield
     may still back the arm away), says why once, and follows the policy again once measured."""
-    from edge_runtime.hazard_sources import HazardEstimate
+    from edge_runtime.hazard_estimate import HazardEstimate
 
     calls = {"n": 0}
 

@@ -12,7 +12,7 @@ from fastapi.testclient import TestClient
 from hypothesis import given
 from prometheus_client.parser import text_string_to_metric_families
 
-from edge_runtime.hazard_sources import HazardEstimate
+from edge_runtime.hazard_estimate import HazardEstimate
 from edge_runtime.server.app import SharedSnapshot, StatusServer, bearer_token, create_app
 from edge_runtime.server.scene_view import SceneView
 from edge_runtime.shield import Ellipsoid

@@ -4,7 +4,8 @@ whole deployed episode with both hazards tracked."""
 import numpy as np
 import pytest
 
-from edge_runtime.hazard_sources import FrozenSource, HazardEstimate, HazardSet
+from edge_runtime.hazard_estimate import HazardEstimate
+from edge_runtime.hazard_sources import FrozenSource, HazardSet
 from edge_runtime.perception.detector import Detection, select_top
 from edge_runtime.robots import so101_shield
 from edge_runtime.scenes import CLEARANCE_RANGE, hazard_local_ellipsoid, make_episode

@@ -1,0 +1,212 @@
+"""The loop's hazard estimate and the uncertainty it carries.
+
+Uncertainty (`UncertaintyConfig`): an accepted flow measurement (or the fit, at reset) has radius
+`fit_radius`; from then on the radius grows with the estimate's age, at a rate that bounds how far
+the hazard can have gone from where the estimate puts it:
+- tracked (the last measurement was accepted): `growth_mps` plus `speed_error` times the estimated
+  speed (the velocity estimate's own error), plus the full speed when the center is not moved along
+  the velocity (`extrapolate` off);
+- stale (the last measurement was rejected, or the camera gave a frozen image or invalid depth):
+  at least `max_speed`, the fastest the hazard is assumed to move.
+There is no cap a moving hazard could outrun: once the radius passes `max_radius` the loop stops
+following the policy and holds (the barrier program still backs the arm away if the grown hazard
+reaches it), and says why. The rate is also the barrier row's margin growth (the row keeps
+dh/dt - d(delta)/dt >= -alpha (h - delta), docs/shield.md).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Annotated
+
+import numpy as np
+from pydantic import Strict
+
+from .configuration import bounded, dataclass_from_dict
+from .shield import Ellipsoid
+
+
+@dataclass(frozen=True)
+class HazardEstimate:
+    ellipsoid: Ellipsoid
+    velocity: np.ndarray  # m/s, world frame
+    radius: float = 0.0  # m: uncertainty of the center at the time of the measurement
+    growth_mps: float = 0.0  # m/s: how fast the radius grows with the estimate's age
+    max_radius: float = math.inf  # m: past this the estimate is too uncertain to move by
+    age_s: float = 0.0  # how old the underlying measurement was when this estimate was made
+    stale: bool = False  # the last measurement was rejected: the radius grows at the worst case
+    drift: np.ndarray | None = None  # m/s: mean motion over the recent track (None: the velocity)
+    spread: float = 0.0  # m: how far the recent track strayed from that mean motion
+
+    def at(self, elapsed_s: float, extrapolate: bool) -> HazardEstimate:
+        """The estimate `elapsed_s` after it was made: center moved along the velocity (if asked),
+        radius grown; the growth rate is kept (the barrier row's margin rate)."""
+        ell = self.ellipsoid
+        if extrapolate and elapsed_s > 0 and np.any(self.velocity):
+            ell = ell.transformed(np.eye(3), self.velocity * elapsed_s)
+        return HazardEstimate(
+            ell,
+            self.velocity,
+            self.current_radius(elapsed_s),
+            self.growth_mps,
+            self.max_radius,
+            0.0,
+            self.stale,
+            self.drift,
+            self.spread,
+        )
+
+    def course(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where the hazard is expected at `times` (s from now) over a horizon longer than a step:
+        centres (T, 3) along the mean motion of the recent track, and how much wider than the
+        estimate's radius each must be (T,). The velocity is the hazard's motion now: followed for
+        a second, a circling hazard's tangent leaves its circle, and a shuttling one's passes the
+        end it will turn at. The mean motion does not; the track's spread about it, reached at the
+        rate the velocity leaves it, covers the turns it averages out."""
+        times = np.asarray(times, dtype=float)
+        c = self.ellipsoid.center
+        if self.drift is None:
+            return c[None] + times[:, None] * self.velocity[None], np.zeros(len(times))
+        leave = float(np.linalg.norm(np.asarray(self.velocity) - self.drift))
+        return c[None] + times[:, None] * self.drift[None], np.minimum(self.spread, leave * times)
+
+    def current_radius(self, elapsed_s: float = 0.0) -> float:
+        return float(self.radius + self.growth_mps * (self.age_s + max(0.0, elapsed_s)))
+
+    @property
+    def too_uncertain(self) -> bool:
+        return self.radius > self.max_radius
+
+
+@dataclass(frozen=True)
+class UncertaintyConfig:
+    enabled: Annotated[bool, Strict()] = True
+    fit_radius: bounded(0, 0.5) = 0.01  # m
+    growth_mps: bounded(0, 2) = 0.02  # m/s: the growth floor while tracked
+    speed_error: bounded(0, 10) = 0.5  # the velocity estimate's error, as a share of the speed
+    max_speed: bounded(0, 5) = 0.5  # m/s: the fastest the hazard may move (growth once stale)
+    max_radius: bounded(0, 1) = 0.15  # m: past this the arm holds
+    # measurements whose prediction errors bound the growth (0: the speed_error model alone)
+    innovation_window: Annotated[int, Strict()] = 3
+    # s of accepted measurements the planner's and chunk pass's course is the mean motion of (0: the velocity)
+    course_window_s: bounded(0, 10) = 0.5
+    extrapolate: Annotated[bool, Strict()] = (
+        True  # move the center along the velocity estimate between updates
+    )
+
+    def __post_init__(self) -> None:
+        for name, hi in (
+            ("fit_radius", 0.5),
+            ("growth_mps", 2),
+            ("speed_error", 10),
+            ("max_speed", 5),
+            ("course_window_s", 10),
+        ):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= hi):
+                raise ValueError(f"uncertainty.{name} must be a number in [0, {hi}], got {v!r}")
+        if not (isinstance(self.max_radius, (int, float)) and 0 < self.max_radius <= 1):
+            raise ValueError(f"uncertainty.max_radius must be in (0, 1] m, got {self.max_radius!r}")
+        w = self.innovation_window
+        if not (isinstance(w, int) and not isinstance(w, bool) and 0 <= w <= 1000):
+            raise ValueError(f"uncertainty.innovation_window must be an integer in [0, 1000], got {w!r}")
+
+    def growth(self, velocity: np.ndarray, stale: bool, innovation_mps: float = 0.0) -> float:
+        """How fast the radius grows (m/s) for an estimate with this velocity. A stale estimate's
+        center is not moved along its velocity, so its radius must cover the whole speed.
+        `innovation_mps` is how fast the recent predictions went wrong (`InnovationBound`): a
+        hazard that turns or brakes outruns a velocity error taken as a share of its speed."""
+        speed = float(np.linalg.norm(velocity))
+        moved = self.extrapolate and not stale
+        rate = self.growth_mps + self.speed_error * speed + (0.0 if moved else speed)
+        rate = max(rate, self.growth_mps + innovation_mps)
+        return max(rate, self.max_speed) if stale else rate
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "uncertainty") -> UncertaintyConfig:
+        return dataclass_from_dict(cls, data, where)
+
+
+class InnovationBound:
+    """The largest recent prediction error of the estimate, as a rate (m/s).
+
+    Each accepted measurement is compared with where the previous estimate put the hazard at that
+    moment (moved along its velocity when the loop extrapolates); the error over the time between
+    them is how fast that prediction went wrong. The largest of the last `window` is the rate the
+    radius must grow at to have covered them: for a hazard on a straight line it is the noise,
+    for one that circles or turns it is the turn the velocity cannot predict (a 25 mm circle at
+    0.5 m/s turns a radian per 50 ms step; its centre leaves the straight line by 23 mm)."""
+
+    def __init__(self, window: int) -> None:
+        self.rates = np.zeros(max(window, 1))
+        self.window = window
+        self._n = 0
+        self._last: tuple[np.ndarray, np.ndarray, float] | None = None  # centre, velocity, time
+
+    def clear(self) -> None:
+        """Forget the history (a fresh fit: its error is the fit's, not a prediction's)."""
+        self.rates[:] = 0.0
+        self._n = 0
+        self._last = None
+
+    def update(
+        self, center: np.ndarray, velocity: np.ndarray, t: float, extrapolated: bool, score: bool = True
+    ) -> float:
+        """Add the accepted measurement at time t (its centre, and the tracker's velocity after
+        it); the bound after it. `extrapolated`: the loop moves an estimate along its velocity
+        between measurements. The prediction is scored whether or not the estimate was stale (a
+        stale one moved nowhere and grew at the speed bound instead), so that the first tracked
+        estimate has a history; `score=False` only keeps the measurement (the first after a fit,
+        whose velocity is not yet known). After a rejected measurement (`gap`) nothing is scored."""
+        if self.window == 0:
+            return 0.0
+        if self._last is not None and score:
+            c0, v0, t0 = self._last
+            dt = t - t0
+            if dt > 0:
+                err = center - c0 - (v0 * dt if extrapolated else 0.0)
+                self.rates[self._n % self.window] = math.sqrt(float(err @ err)) / dt
+                self._n += 1
+        self._last = (np.array(center, dtype=float), np.array(velocity, dtype=float), t)
+        return self.rate
+
+    def gap(self) -> None:
+        """A measurement was rejected: the held estimate is no prediction to score."""
+        self._last = None
+
+    @property
+    def rate(self) -> float:
+        return float(self.rates.max()) if self.window else 0.0
+
+
+class TrackCourse:
+    """The recent accepted centres of one hazard: their mean motion and spread (`HazardEstimate.course`)."""
+
+    def __init__(self, window_s: float, capacity: int = 64) -> None:
+        self.window_s = window_s
+        self.times = np.full(capacity, -math.inf)
+        self.centers = np.zeros((capacity, 3))
+        self._n = 0
+
+    def clear(self) -> None:
+        self.times[:] = -math.inf
+        self._n = 0
+
+    def add(self, t: float, center: np.ndarray) -> tuple[np.ndarray | None, float]:
+        """Add an accepted centre; (mean velocity, spread) over the window up to t, or (None, 0)
+        when the window holds too little track (under half of it) to average."""
+        if self.window_s <= 0:
+            return None, 0.0
+        i = self._n % len(self.times)
+        self.times[i], self.centers[i] = t, center
+        self._n += 1
+        inside = self.times >= t - self.window_s - 1e-9
+        first = int(np.argmin(np.where(inside, self.times, math.inf)))
+        span = t - self.times[first]
+        if span < 0.5 * self.window_s:
+            return None, 0.0
+        drift = (self.centers[i] - self.centers[first]) / span
+        line = self.centers[i][None] + (self.times[inside] - t)[:, None] * drift[None]
+        spread = float(np.sqrt(np.max(np.sum((self.centers[inside] - line) ** 2, axis=1))))
+        return drift, spread
