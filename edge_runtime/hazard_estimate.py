@@ -142,13 +142,16 @@ class InnovationBound:
         self.rates = np.zeros(max(window, 1))
         self.window = window
         self._n = 0
-        self._last: tuple[np.ndarray, np.ndarray, float] | None = None  # centre, velocity, time
+        # the last measurement's centre, velocity and time (None: none to score against); the
+        # buffers are kept so that an update on the loop's path allocates nothing
+        self._center, self._velocity, self._error = np.zeros(3), np.zeros(3), np.zeros(3)
+        self._last_t: float | None = None
 
     def clear(self) -> None:
         """Forget the history (a fresh fit: its error is the fit's, not a prediction's)."""
         self.rates[:] = 0.0
         self._n = 0
-        self._last = None
+        self._last_t = None
 
     def update(
         self, center: np.ndarray, velocity: np.ndarray, t: float, extrapolated: bool, score: bool = True
@@ -161,19 +164,20 @@ class InnovationBound:
         whose velocity is not yet known). After a rejected measurement (`gap`) nothing is scored."""
         if self.window == 0:
             return 0.0
-        if self._last is not None and score:
-            c0, v0, t0 = self._last
-            dt = t - t0
+        if self._last_t is not None and score:
+            dt = t - self._last_t
             if dt > 0:
-                err = center - c0 - (v0 * dt if extrapolated else 0.0)
+                err = np.subtract(center, self._center, out=self._error)
+                if extrapolated:
+                    err -= dt * self._velocity
                 self.rates[self._n % self.window] = math.sqrt(float(err @ err)) / dt
                 self._n += 1
-        self._last = (np.array(center, dtype=float), np.array(velocity, dtype=float), t)
+        self._center[:], self._velocity[:], self._last_t = center, velocity, t
         return self.rate
 
     def gap(self) -> None:
         """A measurement was rejected: the held estimate is no prediction to score."""
-        self._last = None
+        self._last_t = None
 
     @property
     def rate(self) -> float:
