@@ -182,10 +182,17 @@ class PolicyOptions(InferenceOptions):
 
 class DetectorOptions(InferenceOptions):
     """`max_hazards`: how many boxes above the score threshold are kept at reset, each fitted and
-    tracked as a hazard of its own (the shield takes a row per guard and hazard)."""
+    tracked as a hazard of its own (the shield takes a row per guard and hazard).
+
+    `offline_latency_ms`: off the clock (`evaluate`, `run --no-realtime`) a re-detection runs
+    inline and takes no time; its fit is then taken up this much frame time after the frame it
+    was made on, as if the detector had taken that long (by default the paper's Grounding DINO
+    on the iGPU, 457.8 ms at p50 for two views, so that the benchmark is not flattered by the
+    simulator's instant segmentation). In real time it takes what it takes."""
 
     model_dir: Text | None = None
     max_hazards: Annotated[int, Field(ge=1, le=8, strict=True)] = 1
+    offline_latency_ms: Annotated[float, Field(ge=0, le=60_000, allow_inf_nan=False)] = 460.0
 
 
 class FlowOptions(_Section):
@@ -279,6 +286,13 @@ class WorkloadSpec:
     options: _Section = field(default_factory=lambda: NoOptions())  # the workload's options model
 
 
+def flow_stride(workloads: dict) -> int:
+    """The flow cadence's stride in control steps (1 where the flow runs every step or not at all):
+    the longest between measurements, a still hazard's."""
+    flow = workloads.get("flow")
+    return flow.cadence.stride if flow is not None and flow.cadence.kind == "stride" else 1
+
+
 @dataclass(frozen=True)
 class DeviceMap:
     path: Path
@@ -315,8 +329,7 @@ class DeviceMap:
 
     @property
     def flow_stride(self) -> int:
-        flow = self.workloads.get("flow")
-        return flow.cadence.stride if flow is not None and flow.cadence.kind == "stride" else 1
+        return flow_stride(self.workloads)
 
     @property
     def period(self) -> float:
@@ -470,9 +483,7 @@ def load_device_map(path: str | os.PathLike, check_models: bool = True) -> Devic
         _fail(path, "shield.guards", list(shield.guards), clip(str(exc), 300))
     # A tracked hazard's predicted radius (the chunk pass's, the planner's) grows only until its
     # next measurement: by default the flow cadence's longest stride, a still hazard's.
-    flow = workloads.get("flow")
-    longest = flow.cadence.stride if flow is not None and flow.cadence.kind == "stride" else 1
-    remeasure_s = longest / float(rate)
+    remeasure_s = flow_stride(workloads) / float(rate)
     sections = {}
     for key, cls in (
         ("recovery", RecoveryConfig),

@@ -426,6 +426,7 @@ class SimEpisodeDriver:
                     on_fault=lambda why: perception_fault(self.tel, why),
                     reacquire=again,
                     reacquire_in_background=self.realtime,  # the loop keeps its period while it detects
+                    reacquire_latency_s=1e-3 * self.dmap.detector_options.offline_latency_ms,
                 )
                 for tracker, again in zip(perception.trackers, perception.reacquire, strict=True)
             ]

@@ -87,6 +87,7 @@ class FlowSource:
         reacquire: Callable[[object], Ellipsoid | None] | None = None,
         reacquire_every_s: float = 0.5,
         reacquire_in_background: bool = False,
+        reacquire_latency_s: float = 0.0,
     ) -> None:
         self.tracker, self.camera, self.stride = tracker, camera, stride
         self.uncertainty = uncertainty
@@ -100,14 +101,18 @@ class FlowSource:
         self.last_frame = None  # the newest frame measured (the dashboard's camera panel shows it)
         self.faults = 0
         self.accepted = 0  # measurements accepted since the reset
-        # A hazard lost for longer than the radius limit allows is looked for again by detection
-        # and a fresh fit (`reacquire(frame) -> Ellipsoid | None`), at most every reacquire_every_s.
-        # In real time the detection and fit (tens to hundreds of ms) run on a thread of their own
-        # while the loop keeps stepping on the aged estimate; off the clock they run inline, so
-        # that an episode's outcome does not depend on the machine.
+        # A lost hazard (a measurement rejected and the tracker's own search empty) is looked for
+        # again by detection and a fresh fit (`reacquire(frame) -> Ellipsoid | None`), at most
+        # every reacquire_every_s. In real time the detection and fit (tens to hundreds of ms) run
+        # on a thread of their own while the loop keeps stepping on the aged estimate; off the
+        # clock they run inline, so that an episode's outcome does not depend on the machine, and
+        # the fit is taken up `reacquire_latency_s` of frame time after the frame it was made on
+        # (what the detector would have taken).
         self.reacquire, self.reacquire_every_s = reacquire, reacquire_every_s
         self.reacquire_in_background = reacquire_in_background
+        self.reacquire_latency_s = reacquire_latency_s
         self._pending: tuple[object, threading.Thread, dict] | None = None
+        self._delayed: tuple[object, Ellipsoid | None] | None = None
         self._last_reacquire_t = -math.inf
         self.reacquired = 0
         self.implausible_fits = 0  # fresh fits refused: farther than the hazard could have moved
@@ -134,10 +139,9 @@ class FlowSource:
     def _should_reacquire(self, t: float) -> bool:
         if self.reacquire is None or self.last_accepted_t is None:
             return False
-        u = self.uncertainty
-        lost_for = t - self.last_accepted_t
-        limit_s = max(0.0, u.max_radius - u.fit_radius) / max(u.max_speed, 1e-3)
-        return lost_for >= limit_s and t - self._last_reacquire_t >= self.reacquire_every_s
+        if self._pending is not None or self._delayed is not None:
+            return False  # one detection at a time
+        return t - self._last_reacquire_t >= self.reacquire_every_s
 
     def _detect_again(self, frame) -> Ellipsoid | None:
         try:
@@ -190,7 +194,11 @@ class FlowSource:
         when the tracker restarted from a fit now."""
         self._last_reacquire_t = frame.timestamp
         if not self.reacquire_in_background:
-            return self._restart_from(frame, self._detect_again(frame))
+            fit = self._detect_again(frame)
+            if self.reacquire_latency_s <= 0:
+                return self._restart_from(frame, fit)
+            self._delayed = (frame, fit)
+            return False
         if self._pending is None:
             out: dict = {}
             worker = threading.Thread(
@@ -207,13 +215,22 @@ class FlowSource:
             self._pending[1].join(timeout=timeout_s)
             self._pending = None
 
-    def _collect_reacquired(self) -> object | None:
-        """The frame of a background fit that has finished and restarted the tracker, else None."""
-        if self._pending is None or self._pending[1].is_alive():
+    def _collect_reacquired(self, now: float) -> object | None:
+        """The frame of a fit that has finished (on its thread, or its latency passed off the
+        clock) and restarted the tracker, else None."""
+        if self._delayed is not None:
+            frame, fit = self._delayed
+            if now - frame.timestamp < self.reacquire_latency_s - 1e-9:
+                return None
+            self._delayed = None
+        elif self._pending is not None and not self._pending[1].is_alive():
+            frame, _, out = self._pending
+            self._pending, fit = None, out.get("fit")
+        else:
             return None
-        frame, _, out = self._pending
-        self._pending = None
-        return frame if self._restart_from(frame, out.get("fit")) else None
+        if self.last_accepted_t is not None and self.last_accepted_t > frame.timestamp:
+            return None  # the tracker found the hazard again meanwhile: the fit is older news
+        return frame if self._restart_from(frame, fit) else None
 
     def __call__(self) -> HazardEstimate | None:
         """The estimate from a new frame; None when the camera has no frame newer than the last
@@ -239,7 +256,7 @@ class FlowSource:
             accepted, velocity = False, self.tracker.velocity
         u = self.uncertainty
         fitted_at = frame.timestamp
-        found = self._collect_reacquired()
+        found = None if accepted else self._collect_reacquired(frame.timestamp)
         if found is not None:
             accepted, velocity, fitted_at = True, self.tracker.velocity, found.timestamp
         elif not accepted and fault is None and self._should_reacquire(frame.timestamp):
@@ -277,8 +294,8 @@ class FlowSource:
             u.max_radius,
             age,
             stale,
-            None if stale or not u.extrapolate else drift,
-            0.0 if stale or not u.extrapolate else spread,
+            None if stale else drift,  # the course is kept only when the loop extrapolates
+            0.0 if stale else spread,
         )
 
 

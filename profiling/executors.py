@@ -47,6 +47,9 @@ def run_ray(
         kwargs: dict = {"include_dashboard": False, "log_to_driver": False, "runtime_env": {"env_vars": env}}
         if address is None:
             kwargs["num_cpus"] = workers
+            # Ray nices its workers (15) below the driver: on a shared machine the episodes then
+            # get a few per cent of a core. The local pool's workers run at the caller's priority.
+            kwargs["_system_config"] = {"worker_niceness": 0}
         ray.init(address=address, **kwargs)
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(fn)

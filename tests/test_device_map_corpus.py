@@ -133,6 +133,14 @@ CORPUS: dict[str, tuple[bytes | str, str]] = {
         edit("options: {max_hazards: 2}", "options: {max_hazards: two}"),
         "workloads.detector.options.max_hazards",
     ),
+    "detector offline latency negative": (
+        edit("options: {max_hazards: 2}", "options: {max_hazards: 2, offline_latency_ms: -5}"),
+        "workloads.detector.options.offline_latency_ms",
+    ),
+    "detector offline latency infinite": (
+        edit("options: {max_hazards: 2}", "options: {max_hazards: 2, offline_latency_ms: .inf}"),
+        "workloads.detector.options.offline_latency_ms",
+    ),
     "pi05 export missing": (
         edit("kind: scripted, chunk: 10", "kind: pi05, export: nowhere/pi05, task: pick"),
         "no such export directory",

@@ -1,6 +1,8 @@
 """The benchmark's executors: a local Ray runs the same work units as the process pool, with the
 same per-episode outcomes."""
 
+import os
+
 import pytest
 
 from profiling.episodes import run_scene_condition
@@ -25,6 +27,14 @@ def test_ray_gives_the_pools_outcomes_for_the_same_seed():
     assert sorted(local) == sorted(ray) == [0, 1]
     assert local == ray
     assert any(o["recoveries"] or o["steps_corrected"] for _, os in local.values() for o in os)  # not trivial
+
+
+def test_local_ray_workers_run_at_the_callers_priority():
+    """Ray nices its workers to 15 by default: beside two busy loops an episode then got about 4 %
+    of a core and the benchmark (and this file's other test) starved."""
+    pytest.importorskip("ray", reason="Ray is not installed (pip install -e '.[cluster]')")
+    niceness = lambda _task: os.nice(0)  # noqa: E731 (pickled by value: workers cannot import tests)
+    assert dict(run_units(niceness, [()], "ray", 1)) == {0: os.nice(0)}
 
 
 def test_an_address_without_ray_is_refused_in_one_line(capsys):

@@ -203,7 +203,9 @@ def _lost_source(frames, fit, **kwargs):
     return FlowSource(tracker, _Replay(frames[1:], _blank), 5, UncertaintyConfig(), **kwargs)
 
 
-def test_a_hazard_lost_past_the_radius_limit_is_detected_again(sequence):
+def test_a_lost_hazard_is_detected_again_at_once_then_at_the_detector_cadence(sequence):
+    """At 0.5 m/s a hazard lost for the 0.28 s the radius limit allows has gone 140 mm: the
+    detection starts at the first rejected measurement, not once the limit is reached."""
     frames, fit = sequence
     calls = []
 
@@ -212,16 +214,58 @@ def test_a_hazard_lost_past_the_radius_limit_is_detected_again(sequence):
         return fit if len(calls) > 1 else None  # the first detection finds nothing
 
     src = _lost_source(frames, fit, reacquire=reacquire)
-    states = [src() for _ in range(5)]
+    states = [src() for _ in range(4)]
     assert [s.stale for s in states[:3]] == [True, True, False]
-    assert states[3].stale and states[3].age_s > 0  # lost, and not yet long enough to look again
-    # 0.5 s lost at 0.5 m/s is past the 150 mm limit: detection runs, finds nothing the first
-    # time, and is tried again no sooner than reacquire_every_s later
-    assert len(calls) == 1 and src.reacquired == 0
-    more = [src() for _ in range(3)]
-    assert len(calls) == 2 and src.reacquired == 1
-    fresh = more[[c.age_s for c in more].index(0.0)]
-    assert fresh.radius == UncertaintyConfig().fit_radius and fresh.stale  # velocity unknown again
+    assert calls == [1.0] and src.reacquired == 0  # lost at t = 1.0 s: looked for at once
+    assert states[3].stale and states[3].age_s > 0
+    more = [src() for _ in range(3)]  # 1.25, 1.5, 1.75 s
+    assert calls == [1.0, 1.5] and src.reacquired == 1  # again no sooner than reacquire_every_s
+    fresh = more[1]
+    assert fresh.age_s == 0.0 and fresh.radius == UncertaintyConfig().fit_radius
+    assert fresh.stale  # its velocity is unknown again
+
+
+def test_off_the_clock_a_fit_is_taken_up_once_the_detector_would_have_finished(sequence):
+    """Inline, a detection takes no simulated time; `reacquire_latency_s` charges it as the real
+    detector would: the fit lands that much frame time after the frame it was made on, aged from
+    that frame, and no second detection starts while one is out."""
+    frames, fit = sequence
+    calls = []
+    src = _lost_source(
+        frames, fit, reacquire=lambda f: calls.append(f.timestamp) or fit, reacquire_latency_s=0.4
+    )
+    [src() for _ in range(4)]  # lost at t = 1.0 s: the detection runs on that frame
+    waiting = src()  # 1.25 s: the detector would still be running
+    assert calls == [1.0] and src.reacquired == 0 and waiting.stale and waiting.age_s > 0
+    landed = src()  # 1.5 s
+    assert calls == [1.0] and src.reacquired == 1
+    assert landed.age_s == pytest.approx(0.5)  # aged from the frame the fit was made on
+
+
+def test_a_fit_older_than_the_tracker_s_own_recovery_is_dropped(sequence):
+    """The tracker found the hazard again while the detector ran: restarting from the detector's
+    older frame would throw the newer measurement away."""
+    frames, fit = sequence
+    calls = []
+    blank_at = {4, 7}  # 1.0 and 1.75 s
+
+    def edit(f, i):
+        return _blank(f, i) if i in blank_at else f
+
+    tracker = FlowTracker()
+    tracker.reset(frames[0], fit)
+    src = FlowSource(
+        tracker,
+        _Replay(frames[1:], edit),
+        5,
+        UncertaintyConfig(),
+        reacquire=lambda f: calls.append(f.timestamp) or fit,
+        reacquire_latency_s=0.4,
+    )
+    states = [src() for _ in range(7)]
+    assert states[3].stale and not states[4].stale and not states[5].stale  # tracked again at 1.25 s
+    assert states[6].stale  # lost again at 1.75 s: the 1.0 s fit is older than the 1.5 s track
+    assert src.reacquired == 0 and calls == [1.0, 1.75]  # dropped, and a fresh detection started
 
 
 def test_in_real_time_the_hazard_is_detected_again_off_the_loop(sequence):
@@ -237,14 +281,14 @@ def test_in_real_time_the_hazard_is_detected_again_off_the_loop(sequence):
         return fit
 
     src = _lost_source(frames, fit, reacquire=slow_reacquire, reacquire_in_background=True)
-    states = [src() for _ in range(6)]  # lost long enough: the detection has started, and waits
+    states = [src() for _ in range(6)]  # lost: the detection has started, and waits
     assert len(seen) == 1 and src.reacquired == 0 and states[-1].stale and states[-1].age_s > 0.5
     release.set()
     src._pending[1].join(30)
     fresh = src()
     assert src.reacquired == 1
-    # aged from the frame the fit was made on, not from now and not from the last track
-    assert 0 < fresh.age_s < states[-1].age_s
+    # aged from the frame the fit was made on (the first lost one), not from now
+    assert fresh.age_s > 0 and fresh.age_s == pytest.approx(src.last_frame.timestamp - seen[0])
 
 
 def test_a_fresh_fit_farther_than_the_hazard_could_move_is_refused_until_it_could(sequence):

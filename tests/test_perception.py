@@ -1,11 +1,12 @@
 """Perception: geometry round trips, the reset fit and its filters, the flow tracker and its gates."""
 
+import cv2
 import numpy as np
 import pytest
 
 from edge_runtime.perception.detector import Detection, SegmentationOracleDetector, select
 from edge_runtime.perception.fit import FitConfig, FitRefused, fit_hazard
-from edge_runtime.perception.flow import FlowTracker
+from edge_runtime.perception.flow import FlowConfig, FlowTracker, _ncc
 from edge_runtime.perception.geometry import back_project, project, ray_plane
 from edge_runtime.perception.namer import ConfiguredNamer, NamerUnavailable, VlmNamer
 from edge_runtime.shield import Ellipsoid
@@ -165,6 +166,29 @@ def test_occlusion_holds_then_template_search_reseeds(sequence):
     assert not r.accepted and np.allclose(r.center, held)
     r = tr.update(frames[3])  # visible again: found by the template search or tracked
     assert r.accepted
+
+
+def test_a_hazard_that_turns_is_tracked_past_where_it_looks_like_its_reset_view(sequence):
+    """A hazard turning 8 degrees a frame: by 40 degrees its patch no longer correlates with the
+    reset view (NCC < 0.3), but every frame still looks like the one before, so it is kept."""
+    frames, fit = sequence
+    first = frames[0]
+    tr = FlowTracker()
+    tr.reset(first, fit)
+    u, v = tr.uv0
+    disc = np.zeros(first.color.shape[:2], np.uint8)
+    cv2.circle(disc, (round(u), round(v)), 30, 1, -1)
+    results = []
+    for k in range(1, 9):
+        turn = cv2.getRotationMatrix2D((float(u), float(v)), 8.0 * k, 1.0)
+        size = (first.color.shape[1], first.color.shape[0])
+        color = first.color.copy()
+        color[disc > 0] = cv2.warpAffine(first.color, turn, size, borderMode=cv2.BORDER_REFLECT)[disc > 0]
+        results.append(tr.update(RGBDFrame(color, first.depth, 0.25 * k, first.intrinsics, first.extrinsics)))
+    gray = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY)
+    assert _ncc(tr._patch(gray, tr.last_uv), tr.template) < FlowConfig().ncc_min
+    assert all(r.accepted for r in results), [r.reason for r in results]
+    assert np.linalg.norm(results[-1].center - fit.center) < 0.01  # it turned in place
 
 
 def test_jump_gate_fires_on_a_teleport(sequence):

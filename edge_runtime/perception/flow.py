@@ -11,8 +11,10 @@ agrees with the depth at uv0 becomes the seeds. Every measurement then:
    intersection; the reset orientation and semi-axes are kept.
 
 Two gates guard step 5: a bound on the center's motion per measurement, and the normalized
-correlation of the patch at the new pixel against the reset appearance. When either fires, the
-last accepted center is held and a bounded template search around it runs (wider the longer the
+correlation of the patch at the new pixel against the reset appearance or, for a hazard that
+turns and no longer looks like it did at reset, against the last accepted appearance. When either
+fires, the last accepted center, its points and its frame are held, and a bounded template
+search around it runs (wider the longer the
 hazard has been lost, as far as it can have moved at the gate's speed); a match above the
 correlation threshold, whose depth is where the hazard's surface would be (not in front of it,
 as an occluding arm is), re-seeds the tracker there. The center's velocity (smoothed finite
@@ -44,13 +46,14 @@ class FlowConfig:
     max_speed: float = 0.15  # m/s: the displacement gate is max_speed * elapsed time
     min_step: float = 0.02  # m: the gate never goes below this
     ncc_min: float = 0.3  # appearance gate on tracked measurements (scale and light drift)
+    recent_ncc_min: float = 0.5  # ... or this against the last accepted appearance (a turning hazard)
     search_ncc_min: float = 0.6  # a template-search match must be surer than that to re-seed
     template_half: int = 12  # px
     search_half: int = 60  # px
     search_max: int = 320  # px: the widest the search grows for a hazard lost for long
     roi_margin: int = 40  # px
     use_roi: bool = True
-    lk_window: int = 15
+    lk_window: int = 21
     lk_levels: int = 3
     velocity_alpha: float = 0.5
 
@@ -116,6 +119,7 @@ class FlowTracker:
         # the surface there, not something in front of it (the arm, when it occludes the hazard).
         self.surface_offset = float(np.median(self.depths)) - float(z[0])
         self.prev = gray
+        self.recent = self.template
         self.center = self.p0.copy()
         self.last_uv = self.uv0.copy()
         self.t_last = frame.timestamp
@@ -149,13 +153,17 @@ class FlowTracker:
 
     # -- update ----------------------------------------------------------------
 
-    def _lk(self, prev: np.ndarray, cur: np.ndarray, pts: np.ndarray):
-        """Forward and backward LK, on a region of interest around the points by default."""
+    def _lk(self, prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, reach: float = 0.0):
+        """Forward and backward LK, on a region of interest around the points by default. The
+        region reaches past the points by `roi_margin` plus how far `reach` metres (the gate)
+        appear at the hazard's depth, and never less than the coarsest pyramid level needs for
+        one window: a fast hazard's points leave a fixed region, and a region a few windows wide
+        has no coarse level to find a large motion on."""
         cfg = self.config
         win = (cfg.lk_window, cfg.lk_window)
         offset = np.zeros(2, dtype=np.float32)
         if cfg.use_roi:
-            m = cfg.roi_margin
+            m = max(cfg.roi_margin + self._pixels(reach), (cfg.lk_window << cfg.lk_levels) // 2)
             x0 = max(int(pts[:, 0, 0].min()) - m, 0)
             y0 = max(int(pts[:, 0, 1].min()) - m, 0)
             x1 = min(int(pts[:, 0, 0].max()) + m, cur.shape[1])
@@ -180,7 +188,7 @@ class FlowTracker:
         candidate = None
         n = 0
         if len(self.points) >= cfg.min_points:
-            new, good = self._lk(self.prev, gray, self.points)
+            new, good = self._lk(self.prev, gray, self.points, gate)
             h, w = frame.depth.shape
             xy = np.round(new[:, 0, :]).astype(int)
             inside = (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
@@ -202,12 +210,16 @@ class FlowTracker:
             center = self.p0 + (ray_plane(uv, self.intr, self.ext, self.p0[2]) - self.c0)
             patch = self._patch(gray, uv)
             score = _ncc(patch, self.template) if patch is not None else -1.0
+            recent = _ncc(patch, self.recent) if patch is not None else -1.0
             if np.linalg.norm(center - self.center) > gate:
                 reason = (
                     f"jump: {1e3 * np.linalg.norm(center - self.center):.0f} mm > {1e3 * gate:.0f} mm gate"
                 )
-            elif score < cfg.ncc_min:
-                reason = f"appearance: NCC {score:.2f} < {cfg.ncc_min}"
+            elif score < cfg.ncc_min and recent < cfg.recent_ncc_min:
+                reason = (
+                    f"appearance: NCC {score:.2f} < {cfg.ncc_min} to the reset view and "
+                    f"{recent:.2f} < {cfg.recent_ncc_min} to the last accepted one"
+                )
             else:
                 self.points, self.depths, self.seeds = pts.reshape(-1, 1, 2), depths, seeds
                 return self._accept(gray, frame, center, uv, reason, n, t0, dt)
@@ -222,7 +234,8 @@ class FlowTracker:
                     return self._accept(
                         gray, frame, center, uv, f"reseeded ({reason}; NCC {score:.2f})", n, t0, dt
                     )
-        self.prev = gray
+        # The points stay where they were in the last accepted frame, and so does that frame: the
+        # next measurement tracks from it, not from this one at positions the hazard has left.
         return TrackResult(
             self.center.copy(), False, reason, self.velocity.copy(), n, (time.perf_counter() - t0) * 1e3
         )
@@ -231,6 +244,9 @@ class FlowTracker:
         a = self.config.velocity_alpha
         self.velocity = (1 - a) * self.velocity + a * (center - self.center) / dt
         self.center, self.last_uv, self.prev, self.t_last = center, uv, gray, frame.timestamp
+        patch = self._patch(gray, uv)
+        if patch is not None:
+            self.recent = patch
         return TrackResult(
             center.copy(), True, reason, self.velocity.copy(), n, (time.perf_counter() - t0) * 1e3
         )
@@ -243,12 +259,15 @@ class FlowTracker:
         expected = float(project(center, self.intr, self.ext)[1][0]) + self.surface_offset
         return bool(depth[y, x] > 0 and abs(float(depth[y, x]) - expected) <= self.config.depth_jump)
 
+    def _pixels(self, reach: float) -> int:
+        """How many pixels `reach` metres span at the held center's depth."""
+        depth = float(project(self.center, self.intr, self.ext)[1][0])
+        return int(reach * max(self.intr.fx, self.intr.fy) / max(depth, 0.1))
+
     def _search_half(self, reach: float) -> int:
         """The search window's half size: `search_half` pixels, plus how far `reach` metres (the
         farthest the hazard can have gone since it was last seen) appear at its depth."""
-        depth = float(project(self.center, self.intr, self.ext)[1][0])
-        extra = reach * max(self.intr.fx, self.intr.fy) / max(depth, 0.1)
-        return int(min(self.config.search_half + extra, self.config.search_max))
+        return int(min(self.config.search_half + self._pixels(reach), self.config.search_max))
 
     def _search(self, gray: np.ndarray, reach: float = 0.0) -> tuple[np.ndarray, float] | None:
         """Best match of the reset template near the last accepted pixel: within search_half
