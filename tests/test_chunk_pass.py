@@ -195,11 +195,12 @@ def test_the_schedule_reports_a_blocked_chunk_while_it_runs():
 @pytest.mark.slow
 def test_a_plan_parked_on_the_margin_still_starts_a_detour():
     """A chunk the pass cannot steer past is marked blocked, and the recovery starts at its first
-    step, before the arm stalls. (The episode this test first used, key 3, no longer parks: with
-    the margin's growth in the prediction the pass now steers around that hazard.)"""
+    step, before the arm stalls. (The episodes this test used before, keys 3 and 6, no longer
+    park: the pass steers around them since the margin's growth entered the prediction, and
+    since the tracker's window grew to 21 px.)"""
     from profiling.episodes import driver, run_episode
 
-    r = run_episode(1, 6, "stationary", "deployed-chunk", keep_log=True)
+    r = run_episode(1, 14, "stationary", "deployed-chunk", keep_log=True)
     assert r.recoveries >= 1 and r.success and not r.collision
     assert r.chunks_corrected >= 1 and any(p["changed"] for p in r.log["chunk_pass"])
     # here the detour starts on the pass's prediction, at the first step of a blocked chunk
