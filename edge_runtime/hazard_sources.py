@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -68,6 +69,22 @@ class FitTrueMotionSource:
         return HazardEstimate(moved, vel, self.radius)
 
 
+@dataclass
+class PendingDetection:
+    """A detection and fit begun on `frame`: on a thread of its own (in real time), or done inline
+    and taken up once the frame time reaches `ready_t` (off the clock, what the detector takes)."""
+
+    frame: object
+    ready_t: float
+    fit: Ellipsoid | None = None
+    worker: threading.Thread | None = None
+
+    def ready(self, now: float) -> bool:
+        if self.worker is not None:
+            return not self.worker.is_alive()
+        return now >= self.ready_t - 1e-9
+
+
 class FlowSource:
     """The flow tracker on a camera stream: one tracker update per call.
 
@@ -111,8 +128,7 @@ class FlowSource:
         self.reacquire, self.reacquire_every_s = reacquire, reacquire_every_s
         self.reacquire_in_background = reacquire_in_background
         self.reacquire_latency_s = reacquire_latency_s
-        self._pending: tuple[object, threading.Thread, dict] | None = None
-        self._delayed: tuple[object, Ellipsoid | None] | None = None
+        self._pending: PendingDetection | None = None  # one detection at a time
         self._last_reacquire_t = -math.inf
         self.reacquired = 0
         self.implausible_fits = 0  # fresh fits refused: farther than the hazard could have moved
@@ -139,8 +155,8 @@ class FlowSource:
     def _should_reacquire(self, t: float) -> bool:
         if self.reacquire is None or self.last_accepted_t is None:
             return False
-        if self._pending is not None or self._delayed is not None:
-            return False  # one detection at a time
+        if self._pending is not None:
+            return False
         return t - self._last_reacquire_t >= self.reacquire_every_s
 
     def _detect_again(self, frame) -> Ellipsoid | None:
@@ -193,44 +209,39 @@ class FlowSource:
         """Detect and fit the hazard again, inline (off the clock) or started on a thread; True
         when the tracker restarted from a fit now."""
         self._last_reacquire_t = frame.timestamp
-        if not self.reacquire_in_background:
-            fit = self._detect_again(frame)
-            if self.reacquire_latency_s <= 0:
-                return self._restart_from(frame, fit)
-            self._delayed = (frame, fit)
-            return False
-        if self._pending is None:
-            out: dict = {}
-            worker = threading.Thread(
-                target=lambda: out.update(fit=self._detect_again(frame)), name="hazard-reacquire", daemon=True
+        if self.reacquire_in_background:
+            pending = PendingDetection(frame, frame.timestamp)
+            pending.worker = threading.Thread(
+                target=lambda: setattr(pending, "fit", self._detect_again(frame)),
+                name="hazard-reacquire",
+                daemon=True,
             )
-            worker.start()
-            self._pending = (frame, worker, out)
+            pending.worker.start()
+            self._pending = pending
+            return False
+        fit = self._detect_again(frame)
+        if self.reacquire_latency_s <= 0:
+            return self._restart_from(frame, fit)
+        self._pending = PendingDetection(frame, frame.timestamp + self.reacquire_latency_s, fit)
         return False
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Wait for a detection still running on its thread: what it detects in (a renderer, a
         model) is let go once the episode ends."""
-        if self._pending is not None:
-            self._pending[1].join(timeout=timeout_s)
-            self._pending = None
+        if self._pending is not None and self._pending.worker is not None:
+            self._pending.worker.join(timeout=timeout_s)
+        self._pending = None
 
     def _collect_reacquired(self, now: float) -> object | None:
         """The frame of a fit that has finished (on its thread, or its latency passed off the
         clock) and restarted the tracker, else None."""
-        if self._delayed is not None:
-            frame, fit = self._delayed
-            if now - frame.timestamp < self.reacquire_latency_s - 1e-9:
-                return None
-            self._delayed = None
-        elif self._pending is not None and not self._pending[1].is_alive():
-            frame, _, out = self._pending
-            self._pending, fit = None, out.get("fit")
-        else:
+        pending = self._pending
+        if pending is None or not pending.ready(now):
             return None
-        if self.last_accepted_t is not None and self.last_accepted_t > frame.timestamp:
+        self._pending = None
+        if self.last_accepted_t is not None and self.last_accepted_t > pending.frame.timestamp:
             return None  # the tracker found the hazard again meanwhile: the fit is older news
-        return frame if self._restart_from(frame, fit) else None
+        return pending.frame if self._restart_from(pending.frame, pending.fit) else None
 
     def __call__(self) -> HazardEstimate | None:
         """The estimate from a new frame; None when the camera has no frame newer than the last

@@ -19,6 +19,7 @@ from hardware.sim.motion import CONDITIONS, MAX_SPEED, SPEED
 
 from .episodes import CONFIGS, EpisodeOutcome, run_scene_condition
 from .executors import EXECUTORS, run_units
+from .pooled import pooled, pooled_table
 
 METRICS = ("collision", "contact", "success", "safe_success", "stalled")
 DEFAULT_CONFIGS = "unshielded,multilink-oracle,deployed"
@@ -390,6 +391,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", type=Path, help="write results JSON here")
     p.add_argument(
+        "--summarize",
+        type=Path,
+        metavar="JSON",
+        help="print the tables of a JSON this command wrote (committed results included) and exit",
+    )
+    p.add_argument(
         "--markdown",
         type=Path,
         help="write the Markdown tables here (with several speeds, also a PNG plot against speed beside it)",
@@ -468,8 +475,47 @@ def plot_speeds(by_speed: dict, configs: list[str], path: Path) -> None:
     plt.close(fig)
 
 
+def report(by_speed: dict, conditions: list[str], configs: list[str], hazards: int) -> str:
+    """The Markdown that `evaluate` prints, from the per-speed documents its JSON holds."""
+    tables = []
+    for speed, doc in by_speed.items():
+        table = markdown(doc["results"], conditions, configs, doc["paired_vs_unshielded"])
+        tables.append(table if len(by_speed) == 1 else f"## Hazard speed {speed} m/s\n\n{table}")
+    text = "\n\n".join(tables)
+    if hazards > 1:
+        text = (
+            f"Every scene holds {hazards} hazards: the moving one and a still one beside the sweep "
+            "(docs/benchmark.md); collision counts either.\n\n" + text
+        )
+    if len(by_speed) > 1:
+        text = f"## Against hazard speed\n\n{speed_table(by_speed, configs)}\n\n{text}"
+    counts = {speed: pooled(doc["scene_entries"], configs) for speed, doc in by_speed.items()}
+    return (
+        f"{text}\n\n## Counts over every condition\n\nSuccess and time over guard-feasible episodes; "
+        f"time vs unshielded: the median of per-episode ratios where both succeed (episodes).\n\n"
+        f"{pooled_table(counts)}"
+    )
+
+
+def summarize(path: Path) -> int:
+    """Print the report of a JSON `evaluate` wrote, without running anything."""
+    try:
+        doc = json.loads(path.read_text())
+        by_speed = doc["by_speed"] if "by_speed" in doc else {f"{doc['hazard_speeds'][0]:g}": doc}
+        first = next(iter(by_speed.values()))["results"]
+        configs = list(first)
+        conditions = [c for c in first[configs[0]] if c not in ("mean", "by_type", "by_kind")]
+        print(report(by_speed, conditions, configs, int(doc.get("hazards", 1))))
+    except (OSError, ValueError, KeyError, TypeError, StopIteration) as exc:
+        print(f"edge-runtime evaluate: --summarize {path}: not an evaluate JSON ({exc!r})", file=sys.stderr)
+        return 2
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.summarize is not None:
+        return summarize(args.summarize)
     try:
         conditions = _parse_list(args.conditions, CONDITIONS, "condition")
         configs = _parse_list(args.configs, CONFIGS, "configuration")
@@ -526,25 +572,17 @@ def main(argv: list[str] | None = None) -> int:
         feasible[v][(outcomes[0].key, outcomes[0].condition)] = flags
         results[v].extend(outcomes)
     by_speed: dict[str, dict] = {}
-    tables = []
     for v in speeds:
-        summary = aggregate(results[v], conditions, configs, feasible[v])
-        stats = paired(results[v], configs, "unshielded", args.seed) if "unshielded" in configs else None
+        entries = scene_entries(results[v], feasible[v])
         by_speed[f"{v:g}"] = {
-            "results": summary,
-            "paired_vs_unshielded": stats,
-            "scene_entries": scene_entries(results[v], feasible[v]),
+            "results": aggregate(results[v], conditions, configs, feasible[v]),
+            "paired_vs_unshielded": (
+                paired(results[v], configs, "unshielded", args.seed) if "unshielded" in configs else None
+            ),
+            "pooled": {cfg: p.as_dict() for cfg, p in pooled(entries, configs).items()},
+            "scene_entries": entries,
         }
-        table = markdown(summary, conditions, configs, stats)
-        tables.append(table if len(speeds) == 1 else f"## Hazard speed {v:g} m/s\n\n{table}")
-    text = "\n\n".join(tables)
-    if args.hazards > 1:
-        text = (
-            f"Every scene holds {args.hazards} hazards: the moving one and a still one beside the sweep "
-            "(docs/benchmark.md); collision counts either.\n\n" + text
-        )
-    if len(speeds) > 1:
-        text = f"## Against hazard speed\n\n{speed_table(by_speed, configs)}\n\n{text}"
+    text = report(by_speed, conditions, configs, args.hazards)
     print(text)
     if args.json is not None:
         doc = {

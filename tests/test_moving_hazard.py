@@ -284,7 +284,7 @@ def test_in_real_time_the_hazard_is_detected_again_off_the_loop(sequence):
     states = [src() for _ in range(6)]  # lost: the detection has started, and waits
     assert len(seen) == 1 and src.reacquired == 0 and states[-1].stale and states[-1].age_s > 0.5
     release.set()
-    src._pending[1].join(30)
+    src._pending.worker.join(30)
     fresh = src()
     assert src.reacquired == 1
     # aged from the frame the fit was made on (the first lost one), not from now

@@ -153,17 +153,17 @@ class FlowTracker:
 
     # -- update ----------------------------------------------------------------
 
-    def _lk(self, prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, reach: float = 0.0):
+    def _lk(self, prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, reach_px: int = 0):
         """Forward and backward LK, on a region of interest around the points by default. The
-        region reaches past the points by `roi_margin` plus how far `reach` metres (the gate)
-        appear at the hazard's depth, and never less than the coarsest pyramid level needs for
+        region reaches past the points by `roi_margin` plus `reach_px` (the gate in pixels at the
+        hazard's depth), and never less than the coarsest pyramid level needs for
         one window: a fast hazard's points leave a fixed region, and a region a few windows wide
         has no coarse level to find a large motion on."""
         cfg = self.config
         win = (cfg.lk_window, cfg.lk_window)
         offset = np.zeros(2, dtype=np.float32)
         if cfg.use_roi:
-            m = max(cfg.roi_margin + self._pixels(reach), (cfg.lk_window << cfg.lk_levels) // 2)
+            m = max(cfg.roi_margin + reach_px, (cfg.lk_window << cfg.lk_levels) // 2)
             x0 = max(int(pts[:, 0, 0].min()) - m, 0)
             y0 = max(int(pts[:, 0, 1].min()) - m, 0)
             x1 = min(int(pts[:, 0, 0].max()) + m, cur.shape[1])
@@ -184,11 +184,12 @@ class FlowTracker:
         gray = _gray(frame.color)
         dt = max(frame.timestamp - self.t_last, 1e-3)
         gate = max(cfg.max_speed * dt, cfg.min_step)
+        gate_px = self._pixels(gate)
         reason = "tracked"
         candidate = None
         n = 0
         if len(self.points) >= cfg.min_points:
-            new, good = self._lk(self.prev, gray, self.points, gate)
+            new, good = self._lk(self.prev, gray, self.points, gate_px)
             h, w = frame.depth.shape
             xy = np.round(new[:, 0, :]).astype(int)
             inside = (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
@@ -224,7 +225,7 @@ class FlowTracker:
                 self.points, self.depths, self.seeds = pts.reshape(-1, 1, 2), depths, seeds
                 return self._accept(gray, frame, center, uv, reason, n, t0, dt)
         # A gate fired or the points were lost: hold, and search for the reset appearance.
-        found = self._search(gray, gate)
+        found = self._search(gray, gate_px)
         if found is not None:
             uv, score = found
             center = self.p0 + (ray_plane(uv, self.intr, self.ext, self.p0[2]) - self.c0)
@@ -264,16 +265,12 @@ class FlowTracker:
         depth = float(project(self.center, self.intr, self.ext)[1][0])
         return int(reach * max(self.intr.fx, self.intr.fy) / max(depth, 0.1))
 
-    def _search_half(self, reach: float) -> int:
-        """The search window's half size: `search_half` pixels, plus how far `reach` metres (the
-        farthest the hazard can have gone since it was last seen) appear at its depth."""
-        return int(min(self.config.search_half + self._pixels(reach), self.config.search_max))
-
-    def _search(self, gray: np.ndarray, reach: float = 0.0) -> tuple[np.ndarray, float] | None:
+    def _search(self, gray: np.ndarray, reach_px: int = 0) -> tuple[np.ndarray, float] | None:
         """Best match of the reset template near the last accepted pixel: within search_half
-        pixels, widened by how far the hazard can have moved since (`reach`, m)."""
+        pixels, widened by how far the hazard can have moved since (`reach_px`, the gate at its
+        depth), and never past search_max."""
         cfg = self.config
-        h, s = cfg.template_half, self._search_half(reach)
+        h, s = cfg.template_half, min(cfg.search_half + reach_px, cfg.search_max)
         x, y = round(self.last_uv[0]), round(self.last_uv[1])
         x0, y0 = max(x - s - h, 0), max(y - s - h, 0)
         x1, y1 = min(x + s + h + 1, gray.shape[1]), min(y + s + h + 1, gray.shape[0])
