@@ -62,8 +62,9 @@ class HazardEstimate:
         centres (T, 3) along the mean motion of the recent track, and how much wider than the
         estimate's radius each must be (T,). The velocity is the hazard's motion now: followed for
         a second, a circling hazard's tangent leaves its circle, and a shuttling one's passes the
-        end it will turn at. The mean motion does not; the track's spread about it, reached at the
-        rate the velocity leaves it, covers the turns it averages out."""
+        end it will turn at. The mean motion over a window of about a turn stays near it (over
+        half a turn it is the chord, and leaves it too); the track's spread about it, reached at
+        the rate the velocity leaves it, covers the turns it averages out."""
         times = np.asarray(times, dtype=float)
         c = self.ellipsoid.center
         if self.drift is None:
@@ -89,8 +90,10 @@ class UncertaintyConfig:
     max_radius: bounded(0, 1) = 0.15  # m: past this the arm holds
     # measurements whose prediction errors bound the growth (0: the speed_error model alone)
     innovation_window: Annotated[int, Strict()] = 3
-    # s of accepted measurements the planner's and chunk pass's course is the mean motion of (0: the velocity)
-    course_window_s: bounded(0, 10) = 0.5
+    # s of accepted measurements the planner's and chunk pass's course is the mean motion of (0: the
+    # velocity): about one turn of a circling hazard (25 mm at 0.15 m/s is 1.05 s). Over half a
+    # turn the mean is the chord's 0.1 m/s, which the planner's 1.5 s carries 150 mm off the circle.
+    course_window_s: bounded(0, 10) = 1.0
     extrapolate: Annotated[bool, Strict()] = (
         True  # move the center along the velocity estimate between updates
     )

@@ -73,8 +73,11 @@ class PlannerConfig:
     goal_search_rad: bounded(0, 1) = 0.3
     goal_samples: count(1, 10_000) = 256
     # rad (max over joints) over which a path leaving an end closer than the clearance must regain
-    # it; 0: the whole path only keeps what the closer end has
-    escape_rad: bounded(0, 2) = 0.2
+    # it; 0: the whole path only keeps what the closer end has. 1.0, not 0.2: a stalled arm beside
+    # a circling hazard has its whole swept region to regain, and 0.2 rad left no way through, so
+    # the flat floor let the path slide along the boundary (dev seed 3101, 36 episodes per speed:
+    # circling-hazard success at 0.15 m/s 7 of 12 -> 12 of 12 with the 1 s course window)
+    escape_rad: bounded(0, 2) = 1.0
     seed: count(0, 2**31 - 1) = 0
 
     @classmethod
