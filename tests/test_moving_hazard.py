@@ -412,6 +412,29 @@ def test_the_course_follows_a_straight_hazard_and_averages_a_circling_one():
     np.testing.assert_allclose(plain.course(times)[0], now + times[:, None] * tangent)
 
 
+def test_the_default_course_window_keeps_a_slow_circling_hazard_near_its_circle():
+    """A 25 mm circle at 0.15 m/s takes 1.05 s: over half a turn (the old 0.5 s window) the mean
+    motion is the chord's 0.1 m/s, which the planner's 1.5 s carries 150 mm off the circle; over
+    the default window the course stays within the circle and the track's spread."""
+    dt, r, speed = 0.05, 0.025, 0.15
+    w = speed / r
+    times = np.linspace(0.0, 1.5, 4)
+
+    def farthest(window: float) -> float:
+        course = TrackCourse(window)
+        for k in range(60):  # 3 s of track, one measurement a step
+            t = k * dt
+            now = r * np.array([np.cos(w * t), np.sin(w * t), 0.0])
+            drift, spread = course.add(t, now)
+        tangent = r * w * np.array([-np.sin(w * t), np.cos(w * t), 0.0])
+        est = HazardEstimate(Ellipsoid.sphere(now, 0.03), tangent, 0.01, drift=drift, spread=spread)
+        centers, _ = est.course(times)
+        return float(np.max(np.linalg.norm(centers, axis=1)))  # from the circle's centre
+
+    assert farthest(UncertaintyConfig().course_window_s) < 2 * r
+    assert farthest(0.5) > 0.1
+
+
 def test_a_tracked_estimate_grows_in_the_chunk_only_until_it_is_measured_again():
     est = HazardEstimate(Ellipsoid.sphere([0.2, 0.0, 0.05], 0.03), np.zeros(3), 0.01, 0.4)
     tracked = PredictedHazard.along(est, 10, 0.05, 0.02, remeasure_s=0.25)
