@@ -225,12 +225,14 @@ class SimEpisodeDriver:
         plan_process: Callable[[Shield], PlanProcess] | None = None,
         view: SceneView | None = None,
         render_server: RenderServer | None = None,
+        end: threading.Event | None = None,
     ) -> None:
         self.dmap = dmap
         self.render_server = render_server  # real time: the run's render process for every episode
         self.view = view  # the dashboard's camera panel, shown each episode's tracked frames
         self.plan_process = plan_process  # real time: the run's planner process for a shield
         self.halt = halt  # the run's stop switch, read by every episode's loop at every step
+        self.end = end  # the run's end switch (a stop signal): the episode ends at its next step
         self.tel = telemetry or Telemetry()
         self.realtime = realtime
         self.worker = worker
@@ -511,6 +513,7 @@ class SimEpisodeDriver:
                 recovery=recovery,
                 halt=self.halt,
                 view=self.view,
+                end=self.end,
             )
             self.loop = loop
             loop.paused = self.halted
@@ -568,9 +571,10 @@ class SimEpisodeDriver:
             interrupted = False
             try:
                 loop.run(ep.horizon_steps, step_hook)
-            except KeyboardInterrupt:
+            except KeyboardInterrupt:  # a second Ctrl-C forces its way in
                 interrupted = True
             finally:
+                interrupted = interrupted or (self.end is not None and self.end.is_set())
                 loop.hold()
                 loop.close()
                 if isinstance(source, FlowSource | HazardSet):

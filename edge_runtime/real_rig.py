@@ -245,6 +245,7 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         recovery=recovery,
         halt=run.halt_switch,
         view=run.scene_view,
+        end=run.end_switch,
     )
     run.scene_view.bind_episode(source, shield)
     run.attach_loop(loop)

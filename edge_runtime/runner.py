@@ -19,7 +19,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -33,21 +33,27 @@ from .run_log import RunLog, write_atomic
 from .scheduler import FATAL_FAULTS
 from .session import HardwareUnavailable, Session, is_real_rig
 
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 DEFAULT_EPISODES = 4
 
 
 @contextmanager
-def stop_signals_interrupt() -> Iterator[dict]:
-    """SIGTERM (`docker stop`, systemd) and SIGHUP (a closed terminal) end the run as Ctrl-C does:
-    the arm holds, torque goes off, the summary is written. Yields {"signum": ...} once one came."""
+def stop_signals_end_run(end: Callable[[], None]) -> Iterator[dict]:
+    """Ctrl-C, SIGTERM (`docker stop`, systemd) and SIGHUP (a closed terminal) end the run: the
+    first calls `end` (the loop ends before its next step, the arm holds, torque goes off, the
+    summary is written); nothing is raised into the loop, so no planner pipe, render request or
+    bus write is cut halfway (an exception there once left a run waiting on a half-read answer).
+    A second signal before the clean-up forces a KeyboardInterrupt; during the clean-up
+    (`got["closing"]` set) it is ignored. Yields {"signum": ...} once one came."""
     got: dict = {}
 
     def interrupt(signum, frame) -> None:
-        if "signum" in got:
-            return  # one is enough: a second must not break into the clean-up
-        got["signum"] = signum
-        raise KeyboardInterrupt
+        if "signum" not in got:
+            got["signum"] = signum
+            end()
+        elif not got.get("closing") and not got.get("forced"):
+            got["forced"] = True
+            raise KeyboardInterrupt
 
     previous = {sig: signal.signal(sig, interrupt) for sig in STOP_SIGNALS}
     try:
@@ -224,9 +230,11 @@ def main(argv: list[str] | None = None) -> int:
     reporter.start()
     code = 0
     ended = {"asked": args.episodes, "why": None}  # why the run ended before its last episode
-    with stop_signals_interrupt() as got_signal:
+    with stop_signals_end_run(run.request_end) as got_signal:
         try:
             for k in range(args.episodes):
+                if "signum" in got_signal:
+                    break  # it came between episodes (the cut episode, if any, raised below)
                 if run.stop_event.is_set():
                     ended["why"] = "exit requested over HTTP"
                     break
@@ -237,11 +245,8 @@ def main(argv: list[str] | None = None) -> int:
                     from .real_rig import run_real_episode
 
                     run_real_episode(run, rig, k, round(args.episode_s * dmap.rate_hz))
-        except KeyboardInterrupt:
-            run.request_exit()
-            code = 128 + got_signal["signum"] if "signum" in got_signal else 130
-            why = "interrupted (Ctrl-C)" if code == 130 else f"signal {signal.Signals(code - 128).name}"
-            ended["why"] = why
+        except KeyboardInterrupt:  # the episode a signal cut, or a second Ctrl-C
+            got_signal.setdefault("signum", signal.SIGINT)
         except FATAL_FAULTS as exc:  # the loop held the arm; torque goes off below
             print(f"\nedge-runtime run: {type(exc).__name__}: {exc}", file=sys.stderr)
             code = 1
@@ -253,6 +258,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\nedge-runtime run: {type(exc).__name__}: {exc}", file=sys.stderr)
             code = 1
         finally:
+            got_signal["closing"] = True
+            if "signum" in got_signal and code == 0:
+                run.request_exit()
+                code = 128 + got_signal["signum"]
+                sig = signal.Signals(got_signal["signum"])
+                ended["why"] = "interrupted (Ctrl-C)" if sig == signal.SIGINT else f"signal {sig.name}"
             if rig is not None:
                 rig.close()
             run.close()
@@ -290,10 +301,7 @@ def main(argv: list[str] | None = None) -> int:
                     + (f", {len(stats.errors)} write errors: {stats.errors[0]}" if stats.errors else "")
                 )
             if server is not None:
-                try:
-                    run.stop_event.wait(max(0.0, args.serve_after))
-                except KeyboardInterrupt:
-                    pass  # Ctrl-C ends the wait: the run is over, the figures are printed
+                run.stop_event.wait(max(0.0, args.serve_after))  # a stop signal ends the wait
                 server.stop()
     return code
 

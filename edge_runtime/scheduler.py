@@ -109,12 +109,16 @@ class ControlLoop:
         recovery: StallRecovery | None = None,
         halt: threading.Event | None = None,
         view: SceneView | None = None,
+        end: threading.Event | None = None,
     ) -> None:
         """`halt`, when set, holds the arm at every step it is set: the run's stop switch, read
         by this loop directly so that a stop sent while this loop is being built is not lost.
+        `end`, when set, ends the loop before its next step (a stop signal: Ctrl-C, SIGTERM); it is
+        a flag read here, not an exception, so that no pipe, lock or bus write is cut halfway.
         `view`, when given, is handed every hazard measurement (the dashboard's camera panel)."""
         self.arm = arm
         self.halt = halt
+        self.end = end
         self.view = view
         self.shield = shield
         self.hazard_source = hazard_source
@@ -442,7 +446,7 @@ class ControlLoop:
         start = self.clock()
         prev = None
         for k in range(steps):
-            if self.stop_requested:
+            if self.stop_requested or (self.end is not None and self.end.is_set()):
                 break
             due = start + k * cfg.period
             if cfg.realtime:

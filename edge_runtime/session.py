@@ -57,6 +57,7 @@ class Session:
         self.stop_event = threading.Event()
         self.halted = False
         self.halt_switch = threading.Event()  # read by every loop at every step: no stop is lost
+        self.end_switch = threading.Event()  # a stop signal came: every loop ends at its next step
         self._driver: SimEpisodeDriver | None = None
         self._rig_loop: ControlLoop | None = None
         self.summaries: list[dict] = []
@@ -149,6 +150,13 @@ class Session:
         if self.loop is not None:
             self.loop.paused = False
         self.tel.set(state="running")
+
+    def request_end(self) -> None:
+        """A stop signal (Ctrl-C, SIGTERM, SIGHUP): the episode ends before its next step, the arm
+        holds and the episode is logged as interrupted; the run ends after it."""
+        self.end_switch.set()
+        self.stop_event.set()
+        self.tel.set(state="stopping")
 
     def request_exit(self) -> None:
         """End the run after the current step (Ctrl-C, a soak's deadline)."""
@@ -292,6 +300,7 @@ class Session:
                 policy_factory=self._episode_policy if self.pi05 or self.remote else None,
                 shield=self.shield,
                 halt=self.halt_switch,
+                end=self.end_switch,
                 plan_process=self.plan_process if self.realtime else None,
                 view=self.scene_view,
                 render_server=self.render_server,

@@ -192,6 +192,60 @@ def test_a_stop_sent_while_the_next_episode_resets_is_not_lost(monkeypatch):
     assert c["holds"] == c["steps"] == summary["steps"] > 0 and not summary["success"]
 
 
+def test_a_stop_signal_is_a_flag_read_by_the_loop_not_an_exception_raised_into_it():
+    """The first Ctrl-C calls the run's end (nothing is raised wherever the main thread happens to
+    be: a half-read planner answer once held a run past its shutdown); a second forces a
+    KeyboardInterrupt; during the clean-up signals are ignored."""
+    from edge_runtime.runner import stop_signals_end_run
+
+    ended: list[int] = []
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    with stop_signals_end_run(lambda: ended.append(1)) as got:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0)  # the handler runs between bytecodes of the main thread
+        assert ended == [1] and got["signum"] == signal.SIGINT
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(100):
+                time.sleep(0.001)
+        got["closing"] = True
+        os.kill(os.getpid(), signal.SIGHUP)
+        time.sleep(0)
+    assert ended == [1]
+    assert {sig: signal.getsignal(sig) for sig in before} == before  # the handlers are restored
+
+
+@pytest.mark.parametrize("phase", ["mid-episode", "during the reset"])
+def test_a_stop_signal_ends_the_episode_at_the_next_step_and_logs_it_interrupted(monkeypatch, phase):
+    from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
+    from edge_runtime.session import Session
+
+    run = Session(load_device_map(DEVICE_MAPS_DIR / "sim.yaml"), False, 0, None)
+    if phase == "mid-episode":
+        tel_step = run.tel.step
+
+        def step(*a, **k):
+            tel_step(*a, **k)
+            if run.tel.counters["steps"] == 30:
+                run.request_end()  # what the signal handler does, between two steps
+
+        monkeypatch.setattr(run.tel, "step", step)
+    else:
+        perceive = run.driver._perceive
+
+        def end_during_reset(*a, **k):
+            run.request_end()
+            return perceive(*a, **k)
+
+        monkeypatch.setattr(run.driver, "_perceive", end_during_reset)
+    with pytest.raises(KeyboardInterrupt):
+        run.run_episode(0)
+    summary = run.summaries[-1]
+    assert summary["interrupted"] and not summary["success"]
+    assert summary["steps"] == (30 if phase == "mid-episode" else 0)
+    assert run.stop_event.is_set()  # and the run ends after this episode
+
+
 def test_a_run_under_a_1024_file_limit_survives_1100_half_sent_requests(tmp_path, spawn):
     """1100 clients each send half a request head and wait. The run holds at most its connection
     cap of them (it closes the longest idle to let a new one in), so the stop is answered, the next
