@@ -42,7 +42,8 @@ def stop_signals_end_run(end: Callable[[], None]) -> Iterator[dict]:
     """Ctrl-C, SIGTERM (`docker stop`, systemd) and SIGHUP (a closed terminal) end the run: the
     first calls `end` (the loop ends before its next step, the arm holds, torque goes off, the
     summary is written); nothing is raised into the loop, so no planner pipe, render request or
-    bus write is cut halfway (an exception there once left a run waiting on a half-read answer).
+    bus write is cut halfway (with the exception raised wherever the main thread was, a child run
+    under load once missed its 30 s shutdown).
     A second signal before the clean-up forces a KeyboardInterrupt; during the clean-up
     (`got["closing"]` set) it is ignored. Yields {"signum": ...} once one came."""
     got: dict = {}
