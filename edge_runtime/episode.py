@@ -143,6 +143,7 @@ class EpisodeOutcome:
     plans: int = 0  # planned detours
     planner_fallbacks: int = 0  # plans that found nothing (the tuck detour ran)
     goal_waits: int = 0  # holds for a goal the hazard covered, each followed by a new plan
+    plans_ahead: int = 0  # recoveries that took a plan asked for before the stall was confirmed
     plan_ms: list = field(default_factory=list)  # planning time per plan
     plan_length_rad: list = field(default_factory=list)  # each found path's joint-space length
     commands: np.ndarray | None = field(default=None, repr=False)
@@ -487,11 +488,9 @@ class SimEpisodeDriver:
         metrics = EpisodeMetrics(world, ep.q_goal, self.dmap.period)
         infeasible0 = shield.stats.infeasible if shield is not None else 0
         commands: list[np.ndarray] = []
-        log = (
-            {k: [] for k in ("true", "commanded", "estimated", "radius", "targets", "q", "nominal", "h_min")}
-            if keep_log
-            else None
-        )
+        logged = ("true", "commanded", "estimated", "radius", "targets", "q", "nominal", "h_min")
+        logged += ("phase", "held")
+        log = {k: [] for k in logged} if keep_log else None
         camera = perception.camera if perception is not None else None
         if recorder is not None:
             rows = shield.row_names if shield is not None else ()
@@ -561,6 +560,8 @@ class SimEpisodeDriver:
                     result = loop.last_result
                     log["nominal"].append(None if result is None else np.round(result.nominal, 5).tolist())
                     log["h_min"].append(None if result is None else round(result.min_h, 5))
+                    log["phase"].append(recovery_phase(recovery) if outcome.recovering else "policy")
+                    log["held"].append(outcome.held)
                 if recorder is not None:
                     record_step(k, outcome)
                 if on_step is not None:
@@ -601,6 +602,7 @@ class SimEpisodeDriver:
             plans=len(recovery.plans) if recovery is not None else 0,
             planner_fallbacks=recovery.fallbacks if recovery is not None else 0,
             goal_waits=recovery.goal_waits if recovery is not None else 0,
+            plans_ahead=recovery.ahead_taken if recovery is not None else 0,
             plan_ms=[p.ms for p in recovery.plans] if recovery is not None else [],
             plan_length_rad=[p.length_rad for p in recovery.plans if p.found] if recovery is not None else [],
             scene=ep.describe(),
@@ -614,6 +616,14 @@ class SimEpisodeDriver:
         if recorder is not None:
             recorder.end_episode(outcome.to_dict())
         return outcome
+
+
+def recovery_phase(recovery: StallRecovery | None) -> str:
+    """What a recovering step did, for the per-step log: "planning", "waiting" (a covered goal)
+    or "following" (a path or the tuck detour); "policy" once the recovery has handed back."""
+    if recovery is None or not recovery.active:
+        return "policy"
+    return "planning" if recovery.planning else "waiting" if recovery.waiting > 0 else "following"
 
 
 def loop_config(dmap: DeviceMap, realtime: bool, hazard_stride: int, uncertainty: bool) -> LoopConfig:

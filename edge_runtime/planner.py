@@ -399,6 +399,11 @@ class PlanProcess:
     def busy(self) -> bool:
         return self._pending
 
+    def abandon(self) -> None:
+        """Ask the pending search to stop, without waiting for its answer."""
+        if self._pending:
+            self._cancel.set()
+
     def cancel(self, timeout: float = 10.0) -> None:
         """End the pending plan and drop its answer."""
         if self._pending:
@@ -438,6 +443,7 @@ class PlanWorker:
         self._result: Plan | None = None
         self._cancel = threading.Event()
         self._due = 0  # off the clock: polls left before the plan is handed over
+        self.abandoned = False  # the pending plan's answer is to be dropped when it comes
 
     @property
     def busy(self) -> bool:
@@ -446,7 +452,10 @@ class PlanWorker:
         return self._thread is not None and self._thread.is_alive()
 
     def submit(self, q0: np.ndarray, goal: np.ndarray, estimate) -> None:
+        """Ask for a plan; the caller waits until `busy` is False (an abandoned search still
+        running: poll until it is)."""
         self._result = None
+        self.abandoned = False
         if self.realtime and self.process is not None:
             if not self.process.submit(q0, goal, estimate):
                 why = self.process.error or "a plan is still pending"
@@ -470,6 +479,18 @@ class PlanWorker:
         self._thread = threading.Thread(target=work, name="planner")
         self._thread.start()
 
+    def abandon(self) -> None:
+        """Cancel the pending plan without waiting (the loop never blocks on it): the search stops
+        at its next check and its answer is dropped when it comes. Off the clock it ends at once,
+        as a cancelled search does in real time."""
+        if self.realtime and self.process is not None:
+            self.process.abandon()
+        elif self.realtime:
+            self._cancel.set()
+        else:
+            self._result, self._due = None, 0
+        self.abandoned = self.busy
+
     def close(self, timeout: float = 10.0) -> None:
         """Stop a plan in progress and wait for its thread: OMPL calls back into Python, so the
         thread must not outlive the episode (or the interpreter)."""
@@ -481,9 +502,18 @@ class PlanWorker:
             self._thread = None
         self._result = None
         self._due = 0
+        self.abandoned = False
 
     def poll(self) -> Plan | None:
-        """The finished plan, once (None while planning or when nothing was asked)."""
+        """The finished plan, once (None while planning, when nothing was asked, or for an
+        abandoned plan's answer, which is dropped)."""
+        got = self._poll()
+        if got is not None and self.abandoned:
+            self.abandoned = False
+            return None
+        return got
+
+    def _poll(self) -> Plan | None:
         if self.realtime and self.process is not None and self._result is None:
             return self.process.poll()
         if self.busy:

@@ -40,6 +40,14 @@ pose near it (a receding hazard come to rest there) is waited for: the arm holds
 times per recovery, before the tuck detour runs (a hazard that moves on leaves the goal free,
 and the tuck would only take the arm away from it).
 
+Planning ahead: a stall takes `stall_steps` (or a full `stall_window`) to confirm, and a plan
+takes a few steps more. Once the last `plan_ahead` steps alone look like a stall (too little
+progress, a row active on at least half of them), the path is asked for at once, while the arm is
+still under the policy; when the stall is confirmed the recovery takes that plan (or waits for
+the rest of it) instead of starting a new one. A suspicion that lapses (the arm makes progress
+again) cancels the plan; so does a plan whose start the arm has left by more than
+`plan_ahead_tol` or that has waited `stall_steps` since it came back.
+
 Another arm needs its own tuck pose: a pose whose guards are all close to the pan axis and high
 above the table (`tuck` in the device map's `recovery` section, radians per joint, null to keep).
 """
@@ -67,7 +75,11 @@ class RecoveryConfig:
     tuck: Annotated[tuple[bounded(-10, 10) | None, ...], Field(min_length=1, max_length=16)] = SO101_TUCK
     progress_min: bounded(0, 1, open_lo=True) = 0.25
     stall_steps: count(1, 10_000) = 10
-    stall_window: count(0, 10_000) = 20  # steps (1 s at 20 Hz); 0: consecutive steps only
+    # steps (0.5 s at 20 Hz); 0: consecutive steps only. 10, not 20: a tracked hazard's radius
+    # shrinks at each measurement and lets a step through, so a crawl restarted the consecutive
+    # count and took the whole second to show (dev seeds 3103 and 3105 at 0.05 m/s, 70 blocked
+    # episodes: success 65 -> 66 of 70, median time 1.94x / 2.27x -> 1.76x / 1.92x unshielded)
+    stall_window: count(0, 10_000) = 10
     # rad/s (max over joints), within the SO-101's 4 deg a step at 20 Hz (1.4 rad/s). 1.2, not the
     # policy's 0.8: on dev seed 3101 (36 episodes) blocked scenes took a median 4.18 s against 4.78 s,
     # same success, no collision; the shield still filters every step of the detour.
@@ -80,6 +92,8 @@ class RecoveryConfig:
     replans: count(0, 100) = 0  # off: on fresh seed 2069 replanning cost more episodes than it saved
     goal_wait_steps: count(1, 10_000) = 10  # a covered goal: hold this long, then plan again
     goal_waits: count(0, 100) = 6  # ... this many times per recovery, then the tuck detour
+    plan_ahead: count(0, 10_000) = 0  # steps of a suspected stall before the path is asked for; 0: off
+    plan_ahead_tol: bounded(0, 1, open_lo=True) = 0.1  # rad (max over joints) the arm may creep meanwhile
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tuck", tuple(self.tuck))
@@ -95,7 +109,7 @@ class RecoveryConfig:
             raise ValueError(f"recovery.progress_min must be in (0, 1), got {self.progress_min!r}")
         if not all(v is None or (isinstance(v, (int, float)) and math.isfinite(v)) for v in self.tuck):
             raise ValueError(f"recovery.tuck must be numbers (rad) or null, got {self.tuck!r}")
-        for name in ("replans", "goal_waits", "stall_window"):
+        for name in ("replans", "goal_waits", "stall_window", "plan_ahead"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise ValueError(f"recovery.{name} must be a non-negative integer, got {v!r}")
@@ -132,8 +146,9 @@ class StallRecovery:
         self._since_best = 0
         self.waypoints: list[np.ndarray] = []
         self.stalled_for = 0
-        # the last stall_window steps: the progress each asked for and made, and whether a row held
-        self._window = np.zeros((max(config.stall_window, 1), 3))
+        # the last steps (stall_window, plan_ahead): the progress each asked for and made, and
+        # whether a row held
+        self._window = np.zeros((max(config.stall_window, config.plan_ahead, 1), 3))
         self._filled = 0
         self.cooldown = 0
         self.steps_in = 0
@@ -152,6 +167,14 @@ class StallRecovery:
         self.waiting = 0  # steps left to hold for a covered goal before planning again
         self._goal_waits_left = 0
         self.goal_waits = 0  # this episode's waits for a covered goal
+        # a plan asked for before the stall was confirmed: its start, goal, age (steps since it
+        # came back) and the plan (None while it is computed)
+        self._ahead: tuple[np.ndarray, np.ndarray] | None = None
+        self._ahead_plan: Plan | None = None
+        self._ahead_age = 0
+        self.ahead_taken = 0  # this episode's recoveries that started from a plan asked ahead
+        self.ahead_dropped = 0  # ... and plans asked ahead that were cancelled or went stale
+        self._resubmit = False  # a plan is due once the planner has dropped an abandoned one
 
     @property
     def active(self) -> bool:
@@ -167,11 +190,16 @@ class StallRecovery:
         self.fallbacks = 0
         self.replans = 0
         self.waiting = self.goal_waits = 0
+        self._ahead, self._ahead_plan, self._ahead_age = None, None, 0
+        self.ahead_taken = self.ahead_dropped = 0
+        self._resubmit = False
 
     def observe(self, q: np.ndarray, nominal: np.ndarray, sent: np.ndarray, active_rows: bool) -> bool:
         """After a policy step: True when this step completes a stall (a detour should start)."""
         if not self.config.enabled or self.active:
             return False
+        if self.planner is not None and self.planner.abandoned:
+            self.planner.poll()  # drains an abandoned plan's answer
         if self.cooldown > 0:
             self.cooldown -= 1
             return False
@@ -179,27 +207,77 @@ class StallRecovery:
         norm2 = float(want @ want)
         if norm2 < (0.05 * self.config.speed * self.dt) ** 2:  # at the policy's target: no stall
             self.stalled_for = self._filled = 0
+            self._drop_ahead()
             return False
         progress = float((sent - q) @ want) / norm2
         if not active_rows:
             self.stalled_for = 0
         else:
             self.stalled_for = self.stalled_for + 1 if progress < self.config.progress_min else 0
-        if self.stalled_for >= self.config.stall_steps:
-            return True
-        return self._crawling(math.sqrt(norm2), min(progress, 1.0), active_rows)
+        self._record(math.sqrt(norm2), min(progress, 1.0), active_rows)
+        if self._ahead is not None:
+            self._age_ahead(q)
+        return self.stalled_for >= self.config.stall_steps or self._crawling()
 
-    def _crawling(self, asked: float, progress: float, active_rows: bool) -> bool:
-        """Add this step to the window; True when the full window made too little progress."""
-        n = self.config.stall_window
-        if n == 0:
-            return False
+    def _record(self, asked: float, progress: float, active_rows: bool) -> None:
+        """Add this step to the window."""
+        n = len(self._window)
         self._window[self._filled % n] = asked, progress * asked, active_rows
         self._filled += 1
-        if self._filled < n:
+
+    def _stalling(self, m: int) -> bool:
+        """Whether the last m steps made too little progress, a row active on half of them."""
+        n = len(self._window)
+        if m < 1 or self._filled < m or m > n:
             return False
-        asked_sum, made, rows = self._window.sum(axis=0)
-        return rows >= 0.5 * n and made < self.config.progress_min * asked_sum
+        last = self._window[[(self._filled - 1 - i) % n for i in range(m)]]
+        asked_sum, made, rows = last.sum(axis=0)
+        return rows >= 0.5 * m and made < self.config.progress_min * asked_sum
+
+    def _crawling(self) -> bool:
+        """True when the full window made too little progress."""
+        n = self.config.stall_window
+        return n > 0 and self._stalling(n)
+
+    @property
+    def wants_plan_ahead(self) -> bool:
+        """Whether the loop should ask for a path now: the last `plan_ahead` steps look like a
+        stall, a planner is attached and no plan asked ahead is held or pending."""
+        m = self.config.plan_ahead
+        return bool(
+            self.planner is not None
+            and m > 0
+            and self._ahead is None
+            and not self.planner.busy
+            and self.ready
+            and (self.stalled_for >= m or self._stalling(m))
+        )
+
+    def plan_ahead(self, q: np.ndarray, goal: np.ndarray, estimate) -> None:
+        """Ask for the path a confirmed stall would ask for, from here, before it is confirmed."""
+        self._ahead = (np.array(q, dtype=float), np.array(goal, dtype=float))
+        self._ahead_plan, self._ahead_age = None, 0
+        self.planner.submit(q, goal, estimate)
+
+    def _age_ahead(self, q: np.ndarray) -> None:
+        """Poll a plan asked ahead; cancel it once the suspicion lapses, the arm has left its start
+        or it has waited too long since it came back."""
+        if self._ahead_plan is None:
+            self._ahead_plan = self.planner.poll()
+        else:
+            self._ahead_age += 1
+        lapsed = self.stalled_for == 0 and not self._stalling(self.config.plan_ahead)
+        left = float(np.max(np.abs(q - self._ahead[0]))) > self.config.plan_ahead_tol
+        if lapsed or left or self._ahead_age > self.config.stall_steps:
+            self._drop_ahead()
+
+    def _drop_ahead(self) -> None:
+        if self._ahead is None:
+            return
+        if self._ahead_plan is None:
+            self.planner.abandon()  # the search stops; the loop does not wait for it
+        self._ahead, self._ahead_plan, self._ahead_age = None, None, 0
+        self.ahead_dropped += 1
 
     @property
     def ready(self) -> bool:
@@ -230,10 +308,25 @@ class StallRecovery:
         if self.planner is not None and estimate is not None and goal is not None:
             self._fallback = (q.copy(), np.array(nominal), hazard_center, hazard_radius, hazard_velocity)
             self._plan_goal = np.array(goal, dtype=float)
-            self.planning = True
             self.waypoints = []
-            self.planner.submit(q, goal, estimate)
+            ahead = self._ahead
+            if ahead is not None and float(np.max(np.abs(ahead[0] - q))) <= self.config.plan_ahead_tol:
+                self._plan_goal = ahead[1]
+                self.ahead_taken += 1
+                plan, self._ahead, self._ahead_plan = self._ahead_plan, None, None
+                if plan is None:
+                    self.planning = True  # the search asked ahead is still running: wait for it
+                else:
+                    self._take_plan(plan)
+                return
+            self._drop_ahead()
+            self.planning = True
+            if self.planner.busy:  # an abandoned search is still ending: ask once it has
+                self._resubmit = True
+            else:
+                self.planner.submit(q, goal, estimate)
             return
+        self._drop_ahead()
         self._tuck_detour(q, nominal, hazard_center, hazard_radius, hazard_velocity)
 
     def _tuck_detour(self, q, nominal, hazard_center, hazard_radius, hazard_velocity) -> None:
@@ -292,9 +385,20 @@ class StallRecovery:
         self.steps_in += 1
         if self.planning:
             plan = self.planner.poll()
-            if plan is None:
+            if self._resubmit:  # an abandoned search was ending: ask now, from where the arm is
+                if self.planner.busy:
+                    return q.copy()
+                self._resubmit = False
+                if estimate is not None:
+                    self.planner.submit(q, self._plan_goal, estimate)
+                    return q.copy()
+                self.planning = False  # nothing to plan against: the tuck detour
+                self.fallbacks += 1
+                self._tuck_detour(*self._fallback)
+            elif plan is None:
                 return q.copy()
-            self._take_plan(plan)
+            else:
+                self._take_plan(plan)
         if self.waiting > 0:
             self.waiting -= 1
             if self.waiting == 0:
@@ -350,7 +454,7 @@ class StallRecovery:
         """End a plan in progress (the episode is over)."""
         if self.planner is not None:
             self.planner.close()
-        self.planning = False
+        self.planning = self._resubmit = False
 
     def finish(self) -> None:
         self.waypoints.clear()

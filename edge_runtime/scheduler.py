@@ -409,8 +409,20 @@ class ControlLoop:
                 )
                 tel.count("recoveries")
                 why = "the chunk pass predicts a stall" if predicted else "stalled"
-                how = "planning a way around" if rec.planning else "detour via the tuck pose"
+                how = (
+                    "planning a way around"
+                    if rec.planning
+                    else "following the path planned ahead"
+                    if rec.taken == "followed"
+                    else "waiting for the covered goal"
+                    if rec.taken == "wait"
+                    else "detour via the tuck pose"
+                )
                 tel.event("recovery", "barrier", f"{why} at step {step}; {how}")
+            elif rec.wants_plan_ahead:
+                goal = rec.goal if rec.goal is not None else self.schedule.chunk_end()
+                rec.plan_ahead(q, goal, est if len(ests) == 1 else ests)
+                tel.count("plans_ahead")
         return StepOutcome(
             self.last_safe,
             held,

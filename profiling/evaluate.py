@@ -81,6 +81,7 @@ def aggregate(
                 "p99": float(np.percentile(plans, 99)),
                 "plans": len(plans),
                 "fallbacks": int(sum(r.planner_fallbacks for r in results if r.config == cfg)),
+                "ahead": int(sum(r.plans_ahead for r in results if r.config == cfg)),
             }
         passes = [ms for r in results if r.config == cfg for ms in r.chunk_pass_ms]
         if passes:  # the chunk pass's time per chunk and the chunks it changed

@@ -60,8 +60,11 @@ def markdown(summary: dict, conditions: list[str], configs: list[str], stats: di
         ),
         (
             "plan_ms",
-            "planning p50 / p99 ms (plans, tuck fallbacks)",
-            lambda m: f"{m['p50']:.0f} / {m['p99']:.0f} ({m['plans']} plans, {m['fallbacks']} fell back)",
+            "planning p50 / p99 ms (plans, asked ahead of the stall, tuck fallbacks)",
+            lambda m: (
+                f"{m['p50']:.0f} / {m['p99']:.0f} ({m['plans']} plans, {m.get('ahead', 0)} ahead,"
+                f" {m['fallbacks']} fell back)"
+            ),
         ),
     )
     for key, label, fmt in optional_rows:

@@ -29,6 +29,9 @@ def test_run_and_evaluate_send_identical_commands(tmp_path):
     assert len(run_log["targets"]) == len(bench.log["targets"]) <= make_episode(0, 0).horizon_steps
     assert np.array_equal(np.array(run_log["targets"]), np.array(bench.log["targets"]))
     assert run_log["collision"] == bench.collision and run_log["success"] == bench.success
+    # what each step did: the policy's command or which part of a recovery
+    assert run_log["phase"] == bench.log["phase"] and len(bench.log["phase"]) == len(bench.log["targets"])
+    assert set(bench.log["phase"]) <= {"policy", "planning", "waiting", "following"}
 
 
 @pytest.mark.parametrize("condition", ["stationary", "orbit25", "escape300"])

@@ -443,3 +443,114 @@ def test_the_planner_predicts_the_hazard_as_the_chunk_pass_does_from_the_estimat
     np.testing.assert_allclose(
         chunk.margins, 0.02 + 0.01 + 0.4 * (0.2 + np.minimum(waypoints, cfg.remeasure_s))
     )
+
+
+def _held(rec, q, nominal, steps):
+    """Feed `steps` held steps (10 % of the progress asked, a row active); True once a stall is
+    declared."""
+    for _ in range(steps):
+        if rec.observe(q, nominal, q + 0.1 * (nominal - q), True):
+            return True
+    return False
+
+
+def test_a_suspected_stall_asks_for_the_path_early_and_the_confirmed_stall_takes_it(planner):
+    """With plan_ahead the path is asked for after that many held steps; when the stall is
+    confirmed the recovery follows that plan at once instead of planning (and holding) again."""
+    ep, _, est = _blocked()
+    rec, asked = _quick_recovery(planner, plan_ahead=4, stall_steps=10, stall_window=0)
+    q, nominal = ep.q_start, ep.q_start + 0.04 * np.sign(ep.q_goal - ep.q_start)
+    assert not _held(rec, q, nominal, 3) and not rec.wants_plan_ahead
+    assert not _held(rec, q, nominal, 1) and rec.wants_plan_ahead
+    rec.plan_ahead(q, ep.q_goal, est)
+    assert len(asked) == 1 and not rec.wants_plan_ahead  # one plan ahead at a time
+    assert not _held(rec, q, nominal, 5)
+    assert _held(rec, q, nominal, 1)  # the tenth held step confirms the stall
+    rec.start(q, nominal, est.ellipsoid.center, 0.04, np.zeros(3), est, ep.q_goal)
+    assert len(asked) == 1 and rec.ahead_taken == 1  # no second request
+    assert not rec.planning and rec.waypoints and rec.plans[-1].found
+    assert np.max(np.abs(rec.target(q, est) - q)) > 0  # moving on the first step, no hold
+
+
+def test_a_plan_asked_ahead_is_dropped_when_the_arm_moves_on_or_leaves_its_start(planner):
+    ep, _, est = _blocked()
+    q, nominal = ep.q_start, ep.q_start + 0.04 * np.sign(ep.q_goal - ep.q_start)
+    # the suspicion lapses: the arm makes its progress again
+    rec, asked = _quick_recovery(planner, plan_ahead=4, stall_steps=10, stall_window=0)
+    _held(rec, q, nominal, 4)
+    rec.plan_ahead(q, ep.q_goal, est)
+    for _ in range(4):
+        rec.observe(q, nominal, nominal, True)
+    assert rec.ahead_dropped == 1 and rec.wants_plan_ahead is False
+    # the arm crept farther from the plan's start than plan_ahead_tol: the stall plans afresh
+    rec, asked = _quick_recovery(planner, plan_ahead=4, stall_steps=10, stall_window=0, plan_ahead_tol=0.05)
+    _held(rec, q, nominal, 4)
+    rec.plan_ahead(q, ep.q_goal, est)
+    moved = q + 0.06
+    assert _held(rec, moved, moved + (nominal - q), 6)
+    assert rec.ahead_dropped == 1
+    rec.start(moved, nominal, est.ellipsoid.center, 0.04, np.zeros(3), est, ep.q_goal)
+    assert len(asked) == 2 and np.array_equal(asked[-1], moved) and rec.ahead_taken == 0
+
+
+def test_a_plan_asked_ahead_still_computing_is_waited_for_and_charged(planner):
+    """Off the clock the plan asked ahead is handed over after the steps its checks take, counted
+    from the request: the held steps before the stall pay for part of it."""
+    ep, _, est = _blocked()
+    worker = PlanWorker(planner, realtime=False, step_s=0.05)
+    dmap = dataclasses.replace(
+        DMAP, recovery=dataclasses.replace(DMAP.recovery, plan_ahead=2, stall_steps=3, stall_window=0)
+    )
+    rec = make_recovery(dmap, None, worker)
+    q, nominal = ep.q_start, ep.q_start + 0.04 * np.sign(ep.q_goal - ep.q_start)
+    _held(rec, q, nominal, 2)
+    rec.plan_ahead(q, ep.q_goal, est)
+    assert _held(rec, q, nominal, 1)
+    rec.start(q, nominal, est.ellipsoid.center, 0.04, np.zeros(3), est, ep.q_goal)
+    assert rec.planning and rec.ahead_taken == 1
+    polls = 0
+    while rec.planning:
+        target = rec.target(q, est)
+        polls += 1
+        assert polls < 1000
+        if rec.planning:
+            assert np.array_equal(target, q)  # the arm holds for the rest of the plan
+    plan = rec.plans[-1]
+    assert plan.found and plan.checks > 1000
+    # the plan comes on the poll after its charged steps: one poll came while the stall was being
+    # confirmed, the rest after it
+    assert 1 + polls == math.ceil(plan.checks * planner.config.check_cost_s / 0.05 - 1e-9) + 1
+
+
+def test_in_real_time_a_dropped_plan_ahead_never_blocks_the_loop_and_the_stall_plans_afresh(planner):
+    """The arm crept away from a plan asked ahead while its search still ran: the loop abandons
+    it without waiting, and the confirmed stall asks for a new path once the old search has
+    ended, from where the arm is then."""
+    ep, _, est = _blocked()
+    endless = PlannerConfig(enabled=True, budget_s=30.0, max_checks=10**6, attempts=100)
+    slow = JointPathPlanner(DMAP.shield, endless, planner.lower - 0.02, planner.upper + 0.02)
+    worker = PlanWorker(slow, realtime=True)
+    asked = []
+    submit = worker.submit
+    worker.submit = lambda q0, goal, estimate: (asked.append(np.array(q0)), submit(q0, goal, estimate))
+    options = {"plan_ahead": 2, "stall_steps": 4, "stall_window": 0, "plan_ahead_tol": 0.05}
+    dmap = dataclasses.replace(DMAP, recovery=dataclasses.replace(DMAP.recovery, **options))
+    rec = make_recovery(dmap, None, worker)
+    q, nominal = ep.q_start, ep.q_start + 0.04 * np.sign(ep.q_goal - ep.q_start)
+    try:
+        _held(rec, q, nominal, 2)
+        rec.plan_ahead(q, ep.q_goal, est)
+        first = worker._thread
+        assert worker.busy
+        moved = q + 0.06
+        assert not _held(rec, moved, moved + (nominal - q), 1)  # left its start: dropped at once
+        assert rec.ahead_dropped == 1 and worker.abandoned
+        assert _held(rec, moved, moved + (nominal - q), 1)
+        rec.start(moved, nominal, est.ellipsoid.center, 0.04, np.zeros(3), est, ep.q_goal)
+        assert rec.planning and len(asked) == 1  # no second search beside the ending one
+        first.join(timeout=30)
+        assert not first.is_alive()  # the abandoned search stopped at its next check
+        assert np.array_equal(rec.target(moved, est), moved)
+        assert len(asked) == 2 and np.array_equal(asked[-1], moved) and rec.planning
+    finally:
+        worker.close(timeout=30)
