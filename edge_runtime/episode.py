@@ -560,7 +560,7 @@ class SimEpisodeDriver:
                     result = loop.last_result
                     log["nominal"].append(None if result is None else np.round(result.nominal, 5).tolist())
                     log["h_min"].append(None if result is None else round(result.min_h, 5))
-                    log["phase"].append(recovery_phase(recovery) if outcome.recovering else "policy")
+                    log["phase"].append(recovery.phase if outcome.recovering else "policy")
                     log["held"].append(outcome.held)
                 if recorder is not None:
                     record_step(k, outcome)
@@ -616,14 +616,6 @@ class SimEpisodeDriver:
         if recorder is not None:
             recorder.end_episode(outcome.to_dict())
         return outcome
-
-
-def recovery_phase(recovery: StallRecovery | None) -> str:
-    """What a recovering step did, for the per-step log: "planning", "waiting" (a covered goal)
-    or "following" (a path or the tuck detour); "policy" once the recovery has handed back."""
-    if recovery is None or not recovery.active:
-        return "policy"
-    return "planning" if recovery.planning else "waiting" if recovery.waiting > 0 else "following"
 
 
 def loop_config(dmap: DeviceMap, realtime: bool, hazard_stride: int, uncertainty: bool) -> LoopConfig:

@@ -230,8 +230,11 @@ class StallRecovery:
         n = len(self._window)
         if m < 1 or self._filled < m or m > n:
             return False
-        last = self._window[[(self._filled - 1 - i) % n for i in range(m)]]
-        asked_sum, made, rows = last.sum(axis=0)
+        start = (self._filled - m) % n  # the ring's last m rows: one slice, or two across its end
+        sums = self._window[start : start + m].sum(axis=0)
+        if start + m > n:
+            sums += self._window[: start + m - n].sum(axis=0)
+        asked_sum, made, rows = sums
         return rows >= 0.5 * m and made < self.config.progress_min * asked_sum
 
     def _crawling(self) -> bool:
@@ -278,6 +281,14 @@ class StallRecovery:
             self.planner.abandon()  # the search stops; the loop does not wait for it
         self._ahead, self._ahead_plan, self._ahead_age = None, None, 0
         self.ahead_dropped += 1
+
+    @property
+    def phase(self) -> str:
+        """What the recovery is doing, for the per-step log: "planning", "waiting" (a covered
+        goal), "following" (a path or the tuck detour), or "policy" (none running)."""
+        if not self.active:
+            return "policy"
+        return "planning" if self.planning else "waiting" if self.waiting > 0 else "following"
 
     @property
     def ready(self) -> bool:

@@ -35,6 +35,15 @@ if TYPE_CHECKING:
 FATAL_FAULTS = (ArmFault, CameraStopped)
 
 
+# how a recovery started, by what it did at once with a plan asked ahead (None: no plan, the tuck)
+RECOVERY_TAKEN = {
+    "followed": "following the path planned ahead",
+    "wait": "waiting for the covered goal",
+    "tuck": "detour via the tuck pose",
+    None: "detour via the tuck pose",
+}
+
+
 @dataclass(frozen=True)
 class LoopConfig:
     period: float = 0.05
@@ -400,28 +409,21 @@ class ControlLoop:
             if intent is not None and not np.array_equal(intent, want):
                 want, active = intent, True
             predicted = rec.ready and self.schedule.blocked(step)
-            if rec.observe(q, want, self.last_safe, active) or predicted:
-                radius = float(np.max(est.ellipsoid.semi_axes[:2])) + est.radius
+            stalled = rec.observe(q, want, self.last_safe, active) or predicted
+            ahead = not stalled and rec.wants_plan_ahead
+            if stalled or ahead:
                 goal = rec.goal if rec.goal is not None else self.schedule.chunk_end()
-                # the planner keeps clear of every hazard; the tuck detour swings past the nearest
-                rec.start(
-                    q, want, est.ellipsoid.center, radius, est.velocity, est if len(ests) == 1 else ests, goal
-                )
+                against = est if len(ests) == 1 else ests  # the planner keeps clear of every hazard
+            if stalled:
+                radius = float(np.max(est.ellipsoid.semi_axes[:2])) + est.radius
+                # the tuck detour swings past the nearest hazard
+                rec.start(q, want, est.ellipsoid.center, radius, est.velocity, against, goal)
                 tel.count("recoveries")
                 why = "the chunk pass predicts a stall" if predicted else "stalled"
-                how = (
-                    "planning a way around"
-                    if rec.planning
-                    else "following the path planned ahead"
-                    if rec.taken == "followed"
-                    else "waiting for the covered goal"
-                    if rec.taken == "wait"
-                    else "detour via the tuck pose"
-                )
+                how = "planning a way around" if rec.planning else RECOVERY_TAKEN[rec.taken]
                 tel.event("recovery", "barrier", f"{why} at step {step}; {how}")
-            elif rec.wants_plan_ahead:
-                goal = rec.goal if rec.goal is not None else self.schedule.chunk_end()
-                rec.plan_ahead(q, goal, est if len(ests) == 1 else ests)
+            elif ahead:
+                rec.plan_ahead(q, goal, against)
                 tel.count("plans_ahead")
         return StepOutcome(
             self.last_safe,
