@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
@@ -26,6 +27,9 @@ import numpy as np
 
 from .hazard_estimate import HazardEstimate, InnovationBound, TrackCourse, UncertaintyConfig
 from .shield import Ellipsoid
+
+# At most this many frames are kept while a detection runs (at 20 Hz, 1.6 s of detector latency).
+CATCH_UP_FRAMES = 32
 
 
 class OracleSource:
@@ -129,9 +133,15 @@ class FlowSource:
         self.reacquire_in_background = reacquire_in_background
         self.reacquire_latency_s = reacquire_latency_s
         self._pending: PendingDetection | None = None  # one detection at a time
+        # The frames measured while a detection runs: a fit made on an old frame is carried to the
+        # newest one through them, a step at a time (see `_catch_up`).
+        self._since_detection: deque = deque(maxlen=CATCH_UP_FRAMES)
+        self.caught_up = 0  # frames tracked through after a delayed fit
+        self._course: tuple = (None, 0.0)  # the course after this call's accepted measurement
         self._last_reacquire_t = -math.inf
         self.reacquired = 0
         self.implausible_fits = 0  # fresh fits refused: farther than the hazard could have moved
+        self.refused_fits = 0  # fresh fits the tracker could not start from (occluded, out of view)
         self.innovation = InnovationBound(uncertainty.innovation_window)
         self.course = TrackCourse(uncertainty.course_window_s)
 
@@ -197,7 +207,10 @@ class FlowSource:
             return False
         try:
             self.tracker.reset(frame, fit)
-        except ValueError:
+        except ValueError as e:
+            self.refused_fits += 1
+            if self.on_fault is not None:
+                self.on_fault(f"fit not tracked: {e}")
             return False
         self.reacquired += 1
         self.accepted = 0  # its velocity is unknown again
@@ -209,6 +222,7 @@ class FlowSource:
         """Detect and fit the hazard again, inline (off the clock) or started on a thread; True
         when the tracker restarted from a fit now."""
         self._last_reacquire_t = frame.timestamp
+        self._since_detection.clear()
         if self.reacquire_in_background:
             pending = PendingDetection(frame, frame.timestamp)
             pending.worker = threading.Thread(
@@ -231,17 +245,65 @@ class FlowSource:
         if self._pending is not None and self._pending.worker is not None:
             self._pending.worker.join(timeout=timeout_s)
         self._pending = None
+        self._since_detection.clear()
 
-    def _collect_reacquired(self, now: float) -> object | None:
-        """The frame of a fit that has finished (on its thread, or its latency passed off the
-        clock) and restarted the tracker, else None."""
+    def _collect_reacquired(self, now: float) -> bool:
+        """True when a fit has finished (on its thread, or its latency passed off the clock),
+        restarted the tracker on the frame it was made on, and been carried up to now."""
         pending = self._pending
         if pending is None or not pending.ready(now):
-            return None
+            return False
         self._pending = None
+        frames = list(self._since_detection)
+        self._since_detection.clear()
         if self.last_accepted_t is not None and self.last_accepted_t > pending.frame.timestamp:
-            return None  # the tracker found the hazard again meanwhile: the fit is older news
-        return pending.frame if self._restart_from(pending.frame, pending.fit) else None
+            return False  # the tracker found the hazard again meanwhile: the fit is older news
+        if not self._restart_from(pending.frame, pending.fit):
+            return False
+        self._book(True, pending.frame.timestamp, pending.frame.timestamp)
+        self._catch_up(frames)
+        return True
+
+    def _catch_up(self, frames: list) -> None:
+        """Track from the fit's frame through the frames measured since, one stride at a time.
+
+        A detection takes hundreds of milliseconds; in that time a hazard at walking pace moves
+        further than one flow step can follow, and a single step from the fit's frame to the
+        newest one locks onto whatever the old points now lie on (an arm link passing in front).
+        Measured: on seed 2127 at 0.15 m/s such a step spanned 0.55 s, landed 99 mm from the
+        hazard and was taken as a fresh, 10 mm measurement. Step by step, each span is the one the
+        tracker is built for, and a step it rejects leaves the estimate aged from its last
+        accepted frame, as any lost measurement does."""
+        for f in frames:
+            self._track(f)
+            self.caught_up += 1
+
+    def _track(self, frame) -> tuple[bool, np.ndarray]:
+        """One tracker update on a frame with no fault, booked; (accepted, velocity)."""
+        r = self.tracker.update(frame)
+        if self.on_update is not None:
+            self.on_update(r)
+        if r.accepted:
+            self._book(True, frame.timestamp, frame.timestamp)
+        else:
+            self.innovation.gap()
+        return r.accepted, r.velocity
+
+    def _book(self, accepted: bool, fitted_at: float, now: float) -> None:
+        """Count an accepted measurement made on the frame of `fitted_at`, taken up at `now`."""
+        if not accepted:
+            self.innovation.gap()
+            return
+        self.accepted += 1
+        self.last_accepted_t = fitted_at
+        u = self.uncertainty
+        if u.enabled:
+            center = self.tracker.ellipsoid().center
+            self.innovation.update(
+                center, self.tracker.velocity, now, u.extrapolate, score=self.accepted >= 2
+            )
+            if u.extrapolate:  # the course is only used along with the velocity
+                self._course = self.course.add(now, center)
 
     def __call__(self) -> HazardEstimate | None:
         """The estimate from a new frame; None when the camera has no frame newer than the last
@@ -254,52 +316,40 @@ class FlowSource:
             return None
         self._last_t = frame.timestamp
         self.last_frame = frame
+        self._course = (None, 0.0)
+        self._collect_reacquired(frame.timestamp)
         fault = self._fault(frame)
         if fault is None:
-            r = self.tracker.update(frame)
-            if self.on_update is not None:
-                self.on_update(r)
-            accepted, velocity = r.accepted, r.velocity
+            accepted, velocity = self._track(frame)
+            if self._pending is not None:
+                self._since_detection.append(frame)
         else:
             self.faults += 1
             if self.on_fault is not None:
                 self.on_fault(fault)
             accepted, velocity = False, self.tracker.velocity
-        u = self.uncertainty
-        fitted_at = frame.timestamp
-        found = None if accepted else self._collect_reacquired(frame.timestamp)
-        if found is not None:
-            accepted, velocity, fitted_at = True, self.tracker.velocity, found.timestamp
-        elif not accepted and fault is None and self._should_reacquire(frame.timestamp):
+            self.innovation.gap()
+        if not accepted and fault is None and self._should_reacquire(frame.timestamp):
             accepted = self._reacquire(frame)
             velocity = self.tracker.velocity
-        self.accepted += int(accepted)
-        if self.last_accepted_t is None or accepted:
-            self.last_accepted_t = fitted_at
+            if accepted:
+                self._book(True, frame.timestamp, frame.timestamp)
+        if self.last_accepted_t is None:
+            self.last_accepted_t = frame.timestamp
         age = max(0.0, frame.timestamp - self.last_accepted_t)
+        u = self.uncertainty
         if not u.enabled:
             return HazardEstimate(self.tracker.ellipsoid(), velocity if accepted else np.zeros(3))
         # Until two measurements after the reset one have been accepted, the hazard's velocity is
-        # unknown: it may be moving at up to max_speed already.
+        # unknown: it may be moving at up to max_speed already. A held estimate has no fresh
+        # velocity: extrapolating an old one would compound the error, so it moves nowhere and its
+        # radius grows at the worst case (with the old speed in it).
         stale = not accepted or self.accepted < 3
-        # A held estimate has no fresh velocity: extrapolating an old one would compound the error,
-        # so it moves nowhere and its radius grows at the worst case (with the old speed in it).
-        ellipsoid = self.tracker.ellipsoid()
-        moved = np.zeros(3) if stale else velocity
-        drift, spread = None, 0.0
-        if accepted:
-            innovation = self.innovation.update(
-                ellipsoid.center, velocity, frame.timestamp, u.extrapolate, score=self.accepted >= 2
-            )
-            if u.extrapolate:  # the course is only used along with the velocity
-                drift, spread = self.course.add(frame.timestamp, ellipsoid.center)
-        else:
-            self.innovation.gap()
-            innovation = self.innovation.rate
-        growth = u.growth(velocity, stale, innovation)
+        drift, spread = self._course if accepted else (None, 0.0)
+        growth = u.growth(velocity, stale, self.innovation.rate)
         return HazardEstimate(
-            ellipsoid,
-            moved,
+            self.tracker.ellipsoid(),
+            np.zeros(3) if stale else velocity,
             u.fit_radius,
             growth,
             u.max_radius,

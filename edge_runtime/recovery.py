@@ -86,6 +86,8 @@ class RecoveryConfig:
     speed: bounded(0, 10, open_lo=True) = 1.2
     swing_margin: bounded(0, 3.2, open_lo=True) = 0.3
     waypoint_tol: bounded(0, 1, open_lo=True) = 0.03
+    # share of the step asked toward a waypoint that counts as getting closer (else 1 mrad)
+    follow_progress: bounded(0, 1) = 0.0
     max_steps: count(1, 100_000) = 100
     cooldown_steps: count(1, 100_000) = 20
     replan_steps: count(1, 10_000) = 10
@@ -417,7 +419,11 @@ class StallRecovery:
             return q.copy()
         while self.waypoints:
             gap = float(np.max(np.abs(self.waypoints[0] - q)))
-            if gap < self._best - 1e-3:
+            # Closer by a share of the steps asked since the best approach, or held off: an arm
+            # the barrier lets creep a milliradian a step behind a hazard moving along its path is
+            # not following it.
+            asked = cfg.follow_progress * min(self._best, cfg.speed * self.dt) * (self._since_best + 1)
+            if gap < self._best - max(1e-3, asked):
                 self._best, self._since_best = gap, 0
             else:
                 self._since_best += 1

@@ -166,6 +166,34 @@ def test_a_crawl_the_consecutive_count_misses_is_a_stall_over_the_window():
     assert _crawl(window, 5, 200, rows_every=3) is None
 
 
+def _follow(follow_progress: float, creep: float, steps: int = 60) -> int | None:
+    """A detour whose arm the barrier lets move `creep` rad a step toward its first waypoint:
+    the step at which that waypoint is given up for the next, or None."""
+    config = RecoveryConfig(enabled=True, follow_progress=follow_progress)
+    rec = StallRecovery(config, 5, 0.05)
+    q = np.array([0.5, 0.4, 0.6, 0.3, 0.0])
+    nominal = q + np.array([-0.04, 0.0, 0.0, 0.0, 0.0])
+    rec.start(q, nominal, hazard_center=np.array([0.25, 0.05, 0.05]), hazard_radius=0.03)
+    first = rec.waypoints[0].copy()
+    for k in range(steps):
+        target = rec.target(q)
+        if not np.allclose(rec.waypoints[0], first):
+            return k
+        q = q + creep * np.sign(target - q)  # the barrier passes `creep` of each step
+    return None
+
+
+def test_a_waypoint_the_arm_only_creeps_toward_is_given_up_after_a_second():
+    """Under the shield a detour's arm may gain a milliradian or two a step behind a hazard that
+    moves along its path: with `follow_progress`, that is no progress, and after 20 steps the
+    waypoint is given up as one the arm is held off is; a real advance keeps it."""
+    assert _follow(0.0, 0.002) is None  # 2 mrad a step counted as getting closer: kept
+    assert _follow(0.2, 0.002) == 20  # under 20 % of the 60 mrad asked: given up after 1 s
+    assert _follow(0.2, 0.03) is None  # half the step asked: following, kept until reached
+    with pytest.raises(ValueError, match="follow_progress"):
+        RecoveryConfig.from_dict({"follow_progress": 1.5})
+
+
 def test_the_so101_pan_turns_clockwise_and_recovery_knows_it():
     from edge_runtime.episode import pan_frame
     from edge_runtime.scenes import end_effector_position

@@ -10,7 +10,7 @@ import pytest
 
 from edge_runtime.hazard_estimate import HazardEstimate, InnovationBound, TrackCourse, UncertaintyConfig
 from edge_runtime.hazard_sources import FlowSource
-from edge_runtime.perception.flow import FlowTracker
+from edge_runtime.perception.flow import FlowTracker, TrackResult
 from edge_runtime.robots import so101_shield
 from edge_runtime.scheduler import LoopConfig
 from edge_runtime.shield import Ellipsoid, ShieldConfig, max_separation
@@ -203,15 +203,57 @@ def _lost_source(frames, fit, **kwargs):
     return FlowSource(tracker, _Replay(frames[1:], _blank), 5, UncertaintyConfig(), **kwargs)
 
 
+def _fits(frames, fit):
+    """What a detector would fit on each frame: the reset fit where a tracker that saw every
+    (unblanked) frame has the hazard, by the frame's time (0.25 s apart; the last repeats)."""
+    tracker = FlowTracker()
+    tracker.reset(frames[0], fit)
+    centers = [fit.center] + [tracker.update(f).center for f in frames[1:]]
+
+    def at(frame) -> Ellipsoid:
+        k = min(round(frame.timestamp / 0.25), len(centers) - 1)
+        return Ellipsoid(centers[k], fit.rotation, fit.semi_axes)
+
+    return at
+
+
+def _on_the_table(frame, fit, shift):
+    """A fit `shift` away from `fit` whose center pixel shows a surface where a hazard's near
+    side would be (the table there): something the tracker can start on, just not the hazard."""
+    from edge_runtime.perception.geometry import back_project_pixels, project
+
+    uv, _ = project(fit.center + shift, frame.intrinsics, frame.extrinsics)
+    u, v = (round(float(x)) for x in uv[0])
+    point = back_project_pixels(frame.depth, frame.intrinsics, frame.extrinsics, (u, v, u + 1, v + 1))[0]
+    axis = frame.extrinsics.rotation[:, 2]
+    depth_of_half = 0.5 * float(np.linalg.norm(fit.semi_axes * (fit.rotation.T @ axis)))
+    return Ellipsoid(point[0] + depth_of_half * axis, fit.rotation, fit.semi_axes)
+
+
+def test_a_fit_whose_center_pixel_shows_something_else_is_not_tracked(sequence):
+    """The seeds of a fresh fit must lie on the hazard's near side: a fit whose center pixel shows
+    the table far behind it, or an arm link far in front, would be tracked as the hazard."""
+    frames, fit = sequence
+    tracker = FlowTracker()
+    tracker.reset(frames[0], fit)
+    axis = frames[0].extrinsics.rotation[:, 2]
+    for off, word in ((0.15, "in front of"), (-0.15, "behind")):
+        moved = fit.transformed(np.eye(3), off * axis)  # same pixel, 15 cm farther or nearer
+        with pytest.raises(ValueError, match=f"mm {word} its center"):
+            FlowTracker().reset(frames[0], moved)
+    tracker.reset(frames[1], _fits(frames, fit)(frames[1]))  # where the hazard is: taken
+
+
 def test_a_lost_hazard_is_detected_again_at_once_then_at_the_detector_cadence(sequence):
     """At 0.5 m/s a hazard lost for the 0.28 s the radius limit allows has gone 140 mm: the
     detection starts at the first rejected measurement, not once the limit is reached."""
     frames, fit = sequence
     calls = []
+    fit_on = _fits(frames, fit)
 
     def reacquire(frame):
         calls.append(frame.timestamp)
-        return fit if len(calls) > 1 else None  # the first detection finds nothing
+        return fit_on(frame) if len(calls) > 1 else None  # the first detection finds nothing
 
     src = _lost_source(frames, fit, reacquire=reacquire)
     states = [src() for _ in range(4)]
@@ -231,15 +273,75 @@ def test_off_the_clock_a_fit_is_taken_up_once_the_detector_would_have_finished(s
     that frame, and no second detection starts while one is out."""
     frames, fit = sequence
     calls = []
+    fit_on = _fits(frames, fit)
     src = _lost_source(
-        frames, fit, reacquire=lambda f: calls.append(f.timestamp) or fit, reacquire_latency_s=0.4
+        frames, fit, reacquire=lambda f: calls.append(f.timestamp) or fit_on(f), reacquire_latency_s=0.4
     )
     [src() for _ in range(4)]  # lost at t = 1.0 s: the detection runs on that frame
     waiting = src()  # 1.25 s: the detector would still be running
     assert calls == [1.0] and src.reacquired == 0 and waiting.stale and waiting.age_s > 0
     landed = src()  # 1.5 s
-    assert calls == [1.0] and src.reacquired == 1
-    assert landed.age_s == pytest.approx(0.5)  # aged from the frame the fit was made on
+    assert calls[0] == 1.0 and src.reacquired == 1
+    # Carried through the 1.25 s frame, on which it was lost again, the estimate is aged from the
+    # frame the fit was made on; the next detection starts only now that the first has landed.
+    assert src.caught_up == 1 and landed.age_s == pytest.approx(0.5) and landed.stale
+    assert calls == [1.0, 1.5]
+
+
+class _Occluded(FlowTracker):
+    """The real tracker, blind from `since` until it is restarted (the hazard behind an arm link):
+    the loss the detector is called for, on frames in which the hazard is in fact in view."""
+
+    def __init__(self, config, since: float) -> None:
+        super().__init__(config)
+        self.since, self.restarts, self.updated = since, -1, []
+
+    def reset(self, frame, ellipsoid):
+        self.restarts += 1
+        self.updated.clear()
+        return super().reset(frame, ellipsoid)
+
+    def update(self, frame):
+        self.updated.append(frame.timestamp)
+        if self.restarts == 0 and frame.timestamp >= self.since:
+            return TrackResult(self.center.copy(), False, "test: occluded", self.velocity.copy(), 0, 0.0)
+        return super().update(frame)
+
+
+def test_a_late_fit_is_carried_to_the_newest_frame_one_frame_at_a_time():
+    """A detection lands 0.45 s after the frame it was made on; at 0.3 m/s the hazard has moved
+    about 130 mm since, more than one flow step is built to follow. The tracker restarts on the
+    fit's frame and tracks through every frame measured while the detector ran, so the estimate
+    it hands the loop is of the newest frame, fresh, and where a tracker that never lost the
+    hazard has it (seed 3101, escape at 0.3 m/s, one frame per 50 ms step)."""
+    frames, fit = rendered_sequence(3101, 0, "escape300", count=14, stride=1, speed=0.3)
+    config = dataclasses.replace(FlowTracker().config, max_speed=0.6)
+    reference = FlowTracker(config)
+    reference.reset(frames[0], fit)
+    centers = {frames[0].timestamp: fit.center}
+    for f in frames[1:]:
+        r = reference.update(f)
+        assert r.accepted, r.reason
+        centers[f.timestamp] = r.center
+    tracker = _Occluded(config, since=frames[3].timestamp)
+    tracker.reset(frames[0], fit)
+    src = FlowSource(
+        tracker,
+        _Replay(frames[1:]),
+        1,
+        UncertaintyConfig(),
+        reacquire=lambda f: Ellipsoid(centers[f.timestamp], fit.rotation, fit.semi_axes),
+        reacquire_latency_s=0.45,
+    )
+    estimates = [src() for _ in frames[1:13]]
+    assert src.reacquired == 1 and tracker.restarts == 1
+    landed = estimates[-1]
+    times = [f.timestamp for f in frames]
+    assert tracker.updated == times[4:13]  # every frame since the fit's, in order, the newest last
+    assert src.caught_up == 8
+    assert landed.age_s == 0.0 and not landed.stale
+    assert np.linalg.norm(landed.ellipsoid.center - centers[times[12]]) < 0.01
+    assert np.linalg.norm(centers[times[12]] - centers[times[3]]) > 0.1  # it did move that far
 
 
 def test_a_fit_older_than_the_tracker_s_own_recovery_is_dropped(sequence):
@@ -247,6 +349,7 @@ def test_a_fit_older_than_the_tracker_s_own_recovery_is_dropped(sequence):
     older frame would throw the newer measurement away."""
     frames, fit = sequence
     calls = []
+    fit_on = _fits(frames, fit)
     blank_at = {4, 7}  # 1.0 and 1.75 s
 
     def edit(f, i):
@@ -259,7 +362,7 @@ def test_a_fit_older_than_the_tracker_s_own_recovery_is_dropped(sequence):
         _Replay(frames[1:], edit),
         5,
         UncertaintyConfig(),
-        reacquire=lambda f: calls.append(f.timestamp) or fit,
+        reacquire=lambda f: calls.append(f.timestamp) or fit_on(f),
         reacquire_latency_s=0.4,
     )
     states = [src() for _ in range(7)]
@@ -274,11 +377,12 @@ def test_in_real_time_the_hazard_is_detected_again_off_the_loop(sequence):
     frames, fit = sequence
     release = threading.Event()
     seen = []
+    fit_on = _fits(frames, fit)
 
     def slow_reacquire(frame):
         seen.append(frame.timestamp)
         release.wait(30)  # a detector that takes longer than any step
-        return fit
+        return fit_on(frame)
 
     src = _lost_source(frames, fit, reacquire=slow_reacquire, reacquire_in_background=True)
     states = [src() for _ in range(6)]  # lost: the detection has started, and waits
@@ -296,7 +400,7 @@ def test_a_fresh_fit_farther_than_the_hazard_could_move_is_refused_until_it_coul
     reason to move the barrier's row: a fit 0.3 m from the lost estimate is refused while the
     hazard could not have gone that far at max_speed, then taken once it could have."""
     frames, fit = sequence
-    far = fit.transformed(np.eye(3), np.array([-0.3, 0.0, 0.0]))
+    far = _on_the_table(frames[0], fit, np.array([-0.3, 0.0, 0.0]))
     faults: list[str] = []
     src = _lost_source(
         frames, fit, on_fault=faults.append, reacquire=lambda frame: far, reacquire_every_s=0.25

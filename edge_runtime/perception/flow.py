@@ -118,6 +118,16 @@ class FlowTracker:
         # How much nearer the camera the visible surface is than the center: a re-seed must find
         # the surface there, not something in front of it (the arm, when it occludes the hazard).
         self.surface_offset = float(np.median(self.depths)) - float(z[0])
+        # The seeds must lie on the hazard's own near side: between its front along the optical
+        # axis and its center. A fit whose center pixel shows an arm link in front of the hazard,
+        # or the table behind a fit that missed, would track that instead and call it the hazard.
+        front = float(np.linalg.norm(ellipsoid.semi_axes * (ellipsoid.rotation.T @ self.ext.rotation[:, 2])))
+        if not -front - cfg.depth_tol <= self.surface_offset <= cfg.depth_tol:
+            where = "in front of" if self.surface_offset < 0 else "behind"
+            raise ValueError(
+                f"the surface at the hazard's center pixel is {abs(self.surface_offset) * 1e3:.0f} mm "
+                f"{where} its center (its near side is {front * 1e3:.0f} mm deep): not the hazard"
+            )
         self.prev = gray
         self.recent = self.template
         self.center = self.p0.copy()
