@@ -16,11 +16,12 @@ Their uncertainty (`HazardEstimate`, `UncertaintyConfig`) is `hazard_estimate`'s
 
 from __future__ import annotations
 
+import copy
 import math
 import threading
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -82,6 +83,11 @@ class PendingDetection:
     ready_t: float
     fit: Ellipsoid | None = None
     worker: threading.Thread | None = None
+    # In real time the thread also restarts a copy of the tracker on the fit and carries it through
+    # the frames measured so far, so that the loop's own catch-up is a frame or two, not a second's.
+    tracker: object | None = None
+    carried: list = field(default_factory=list)  # (timestamp, TrackResult) of the frames it took
+    refused: str | None = None  # why the copy could not start on the fit
 
     def ready(self, now: float) -> bool:
         if self.worker is not None:
@@ -136,6 +142,7 @@ class FlowSource:
         # The frames measured while a detection runs: a fit made on an old frame is carried to the
         # newest one through them, a step at a time (see `_catch_up`).
         self._since_detection: deque = deque(maxlen=CATCH_UP_FRAMES)
+        self._frames_lock = threading.Lock()  # the detection thread copies what the loop appends
         self.caught_up = 0  # frames tracked through after a delayed fit
         self._course: tuple = (None, 0.0)  # the course after this call's accepted measurement
         self._last_reacquire_t = -math.inf
@@ -195,40 +202,68 @@ class FlowSource:
             f"(at most {reach * 1e3:.0f} mm is possible)"
         )
 
+    def _refuse(self, why: str) -> None:
+        self.refused_fits += 1
+        if self.on_fault is not None:
+            self.on_fault(f"fit not tracked: {why}")
+
     def _restart_from(self, frame, fit: Ellipsoid | None) -> bool:
         """On a plausible fit, the tracker starts over from it (at the frame it was made on)."""
-        if fit is None:
-            return False
-        why = self._implausible(frame, fit)
-        if why is not None:
-            self.implausible_fits += 1
-            if self.on_fault is not None:
-                self.on_fault(why)
+        if fit is None or not self._plausible(frame, fit):
             return False
         try:
             self.tracker.reset(frame, fit)
         except ValueError as e:
-            self.refused_fits += 1
-            if self.on_fault is not None:
-                self.on_fault(f"fit not tracked: {e}")
+            self._refuse(str(e))
             return False
+        self._restarted(frame)
+        return True
+
+    def _plausible(self, frame, fit: Ellipsoid) -> bool:
+        why = self._implausible(frame, fit)
+        if why is None:
+            return True
+        self.implausible_fits += 1
+        if self.on_fault is not None:
+            self.on_fault(why)
+        return False
+
+    def _restarted(self, frame) -> None:
+        """The tracker started over on `frame`: its velocity is unknown again."""
         self.reacquired += 1
-        self.accepted = 0  # its velocity is unknown again
+        self.accepted = 0
         self.innovation.clear()
         self.course.clear()
-        return True
+        self._book(True, frame.timestamp, self.tracker.ellipsoid().center, self.tracker.velocity)
+
+    def _detect_in_background(self, pending: PendingDetection) -> None:
+        """The detection thread: detect and fit, then start a copy of the tracker on the fit and
+        carry it through the frames the loop has measured meanwhile (the copy shares nothing that
+        changes: a reset rebinds every attribute)."""
+        fit = self._detect_again(pending.frame)
+        if fit is None:
+            return
+        carried = copy.copy(self.tracker)
+        try:
+            carried.reset(pending.frame, fit)
+        except ValueError as e:
+            pending.refused, pending.fit = str(e), fit
+            return
+        with self._frames_lock:
+            frames = list(self._since_detection)
+        pending.carried = [(f.timestamp, carried.update(f)) for f in frames]
+        pending.tracker, pending.fit = carried, fit
 
     def _reacquire(self, frame) -> bool:
         """Detect and fit the hazard again, inline (off the clock) or started on a thread; True
         when the tracker restarted from a fit now."""
         self._last_reacquire_t = frame.timestamp
-        self._since_detection.clear()
+        with self._frames_lock:
+            self._since_detection.clear()
         if self.reacquire_in_background:
             pending = PendingDetection(frame, frame.timestamp)
             pending.worker = threading.Thread(
-                target=lambda: setattr(pending, "fit", self._detect_again(frame)),
-                name="hazard-reacquire",
-                daemon=True,
+                target=self._detect_in_background, args=(pending,), name="hazard-reacquire", daemon=True
             )
             pending.worker.start()
             self._pending = pending
@@ -245,7 +280,8 @@ class FlowSource:
         if self._pending is not None and self._pending.worker is not None:
             self._pending.worker.join(timeout=timeout_s)
         self._pending = None
-        self._since_detection.clear()
+        with self._frames_lock:
+            self._since_detection.clear()
 
     def _collect_reacquired(self, now: float) -> bool:
         """True when a fit has finished (on its thread, or its latency passed off the clock),
@@ -254,14 +290,28 @@ class FlowSource:
         if pending is None or not pending.ready(now):
             return False
         self._pending = None
-        frames = list(self._since_detection)
-        self._since_detection.clear()
+        with self._frames_lock:
+            frames = list(self._since_detection)
+            self._since_detection.clear()
         if self.last_accepted_t is not None and self.last_accepted_t > pending.frame.timestamp:
             return False  # the tracker found the hazard again meanwhile: the fit is older news
-        if not self._restart_from(pending.frame, pending.fit):
+        if pending.tracker is None and pending.refused is None:  # inline: restart and carry here
+            if not self._restart_from(pending.frame, pending.fit):
+                return False
+            self._catch_up(frames)
+            return True
+        if pending.fit is None or not self._plausible(pending.frame, pending.fit):
             return False
-        self._book(True, pending.frame.timestamp, pending.frame.timestamp)
-        self._catch_up(frames)
+        if pending.refused is not None:
+            self._refuse(pending.refused)
+            return False
+        self.tracker.adopt(pending.tracker)
+        self._restarted(pending.frame)
+        for t, r in pending.carried:
+            self._took(t, r)
+        self.caught_up += len(pending.carried)
+        carried_to = pending.carried[-1][0] if pending.carried else pending.frame.timestamp
+        self._catch_up([f for f in frames if f.timestamp > carried_to])
         return True
 
     def _catch_up(self, frames: list) -> None:
@@ -281,29 +331,30 @@ class FlowSource:
     def _track(self, frame) -> tuple[bool, np.ndarray]:
         """One tracker update on a frame with no fault, booked; (accepted, velocity)."""
         r = self.tracker.update(frame)
+        self._took(frame.timestamp, r)
+        return r.accepted, r.velocity
+
+    def _took(self, t: float, r) -> None:
+        """Book one tracker result on the frame of time t."""
         if self.on_update is not None:
             self.on_update(r)
         if r.accepted:
-            self._book(True, frame.timestamp, frame.timestamp)
+            self._book(True, t, r.center, r.velocity)
         else:
             self.innovation.gap()
-        return r.accepted, r.velocity
 
-    def _book(self, accepted: bool, fitted_at: float, now: float) -> None:
-        """Count an accepted measurement made on the frame of `fitted_at`, taken up at `now`."""
+    def _book(self, accepted: bool, t: float, center: np.ndarray, velocity: np.ndarray) -> None:
+        """Count an accepted measurement of the frame of time t (centre, velocity after it)."""
         if not accepted:
             self.innovation.gap()
             return
         self.accepted += 1
-        self.last_accepted_t = fitted_at
+        self.last_accepted_t = t
         u = self.uncertainty
         if u.enabled:
-            center = self.tracker.ellipsoid().center
-            self.innovation.update(
-                center, self.tracker.velocity, now, u.extrapolate, score=self.accepted >= 2
-            )
+            self.innovation.update(center, velocity, t, u.extrapolate, score=self.accepted >= 2)
             if u.extrapolate:  # the course is only used along with the velocity
-                self._course = self.course.add(now, center)
+                self._course = self.course.add(t, center)
 
     def __call__(self) -> HazardEstimate | None:
         """The estimate from a new frame; None when the camera has no frame newer than the last
@@ -322,7 +373,8 @@ class FlowSource:
         if fault is None:
             accepted, velocity = self._track(frame)
             if self._pending is not None:
-                self._since_detection.append(frame)
+                with self._frames_lock:
+                    self._since_detection.append(frame)
         else:
             self.faults += 1
             if self.on_fault is not None:
@@ -332,8 +384,6 @@ class FlowSource:
         if not accepted and fault is None and self._should_reacquire(frame.timestamp):
             accepted = self._reacquire(frame)
             velocity = self.tracker.velocity
-            if accepted:
-                self._book(True, frame.timestamp, frame.timestamp)
         if self.last_accepted_t is None:
             self.last_accepted_t = frame.timestamp
         age = max(0.0, frame.timestamp - self.last_accepted_t)

@@ -308,12 +308,10 @@ class _Occluded(FlowTracker):
         return super().update(frame)
 
 
-def test_a_late_fit_is_carried_to_the_newest_frame_one_frame_at_a_time():
-    """A detection lands 0.45 s after the frame it was made on; at 0.3 m/s the hazard has moved
-    about 130 mm since, more than one flow step is built to follow. The tracker restarts on the
-    fit's frame and tracks through every frame measured while the detector ran, so the estimate
-    it hands the loop is of the newest frame, fresh, and where a tracker that never lost the
-    hazard has it (seed 3101, escape at 0.3 m/s, one frame per 50 ms step)."""
+@pytest.fixture(scope="module")
+def escaping():
+    """Seed 3101, escape at 0.3 m/s, one frame per 50 ms step; where a tracker that saw every
+    frame has the hazard on each."""
     frames, fit = rendered_sequence(3101, 0, "escape300", count=14, stride=1, speed=0.3)
     config = dataclasses.replace(FlowTracker().config, max_speed=0.6)
     reference = FlowTracker(config)
@@ -323,6 +321,16 @@ def test_a_late_fit_is_carried_to_the_newest_frame_one_frame_at_a_time():
         r = reference.update(f)
         assert r.accepted, r.reason
         centers[f.timestamp] = r.center
+    return frames, fit, config, centers
+
+
+def test_a_late_fit_is_carried_to_the_newest_frame_one_frame_at_a_time(escaping):
+    """A detection lands 0.45 s after the frame it was made on; at 0.3 m/s the hazard has moved
+    about 130 mm since, more than one flow step is built to follow. The tracker restarts on the
+    fit's frame and tracks through every frame measured while the detector ran, so the estimate
+    it hands the loop is of the newest frame, fresh, and where a tracker that never lost the
+    hazard has it."""
+    frames, fit, config, centers = escaping
     tracker = _Occluded(config, since=frames[3].timestamp)
     tracker.reset(frames[0], fit)
     src = FlowSource(
@@ -342,6 +350,36 @@ def test_a_late_fit_is_carried_to_the_newest_frame_one_frame_at_a_time():
     assert landed.age_s == 0.0 and not landed.stale
     assert np.linalg.norm(landed.ellipsoid.center - centers[times[12]]) < 0.01
     assert np.linalg.norm(centers[times[12]] - centers[times[3]]) > 0.1  # it did move that far
+
+
+def test_in_real_time_the_detection_thread_carries_the_late_fit(escaping):
+    """In real time the loop must not spend a step tracking through a second of frames: the
+    detection thread restarts a copy of the tracker on its fit and carries it through the frames
+    measured while it ran; the loop adopts it (the tracker object it holds is the one that
+    tracks) and tracks only the frames since."""
+    frames, fit, config, centers = escaping
+    tracker = _Occluded(config, since=frames[3].timestamp)
+    tracker.reset(frames[0], fit)
+    go = threading.Event()
+
+    def detect(f):
+        go.wait(30)  # the detector is still running while the loop measures frames 4 to 11
+        return Ellipsoid(centers[f.timestamp], fit.rotation, fit.semi_axes)
+
+    src = FlowSource(
+        tracker, _Replay(frames[1:]), 1, UncertaintyConfig(), reacquire=detect, reacquire_in_background=True
+    )
+    lost = [src() for _ in frames[1:12]]
+    assert lost[-1].stale and src.reacquired == 0
+    go.set()
+    src._pending.worker.join(30)
+    assert len(src._pending.carried) == 8  # carried on the thread, off the loop
+    landed = src()  # frame 12: the loop adopts the carried tracker, then tracks this frame
+    times = [f.timestamp for f in frames]
+    assert src.reacquired == 1 and src.tracker is tracker and tracker.restarts == 1
+    assert tracker.updated == times[4:13] and src.caught_up == 8
+    assert landed.age_s == 0.0 and not landed.stale
+    assert np.linalg.norm(landed.ellipsoid.center - centers[times[12]]) < 0.01
 
 
 def test_a_fit_older_than_the_tracker_s_own_recovery_is_dropped(sequence):

@@ -98,6 +98,13 @@ class FlowTracker:
             self.__dict__.update(before)
             raise
 
+    def adopt(self, other: FlowTracker) -> None:
+        """Take over the state of a tracker of the same config restarted and carried elsewhere (on
+        the detection thread): those who hold this tracker keep holding the one that tracks."""
+        if other.config != self.config:
+            raise ValueError("a tracker can only adopt the state of one with the same config")
+        self.__dict__.update(other.__dict__)
+
     def _start(self, frame: RGBDFrame, ellipsoid: Ellipsoid) -> int:
         cfg = self.config
         self.reference = ellipsoid
