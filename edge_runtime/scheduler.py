@@ -25,8 +25,7 @@ from hardware.camera import CameraStopped
 from .hazard_estimate import HazardEstimate
 from .policy.worker import ChunkResult, ChunkSchedule, PolicyWorker
 from .recovery import StallRecovery
-from .shield import Ellipsoid, Shield
-from .shield.shield import ShieldResult
+from .shield import Ellipsoid, Shield, ShieldResult
 from .telemetry import Telemetry
 
 if TYPE_CHECKING:

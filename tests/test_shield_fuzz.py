@@ -14,8 +14,8 @@ from hypothesis import strategies as st
 
 from edge_runtime.robots import so101_shield
 from edge_runtime.shield import Ellipsoid, Shield, ShieldConfig
+from edge_runtime.shield.config import STATUSES
 from edge_runtime.shield.program import QPSolution, SolveStatus
-from edge_runtime.shield.shield import STATUSES
 
 LIMIT = 3.0
 Q0 = np.array([0.0, -0.4, 0.6, 0.3, 0.0])

@@ -55,8 +55,10 @@ from pydantic import Strict
 
 from ..configuration import bounded, count, dataclass_from_dict
 from .barrier import separation_barriers
+from .compiled_step import kernel_geometry
+from .config import ShieldConfig
 from .robot import RobotModel
-from .shield import Shield, ShieldConfig, kernel_geometry
+from .shield import Shield
 
 _INF = 1e30
 RELAX_WEIGHT = 1e4  # cost of the relaxed QP's slack against a correction of 1 rad^2
