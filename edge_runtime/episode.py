@@ -536,6 +536,10 @@ class SimEpisodeDriver:
                     guards,
                     world.hazard_position(),
                     color,
+                    state=world.arm_q(),
+                    corrected=result is not None and result.corrected,
+                    recovering=outcome.recovering,
+                    held=outcome.held,
                 )
 
             def step_hook(k: int, outcome: StepOutcome) -> None:

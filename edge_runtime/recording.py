@@ -93,9 +93,14 @@ class EpisodeRecorder:
         guards: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
         truth=None,
         color: np.ndarray | None = None,
+        state=None,
+        corrected: bool = False,
+        recovering: bool = False,
+        held: bool = False,
     ) -> None:
         """One control step. `hazard` is an Ellipsoid (or None), `guards` (centers, rotations,
-        semi-axes) of the guarded ellipsoids, `truth` the simulator's hazard position."""
+        semi-axes) of the guarded ellipsoids, `truth` the simulator's hazard position. The state and
+        the flags are for datasets (`DatasetRecorder`); the shield's commands and h show them here."""
         t = time.monotonic() - self._started
         hz = (
             None

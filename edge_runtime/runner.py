@@ -107,6 +107,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="write a rerun recording of every episode here (needs the rerun extra)",
     )
     p.add_argument(
+        "--dataset",
+        type=Path,
+        metavar="DIR",
+        help="write every episode to a new lerobot dataset here: camera, state, the shield's and the "
+        "policy's actions, h per row, intervention and recovery flags (needs lerobot 0.6)",
+    )
+    p.add_argument(
         "--log-dir",
         type=Path,
         default=Path("runs"),
@@ -177,6 +184,36 @@ def main(argv: list[str] | None = None) -> int:
 
         run.recorder = EpisodeRecorder(args.record, frame_every=dmap.flow_stride)
         print(f"recording: {args.record} (view with `rerun {args.record}`)")
+
+    if args.dataset is not None:
+        if rig is not None:
+            rig.close()
+            print("edge-runtime run: --dataset covers simulated episodes only for now", file=sys.stderr)
+            return 2
+        if args.record is not None:
+            print(
+                "edge-runtime run: --dataset and --record are one recorder each; choose one", file=sys.stderr
+            )
+            return 2
+        from hardware.descriptions import SO101_ARM_JOINTS
+
+        from .dataset_recording import DatasetRecorder
+
+        task = dmap.policy_options.task or "reach the goal"
+        joints = tuple(f"{j}.pos" for j in SO101_ARM_JOINTS)  # lerobot's SO-101 feature names
+        try:
+            run.recorder = DatasetRecorder(args.dataset, round(1.0 / dmap.period), joints, task)
+        except ImportError as exc:
+            print(
+                f"edge-runtime run: --dataset needs lerobot 0.6's dataset writer ({exc.name} is missing): "
+                "on Python 3.12, pip install -e '.[dataset]'",
+                file=sys.stderr,
+            )
+            return 2
+        except (FileExistsError, ValueError) as exc:
+            print(f"edge-runtime run: --dataset: {exc}", file=sys.stderr)
+            return 2
+        print(f"dataset: {args.dataset} (lerobot v3; task {task!r})")
 
     meter, why = open_meter(dmap.energy)
     energy = {"available": False, "reason": why}
@@ -293,7 +330,19 @@ def main(argv: list[str] | None = None) -> int:
                     print(
                         f"edge-runtime run: warning: {args.summary_json} not written: {exc}", file=sys.stderr
                     )
-            if run.recorder is not None:
+            if args.dataset is not None and run.recorder is not None:
+                stats = run.recorder.close()
+                print(
+                    f"dataset: {args.dataset}: {stats.episodes} episodes, {stats.steps} frames"
+                    + (
+                        f"; {stats.episodes_discarded} episodes not saved ({stats.dropped_steps} steps the "
+                        "writer fell behind on)"
+                        if stats.episodes_discarded
+                        else ""
+                    )
+                    + (f"; {len(stats.errors)} write errors: {stats.errors[0]}" if stats.errors else "")
+                )
+            elif run.recorder is not None:
                 stats = run.recorder.close()
                 dropped = stats.dropped_steps + stats.dropped_frames
                 print(
