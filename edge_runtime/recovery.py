@@ -86,7 +86,8 @@ class RecoveryConfig:
     speed: bounded(0, 10, open_lo=True) = 1.2
     swing_margin: bounded(0, 3.2, open_lo=True) = 0.3
     waypoint_tol: bounded(0, 1, open_lo=True) = 0.03
-    # share of the step asked toward a waypoint that counts as getting closer (else 1 mrad)
+    # share of the steps asked toward a waypoint that counts as getting closer (0: any 1 mrad). Off:
+    # 0.2 on dev seeds 3103/3105 at 0.05 m/s kept blocked success (43/48, 44/46) and was slower
     follow_progress: bounded(0, 1) = 0.0
     max_steps: count(1, 100_000) = 100
     cooldown_steps: count(1, 100_000) = 20
