@@ -138,7 +138,7 @@ def policy_threads(cores: int | None = None) -> int:
 
 
 class PolicyOptions(InferenceOptions):
-    kind: Literal["scripted", "pi05", "lerobot-async"] = "scripted"
+    kind: Literal["scripted", "pi05", "lerobot-async", "lerobot"] = "scripted"
     chunk: Annotated[int, Field(ge=1, le=1000)] = 10
     export: Text | None = None
     task: Text | None = None
@@ -156,11 +156,14 @@ class PolicyOptions(InferenceOptions):
     server_device: Annotated[str, Field(pattern=r"^[a-z]{2,8}(:[0-9]{1,2})?$")] = "cpu"
     camera_key: Annotated[str, Field(pattern=r"^[A-Za-z0-9_]{1,64}$")] = "front"
     tls_ca: Text | None = None
+    # kind: lerobot (a local checkpoint served by a PolicyServer this run starts; policy/local_server.py)
+    python: Text | None = None  # the interpreter with lerobot's async inference (default: this one)
+    server_restarts: Annotated[int, Field(ge=0, le=100)] = 3
 
     def prefetch(self) -> int:
         """Actions left in a chunk when the next is asked for: lerobot's `chunk_size_threshold`
         for a remote policy (at least the local policies' 4)."""
-        if self.kind != "lerobot-async":
+        if self.kind not in ("lerobot-async", "lerobot"):
             return 4
         return max(4, math.ceil(self.chunk_size_threshold * self.actions_per_chunk))
 

@@ -172,7 +172,10 @@ def main(argv: list[str] | None = None) -> int:
             run.load_policy()
     except HardwareUnavailable as exc:
         print(f"edge-runtime run: {exc}", file=sys.stderr)
+        run.close()  # the render process and anything else the session started
         return 2
+    if rig is None:
+        lines = run.describe_devices()  # again: a policy server started here has its port now
     print(f"device map {dmap.path}:")
     print("\n".join(lines))
     if args.record is not None:
@@ -209,9 +212,11 @@ def main(argv: list[str] | None = None) -> int:
                 "on Python 3.12, pip install -e '.[dataset]'",
                 file=sys.stderr,
             )
+            run.close()
             return 2
         except (FileExistsError, ValueError) as exc:
             print(f"edge-runtime run: --dataset: {exc}", file=sys.stderr)
+            run.close()
             return 2
         print(f"dataset: {args.dataset} (lerobot v3; task {task!r})")
 

@@ -5,7 +5,10 @@ and the real rig's (`real_rig.run_real_episode`) both work from a `Session`.
 
 from __future__ import annotations
 
+import os
+import tempfile
 import threading
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +71,7 @@ class Session:
         self.worker = PolicyWorker()  # one policy thread for the whole run
         self.pi05 = None  # Pi05Runtime when the device map's policy is pi0.5 (compiled once per run)
         self.remote = None  # LerobotAsyncClient when the policy is served by a lerobot PolicyServer
+        self.policy_server = None  # LocalPolicyServer when this run serves a local checkpoint
         self._namer = None
         self._detector = None
         self.recorder = None  # an EpisodeRecorder when the run writes a rerun recording
@@ -115,6 +119,9 @@ class Session:
             return
         if opts.kind == "lerobot-async":
             self.remote = self._connect_remote_policy()
+            return
+        if opts.kind == "lerobot":
+            self.remote = self._serve_local_policy()
             return
         for key in ("export", "task"):
             if getattr(opts, key) is None:
@@ -202,6 +209,13 @@ class Session:
             return "VLM (OpenVINO GenAI)" if namer.model_dir else f"configured phrase {namer.phrase!r}"
         if name == "policy":
             policy = dmap.policy_options
+            if policy.kind == "lerobot":
+                where = self.policy_server.address if self.policy_server is not None else "127.0.0.1"
+                return (
+                    f"lerobot PolicyServer started here at {where} "
+                    f"({policy.policy_type} {policy.pretrained}, "
+                    f"{policy.actions_per_chunk} actions a chunk, on its {policy.server_device})"
+                )
             if policy.kind == "lerobot-async":
                 return (
                     f"lerobot PolicyServer at {policy.server} ({policy.policy_type} {policy.pretrained}, "
@@ -217,12 +231,49 @@ class Session:
             return f"sparse LK on the external camera, {threads or 'default'} OpenCV thread(s)"
         return ""
 
-    def _connect_remote_policy(self):
-        """The lerobot PolicyServer named in the map, handshaken now: a server that is down is
-        one line (exit 2), not a run of held episodes."""
+    def _serve_local_policy(self):
+        """A local lerobot checkpoint: its PolicyServer started here on loopback, then handshaken
+        as a remote one. A missing checkpoint or a server that cannot start is one line."""
         opts = self.dmap.policy_options
         for key in ("pretrained", "task"):
             if getattr(opts, key) is None:
+                raise HardwareUnavailable(
+                    f"{self.dmap.path}: workloads.policy.options.{key} is required for lerobot"
+                )
+        checkpoint = Path(opts.pretrained).expanduser()
+        if not (checkpoint / "config.json").is_file():
+            raise HardwareUnavailable(
+                f"{self.dmap.path}: workloads.policy.options.pretrained: {checkpoint} is not a lerobot "
+                "checkpoint directory (no config.json; `python scripts/lerobot_tiny_policy.py --out DIR` "
+                "saves a random-weight ACT to try)"
+            )
+        from .policy.lerobot_async import RemotePolicyUnavailable
+        from .policy.local_server import LocalPolicyServer
+
+        log = Path(tempfile.gettempdir()) / f"edge-runtime-policy-server-{os.getpid()}.log"
+        server = LocalPolicyServer(
+            opts.python, round(1.0 / self.dmap.period), log_path=log, restarts=opts.server_restarts
+        )
+        self.tel.enter_phase("starting the policy server")
+        try:
+            server.start()
+        except RemotePolicyUnavailable as exc:
+            raise HardwareUnavailable(str(exc)) from None
+        self.policy_server = server
+        options = replace(opts.remote_options(), server=server.address, pretrained=str(checkpoint.resolve()))
+        try:
+            return self._connect_remote_policy(options)
+        except HardwareUnavailable:
+            server.stop()
+            self.policy_server = None
+            raise
+
+    def _connect_remote_policy(self, options=None):
+        """The lerobot PolicyServer named in the map (or started here: `options`), handshaken now:
+        a server that is down is one line (exit 2), not a run of held episodes."""
+        opts = self.dmap.policy_options
+        for key in ("pretrained", "task"):
+            if options is None and getattr(opts, key) is None:
                 raise HardwareUnavailable(
                     f"{self.dmap.path}: workloads.policy.options.{key} is required for lerobot-async"
                 )
@@ -234,7 +285,7 @@ class Session:
                 "pip install -e '.[remote]'"
             ) from None
         height, width = self._camera_shape()
-        client = LerobotAsyncClient(opts.remote_options(), (height, width, 3))
+        client = LerobotAsyncClient(options or opts.remote_options(), (height, width, 3))
         try:
             client.connect(timeout_s=max(2.0, opts.timeout_ms / 1e3))
         except RemotePolicyUnavailable as exc:
@@ -280,7 +331,11 @@ class Session:
         return self._plan_processes[key]
 
     def close(self) -> None:
-        """Stop the planner processes (the run is over)."""
+        """Stop the planner processes and the policy server this run started (the run is over)."""
+        if self.remote is not None:
+            self.remote.close()
+        if self.policy_server is not None:
+            self.policy_server.stop()
         for proc in self._plan_processes.values():
             proc.close()
         self._plan_processes.clear()

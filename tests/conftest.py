@@ -50,3 +50,25 @@ def rotvec_matrix(w: np.ndarray) -> np.ndarray:
     k = w / theta
     kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return np.eye(3) + np.sin(theta) * kx + (1 - np.cos(theta)) * kx @ kx
+
+
+def require_lerobot_async() -> None:
+    """Skip unless lerobot's async inference (and grpc) import here: lerobot 0.6 on Python 3.12."""
+    try:
+        import grpc  # noqa: F401
+        from lerobot.async_inference import helpers  # noqa: F401  (policy_server would set up logging)
+    except Exception as exc:  # ImportError, or a torchvision that does not match torch
+        pytest.skip(f"lerobot's async inference is not importable here: {type(exc).__name__}: {exc}")
+
+
+@pytest.fixture(scope="session")
+def tiny_act(tmp_path_factory):
+    """A random-weight lerobot ACT for the SO-101 (chunks of 20), saved with lerobot's own writer."""
+    import sys
+    from pathlib import Path
+
+    require_lerobot_async()
+    out = tmp_path_factory.mktemp("tiny-act")
+    script = Path(__file__).resolve().parents[1] / "scripts" / "lerobot_tiny_policy.py"
+    subprocess.run([sys.executable, str(script), "--out", str(out), "--chunk", "20"], check=True, timeout=300)
+    return out

@@ -7,7 +7,9 @@ from edge_runtime.device_map import DEVICE_MAPS_DIR, DeviceMapError, load_device
 SIM = (DEVICE_MAPS_DIR / "sim.yaml").read_text()
 
 
-@pytest.mark.parametrize("name", ["sim.yaml", "sim-remote.yaml", "laptop-igpu.yaml", "laptop-npu.yaml"])
+@pytest.mark.parametrize(
+    "name", ["sim.yaml", "sim-remote.yaml", "sim-lerobot.yaml", "laptop-igpu.yaml", "laptop-npu.yaml"]
+)
 def test_shipped_maps_load(name):
     dmap = load_device_map(DEVICE_MAPS_DIR / name)
     assert dmap.workloads["barrier"].device == "CPU" and dmap.period == pytest.approx(0.05)

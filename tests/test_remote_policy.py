@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from conftest import require_lerobot_async
 
 from edge_runtime.device_map import DEVICE_MAPS_DIR, DeviceMapError, load_device_map
 from edge_runtime.policy.lerobot_async import load_answer
@@ -84,27 +85,10 @@ def test_the_remote_map_validates_and_bad_values_name_their_key(tmp_path):
 # -- against lerobot's PolicyServer ------------------------------------------------------------
 
 
-def _lerobot_async():
-    try:
-        import grpc  # noqa: F401
-        from lerobot.async_inference import helpers  # noqa: F401  (policy_server would set up logging)
-    except Exception as exc:  # ImportError, or a torchvision that does not match torch
-        pytest.skip(f"lerobot's async inference is not importable here: {type(exc).__name__}: {exc}")
-
-
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-@pytest.fixture(scope="module")
-def tiny_policy(tmp_path_factory):
-    _lerobot_async()
-    out = tmp_path_factory.mktemp("tiny-act")
-    script = ROOT / "scripts" / "lerobot_tiny_policy.py"
-    subprocess.run([sys.executable, str(script), "--out", str(out), "--chunk", "20"], check=True, timeout=300)
-    return out
 
 
 class PolicyServerProcess:
@@ -136,7 +120,7 @@ class PolicyServerProcess:
 
 @pytest.fixture
 def server():
-    _lerobot_async()
+    require_lerobot_async()
     started: list[PolicyServerProcess] = []
 
     def start(port: int | None = None, latency_s: float = 0.0) -> PolicyServerProcess:
@@ -161,12 +145,12 @@ def _remote_map(tmp_path, port: int, policy_dir: Path, **options) -> Path:
 
 
 @pytest.mark.slow
-def test_a_whole_episode_with_the_policy_on_the_policy_server(tmp_path, tiny_policy, server, capsys):
+def test_a_whole_episode_with_the_policy_on_the_policy_server(tmp_path, tiny_act, server, capsys):
     from edge_runtime.cli import main
 
     srv = server()
     summary = tmp_path / "run.json"
-    dmap = _remote_map(tmp_path, srv.port, tiny_policy)
+    dmap = _remote_map(tmp_path, srv.port, tiny_act)
     args = ["--episodes", "1", "--no-server", "--seed", "5", "--summary-json", str(summary)]
     code = main(["run", "--device-map", str(dmap), *args])
     out, err = capsys.readouterr()
@@ -191,18 +175,18 @@ def test_a_whole_episode_with_the_policy_on_the_policy_server(tmp_path, tiny_pol
 
 
 @pytest.mark.slow
-def test_a_server_that_is_down_at_start_is_one_line_and_exit_2(tmp_path, tiny_policy, capsys):
-    _lerobot_async()
+def test_a_server_that_is_down_at_start_is_one_line_and_exit_2(tmp_path, tiny_act, capsys):
+    require_lerobot_async()
     from edge_runtime.cli import main
 
-    dmap = _remote_map(tmp_path, _free_port(), tiny_policy, timeout_ms=500)
+    dmap = _remote_map(tmp_path, _free_port(), tiny_act, timeout_ms=500)
     assert main(["run", "--device-map", str(dmap), "--no-server"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "policy server 127.0.0.1:" in err[0] and "no answer within" in err[0]
 
 
 @pytest.mark.slow
-def test_a_server_lost_mid_run_holds_reconnects_with_backoff_and_resumes(tiny_policy, server):
+def test_a_server_lost_mid_run_holds_reconnects_with_backoff_and_resumes(tiny_act, server):
     from edge_runtime.policy.lerobot_async import (
         LerobotAsyncClient,
         LerobotAsyncPolicy,
@@ -212,7 +196,7 @@ def test_a_server_lost_mid_run_holds_reconnects_with_backoff_and_resumes(tiny_po
 
     srv = server()
     now = {"t": 0.0}
-    opts = RemotePolicyOptions(f"127.0.0.1:{srv.port}", "act", str(tiny_policy), 20, timeout_ms=3000)
+    opts = RemotePolicyOptions(f"127.0.0.1:{srv.port}", "act", str(tiny_act), 20, timeout_ms=3000)
     client = LerobotAsyncClient(opts, (96, 128, 3), clock=lambda: now["t"])
     client.connect(timeout_s=30)
     policy = LerobotAsyncPolicy(client, "move past the object", lambda: np.zeros((96, 128, 3), np.uint8))
@@ -237,11 +221,11 @@ def test_a_server_lost_mid_run_holds_reconnects_with_backoff_and_resumes(tiny_po
 
 
 @pytest.mark.slow
-def test_a_slow_server_gives_late_chunks_while_the_loop_keeps_its_period(tmp_path, tiny_policy, server):
+def test_a_slow_server_gives_late_chunks_while_the_loop_keeps_its_period(tmp_path, tiny_act, server):
     from edge_runtime.cli import main
 
     srv = server(latency_s=0.4)  # each chunk takes 0.4 s; 6 actions cover only 0.3 s
-    dmap = _remote_map(tmp_path, srv.port, tiny_policy, actions_per_chunk=6, chunk_size_threshold=0.0)
+    dmap = _remote_map(tmp_path, srv.port, tiny_act, actions_per_chunk=6, chunk_size_threshold=0.0)
     summary = tmp_path / "run.json"
     args = ["--episodes", "1", "--no-server", "--seed", "5", "--summary-json", str(summary)]
     assert main(["run", "--device-map", str(dmap), *args]) == 0
