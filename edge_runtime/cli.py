@@ -112,8 +112,10 @@ _RANDOM_CONFIGS = {"detector": "tiny", "pi05": "tiny, bench, pi05"}
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
+    if args.what == "act":
+        return _export_act(args)
     if args.what not in _RANDOM_CONFIGS:
-        print(f"edge-runtime export: unknown model {args.what!r} (detector, pi05)", file=sys.stderr)
+        print(f"edge-runtime export: unknown model {args.what!r} (detector, pi05, act)", file=sys.stderr)
         return 2
     if (args.checkpoint is None) == (args.random_config is None):
         print(
@@ -123,6 +125,37 @@ def _cmd_export(args: argparse.Namespace) -> int:
         )
         return 2
     return _export_pi05(args) if args.what == "pi05" else _export_detector(args)
+
+
+def _export_act(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    if args.checkpoint is None:
+        print(
+            "edge-runtime export act: --checkpoint DIR (a lerobot ACT checkpoint) is required",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        from .policy.act import export as ax
+
+        manifest = ax.export(Path(args.checkpoint), Path(args.out), args.weights)
+    except ax.ActExportError as exc:
+        print(f"edge-runtime export act: {exc}", file=sys.stderr)
+        return 2
+    except ImportError as exc:
+        print(
+            f"edge-runtime export act: needs torch, lerobot 0.6 and openvino ({exc.name} is missing): "
+            "on Python 3.12, pip install -e '.[remote,openvino]' and, for int8, nncf",
+            file=sys.stderr,
+        )
+        return 2
+    images = ", ".join("x".join(str(d) for d in i["shape"]) for i in manifest["images"])
+    print(
+        f"wrote {args.out}: act.xml, {manifest['chunk_size']} actions a chunk, images {images}, "
+        f"{manifest['precision']} weights ({manifest['bin_bytes'] / 2**20:.1f} MiB)"
+    )
+    return 0
 
 
 def _export_detector(args: argparse.Namespace) -> int:
@@ -270,11 +303,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.set_defaults(func=_cmd_guards)
 
     x = sub.add_parser(
-        "export", help="convert a model to OpenVINO (detector, pi05)", formatter_class=defaults
+        "export", help="convert a model to OpenVINO (detector, pi05, act)", formatter_class=defaults
     )
-    x.add_argument("what", help="detector or pi05")
+    x.add_argument("what", help="detector, pi05 or act")
     x.add_argument(
-        "--checkpoint", help="local checkpoint directory (transformers Grounding DINO; lerobot pi05)"
+        "--checkpoint", help="local checkpoint directory (transformers Grounding DINO; lerobot pi05 or ACT)"
     )
     x.add_argument(
         "--random-config",
@@ -290,7 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     x.add_argument("--cameras", type=int, help="pi05: camera slots (overrides --serving)")
     x.add_argument("--text-tokens", type=int, help="pi05: padded text budget (overrides --serving)")
-    x.add_argument("--weights", choices=("f32", "f16", "int8"), default="f16", help="pi05 weight storage")
+    x.add_argument(
+        "--weights", choices=("f32", "f16", "int8"), default="f16", help="pi05 and act weight storage"
+    )
     x.add_argument("--tokenizer", help="pi05: SentencePiece tokenizer.model to ship with the export")
     x.add_argument("--seed", type=int, default=0, help="pi05 random weights")
     x.add_argument("--stats", help="pi05: lerobot normalizer .safetensors (default: found in --checkpoint)")

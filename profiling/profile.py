@@ -193,6 +193,10 @@ def _markdown(results: dict[str, dict]) -> str:
         from . import planner_bench
 
         out += ["", planner_bench.markdown(results["planner"])]
+    if "act" in results.get("policy", {}):
+        from . import act_bench
+
+        out += ["", act_bench.markdown(results["policy"])]
     if "staleness" in results.get("policy", {}):
         from . import remote_policy_bench
 
@@ -283,9 +287,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--policy",
-        choices=("local", "remote"),
+        choices=("local", "remote", "act"),
         default="local",
-        help="policy workload: in this process, or served by a lerobot PolicyServer (--server)",
+        help="policy workload: in this process, served by a lerobot PolicyServer (--server), or an "
+        "exported ACT on OpenVINO (--act-export)",
+    )
+    parser.add_argument(
+        "--act-export",
+        help="act policy: `edge-runtime export act` directories, comma-separated (one per weights)",
     )
     parser.add_argument(
         "--server", default="127.0.0.1:8080", help="remote policy: the PolicyServer's address"
@@ -381,7 +390,9 @@ def _main(argv: list[str] | None) -> int:
                 file=sys.stderr,
             )
             return 2
-        runnable = [w for w in requested if w not in CPU_ONLY or (w == "policy" and pi05)]
+        runnable = [
+            w for w in requested if w not in CPU_ONLY or (w == "policy" and (pi05 or args.policy == "act"))
+        ]
         if not runnable:
             why = "; ".join(f"{w}: {CPU_ONLY[w]}" for w in requested)
             print(f"profile: no workload of this build runs on {device} ({why})", file=sys.stderr)
@@ -395,7 +406,24 @@ def _main(argv: list[str] | None) -> int:
         meter.measure_idle(2.0)
     results = {}
     for w in requested:
-        if w == "policy" and args.policy == "remote":
+        if w == "policy" and args.policy == "act":
+            from . import act_bench
+
+            if not args.act_export:
+                print("profile: --policy act needs --act-export DIR[,DIR...]", file=sys.stderr)
+                return 2
+            try:
+                result, call = act_bench.run(
+                    [Path(d) for d in args.act_export.split(",")],
+                    args.policy_calls,
+                    args.seed,
+                    args.device,
+                    _progress,
+                )
+            except RuntimeError as exc:
+                print(f"profile: {exc}", file=sys.stderr)
+                return 2
+        elif w == "policy" and args.policy == "remote":
             from . import remote_policy_bench
 
             if args.pretrained is None:
@@ -454,7 +482,9 @@ def _main(argv: list[str] | None) -> int:
         cmd = f"profile --device {args.device} --workload {args.workload} --seed {args.seed}"
         if any(w in results for w in ("barrier", "flow", "chunk")) or not (pi05 or args.policy == "remote"):
             cmd += f" -n {args.n}"
-        if args.policy == "remote" and "policy" in results:
+        if args.policy == "act" and "policy" in results:
+            cmd += f" --policy act --act-export {args.act_export} --policy-calls {args.policy_calls}"
+        elif args.policy == "remote" and "policy" in results:
             cmd += f" --policy remote --server {args.server} --policy-type {args.policy_type}"
             cmd += f" --pretrained {args.pretrained} --actions-per-chunk {args.actions_per_chunk}"
             cmd += f" --policy-calls {args.policy_calls}"

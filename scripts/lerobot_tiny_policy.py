@@ -23,6 +23,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--chunk", type=int, default=50, help="actions per chunk (ACT's chunk_size)")
     p.add_argument("--image", type=int, nargs=2, default=(96, 128), metavar=("H", "W"), help="policy input")
     p.add_argument("--seed", type=int, default=0, help="weight seed")
+    p.add_argument(
+        "--arch",
+        choices=("tiny", "act"),
+        default="tiny",
+        help="tiny: a 64-wide transformer, for tests; act: lerobot's ACT defaults (512 wide, 8 heads, "
+        "4 encoder layers, 1 decoder layer, VAE), what an SO-101 user trains, for timing",
+    )
     args = p.parse_args(argv)
 
     import torch
@@ -41,12 +48,12 @@ def main(argv: list[str] | None = None) -> int:
         output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(JOINTS,))},
         chunk_size=args.chunk,
         n_action_steps=args.chunk,
-        dim_model=64,
-        n_heads=2,
-        dim_feedforward=128,
-        n_encoder_layers=1,
+        **(
+            {"dim_model": 64, "n_heads": 2, "dim_feedforward": 128, "n_encoder_layers": 1, "use_vae": False}
+            if args.arch == "tiny"
+            else {}
+        ),
         n_decoder_layers=1,
-        use_vae=False,
         pretrained_backbone_weights=None,  # no download: a random ResNet-18
         device="cpu",
     )
