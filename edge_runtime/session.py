@@ -252,7 +252,11 @@ class Session:
 
         log = Path(tempfile.gettempdir()) / f"edge-runtime-policy-server-{os.getpid()}.log"
         server = LocalPolicyServer(
-            opts.python, round(1.0 / self.dmap.period), log_path=log, restarts=opts.server_restarts
+            opts.python,
+            round(1.0 / self.dmap.period),
+            log_path=log,
+            restarts=opts.server_restarts,
+            threads=policy_threads(),  # one core left to the loop, as for pi0.5
         )
         self.tel.enter_phase("starting the policy server")
         try:

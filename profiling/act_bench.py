@@ -60,7 +60,7 @@ def run(exports: list[Path], calls: int, seed: int, device: str, progress, perio
             frames = [rng.integers(0, 255, (480, 640, 3), dtype=np.uint8) for _ in rt.images]
             back = _time(rt, state, frames, calls, 0.0)
             paced = _time(rt, state, frames, calls, period_s)
-            samples += back
+            samples.append(back)
             rows.append(
                 {
                     **row,
@@ -72,7 +72,7 @@ def run(exports: list[Path], calls: int, seed: int, device: str, progress, perio
                     "n": calls,
                 }
             )
-            progress("policy (act)", len(rows), 3 * len(exports))
+            progress(len(rows), 3 * len(exports), "policy (act)")
     timed = [r for r in rows if "p50_ms" in r]
     if not timed:
         raise RuntimeError(rows[0]["unavailable"] if rows else "no export given")
@@ -84,6 +84,7 @@ def run(exports: list[Path], calls: int, seed: int, device: str, progress, perio
         "p50_ms": first["p50_ms"],
         "p99_ms": first["p99_ms"],
         "paced": first["paced"],
+        "samples_ms": samples[0],  # the first timed row's, for the histogram
         "act": rows,
     }
     return result, lambda: None

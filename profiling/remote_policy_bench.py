@@ -62,7 +62,7 @@ def run(
         send.append(chunk.timing.send_ms)
         wait.append(chunk.timing.server_ms)
         steps.append(math.ceil(chunk.timing.call_ms / (1e3 * period_s)))
-        progress("policy (remote)", i + 1, calls)
+        progress(i + 1, calls, "policy (remote)")
         time.sleep(period_s)
     client.close()
     result = {

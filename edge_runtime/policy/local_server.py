@@ -53,10 +53,12 @@ class LocalPolicyServer:
         start_timeout_s: float = 120.0,
         restarts: int = 3,
         port: int | None = None,
+        threads: int | None = None,
     ) -> None:
         self.python = python or sys.executable
         self.fps, self.start_timeout_s, self.restarts_left = fps, start_timeout_s, restarts
         self.port = port or free_port(self.host)
+        self.threads = threads  # torch's intra-op threads in the child (None: its own default)
         self.log_path = Path(log_path) if log_path is not None else None
         self.proc: subprocess.Popen | None = None
         self.restarts = 0
@@ -79,6 +81,8 @@ class LocalPolicyServer:
             self._log = open(self.log_path, "ab")
         out = self._log if self._log is not None else subprocess.DEVNULL
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        if self.threads is not None:  # a server on every core preempts the 20 Hz loop beside it
+            env.update({k: str(self.threads) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")})
         self.proc = subprocess.Popen(
             cmd, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True
         )
