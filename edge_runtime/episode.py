@@ -427,6 +427,7 @@ class SimEpisodeDriver:
                     on_update,
                     arm_q=world.arm_q,
                     on_fault=lambda why: perception_fault(self.tel, why),
+                    on_left_view=lambda why: hazard_left_view(self.tel, why),
                     reacquire=again,
                     reacquire_in_background=self.realtime,  # the loop keeps its period while it detects
                     reacquire_latency_s=1e-3 * self.dmap.detector_options.offline_latency_ms,
@@ -669,6 +670,12 @@ def perception_fault(tel: Telemetry, why: str) -> None:
     """A frame the tracker cannot trust: counted, shown in /status, and the estimate goes stale."""
     tel.count("perception_faults")
     tel.event("perception_fault", "flow", f"{why}; the estimate is held and its radius grows")
+
+
+def hazard_left_view(tel: Telemetry, why: str) -> None:
+    """The hazard went out through the image border: counted, shown in /status and the events."""
+    tel.count("hazard_left_view")
+    tel.event("hazard_left_view", "flow", why)
 
 
 def pan_frame(shield: Shield | None) -> tuple[tuple[float, float], float, float]:

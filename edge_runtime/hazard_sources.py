@@ -27,6 +27,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from .hazard_estimate import HazardEstimate, InnovationBound, TrackCourse, UncertaintyConfig
+from .perception.geometry import project, project_ellipsoid
 from .shield import Ellipsoid
 
 # At most this many frames are kept while a detection runs (at 20 Hz, 1.6 s of detector latency).
@@ -100,7 +101,16 @@ class FlowSource:
 
     A frame the tracker cannot trust is not given to it and counts as a rejected measurement:
     depth that is mostly invalid (NaN, zero) in the frame, or an image identical to the previous
-    one while the arm moved (a frozen stream with fresh timestamps). `on_fault(reason)` reports it."""
+    one while the arm moved (a frozen stream with fresh timestamps). `on_fault(reason)` reports it.
+
+    A hazard that leaves the camera's view is not lost beside the arm: a detection of the whole
+    frame that finds nothing while the estimate's outline (or its centre carried along the last
+    velocity) reaches past the image border means it went out through that border. Its estimate
+    is then kept where it left, at the radius it had reached (at most `max_radius`), instead of
+    growing until the arm holds for good; the tracker rests, detection goes on, and the hazard is
+    taken back from a fresh fit when it is seen again. The view is the monitored field: what the
+    camera cannot see, the shield cannot keep the arm from (docs/perception.md). `on_left_view`
+    reports it."""
 
     def __init__(
         self,
@@ -112,6 +122,7 @@ class FlowSource:
         arm_q: Callable[[], np.ndarray] | None = None,
         on_fault: Callable[[str], None] | None = None,
         reacquire: Callable[[object], Ellipsoid | None] | None = None,
+        on_left_view: Callable[[str], None] | None = None,
         reacquire_every_s: float = 0.5,
         reacquire_in_background: bool = False,
         reacquire_latency_s: float = 0.0,
@@ -149,6 +160,9 @@ class FlowSource:
         self.reacquired = 0
         self.implausible_fits = 0  # fresh fits refused: farther than the hazard could have moved
         self.refused_fits = 0  # fresh fits the tracker could not start from (occluded, out of view)
+        self.on_left_view = on_left_view
+        self.left_view = 0  # times the hazard was found gone out of the camera's view
+        self._out_of_view: float | None = None  # the radius kept while the hazard is out of view
         self.innovation = InnovationBound(uncertainty.innovation_window)
         self.course = TrackCourse(uncertainty.course_window_s)
 
@@ -232,6 +246,7 @@ class FlowSource:
         """The tracker started over on `frame`: its velocity is unknown again."""
         self.reacquired += 1
         self.accepted = 0
+        self._out_of_view = None
         self.innovation.clear()
         self.course.clear()
         self._book(True, frame.timestamp, self.tracker.ellipsoid().center, self.tracker.velocity)
@@ -270,6 +285,8 @@ class FlowSource:
             return False
         fit = self._detect_again(frame)
         if self.reacquire_latency_s <= 0:
+            if fit is None:
+                self._absent(frame)
             return self._restart_from(frame, fit)
         self._pending = PendingDetection(frame, frame.timestamp + self.reacquire_latency_s, fit)
         return False
@@ -295,6 +312,8 @@ class FlowSource:
             self._since_detection.clear()
         if self.last_accepted_t is not None and self.last_accepted_t > pending.frame.timestamp:
             return False  # the tracker found the hazard again meanwhile: the fit is older news
+        if pending.fit is None:
+            self._absent(pending.frame)
         if pending.tracker is None and pending.refused is None:  # inline: restart and carry here
             if not self._restart_from(pending.frame, pending.fit):
                 return False
@@ -313,6 +332,49 @@ class FlowSource:
         carried_to = pending.carried[-1][0] if pending.carried else pending.frame.timestamp
         self._catch_up([f for f in frames if f.timestamp > carried_to])
         return True
+
+    def _absent(self, frame) -> None:
+        """A detection of `frame` found no hazard: if the estimate reaches past the image border,
+        the hazard left the view, and its radius stops growing (see the class docstring)."""
+        if self._out_of_view is not None or self.last_accepted_t is None:
+            return
+        where = self._past_border(frame)
+        if where is None:
+            return  # lost inside the view (behind the arm): the estimate keeps growing
+        u = self.uncertainty
+        age = max(0.0, (self._last_t or frame.timestamp) - self.last_accepted_t)
+        grown = u.fit_radius + u.growth(self.tracker.velocity, True, self.innovation.rate) * age
+        self._out_of_view = min(grown, u.max_radius)
+        self.left_view += 1
+        if self.on_left_view is not None:
+            c = self.tracker.ellipsoid().center
+            self.on_left_view(
+                f"hazard out of the camera's view ({where}); kept at ({c[0]:.3f}, {c[1]:.3f}, "
+                f"{c[2]:.3f}) m with radius {self._out_of_view * 1e3:.0f} mm until it is seen again"
+            )
+
+    def _past_border(self, frame) -> str | None:
+        """Which image border the estimate reaches past (its outline now, or its centre carried
+        along the last velocity for the time it has been lost), or None when it lies inside."""
+        intr, ext = frame.intrinsics, frame.extrinsics
+        e = self.tracker.ellipsoid()
+        outline = project_ellipsoid(e.center, e.rotation, e.semi_axes, intr, ext)
+        if outline is None:
+            return "behind the image plane"
+        lost_s = max(0.0, frame.timestamp - self.last_accepted_t)
+        ahead = e.center + np.asarray(self.tracker.velocity, dtype=float) * lost_s
+        (uv_ahead,), (z_ahead,) = project(ahead, intr, ext)
+        uv, axes, _ = outline
+        reach = float(np.max(axes))
+        for name, past in (
+            ("left edge", min(uv[0] - reach, uv_ahead[0]) < 0),
+            ("right edge", max(uv[0] + reach, uv_ahead[0]) > intr.width),
+            ("top edge", min(uv[1] - reach, uv_ahead[1]) < 0),
+            ("bottom edge", max(uv[1] + reach, uv_ahead[1]) > intr.height),
+        ):
+            if past:
+                return name
+        return "behind the camera" if z_ahead <= 0 else None
 
     def _catch_up(self, frames: list) -> None:
         """Track from the fit's frame through the frames measured since, one stride at a time.
@@ -370,7 +432,13 @@ class FlowSource:
         self._course = (None, 0.0)
         self._collect_reacquired(frame.timestamp)
         fault = self._fault(frame)
-        if fault is None:
+        if fault is None and self._out_of_view is not None:
+            # Out of view, the tracker's template search over a window grown for a hazard lost
+            # this long matches what is in view instead (measured: an arm link 0.5 m away, NCC
+            # 0.63); the hazard comes back by detection and a fresh fit alone.
+            accepted, velocity = False, self.tracker.velocity
+            self.innovation.gap()
+        elif fault is None:
             accepted, velocity = self._track(frame)
             if self._pending is not None:
                 with self._frames_lock:
@@ -390,6 +458,12 @@ class FlowSource:
         u = self.uncertainty
         if not u.enabled:
             return HazardEstimate(self.tracker.ellipsoid(), velocity if accepted else np.zeros(3))
+        if accepted:
+            self._out_of_view = None
+        elif self._out_of_view is not None:
+            return HazardEstimate(
+                self.tracker.ellipsoid(), np.zeros(3), self._out_of_view, 0.0, u.max_radius, 0.0, True
+            )
         # Until two measurements after the reset one have been accepted, the hazard's velocity is
         # unknown: it may be moving at up to max_speed already. A held estimate has no fresh
         # velocity: extrapolating an old one would compound the error, so it moves nowhere and its

@@ -21,7 +21,15 @@ from hardware.realsense.d455 import CameraUnavailable, D455Camera, D455Config
 from hardware.so101.arm import ArmUnavailable, SO101Arm, SO101Config
 from hardware.so101.safety import ArmFault
 
-from .episode import DT, flow_tracker, loop_config, make_recovery, perception_fault, recovery_progress
+from .episode import (
+    DT,
+    flow_tracker,
+    hazard_left_view,
+    loop_config,
+    make_recovery,
+    perception_fault,
+    recovery_progress,
+)
 from .hazard_sources import FlowSource, HazardSet
 from .planner import PlanWorker
 from .policy.chunk_pass_policy import ChunkPassPolicy
@@ -199,6 +207,7 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
             on_update,
             arm_q=lambda: loop.q,
             on_fault=lambda why: perception_fault(tel, why),
+            on_left_view=lambda why: hazard_left_view(tel, why),
             reacquire=reacquire_for(tracker),
             reacquire_in_background=True,  # a Grounding DINO call takes about half a second
         )

@@ -97,6 +97,10 @@ class RecoveryConfig:
     goal_waits: count(0, 100) = 6  # ... this many times per recovery, then the tuck detour
     plan_ahead: count(0, 10_000) = 0  # steps of a suspected stall before the path is asked for; 0: off
     plan_ahead_tol: bounded(0, 1, open_lo=True) = 0.1  # rad (max over joints) the arm may creep meanwhile
+    # A hazard estimate too uncertain to follow the policy by: go to the tuck pose (at `speed`)
+    # instead of standing where the hazard was lost; a hazard lost beside the arm walks into a
+    # still arm (seeds 2127 and 2129 at 0.15 m/s).
+    retreat_when_lost: Annotated[bool, Strict()] = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tuck", tuple(self.tuck))
@@ -342,6 +346,17 @@ class StallRecovery:
             return
         self._drop_ahead()
         self._tuck_detour(q, nominal, hazard_center, hazard_radius, hazard_velocity)
+
+    def retreat(self, q: np.ndarray) -> np.ndarray:
+        """One speed-capped step from q toward the tuck pose (the joints `tuck` names; the others
+        stay): where the arm goes while the hazard estimate is too uncertain to move by."""
+        cfg = self.config
+        tuck = np.array([q[j] if v is None else v for j, v in enumerate(cfg.tuck)], dtype=float)
+        if self.limits is not None:
+            tuck = np.clip(tuck, *self.limits)
+        delta = tuck - q
+        scale = float(np.max(np.abs(delta))) / (cfg.speed * self.dt)
+        return q + (delta / scale if scale > 1.0 else delta)
 
     def _tuck_detour(self, q, nominal, hazard_center, hazard_radius, hazard_velocity) -> None:
         cfg = self.config

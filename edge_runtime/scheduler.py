@@ -344,7 +344,10 @@ class ControlLoop:
                 for e in ests
             ]
             est = ests[uncertain[0]]
-            if nominal is not None:
+            rec = self.recovery
+            if rec is not None and rec.config.enabled and rec.config.retreat_when_lost:
+                nominal = rec.retreat(self.last_safe)
+            elif nominal is not None:
                 nominal = self.last_safe
         else:
             self.stale_hold = False

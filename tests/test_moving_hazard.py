@@ -583,3 +583,85 @@ def test_a_tracked_estimate_grows_in_the_chunk_only_until_it_is_measured_again()
     stale = PredictedHazard.along(dataclasses.replace(est, stale=True), 10, 0.05, 0.02, remeasure_s=0.25)
     np.testing.assert_allclose(tracked.margins[4:], 0.02 + 0.01 + 0.4 * 0.25)
     np.testing.assert_allclose(stale.margins, 0.02 + 0.01 + 0.4 * 0.05 * np.arange(1, 11))
+
+
+@pytest.fixture(scope="module")
+def leaving():
+    """Seed 2129, key 22: a hazard escaping at 0.15 m/s toward the camera's side, out through the
+    bottom of the image within 2 s (the arm held at its start pose)."""
+    return rendered_sequence(2129, 22, "escape300", count=12, speed=0.15)
+
+
+class _Counting(FlowTracker):
+    """The real tracker, counting its updates."""
+
+    def __init__(self, config) -> None:
+        super().__init__(config)
+        self.updates = 0
+
+    def update(self, frame):
+        self.updates += 1
+        return super().update(frame)
+
+
+def _leaving_source(frames, fit, reacquire):
+    tracker = _Counting(dataclasses.replace(FlowTracker().config, max_speed=0.6))
+    tracker.reset(frames[0], fit)
+    said: list[str] = []
+    src = FlowSource(
+        tracker, _Replay(frames[1:]), 5, UncertaintyConfig(), reacquire=reacquire, on_left_view=said.append
+    )
+    return src, tracker, said
+
+
+def test_a_hazard_gone_out_of_the_view_is_kept_where_it_left(leaving):
+    """Lost at the border and found nowhere in the frame, the hazard went out of the view: its
+    radius stops growing below the hold limit (the arm is not held for good by a hazard that is
+    not there) and the tracker rests, so its template search cannot latch onto what is in view."""
+    frames, fit = leaving
+    src, tracker, said = _leaving_source(frames, fit, reacquire=lambda frame: None)
+    states = [src() for _ in range(12)]
+    gone = next(
+        i
+        for i, _ in enumerate(states)
+        if src.left_view and i >= 0 and states[i].age_s == 0.0 and states[i].growth_mps == 0.0
+    )
+    assert src.left_view == 1 and len(said) == 1 and "bottom edge" in said[0]
+    kept = states[gone:]
+    assert len(kept) >= 5
+    radii = {round(s.current_radius(1.0), 9) for s in kept}  # an hour on, it would be no wider
+    assert len(radii) == 1 and not any(s.at(1.0, True).too_uncertain for s in kept)
+    assert 0 < radii.pop() <= UncertaintyConfig().max_radius
+    updates = tracker.updates
+    src()
+    assert tracker.updates == updates  # resting
+
+
+def test_a_hazard_lost_inside_the_view_still_grows_until_the_arm_holds(sequence):
+    """The same empty detection with the estimate in mid-image is a hazard hidden (behind the arm):
+    nothing says where it went, so its radius grows at the speed bound past the hold limit."""
+    frames, fit = sequence
+    src = _lost_source(frames, fit, reacquire=lambda frame: None)
+    states = [src() for _ in range(6)]
+    assert src.left_view == 0
+    last = states[-1]
+    assert last.current_radius() > last.max_radius and last.growth_mps >= UncertaintyConfig().max_speed
+
+
+def test_a_hazard_seen_again_after_leaving_the_view_is_tracked_afresh(leaving):
+    """The frames played forward and back: the hazard leaves, then walks back to where it was
+    fitted, where the detector finds it; the estimate is fresh again and grows as any does."""
+    frames, fit = leaving
+    there_and_back = frames[1:] + frames[-2::-1]
+    timed = [
+        RGBDFrame(f.color, f.depth, 0.25 * (i + 1), f.intrinsics, f.extrinsics)
+        for i, f in enumerate(there_and_back)
+    ]
+    src, _, _ = _leaving_source(
+        [frames[0]], fit, reacquire=lambda f: fit if f.color is frames[0].color else None
+    )
+    src.camera = _Replay(timed)
+    states = [src() for _ in timed]
+    assert src.left_view == 1 and src.reacquired == 1
+    last = states[-1]
+    assert last.age_s == 0.0 and last.radius == UncertaintyConfig().fit_radius and last.growth_mps > 0

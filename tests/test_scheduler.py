@@ -205,3 +205,38 @@ def test_an_estimate_too_uncertain_to_move_by_holds_the_arm_until_it_is_measured
     assert np.max(np.abs(np.diff(held, axis=0))) < 0.02  # no longer following the sweep
     resumed = np.array(sent[12:])
     assert np.max(np.abs(resumed[-1] - resumed[0])) > 0.05  # the policy moves it again
+
+
+def test_with_retreat_an_estimate_too_uncertain_takes_the_arm_to_its_tuck_pose():
+    """`retreat_when_lost`: a hazard lost beside the arm may walk into a still arm, so while the
+    estimate is past the limit the arm goes toward the tuck pose (speed-capped, shielded), and
+    back to the policy once the hazard is measured again."""
+    from edge_runtime.hazard_estimate import HazardEstimate
+    from edge_runtime.recovery import RecoveryConfig, StallRecovery
+
+    calls = {"n": 0}
+
+    def losing(hazard):
+        def call():
+            calls["n"] += 1
+            ell, _ = hazard()
+            if 3 <= calls["n"] <= 22:
+                return HazardEstimate(ell, np.zeros(3), 0.01, 0.5, 0.05, 0.05 * (calls["n"] - 2), stale=True)
+            return HazardEstimate(ell, np.zeros(3), 0.01, 0.02, 0.05)
+
+        return call
+
+    loop, _tel, _ = _setup(hazard_wrap=losing, realtime=False, background_policy=False, hazard_stride=1)
+    config = RecoveryConfig(enabled=True, retreat_when_lost=True, stall_steps=1000, stall_window=0)
+    loop.recovery = rec = StallRecovery(config, 5, 0.05)
+    tuck = np.array([np.nan if v is None else v for v in config.tuck])
+    named = ~np.isnan(tuck)
+    sent, stale = [], []
+    loop.run(34, lambda k, o: (sent.append(o.target.copy()), stale.append(o.stale_hold)))
+    loop.close()
+    assert all(stale[3:22]) and not any(stale[22:])
+    gaps = [float(np.max(np.abs(q[named] - tuck[named]))) for q in sent]
+    assert gaps[21] < gaps[3] - 0.3  # a second of retreat closes on the tuck pose
+    steps = np.max(np.abs(np.diff(np.array(sent[3:22]), axis=0)), axis=1)
+    assert np.all(steps <= rec.config.speed * 0.05 + 1e-9)  # at the detour's speed
+    assert gaps[-1] > gaps[21]  # measured again: the policy takes it back to its sweep
