@@ -78,6 +78,11 @@ class PlannerConfig:
     # the flat floor let the path slide along the boundary (dev seed 3101, 36 episodes per speed:
     # circling-hazard success at 0.15 m/s 7 of 12 -> 12 of 12 with the 1 s course window)
     escape_rad: bounded(0, 2) = 1.0
+    # s: before searching a way around, try the straight path to the goal after a wait of up to
+    # this long, checked against the hazard where its course puts it at each state's time (a
+    # receding hazard clears the way; the way around chases it); 0: never wait
+    yield_max_s: bounded(0, 10) = 0.0
+    yield_step_s: bounded(0, 10, open_lo=True) = 0.5  # s between the waits tried
     seed: count(0, 2**31 - 1) = 0
 
     @classmethod
@@ -88,8 +93,9 @@ class PlannerConfig:
 @dataclass(frozen=True)
 class Plan:
     """What one planning request gave: status "found", "no path", "invalid goal" or "invalid
-    start"; the path's waypoints (joint targets, start excluded) when found, and how far its end
-    lies from the goal asked for when that goal was covered by the hazard (rad, max over joints)."""
+    start"; the path's waypoints (joint targets, start excluded) when found, how far its end lies
+    from the goal asked for when that goal was covered by the hazard (rad, max over joints), and
+    how long to hold before following them (a yield plan: wait for the hazard to pass, then go)."""
 
     status: str
     waypoints: np.ndarray | None
@@ -97,6 +103,7 @@ class Plan:
     ms: float
     checks: int
     goal_moved_rad: float = 0.0
+    wait_s: float = 0.0  # hold this long before following the waypoints (a yield plan)
 
     @property
     def found(self) -> bool:
@@ -217,6 +224,13 @@ class JointPathPlanner:
         if close and cfg.escape_rad > 0:
             self._ends = (np.array([e for e, _ in close]), np.array([c for _, c in close]))
         limit = math.inf if deadline_s is None else deadline_s
+        if moved == 0.0:
+            waited = self._yield_then_direct(q0, goal, estimates)
+            if waited is not None:
+                wait_s, checks = waited
+                length = float(np.max(np.abs(goal - q0)))
+                ms = (time.perf_counter() - t0) * 1e3
+                return Plan("found", goal[None].copy(), length, ms, checks, 0.0, wait_s)
         best: Plan | None = None
         used = 0
         for attempt in range(cfg.attempts):  # RRT-Connect's paths vary: keep the shortest
@@ -238,6 +252,58 @@ class JointPathPlanner:
         if best is None:
             return Plan("no path", None, 0.0, ms, used)
         return Plan("found", best.waypoints, best.length_rad, ms, used, moved)
+
+    def _yield_then_direct(self, q0: np.ndarray, goal: np.ndarray, estimates) -> tuple[float, int] | None:
+        """The shortest wait (0, `yield_step_s`, ... up to `yield_max_s`) after which the straight
+        path from q0 to the goal, followed at `follow_speed`, keeps the planner's clearance from
+        every hazard where its course puts it at each state's time (and q0 keeps it while the arm
+        waits); (wait, checks made), or None. Time-indexed, unlike the search's check against the
+        whole predicted sweep: a hazard moving off the path clears it for a path that comes later."""
+        cfg = self.config
+        if cfg.yield_max_s <= 0 or self.follow_speed is None:
+            return None
+        travel = float(np.max(np.abs(goal - q0))) / self.follow_speed
+        n = max(2, math.ceil(float(np.max(np.abs(goal - q0))) / cfg.resolution) + 1)
+        states = q0 + np.linspace(0.0, 1.0, n)[:, None] * (goal - q0)
+        waits = np.arange(0.0, cfg.yield_max_s + 1e-9, cfg.yield_step_s)
+        checks = 0
+        cleared_until = 0.0  # q0 was found clear at every wait tried so far
+        for wait in waits:
+            # holding at q0 until `wait`: checked at the times between the previous wait and this one
+            hold = list(np.arange(cleared_until, wait + 1e-9, 0.25))
+            path_times = wait + np.linspace(0.0, travel, n)
+            rows = self._timed_rows(np.concatenate([hold, path_times]), estimates)
+            poses = [q0] * len(hold) + list(states)
+            ok = True
+            for i, q in enumerate(poses):
+                checks += 1
+                centers, shapes, margins = rows[i]
+                if not self.geometry.pose_is_clear(q, centers, shapes, margins, self._floor_at(q)):
+                    ok = False
+                    if i < len(hold):
+                        return None  # the hazard comes to the waiting arm: waiting longer is no better
+                    break
+            cleared_until = wait
+            if ok:
+                return float(wait), checks
+        return None
+
+    def _timed_rows(self, times: np.ndarray, estimates) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """For each time, every hazard where its course puts it then and the table: the rows of one
+        pose check."""
+        per = [self.predicted_at(e, times) for e in estimates]
+        out = []
+        for k in range(len(times)):
+            centers = np.vstack([[p.centers[k] for p in per], self._table.centers])
+            shapes = np.stack([p.shape_matrix for p in per] + [self._table.shape_matrix])
+            margins = np.concatenate([[p.margins[k] for p in per], [TABLE_CLEARANCE]])
+            out.append((np.ascontiguousarray(centers), np.ascontiguousarray(shapes), margins))
+        return out
+
+    def predicted_at(self, estimate, times: np.ndarray) -> PredictedHazard:
+        """The hazard at the given times, its margin grown as `predicted`'s."""
+        cfg = self.config
+        return PredictedHazard.at_times(estimate, times, self.margin + cfg.clearance, cfg.remeasure_s)
 
     def _unpaid(self, before: float, best: Plan | None, checks: int) -> bool:
         """Whether the attempt just made shortened the best path by less time, at `follow_speed`,

@@ -174,6 +174,7 @@ class StallRecovery:
         self.waiting = 0  # steps left to hold for a covered goal before planning again
         self._goal_waits_left = 0
         self.goal_waits = 0  # this episode's waits for a covered goal
+        self.yields = 0  # this episode's yield plans (a wait, then the straight path)
         # a plan asked for before the stall was confirmed: its start, goal, age (steps since it
         # came back) and the plan (None while it is computed)
         self._ahead: tuple[np.ndarray, np.ndarray] | None = None
@@ -196,7 +197,7 @@ class StallRecovery:
         self.taken = None
         self.fallbacks = 0
         self.replans = 0
-        self.waiting = self.goal_waits = 0
+        self.waiting = self.goal_waits = self.yields = 0
         self._ahead, self._ahead_plan, self._ahead_age = None, None, 0
         self.ahead_taken = self.ahead_dropped = 0
         self._resubmit = False
@@ -396,6 +397,9 @@ class StallRecovery:
             self.waypoints = [np.asarray(w, dtype=float) for w in plan.waypoints]
             if self.limits is not None:
                 self.waypoints = [np.clip(w, *self.limits) for w in self.waypoints]
+            if plan.wait_s > 0:  # a yield plan: hold while the hazard passes, then follow
+                self.yields += 1
+                self.waiting = math.ceil(plan.wait_s / self.dt - 1e-9)
         elif plan.status == "invalid goal" and self._goal_waits_left > 0:
             self.taken = "wait"
             self._goal_waits_left -= 1
@@ -431,7 +435,10 @@ class StallRecovery:
         if self.waiting > 0:
             self.waiting -= 1
             if self.waiting == 0:
-                self._plan_again(q, estimate)
+                if self.waypoints:  # a yield plan's wait is over: its path starts now
+                    self.steps_in = 0
+                else:
+                    self._plan_again(q, estimate)
             return q.copy()
         while self.waypoints:
             gap = float(np.max(np.abs(self.waypoints[0] - q)))
