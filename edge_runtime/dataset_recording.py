@@ -127,7 +127,9 @@ class DatasetRecorder:
         recovering: bool = False,
         held: bool = False,
     ) -> None:
-        """One control step (the rerun recorder's arguments, plus the state and the flags)."""
+        """One control step (the rerun recorder's arguments, plus the state and the flags). The
+        image is queued as given, not copied on the control path: pass one nothing writes to
+        afterwards (a camera's `read()` returns a fresh frame)."""
         n = len(self.joint_names)
         self._put_step(
             (
@@ -136,7 +138,7 @@ class DatasetRecorder:
                 np.asarray(command, np.float32).copy(),
                 np.full(n, np.nan, np.float32) if nominal is None else np.asarray(nominal, np.float32).copy(),
                 None if h is None else np.asarray(h, np.float32).copy(),
-                None if color is None or not self.with_images else np.asarray(color).copy(),
+                None if color is None or not self.with_images else color,
                 (bool(corrected), bool(recovering), bool(held)),
             )
         )

@@ -249,7 +249,7 @@ class FlowSource:
         self._out_of_view = None
         self.innovation.clear()
         self.course.clear()
-        self._book(True, frame.timestamp, self.tracker.ellipsoid().center, self.tracker.velocity)
+        self._book(frame.timestamp, self.tracker.ellipsoid().center, self.tracker.velocity)
 
     def _detect_in_background(self, pending: PendingDetection) -> None:
         """The detection thread: detect and fit, then start a copy of the tracker on the fit and
@@ -401,15 +401,12 @@ class FlowSource:
         if self.on_update is not None:
             self.on_update(r)
         if r.accepted:
-            self._book(True, t, r.center, r.velocity)
+            self._book(t, r.center, r.velocity)
         else:
             self.innovation.gap()
 
-    def _book(self, accepted: bool, t: float, center: np.ndarray, velocity: np.ndarray) -> None:
+    def _book(self, t: float, center: np.ndarray, velocity: np.ndarray) -> None:
         """Count an accepted measurement of the frame of time t (centre, velocity after it)."""
-        if not accepted:
-            self.innovation.gap()
-            return
         self.accepted += 1
         self.last_accepted_t = t
         u = self.uncertainty

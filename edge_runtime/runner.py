@@ -122,6 +122,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _refused_recording(args, real_rig: bool) -> str | None:
+    """Why the recording options asked for cannot run, or None: checked before anything starts."""
+    if args.dataset is not None and args.record is not None:
+        return "--dataset and --record are one recorder each; choose one"
+    for flag, value in (("--record", args.record), ("--dataset", args.dataset)):
+        if value is not None and real_rig:
+            return f"{flag} covers simulated episodes only for now"
+    return None
+
+
 def launch_seconds(entered: float, program: str) -> float:
     """Seconds from the start of this program's work to now: from `main` when called as a library,
     from the package's first import when it is the `edge-runtime` program itself (its imports
@@ -153,6 +163,10 @@ def main(argv: list[str] | None = None) -> int:
     except DeviceMapError as exc:
         print(f"edge-runtime run: {exc}", file=sys.stderr)
         return 2
+    refused = _refused_recording(args, is_real_rig(dmap))
+    if refused is not None:
+        print(f"edge-runtime run: {refused}", file=sys.stderr)
+        return 2
     launch_s = launch_seconds(entered, sys.argv[0])
     run = Session(
         dmap, not args.no_realtime, args.seed, RunLog(args.log_dir), args.hazard_speed, args.hazards
@@ -160,7 +174,6 @@ def main(argv: list[str] | None = None) -> int:
     run.tel.set(launch_s=launch_s)
     rig = None
     try:
-        lines = run.describe_devices()
         if is_real_rig(dmap):
             from .real_rig import RigUnavailable, open_rig
 
@@ -174,30 +187,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"edge-runtime run: {exc}", file=sys.stderr)
         run.close()  # the render process and anything else the session started
         return 2
-    if rig is None:
-        lines = run.describe_devices()  # again: a policy server started here has its port now
+    lines = run.describe_devices()  # after the start: a policy server started here has its port now
     print(f"device map {dmap.path}:")
     print("\n".join(lines))
     if args.record is not None:
-        if rig is not None:
-            rig.close()
-            print("edge-runtime run: --record covers simulated episodes only for now", file=sys.stderr)
-            return 2
         from .recording import EpisodeRecorder  # rerun-sdk: a missing one is one line (extras)
 
         run.recorder = EpisodeRecorder(args.record, frame_every=dmap.flow_stride)
         print(f"recording: {args.record} (view with `rerun {args.record}`)")
 
     if args.dataset is not None:
-        if rig is not None:
-            rig.close()
-            print("edge-runtime run: --dataset covers simulated episodes only for now", file=sys.stderr)
-            return 2
-        if args.record is not None:
-            print(
-                "edge-runtime run: --dataset and --record are one recorder each; choose one", file=sys.stderr
-            )
-            return 2
         from hardware.descriptions import SO101_ARM_JOINTS
 
         from .dataset_recording import DatasetRecorder

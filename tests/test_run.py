@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from edge_runtime.cli import main
+from edge_runtime.device_map import DEVICE_MAPS_DIR
 
 pytestmark = pytest.mark.slow  # minutes of export, install or real-time runs
 
@@ -118,6 +119,23 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
     )
     assert main(["run", "--device-map", str(bad)]) == 2
     assert "workloads.barrier.device" in capsys.readouterr().err
+
+
+def test_recording_options_that_cannot_run_are_refused_before_anything_starts(tmp_path, capsys, monkeypatch):
+    """Both recorders at once, or either on the real rig: one line, exit 2, and no session (no
+    render process, no hardware opened) was started to be left behind."""
+    import edge_runtime.runner as runner
+
+    started = []
+    monkeypatch.setattr(runner, "Session", lambda *a, **k: started.append(a))
+    both = ["run", "--dataset", str(tmp_path / "d"), "--record", str(tmp_path / "r.rrd")]
+    assert main(both) == 2
+    assert "choose one" in capsys.readouterr().err
+    rig = ["run", "--device-map", str(DEVICE_MAPS_DIR / "so101-d455.yaml")]
+    for flag, value in (("--record", "r.rrd"), ("--dataset", "d")):
+        assert main([*rig, flag, str(tmp_path / value)]) == 2
+        assert f"{flag} covers simulated episodes only" in capsys.readouterr().err
+    assert started == []
 
 
 def _start_run(spawn, log_dir, *args: str, **popen) -> tuple[subprocess.Popen, str]:

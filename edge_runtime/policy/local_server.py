@@ -66,6 +66,7 @@ class LocalPolicyServer:
         self._stopping = threading.Event()
         self._watch: threading.Thread | None = None
         self._log = None
+        self._at_exit = False  # stop() is registered to run at interpreter exit
 
     @property
     def address(self) -> str:
@@ -117,7 +118,9 @@ class LocalPolicyServer:
             time.sleep(0.1)
         self._watch = threading.Thread(target=self._supervise, name="policy-server-watch", daemon=True)
         self._watch.start()
-        atexit.register(self.stop)  # whatever path the run leaves by, the child goes with it
+        if not self._at_exit:  # whatever path the run leaves by, the child goes with it (once)
+            atexit.register(self.stop)
+            self._at_exit = True
         return self
 
     def _supervise(self) -> None:
