@@ -78,9 +78,10 @@ class PlannerConfig:
     # the flat floor let the path slide along the boundary (dev seed 3101, 36 episodes per speed:
     # circling-hazard success at 0.15 m/s 7 of 12 -> 12 of 12 with the 1 s course window)
     escape_rad: bounded(0, 2) = 1.0
-    # s: before searching a way around, try the straight path to the goal after a wait of up to
-    # this long, checked against the hazard where its course puts it at each state's time (a
-    # receding hazard clears the way; the way around chases it); 0: never wait
+    # s: the straight path to the goal after a wait of up to this long, checked against the hazard
+    # where its course puts it at each state's time: taken at once when no wait is needed, and
+    # instead of a way around that meets the hazard where it will be by then (one that chases a
+    # receding hazard) or when none is found; 0: never wait
     yield_max_s: bounded(0, 10) = 0.0
     yield_step_s: bounded(0, 10, open_lo=True) = 0.5  # s between the waits tried
     seed: count(0, 2**31 - 1) = 0
@@ -224,13 +225,9 @@ class JointPathPlanner:
         if close and cfg.escape_rad > 0:
             self._ends = (np.array([e for e, _ in close]), np.array([c for _, c in close]))
         limit = math.inf if deadline_s is None else deadline_s
-        if moved == 0.0:
-            waited = self._yield_then_direct(q0, goal, estimates)
-            if waited is not None:
-                wait_s, checks = waited
-                length = float(np.max(np.abs(goal - q0)))
-                ms = (time.perf_counter() - t0) * 1e3
-                return Plan("found", goal[None].copy(), length, ms, checks, 0.0, wait_s)
+        waited = self._yield_then_direct(q0, goal, estimates) if moved == 0.0 else None
+        if waited is not None and waited[0] == 0.0:  # straight there now, clear at every state's time
+            return self._yield_plan(q0, goal, waited, t0)
         best: Plan | None = None
         used = 0
         for attempt in range(cfg.attempts):  # RRT-Connect's paths vary: keep the shortest
@@ -248,10 +245,42 @@ class JointPathPlanner:
                 self._ends = None  # no way through the funnel: the flat floor from now on
             if late() or self._unpaid(before, best, self.checks):
                 break
+        if waited is not None and (best is None or not self._clear_in_time(q0, best.waypoints, estimates)):
+            # the way around meets the hazard where it will be by then (it chases a receding one)
+            return self._yield_plan(q0, goal, (waited[0], waited[1] + used), t0)
         ms = (time.perf_counter() - t0) * 1e3
         if best is None:
             return Plan("no path", None, 0.0, ms, used)
         return Plan("found", best.waypoints, best.length_rad, ms, used, moved)
+
+    def _yield_plan(self, q0: np.ndarray, goal: np.ndarray, waited: tuple[float, int], t0: float) -> Plan:
+        length = float(np.max(np.abs(goal - q0)))
+        ms = (time.perf_counter() - t0) * 1e3
+        return Plan("found", goal[None].copy(), length, ms, waited[1], 0.0, waited[0])
+
+    def _clear_in_time(self, q0: np.ndarray, waypoints: np.ndarray, estimates) -> bool:
+        """Whether a found path, followed at `follow_speed` from now, keeps the planner's clearance
+        from every hazard where its course puts it at each state's time, over the path's whole
+        duration (the search checks only the sweep over `horizon_s`)."""
+        poses, times = [], []
+        t, prev = 0.0, q0
+        for w in waypoints:
+            leg = float(np.max(np.abs(w - prev)))
+            k = max(1, math.ceil(leg / self.config.resolution))
+            for a in np.linspace(0.0, 1.0, k + 1)[1:]:
+                poses.append(prev + a * (w - prev))
+                times.append(t + a * leg / self.follow_speed)
+            t, prev = t + leg / self.follow_speed, w
+        return self._first_blocked(poses, np.array(times), estimates) is None
+
+    def _first_blocked(self, poses, times: np.ndarray, estimates) -> int | None:
+        """The index of the first pose that misses the clearance at its time, or None."""
+        rows = self._timed_rows(times, estimates)
+        for i, q in enumerate(poses):
+            centers, shapes, margins = rows[i]
+            if not self.geometry.pose_is_clear(q, centers, shapes, margins, self._floor_at(q)):
+                return i
+        return None
 
     def _yield_then_direct(self, q0: np.ndarray, goal: np.ndarray, estimates) -> tuple[float, int] | None:
         """The shortest wait (0, `yield_step_s`, ... up to `yield_max_s`) after which the straight
@@ -271,20 +300,15 @@ class JointPathPlanner:
         for wait in waits:
             # holding at q0 until `wait`: checked at the times between the previous wait and this one
             hold = list(np.arange(cleared_until, wait + 1e-9, 0.25))
-            path_times = wait + np.linspace(0.0, travel, n)
-            rows = self._timed_rows(np.concatenate([hold, path_times]), estimates)
             poses = [q0] * len(hold) + list(states)
-            ok = True
-            for i, q in enumerate(poses):
-                checks += 1
-                centers, shapes, margins = rows[i]
-                if not self.geometry.pose_is_clear(q, centers, shapes, margins, self._floor_at(q)):
-                    ok = False
-                    if i < len(hold):
-                        return None  # the hazard comes to the waiting arm: waiting longer is no better
-                    break
+            blocked = self._first_blocked(
+                poses, np.concatenate([hold, wait + np.linspace(0.0, travel, n)]), estimates
+            )
+            checks += len(poses) if blocked is None else blocked + 1
+            if blocked is not None and blocked < len(hold):
+                return None  # the hazard comes to the waiting arm: waiting longer is no better
             cleared_until = wait
-            if ok:
+            if blocked is None:
                 return float(wait), checks
         return None
 

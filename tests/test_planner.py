@@ -556,9 +556,9 @@ def test_in_real_time_a_dropped_plan_ahead_never_blocks_the_loop_and_the_stall_p
         worker.close(timeout=30)
 
 
-def _yielding(wait_s: float = 4.0) -> JointPathPlanner:
+def _yielding(wait_s: float = 4.0, **config) -> JointPathPlanner:
     kin = probe_shield().kin
-    config = PlannerConfig(enabled=True, yield_max_s=wait_s, check_cost_s=0.0)
+    config = PlannerConfig(enabled=True, yield_max_s=wait_s, check_cost_s=0.0, **config)
     return JointPathPlanner(DMAP.shield, config, kin.lower, kin.upper, follow_speed=1.2)
 
 
@@ -567,46 +567,73 @@ def _moving(est: HazardEstimate, velocity) -> HazardEstimate:
     return dataclasses.replace(est, velocity=np.asarray(velocity, dtype=float), drift=None)
 
 
+def _receding(est: HazardEstimate, speed: float = 0.1) -> HazardEstimate:
+    outward = np.r_[est.ellipsoid.center[:2] / np.linalg.norm(est.ellipsoid.center[:2]), 0.0]
+    return _moving(est, speed * outward)
+
+
 def test_a_receding_hazard_is_waited_for_then_passed_straight(planner):
     """The straight sweep runs into the hazard now; moving off at 0.1 m/s it has left the sweep a
-    little later. The yield plan is the shortest wait that clears the sweep, checked at each
-    state's time, and the sweep itself; re-checked here with the exact separation along the
-    estimate's course."""
+    little later. The yield is the shortest wait that clears the sweep, checked at each state's
+    time; re-checked here with the exact separation along the estimate's course. With no way
+    around found (a search cut short), the plan is that wait and the sweep, not "no path"."""
     ep, _, est = _blocked()
-    outward = np.r_[est.ellipsoid.center[:2] / np.linalg.norm(est.ellipsoid.center[:2]), 0.0]
-    receding = _moving(est, 0.1 * outward)
-    plan = _yielding().plan(ep.q_start, ep.q_goal, receding)
-    assert plan.found and plan.wait_s > 0
+    receding = _receding(est)
+    yielder = _yielding()
+    wait_s, _ = yielder._yield_then_direct(ep.q_start, ep.q_goal, [receding])
+    assert wait_s > 0
     goal = np.clip(ep.q_goal, planner.lower, planner.upper)
-    assert len(plan.waypoints) == 1 and np.allclose(plan.waypoints[0], goal)
     probe, hz = probe_shield(), receding.ellipsoid
     travel = float(np.max(np.abs(goal - ep.q_start))) / 1.2
     worst = np.inf
     for a in np.linspace(0.0, 1.0, 60):
-        q, t = ep.q_start + a * (goal - ep.q_start), plan.wait_s + a * travel
+        q, t = ep.q_start + a * (goal - ep.q_start), wait_s + a * travel
         center = hz.center + receding.velocity * t
         for g in probe.guard_poses(q):
             worst = min(worst, max_separation(g.center, g.shape_matrix, center, hz.shape_matrix)[0])
     assert worst > DMAP.shield.margin
-    # a shorter wait would not do: the sweep then meets the hazard
-    early = _yielding(plan.wait_s - 0.5).plan(ep.q_start, ep.q_goal, receding)
-    assert early.wait_s == 0.0 and not (len(early.waypoints) == 1 and early.length_rad == plan.length_rad)
+    assert (
+        yielder._yield_then_direct(ep.q_start, ep.q_goal, [_receding(est, 0.0)]) is None
+    )  # still: no wait does
+    short = _yielding(wait_s - 0.5)._yield_then_direct(ep.q_start, ep.q_goal, [receding])
+    assert short is None  # a shorter wait does not clear the sweep
+    cut = _yielding(max_checks=10).plan(ep.q_start, ep.q_goal, receding)
+    assert cut.found and cut.wait_s == wait_s
+    assert len(cut.waypoints) == 1 and np.allclose(cut.waypoints[0], goal)
 
 
-def test_no_yield_for_a_still_hazard_or_one_coming_to_the_arm(planner):
+def test_a_way_around_is_kept_when_it_stays_clear_of_the_hazard_as_it_moves(planner):
+    """A found path that keeps the clearance at every state's time, over its whole duration, is
+    faster than a wait: the plan is the way around. One that meets the hazard later is not."""
     ep, _, est = _blocked()
-    still = _yielding().plan(ep.q_start, ep.q_goal, est)
-    assert still.found and still.wait_s == 0.0 and len(still.waypoints) >= 1  # the way around
+    receding = _receding(est)
+    yielder = _yielding()
+    plan = yielder.plan(ep.q_start, ep.q_goal, receding)
+    around = planner.plan(ep.q_start, ep.q_goal, receding)
+    if yielder._clear_in_time(ep.q_start, around.waypoints, [receding]):
+        assert plan.wait_s == 0.0 and len(plan.waypoints) >= 1
+    else:
+        assert plan.wait_s > 0 and len(plan.waypoints) == 1
+    # a hazard parked on the straight sweep's end a second from now: a path ending there fails
+    parked = dataclasses.replace(
+        est,
+        ellipsoid=est.ellipsoid.transformed(
+            np.eye(3), probe_shield().guard_poses(ep.q_goal)[0].center - est.ellipsoid.center
+        ),
+    )
+    assert not yielder._clear_in_time(ep.q_start, np.array([ep.q_goal]), [parked])
+
+
+def test_no_yield_for_a_hazard_coming_to_the_waiting_arm(planner):
+    ep, _, est = _blocked()
     inward = np.r_[-est.ellipsoid.center[:2] / np.linalg.norm(est.ellipsoid.center[:2]), 0.0]
-    coming = _yielding()._yield_then_direct(ep.q_start, ep.q_goal, [_moving(est, 0.1 * inward)])
-    assert coming is None
+    assert _yielding()._yield_then_direct(ep.q_start, ep.q_goal, [_moving(est, 0.1 * inward)]) is None
 
 
 def test_a_yield_plan_holds_the_arm_for_its_wait_then_follows_the_sweep(planner):
     ep, _, est = _blocked()
-    outward = np.r_[est.ellipsoid.center[:2] / np.linalg.norm(est.ellipsoid.center[:2]), 0.0]
-    receding = _moving(est, 0.1 * outward)
-    rec = make_recovery(DMAP, None, PlanWorker(_yielding(), realtime=False))
+    receding = _receding(est)
+    rec = make_recovery(DMAP, None, PlanWorker(_yielding(max_checks=10), realtime=False))
     rec.start(ep.q_start, ep.q_goal, est.ellipsoid.center, 0.04, receding.velocity, receding, ep.q_goal)
     first = rec.target(ep.q_start, receding)
     plan = rec.plans[-1]
@@ -616,6 +643,4 @@ def test_a_yield_plan_holds_the_arm_for_its_wait_then_follows_the_sweep(planner)
     assert all(np.array_equal(t, ep.q_start) for t in held)
     moved = rec.target(ep.q_start, receding)
     assert rec.phase == "following" and np.max(np.abs(moved - ep.q_start)) > 0
-    step = moved - ep.q_start
-    toward = rec.waypoints[0] - ep.q_start
-    assert float(step @ toward) > 0  # along the sweep
+    assert float((moved - ep.q_start) @ (rec.waypoints[0] - ep.q_start)) > 0  # along the sweep
