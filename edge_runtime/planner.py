@@ -260,8 +260,9 @@ class JointPathPlanner:
 
     def _clear_in_time(self, q0: np.ndarray, waypoints: np.ndarray, estimates) -> bool:
         """Whether a found path, followed at `follow_speed` from now, keeps the planner's clearance
-        from every hazard where its course puts it at each state's time, over the path's whole
-        duration (the search checks only the sweep over `horizon_s`)."""
+        from every hazard where its course puts it at each state's time, past `horizon_s` (the
+        search checked the sweep up to then; states within it are not checked again, at times
+        between its samples)."""
         poses, times = [], []
         t, prev = 0.0, q0
         for w in waypoints:
@@ -271,7 +272,13 @@ class JointPathPlanner:
                 poses.append(prev + a * (w - prev))
                 times.append(t + a * leg / self.follow_speed)
             t, prev = t + leg / self.follow_speed, w
-        return self._first_blocked(poses, np.array(times), estimates) is None
+        later = [i for i, ti in enumerate(times) if ti > self.config.horizon_s]
+        if not later:
+            return True
+        return (
+            self._first_blocked([poses[i] for i in later], np.array([times[i] for i in later]), estimates)
+            is None
+        )
 
     def _first_blocked(self, poses, times: np.ndarray, estimates) -> int | None:
         """The index of the first pose that misses the clearance at its time, or None."""

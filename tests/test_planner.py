@@ -614,14 +614,20 @@ def test_a_way_around_is_kept_when_it_stays_clear_of_the_hazard_as_it_moves(plan
         assert plan.wait_s == 0.0 and len(plan.waypoints) >= 1
     else:
         assert plan.wait_s > 0 and len(plan.waypoints) == 1
-    # a hazard parked on the straight sweep's end a second from now: a path ending there fails
+    # the hazard parked where the straight sweep ends: past the search's horizon (followed
+    # slowly) that path fails; within it (followed fast) it is the search's to check, not this
     parked = dataclasses.replace(
         est,
         ellipsoid=est.ellipsoid.transformed(
             np.eye(3), probe_shield().guard_poses(ep.q_goal)[0].center - est.ellipsoid.center
         ),
     )
-    assert not yielder._clear_in_time(ep.q_start, np.array([ep.q_goal]), [parked])
+    goal = np.array([np.clip(ep.q_goal, planner.lower, planner.upper)])
+    reach = float(np.max(np.abs(goal[0] - ep.q_start)))
+    yielder.follow_speed = reach / (2 * yielder.config.horizon_s)
+    assert not yielder._clear_in_time(ep.q_start, goal, [parked])
+    yielder.follow_speed = 2 * reach / yielder.config.horizon_s
+    assert yielder._clear_in_time(ep.q_start, goal, [parked])
 
 
 def test_no_yield_for_a_hazard_coming_to_the_waiting_arm(planner):
