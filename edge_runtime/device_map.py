@@ -21,9 +21,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from bounded_yaml import YamlInputError, clip, read_yaml, short
 from hardware.descriptions import SO101_GUARDS_FILE
 
-from .hazard_estimate import UncertaintyConfig
-from .planner import PlannerConfig
-from .recovery import RecoveryConfig
+from .loop.hazard_estimate import UncertaintyConfig
+from .loop.planner import PlannerConfig
+from .loop.recovery import RecoveryConfig
 from .robots import load_guards
 from .shield import ShieldConfig
 from .shield.chunk_pass import ChunkPassConfig

@@ -1,4 +1,4 @@
-"""Benchmark work units on the one episode driver (`edge_runtime.episode`): no loop of its own.
+"""Benchmark work units on the one episode driver (`edge_runtime.loop.episode`): no loop of its own.
 
 A unit is one episode key under one condition: the feasibility search runs once, then every
 configuration runs the same episode through `SimEpisodeDriver`, off the clock, exactly as
@@ -11,10 +11,10 @@ import gc
 import json
 from pathlib import Path
 
+from edge_runtime.bench.feasibility import find_path
+from edge_runtime.bench.scenes import make_episode
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-from edge_runtime.episode import EpisodeOutcome, SimEpisodeDriver, benchmark_configs
-from edge_runtime.feasibility import find_path
-from edge_runtime.scenes import make_episode
+from edge_runtime.loop.episode import EpisodeOutcome, SimEpisodeDriver, benchmark_configs
 from hardware.sim.motion import SPEED
 
 __all__ = ["CONFIGS", "EpisodeOutcome", "run_episode", "run_scene_condition"]
@@ -53,7 +53,7 @@ def run_episode(
     ep = make_episode(seed, key, speed, hazards)
     if record is None:
         return drv.run(ep, condition, configs[config], keep_log=keep_log)
-    from edge_runtime.recording import EpisodeRecorder
+    from edge_runtime.app.recording import EpisodeRecorder
 
     with EpisodeRecorder(record, frame_every=drv.dmap.flow_stride) as recorder:
         return drv.run(ep, condition, configs[config], keep_log=keep_log, recorder=recorder, index=key)

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from edge_runtime.console import HelpFormatter
+from edge_runtime.app.console import HelpFormatter
+from edge_runtime.app.progress import bar
+from edge_runtime.bench.scenes import INITS_PER_SCENE, SCENE_KINDS
 from edge_runtime.device_map import load_device_map
-from edge_runtime.progress import bar
-from edge_runtime.scenes import INITS_PER_SCENE, SCENE_KINDS
 from hardware.sim.motion import CONDITIONS, MAX_SPEED, SPEED
 
 from .episodes import CONFIGS, EpisodeOutcome, run_scene_condition

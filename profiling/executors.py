@@ -38,7 +38,7 @@ def run_local(fn: Callable, tasks: Sequence[tuple], workers: int) -> Iterator[tu
 def run_ray(
     fn: Callable, tasks: Sequence[tuple], workers: int, address: str | None = None
 ) -> Iterator[tuple[int, object]]:
-    import ray  # a missing Ray is one line naming the cluster extra (edge_runtime.extras)
+    import ray  # a missing Ray is one line naming the cluster extra (edge_runtime.app.extras)
 
     # The renderer and OpenCV read these in every worker, as they do in the local pool's forks.
     env = {k: os.environ[k] for k in ("MUJOCO_GL", "PYOPENGL_PLATFORM") if k in os.environ}

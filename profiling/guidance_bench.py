@@ -31,7 +31,7 @@ ACTION_RANGE_RAD = 1.0
 
 def run(arch: str, calls: int, seed: int) -> dict:
     from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-    from edge_runtime.hazard_estimate import HazardEstimate
+    from edge_runtime.loop.hazard_estimate import HazardEstimate
     from edge_runtime.policy.pi05.config import SERVING_CONFIGS
     from edge_runtime.policy.pi05.guidance import ChunkGuide
     from edge_runtime.policy.pi05.joint_policy import Pi05JointPolicy

@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from edge_runtime.bench.scenes import INITS_PER_SCENE, hazard_local_ellipsoid, make_episode
 from edge_runtime.perception.detector import SegmentationOracleDetector, select
 from edge_runtime.perception.fit import FitRefused, fit_hazard
 from edge_runtime.perception.flow import FlowConfig, FlowTracker
-from edge_runtime.scenes import INITS_PER_SCENE, hazard_local_ellipsoid, make_episode
 from hardware.sim.camera import SimRGBDCamera
 from hardware.sim.motion import CONDITIONS, SPEED
 from hardware.sim.world import SimWorld

@@ -47,7 +47,7 @@ def _export_dir(config: str, weights: str, seed: int, arch: str) -> Path:
         ) and m.get("source") == {"random_config": arch, "seed": seed}:
             return out
     args = f"export pi05 --random-config {arch} --serving {config} --weights {weights} --seed {seed}"
-    cmd = [sys.executable, "-m", "edge_runtime.cli", *args.split(), "--out", str(out)]
+    cmd = [sys.executable, "-m", "edge_runtime.app.cli", *args.split(), "--out", str(out)]
     done = subprocess.run(cmd, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"export failed ({' '.join(cmd)}):\n{done.stderr[-2000:]}")

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from edge_runtime.console import HelpFormatter
-from edge_runtime.progress import Progress
+from edge_runtime.app.console import HelpFormatter
+from edge_runtime.app.progress import Progress
 
 WORKLOADS = ("barrier", "flow", "policy", "chunk", "planner")
 CPU_ONLY = {
@@ -239,7 +239,7 @@ def default_out_dir() -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from edge_runtime.extras import run_command
+    from edge_runtime.app.extras import run_command
 
     return run_command("profile", lambda: _main(argv))
 
@@ -356,7 +356,7 @@ def _main(argv: list[str] | None) -> int:
     if pi05 and "policy" in (args.workload.split(",") if args.workload != "all" else WORKLOADS):
         missing = [m for m in ("openvino", "torch") if importlib.util.find_spec(m) is None]
         if missing:
-            from edge_runtime.extras import EXTRAS
+            from edge_runtime.app.extras import EXTRAS
 
             why = "; ".join(f"{m}: {EXTRAS[m]}" for m in missing)
             print(f"profile: pi0.5 needs {' and '.join(missing)}, not installed ({why})", file=sys.stderr)
@@ -399,7 +399,7 @@ def _main(argv: list[str] | None) -> int:
             return 2
         requested = runnable
 
-    from edge_runtime.energy import open_meter
+    from edge_runtime.app.energy import open_meter
 
     meter, why = open_meter("rapl-psys")
     if meter is not None:

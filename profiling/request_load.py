@@ -68,7 +68,16 @@ def one_run(episodes: int, seed: int, load: bool, threads: int, streams: int) ->
     port, token = _free_port(), "load-test"
     summary = Path(tempfile.mkdtemp()) / "summary.json"
     env = {**os.environ, "EDGE_RUNTIME_TOKEN": token}
-    cmd = [sys.executable, "-m", "edge_runtime.cli", "run", "--episodes", str(episodes), "--seed", str(seed)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "edge_runtime.app.cli",
+        "run",
+        "--episodes",
+        str(episodes),
+        "--seed",
+        str(seed),
+    ]
     cmd += ["--port", str(port), "--summary-json", str(summary), "--log-dir", str(summary.parent)]
     child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
     stop, counter, workers = threading.Event(), [0], []

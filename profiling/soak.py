@@ -26,10 +26,10 @@ from pathlib import Path
 
 import psutil
 
+from edge_runtime.app.run_log import RunLog
+from edge_runtime.app.session import Session
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-from edge_runtime.run_log import RunLog
 from edge_runtime.server.app import StatusServer, create_app
-from edge_runtime.session import Session
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
 
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
-    from edge_runtime.memory import release_heap
+    from edge_runtime.app.memory import release_heap
 
     between: list[tuple[float, int]] = []
     k = 0

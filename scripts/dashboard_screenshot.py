@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     from selenium.webdriver.chrome.service import Service
 
     port = free_port()
-    cmd = [sys.executable, "-m", "edge_runtime.cli", "run", "--episodes", str(args.episodes)]
+    cmd = [sys.executable, "-m", "edge_runtime.app.cli", "run", "--episodes", str(args.episodes)]
     cmd += ["--seed", str(args.seed), "--port", str(port), "--serve-after", "60"]
     run = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
     opts = webdriver.ChromeOptions()

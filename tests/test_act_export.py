@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from edge_runtime.cli import main
+from edge_runtime.app.cli import main
 
 pytest.importorskip("openvino", reason="the ACT runtime is OpenVINO's (pip install -e '.[openvino]')")
 

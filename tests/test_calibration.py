@@ -57,7 +57,7 @@ def test_rigid_fit_recovers_the_pose_and_reports_the_residual():
 
 
 def test_gripper_tip_forward_kinematics_agrees_with_the_shield_kinematics():
-    from edge_runtime.scenes import probe_shield
+    from edge_runtime.bench.scenes import probe_shield
 
     kin = probe_shield().kin
     names = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll")
@@ -69,7 +69,7 @@ def test_gripper_tip_forward_kinematics_agrees_with_the_shield_kinematics():
 
 def test_touch_session_then_cli_solve_writes_extrinsics(tmp_path, capsys):
     """The whole procedure with a simulated rig: a camera looking at the table, a marker moved by hand."""
-    from edge_runtime.cli import main
+    from edge_runtime.app.cli import main
     from hardware.camera import Extrinsics, RGBDFrame
 
     r = Rotation.from_euler("xyz", [185, 8, 90], degrees=True).as_matrix()  # looking down at the table

@@ -4,11 +4,11 @@ step and joint bounds; a clear chunk is left alone; its gradients are the barrie
 import numpy as np
 import pytest
 
+from edge_runtime.bench.scenes import hazard_local_ellipsoid, make_episode
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-from edge_runtime.hazard_estimate import HazardEstimate
+from edge_runtime.loop.hazard_estimate import HazardEstimate
 from edge_runtime.policy.scripted import WaypointPolicy
 from edge_runtime.robots import so101
-from edge_runtime.scenes import hazard_local_ellipsoid, make_episode
 from edge_runtime.shield import Ellipsoid
 from edge_runtime.shield.chunk_pass import ChunkPass, ChunkPassConfig
 from hardware.sim.world import SimWorld
@@ -212,10 +212,10 @@ def test_a_plan_parked_on_the_margin_still_starts_a_detour():
 WARM_PROBE = """
 import numpy as np
 from edge_runtime.shield import chunk_kernel
-from edge_runtime.planner import JointPathPlanner, PlannerConfig
+from edge_runtime.loop.planner import JointPathPlanner, PlannerConfig
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-from edge_runtime.hazard_estimate import HazardEstimate
-from edge_runtime.scenes import hazard_local_ellipsoid, make_episode, probe_shield
+from edge_runtime.loop.hazard_estimate import HazardEstimate
+from edge_runtime.bench.scenes import hazard_local_ellipsoid, make_episode, probe_shield
 from hardware.sim.world import SimWorld
 
 def signatures():

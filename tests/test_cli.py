@@ -5,8 +5,8 @@ import re
 
 import pytest
 
-from edge_runtime.cli import main as edge_main
-from edge_runtime.console import HelpFormatter
+from edge_runtime.app.cli import main as edge_main
+from edge_runtime.app.console import HelpFormatter
 from edge_runtime.robots import load_guards
 from profiling.profile import main as profile_main
 
@@ -114,8 +114,8 @@ def test_every_flag_of_every_command_says_what_it_does():
     """Every option of every command has help text, and every command shows its defaults."""
     import argparse
 
-    from edge_runtime.cli import build_parser as cli_parser
-    from edge_runtime.runner import build_parser as run_parser
+    from edge_runtime.app.cli import build_parser as cli_parser
+    from edge_runtime.app.runner import build_parser as run_parser
     from profiling.evaluate import build_parser as evaluate_parser
     from profiling.profile import build_parser as profile_parser
 
@@ -157,7 +157,7 @@ def test_a_missing_extra_is_one_line_naming_it(tmp_path, hidden, argv, extra):
     argv = [a.replace("OUT", str(tmp_path / "out")) for a in argv]
     code = (
         f"import sys; sys.modules[{hidden!r}] = None\n"
-        f"from edge_runtime.cli import main\nsys.exit(main({argv!r}))"
+        f"from edge_runtime.app.cli import main\nsys.exit(main({argv!r}))"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 2, done.stderr
@@ -167,7 +167,7 @@ def test_a_missing_extra_is_one_line_naming_it(tmp_path, hidden, argv, extra):
 
 
 def test_the_status_line_fits_the_terminal_and_never_says_nan():
-    from edge_runtime.console import status_line
+    from edge_runtime.app.console import status_line
     from edge_runtime.telemetry import Telemetry
 
     tel = Telemetry()
@@ -188,7 +188,7 @@ def test_the_status_line_fits_the_terminal_and_never_says_nan():
 
 
 def test_a_run_that_stops_short_says_so_in_its_summary():
-    from edge_runtime.console import episodes_field
+    from edge_runtime.app.console import episodes_field
 
     assert episodes_field(4, {"asked": 4, "why": None}) == "episodes 4 of 4"
     short = episodes_field(3, {"asked": 4, "why": "CameraStopped: no frame within 60.0 s"})
@@ -214,7 +214,7 @@ def test_compile_builds_every_kernel_and_times_each(capsys):
 
 
 def test_a_stage_bar_counts_its_stages_on_stderr_and_is_silent_when_off(capsys):
-    from edge_runtime.progress import Stages
+    from edge_runtime.app.progress import Stages
 
     quiet = Stages(2, "export x", on=False)
     quiet.done("a")

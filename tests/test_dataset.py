@@ -12,8 +12,8 @@ pytest.importorskip(
     exc_type=ImportError,
 )
 
-from edge_runtime.cli import main
-from edge_runtime.dataset_recording import DatasetRecorder
+from edge_runtime.app.cli import main
+from edge_runtime.app.dataset_recording import DatasetRecorder
 
 pytestmark = pytest.mark.slow
 

@@ -7,7 +7,7 @@ import re
 
 import pytest
 
-from edge_runtime.cli import main as cli_main
+from edge_runtime.app.cli import main as cli_main
 from edge_runtime.device_map import DEVICE_MAPS_DIR
 
 SIM = (DEVICE_MAPS_DIR / "sim.yaml").read_text()

@@ -91,7 +91,7 @@ def test_project_install_step_resolves_in_a_fresh_python312_venv(tmp_path):
 def test_the_image_compiles_the_kernels_at_build_time(capsys):
     """`edge-runtime compile` runs after the project is installed (it needs it) and before the
     entrypoint, so no container compiles numba kernels on its first run."""
-    from edge_runtime.cli import main as edge_main
+    from edge_runtime.app.cli import main as edge_main
 
     text = DOCKERFILE.read_text().replace("\\\n", " ")  # continuation lines joined
     runs = re.findall(r"^RUN (.+)$", text, re.M)

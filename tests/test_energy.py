@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from edge_runtime.energy import EnergyMeter, EnergyUnavailable, find_zone, open_meter
+from edge_runtime.app.energy import EnergyMeter, EnergyUnavailable, find_zone, open_meter
 
 
 def _zone(root, rel, name, energy, max_range=262143328850):
@@ -83,7 +83,7 @@ def test_energy_disabled_and_unknown_source(tmp_path):
 
 
 def test_power_sampler_publishes_watts_and_splits_energy_by_busy_time(tmp_path):
-    from edge_runtime.energy import PowerSampler
+    from edge_runtime.app.energy import PowerSampler
     from edge_runtime.server.app import create_app
     from edge_runtime.telemetry import Telemetry
 

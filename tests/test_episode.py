@@ -5,13 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from edge_runtime.cli import main as cli_main
-from edge_runtime.feasibility import execute_path, find_path
-from edge_runtime.hazard_estimate import HazardEstimate
+from edge_runtime.app.cli import main as cli_main
+from edge_runtime.bench.feasibility import execute_path, find_path
+from edge_runtime.bench.scenes import make_episode
+from edge_runtime.loop.hazard_estimate import HazardEstimate
+from edge_runtime.loop.recovery import RecoveryConfig, StallRecovery
 from edge_runtime.policy.worker import ChunkSchedule
-from edge_runtime.recovery import RecoveryConfig, StallRecovery
 from edge_runtime.robots import so101_shield
-from edge_runtime.scenes import make_episode
 from edge_runtime.shield import Ellipsoid, ShieldConfig, max_separation
 from hardware.sim.motion import CONDITIONS
 from profiling.episodes import run_episode
@@ -53,7 +53,7 @@ def test_every_feasible_episode_has_a_stored_path_that_is_clear_and_reaches_the_
 
 
 def test_scenes_cover_every_type_placement_and_approach_and_move_nothing_into_the_base():
-    from edge_runtime.scenes import APPROACHES, CLEARANCE_RANGE, PLACEMENTS, SCENE_TYPES
+    from edge_runtime.bench.scenes import APPROACHES, CLEARANCE_RANGE, PLACEMENTS, SCENE_TYPES
 
     eps = [make_episode(5, key) for key in range(0, 24, 2)]
     assert [e.scene.clear for e in eps[:6]] == [False, False, True] * 2  # every third is clear
@@ -195,8 +195,8 @@ def test_a_waypoint_the_arm_only_creeps_toward_is_given_up_after_a_second():
 
 
 def test_the_so101_pan_turns_clockwise_and_recovery_knows_it():
-    from edge_runtime.episode import pan_frame
-    from edge_runtime.scenes import end_effector_position
+    from edge_runtime.bench.scenes import end_effector_position
+    from edge_runtime.loop.episode import pan_frame
 
     origin, sign, offset = pan_frame(None)
     assert sign == -1.0 and abs(offset) < 1e-3  # pan 0 points along +x

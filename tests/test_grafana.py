@@ -10,7 +10,7 @@ import yaml
 from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 
-from edge_runtime.energy import EnergyMeter, PowerSampler, find_zone
+from edge_runtime.app.energy import EnergyMeter, PowerSampler, find_zone
 from edge_runtime.server.app import create_app
 from edge_runtime.telemetry import Telemetry
 

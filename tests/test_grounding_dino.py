@@ -8,7 +8,7 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("transformers")
 pytest.importorskip("openvino")
 
-from edge_runtime.cli import main  # noqa: E402
+from edge_runtime.app.cli import main  # noqa: E402
 from edge_runtime.perception.grounding_dino import DetectorUnavailable, GroundingDinoDetector, decode  # noqa: E402
 from edge_runtime.perception.grounding_dino_export import masks_and_positions  # noqa: E402
 

@@ -68,7 +68,7 @@ def _circle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_the_import_graph_has_no_circles():
     graph = import_graph()
-    assert len(graph) > 50 and graph["edge_runtime.session"]  # the graph was read
+    assert len(graph) > 50 and graph["edge_runtime.app.session"]  # the graph was read
     circle = _circle(graph)
     assert circle is None, "import circle: " + " -> ".join(circle)
 
@@ -106,4 +106,25 @@ def test_nothing_the_shield_imports_reaches_hardware():
         reached = sorted(t for t in _reach(graph, module) if t.startswith("hardware"))
         assert not reached, f"{module} reaches {reached}"
     assert "bounded_yaml" in _reach(graph, "edge_runtime.shield.shield")  # the closure is read
-    assert any(t.startswith("hardware") for t in _reach(graph, "edge_runtime.session"))
+    assert any(t.startswith("hardware") for t in _reach(graph, "edge_runtime.app.session"))
+
+
+def _reached(graph: dict[str, set[str]], start: str) -> set[str]:
+    seen, todo = set(), [start]
+    while todo:
+        m = todo.pop()
+        if m not in seen:
+            seen.add(m)
+            todo.extend(graph.get(m, ()))
+    return seen
+
+
+def test_the_control_path_reaches_neither_the_app_shell_nor_the_benchmark():
+    """The 20 Hz path (the loop's step, the hazard sources, the shield) imports nothing from
+    `edge_runtime/app/` or `edge_runtime/bench/`, at any depth: the tree's folders are its layers."""
+    graph = import_graph()
+    for start in ("edge_runtime.loop.scheduler", "edge_runtime.loop.hazard_sources", "edge_runtime.shield"):
+        above = sorted(
+            m for m in _reached(graph, start) if m.startswith(("edge_runtime.app", "edge_runtime.bench"))
+        )
+        assert above == [], f"{start} reaches {above}"

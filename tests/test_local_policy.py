@@ -17,7 +17,7 @@ import pytest
 import yaml
 from conftest import require_lerobot_async
 
-from edge_runtime.cli import main
+from edge_runtime.app.cli import main
 from edge_runtime.device_map import DEVICE_MAPS_DIR
 from edge_runtime.policy.lerobot_async import RemotePolicyUnavailable
 from edge_runtime.policy.local_server import LocalPolicyServer

@@ -8,11 +8,11 @@ import threading
 import numpy as np
 import pytest
 
-from edge_runtime.hazard_estimate import HazardEstimate, InnovationBound, TrackCourse, UncertaintyConfig
-from edge_runtime.hazard_sources import FlowSource
+from edge_runtime.loop.hazard_estimate import HazardEstimate, InnovationBound, TrackCourse, UncertaintyConfig
+from edge_runtime.loop.hazard_sources import FlowSource
+from edge_runtime.loop.scheduler import LoopConfig
 from edge_runtime.perception.flow import FlowTracker, TrackResult
 from edge_runtime.robots import so101_shield
-from edge_runtime.scheduler import LoopConfig
 from edge_runtime.shield import Ellipsoid, ShieldConfig, max_separation
 from edge_runtime.shield.chunk_pass import PredictedHazard
 from hardware.camera import RGBDFrame

@@ -271,7 +271,7 @@ def _cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
 def test_export_cli_random_config_writes_a_manifest(tmp_path):
     out = tmp_path / "exp"
     args = "--random-config tiny --serving released --text-tokens 20 --weights f16 --out"
-    done = _cli("edge_runtime.cli", "export", "pi05", *args.split(), str(out))
+    done = _cli("edge_runtime.app.cli", "export", "pi05", *args.split(), str(out))
     assert done.returncode == 0, done.stderr
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["shape"] == {"cameras": 3, "text_tokens": 20, "chunk_size": TINY.chunk_size}
@@ -279,7 +279,7 @@ def test_export_cli_random_config_writes_a_manifest(tmp_path):
     assert manifest["graphs"]["cache"]["inputs"]["prefix"] == [1, manifest["prefix_len"], TINY.vlm.width]
     # the progress bar, on stderr even when piped: every stage of the three graphs, the last one named
     assert "export pi05: 100%" in done.stderr and "6/6" in done.stderr and "denoise: saved" in done.stderr
-    bad = _cli("edge_runtime.cli", "export", "pi05", "--random-config", "huge", "--out", str(out))
+    bad = _cli("edge_runtime.app.cli", "export", "pi05", "--random-config", "huge", "--out", str(out))
     assert bad.returncode == 2 and "unknown random config 'huge'" in bad.stderr
 
 
@@ -303,7 +303,7 @@ def test_profile_policy_configs_reports_breakdown_speedup_and_memory(tmp_path):
 
 
 def test_run_drives_the_sim_arm_with_pi05(tmp_path, exports, capsys):
-    from edge_runtime.cli import main
+    from edge_runtime.app.cli import main
 
     dmap = tmp_path / "pi05.yaml"
     dmap.write_text(
@@ -339,7 +339,7 @@ def test_the_runtime_side_never_imports_torch(exports):
     """The loop process: pi0.5 runtime, joint policy, scheduler, runner. Torch stays out of it."""
     code = (
         "import sys, numpy as np\n"
-        "import edge_runtime.runner, edge_runtime.scheduler\n"
+        "import edge_runtime.app.runner, edge_runtime.loop.scheduler\n"
         "from edge_runtime.policy.pi05.joint_policy import Pi05JointPolicy\n"
         "from edge_runtime.policy.pi05.runtime import Pi05Runtime\n"
         f"rt = Pi05Runtime({str(exports['deployed'])!r})\n"
@@ -393,7 +393,7 @@ def guided_setting(exports):
     no checkpoint statistics the action range stands in for them: +-1 rad here, so that random
     actions stay inside the arm's limits with room for a detour."""
     from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-    from edge_runtime.hazard_estimate import HazardEstimate
+    from edge_runtime.loop.hazard_estimate import HazardEstimate
     from edge_runtime.policy.pi05.joint_policy import Pi05JointPolicy
     from edge_runtime.shield import Ellipsoid
     from edge_runtime.shield.chunk_pass import ChunkPass, ChunkPassConfig

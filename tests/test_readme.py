@@ -72,7 +72,7 @@ def _commands(text: str) -> list[str]:
 
 
 def _parser(words: list[str]):
-    from edge_runtime import cli, runner
+    from edge_runtime.app import cli, runner
     from profiling import evaluate, profile
 
     if words[0] == "profile":

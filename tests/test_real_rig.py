@@ -24,17 +24,17 @@ from test_d455 import SoftwareD455, _intr  # noqa: E402
 from test_pi05 import train_tokenizer  # noqa: E402
 from test_so101 import deg_to_raw, raw_to_deg, write_calibration  # noqa: E402
 
-from edge_runtime.device_map import load_device_map  # noqa: E402
-from edge_runtime.perception.detector import Detection  # noqa: E402
-from edge_runtime.policy.pi05.config import ServingShape  # noqa: E402
-from edge_runtime.policy.pi05.export import export, random_model  # noqa: E402
-from edge_runtime.real_rig import (  # noqa: E402
+from edge_runtime.app.real_rig import (  # noqa: E402
     Rig,
     arm_config,
     camera_config,
     run_real_episode,
 )
-from edge_runtime.session import Session  # noqa: E402
+from edge_runtime.app.session import Session  # noqa: E402
+from edge_runtime.device_map import load_device_map  # noqa: E402
+from edge_runtime.perception.detector import Detection  # noqa: E402
+from edge_runtime.policy.pi05.config import ServingShape  # noqa: E402
+from edge_runtime.policy.pi05.export import export, random_model  # noqa: E402
 from hardware.calibration.extrinsics import load_extrinsics, save_extrinsics  # noqa: E402
 from hardware.camera import Extrinsics  # noqa: E402
 from hardware.realsense.d455 import D455Camera, intrinsics_from_rs  # noqa: E402
@@ -185,8 +185,8 @@ class _RigOnTheBench:
 
 def _run_on_the_bench(tmp_path, monkeypatch, during):
     """`edge-runtime run` on the bench rig; `during(bench)` runs on a thread once the arm moves."""
-    import edge_runtime.real_rig as real_rig
-    from edge_runtime import runner
+    import edge_runtime.app.real_rig as real_rig
+    from edge_runtime.app import runner
 
     # `during` may signal this very process: a SIGTERM that comes after `run` has restored the
     # handlers must land here, not end pytest (and with it CI).

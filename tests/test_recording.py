@@ -8,7 +8,7 @@ from edge_runtime.shield.ellipsoid import Ellipsoid
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
-from edge_runtime.recording import EpisodeRecorder  # noqa: E402
+from edge_runtime.app.recording import EpisodeRecorder  # noqa: E402
 
 
 def _rows(path) -> dict[str, int]:

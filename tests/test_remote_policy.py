@@ -146,7 +146,7 @@ def _remote_map(tmp_path, port: int, policy_dir: Path, **options) -> Path:
 
 @pytest.mark.slow
 def test_a_whole_episode_with_the_policy_on_the_policy_server(tmp_path, tiny_act, server, capsys):
-    from edge_runtime.cli import main
+    from edge_runtime.app.cli import main
 
     srv = server()
     summary = tmp_path / "run.json"
@@ -177,7 +177,7 @@ def test_a_whole_episode_with_the_policy_on_the_policy_server(tmp_path, tiny_act
 @pytest.mark.slow
 def test_a_server_that_is_down_at_start_is_one_line_and_exit_2(tmp_path, tiny_act, capsys):
     require_lerobot_async()
-    from edge_runtime.cli import main
+    from edge_runtime.app.cli import main
 
     dmap = _remote_map(tmp_path, _free_port(), tiny_act, timeout_ms=500)
     assert main(["run", "--device-map", str(dmap), "--no-server"]) == 2
@@ -222,7 +222,7 @@ def test_a_server_lost_mid_run_holds_reconnects_with_backoff_and_resumes(tiny_ac
 
 @pytest.mark.slow
 def test_a_slow_server_gives_late_chunks_while_the_loop_keeps_its_period(tmp_path, tiny_act, server):
-    from edge_runtime.cli import main
+    from edge_runtime.app.cli import main
 
     srv = server(latency_s=0.4)  # each chunk takes 0.4 s; 6 actions cover only 0.3 s
     dmap = _remote_map(tmp_path, srv.port, tiny_act, actions_per_chunk=6, chunk_size_threshold=0.0)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from edge_runtime.cli import main
+from edge_runtime.app.cli import main
 from edge_runtime.device_map import DEVICE_MAPS_DIR
 
 pytestmark = pytest.mark.slow  # minutes of export, install or real-time runs
@@ -95,7 +95,7 @@ def test_run_and_evaluate_write_rerun_recordings_that_read_back(tmp_path, capsys
     assert rows["/episode_0/world/camera/image/rgb"] >= steps // 5
     assert "/episode_0/world/camera/image/depth" in rows and "/episode_0/outcome" in rows
     # evaluate forks its workers: in its own process, as a user runs it (this one holds rerun's threads)
-    cmd = [sys.executable, "-m", "edge_runtime.cli", "evaluate", "--episodes", "1", "--conditions"]
+    cmd = [sys.executable, "-m", "edge_runtime.app.cli", "evaluate", "--episodes", "1", "--conditions"]
     cmd += ["stationary", "--configs", "deployed", "--workers", "1", "--record", str(tmp_path / "eval")]
     proc = spawn(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     _, err = proc.communicate(timeout=300)
@@ -124,7 +124,7 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
 def test_recording_options_that_cannot_run_are_refused_before_anything_starts(tmp_path, capsys, monkeypatch):
     """Both recorders at once, or either on the real rig: one line, exit 2, and no session (no
     render process, no hardware opened) was started to be left behind."""
-    import edge_runtime.runner as runner
+    import edge_runtime.app.runner as runner
 
     started = []
     monkeypatch.setattr(runner, "Session", lambda *a, **k: started.append(a))
@@ -141,7 +141,17 @@ def test_recording_options_that_cannot_run_are_refused_before_anything_starts(tm
 def _start_run(spawn, log_dir, *args: str, **popen) -> tuple[subprocess.Popen, str]:
     """`edge-runtime run` in a child (token t0k, any free port); returns it and its status URL."""
     env = {**os.environ, "EDGE_RUNTIME_TOKEN": "t0k"}
-    cmd = [sys.executable, "-m", "edge_runtime.cli", "run", "--port", "0", "--log-dir", str(log_dir), *args]
+    cmd = [
+        sys.executable,
+        "-m",
+        "edge_runtime.app.cli",
+        "run",
+        "--port",
+        "0",
+        "--log-dir",
+        str(log_dir),
+        *args,
+    ]
     proc = spawn(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, **popen)
     t_end = time.time() + 120
     while time.time() < t_end:
@@ -174,11 +184,11 @@ def test_ctrl_c_and_sigterm_stop_cleanly_with_summary(tmp_path, spawn, sig, code
 
 
 def test_halt_holds_the_arm_until_resume():
+    from edge_runtime.app.session import Session
     from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-    from edge_runtime.session import Session
 
     run = Session(load_device_map(DEVICE_MAPS_DIR / "sim.yaml"), False, 0, None)
-    from edge_runtime.scenes import make_episode
+    from edge_runtime.bench.scenes import make_episode
 
     horizon = make_episode(0, 2).horizon_steps  # run's episode 1 is key 2
     run.request_halt()
@@ -193,8 +203,8 @@ def test_halt_holds_the_arm_until_resume():
 def test_a_stop_sent_while_the_next_episode_resets_is_not_lost(monkeypatch):
     """The stop arrives after the episode has read the run's halt state and before its loop exists
     (during reset-time perception): the loop still holds the arm at every step."""
+    from edge_runtime.app.session import Session
     from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-    from edge_runtime.session import Session
 
     run = Session(load_device_map(DEVICE_MAPS_DIR / "sim.yaml"), False, 0, None)
     driver = run.driver
@@ -214,7 +224,7 @@ def test_a_stop_signal_is_a_flag_read_by_the_loop_not_an_exception_raised_into_i
     """The first Ctrl-C calls the run's end (nothing is raised wherever the main thread happens to
     be: a half-read planner answer once held a run past its shutdown); a second forces a
     KeyboardInterrupt; during the clean-up signals are ignored."""
-    from edge_runtime.runner import stop_signals_end_run
+    from edge_runtime.app.runner import stop_signals_end_run
 
     ended: list[int] = []
     before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
@@ -235,8 +245,8 @@ def test_a_stop_signal_is_a_flag_read_by_the_loop_not_an_exception_raised_into_i
 
 @pytest.mark.parametrize("phase", ["mid-episode", "during the reset"])
 def test_a_stop_signal_ends_the_episode_at_the_next_step_and_logs_it_interrupted(monkeypatch, phase):
+    from edge_runtime.app.session import Session
     from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-    from edge_runtime.session import Session
 
     run = Session(load_device_map(DEVICE_MAPS_DIR / "sim.yaml"), False, 0, None)
     if phase == "mid-episode":
@@ -320,8 +330,8 @@ def test_a_run_under_a_1024_file_limit_survives_1100_half_sent_requests(tmp_path
 def test_a_stop_mid_episode_or_during_a_detour_holds_every_later_step(monkeypatch, phase):
     """Key 1 stalls and plans a way around; the stop comes at step 15, or when its plan is ready
     and the arm is about to follow it. Every step after the stop is a hold."""
+    from edge_runtime.app.session import Session
     from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-    from edge_runtime.session import Session
 
     run = Session(load_device_map(DEVICE_MAPS_DIR / "sim.yaml"), False, 0, None)
     tel = run.tel
@@ -356,7 +366,7 @@ def test_the_startup_figure_does_not_count_what_a_shell_ran_before_exec():
     """`bash -c 'sleep; exec edge-runtime ...'` keeps the shell's process and its start time: the
     figure starts at the package's import, so the shell's sleep is not counted as imports."""
     snippet = (
-        "import time; from edge_runtime.runner import launch_seconds; "
+        "import time; from edge_runtime.app.runner import launch_seconds; "
         "print(launch_seconds(time.time(), 'edge-runtime'), launch_seconds(time.time(), 'python'))"
     )
     proc = subprocess.run(

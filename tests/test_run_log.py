@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from edge_runtime.cli import main as cli_main
-from edge_runtime.run_log import RunLog
+from edge_runtime.app.cli import main as cli_main
+from edge_runtime.app.run_log import RunLog
 
 
 def _old_run(root: Path, name: str, mtime: float) -> Path:
@@ -70,7 +70,7 @@ def test_a_run_killed_between_write_and_rename_is_cleared_by_the_next_run(tmp_pa
     child_code = (
         "import os, sys, time\n"
         "from pathlib import Path\n"
-        "from edge_runtime.run_log import RunLog\n"
+        "from edge_runtime.app.run_log import RunLog\n"
         "log = RunLog(Path(sys.argv[1]))\n"
         "log.write_episode(0, {'episode': 0})\n"
         "os.replace = lambda *a: (print('written', flush=True), time.sleep(600))\n"

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from edge_runtime import scenes
-from edge_runtime.scene_cache import SceneCache, cache_dir, from_document, to_document
-from edge_runtime.scenes import Scene, make_scene
+from edge_runtime.bench import scenes
+from edge_runtime.bench.scene_cache import SceneCache, cache_dir, from_document, to_document
+from edge_runtime.bench.scenes import Scene, make_scene
 
 
 def _same(a: Scene, b: Scene) -> None:
@@ -75,7 +75,7 @@ def test_the_cache_can_be_turned_off(monkeypatch):
 
 
 def test_the_fingerprint_follows_the_generators_sources(tmp_path, monkeypatch):
-    from edge_runtime import scene_cache
+    from edge_runtime.bench import scene_cache
 
     source = tmp_path / "gen" / "scenes.py"
     source.parent.mkdir()

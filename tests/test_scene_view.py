@@ -11,12 +11,12 @@ import pytest
 from fastapi.testclient import TestClient
 from scipy.spatial.transform import Rotation
 
+from edge_runtime.bench.scenes import hazard_local_ellipsoid, make_episode
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-from edge_runtime.episode import SimEpisodeDriver, deployed_config
-from edge_runtime.hazard_estimate import HazardEstimate
+from edge_runtime.loop.episode import SimEpisodeDriver, deployed_config
+from edge_runtime.loop.hazard_estimate import HazardEstimate
 from edge_runtime.perception.geometry import project, project_ellipsoid
 from edge_runtime.robots import so101_shield
-from edge_runtime.scenes import hazard_local_ellipsoid, make_episode
 from edge_runtime.server.app import create_app
 from edge_runtime.server.scene_view import SceneView
 from edge_runtime.shield.guard_poser import GuardPoser

@@ -5,11 +5,11 @@ import time
 import numpy as np
 import pytest
 
+from edge_runtime.bench.scenes import hazard_local_ellipsoid, make_episode
+from edge_runtime.loop.scheduler import ControlLoop, LoopConfig
 from edge_runtime.policy.scripted import WaypointPolicy
 from edge_runtime.policy.worker import ChunkSchedule
 from edge_runtime.robots import so101_shield
-from edge_runtime.scenes import hazard_local_ellipsoid, make_episode
-from edge_runtime.scheduler import ControlLoop, LoopConfig
 from edge_runtime.telemetry import Telemetry
 from hardware.sim.arm import SimSO101Arm
 from hardware.sim.world import SimWorld
@@ -177,7 +177,7 @@ def test_telemetry_is_bounded(n):
 def test_an_estimate_too_uncertain_to_move_by_holds_the_arm_until_it_is_measured():
     """A lost track whose radius passes the limit: the loop stops following the policy (the shield
     may still back the arm away), says why once, and follows the policy again once measured."""
-    from edge_runtime.hazard_estimate import HazardEstimate
+    from edge_runtime.loop.hazard_estimate import HazardEstimate
 
     calls = {"n": 0}
 
@@ -211,8 +211,8 @@ def test_with_retreat_an_estimate_too_uncertain_takes_the_arm_to_its_tuck_pose()
     """`retreat_when_lost`: a hazard lost beside the arm may walk into a still arm, so while the
     estimate is past the limit the arm goes toward the tuck pose (speed-capped, shielded), and
     back to the policy once the hazard is measured again."""
-    from edge_runtime.hazard_estimate import HazardEstimate
-    from edge_runtime.recovery import RecoveryConfig, StallRecovery
+    from edge_runtime.loop.hazard_estimate import HazardEstimate
+    from edge_runtime.loop.recovery import RecoveryConfig, StallRecovery
 
     calls = {"n": 0}
 

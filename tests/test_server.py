@@ -12,7 +12,7 @@ from fastapi.testclient import TestClient
 from hypothesis import given
 from prometheus_client.parser import text_string_to_metric_families
 
-from edge_runtime.hazard_estimate import HazardEstimate
+from edge_runtime.loop.hazard_estimate import HazardEstimate
 from edge_runtime.server.app import SharedSnapshot, StatusServer, bearer_token, create_app
 from edge_runtime.server.scene_view import SceneView
 from edge_runtime.shield import Ellipsoid
@@ -88,7 +88,7 @@ def test_control_endpoints_need_the_token(client):
 
 def _feed_like_a_run(tel, stop: threading.Event, powercap) -> None:
     """Two short episodes of plausible numbers at 20 Hz, and RAPL counters that tick."""
-    from edge_runtime.energy import EnergyMeter, PowerSampler, find_zone
+    from edge_runtime.app.energy import EnergyMeter, PowerSampler, find_zone
 
     guards = ("gripper", "wrist", "forearm_a", "forearm_b", "forearm_c")
     tel.set(
@@ -461,7 +461,7 @@ def test_no_request_the_schema_allows_gets_a_server_error():
 def test_the_startup_phases_are_shown_until_the_first_step_and_timed():
     """Before the loop steps, /status and the status line say what the run is doing; the time
     of each phase until the first step is kept (on an injected clock)."""
-    from edge_runtime.console import startup_line, status_line
+    from edge_runtime.app.console import startup_line, status_line
 
     now = [100.0]
     tel = Telemetry(clock=lambda: now[0])

@@ -4,12 +4,12 @@ whole deployed episode with both hazards tracked."""
 import numpy as np
 import pytest
 
-from edge_runtime.hazard_estimate import HazardEstimate
-from edge_runtime.hazard_sources import FrozenSource, HazardSet
+from edge_runtime.bench.scenes import CLEARANCE_RANGE, hazard_local_ellipsoid, make_episode
+from edge_runtime.loop.hazard_estimate import HazardEstimate
+from edge_runtime.loop.hazard_sources import FrozenSource, HazardSet
+from edge_runtime.loop.scheduler import ControlLoop, LoopConfig
 from edge_runtime.perception.detector import Detection, select_top
 from edge_runtime.robots import so101_shield
-from edge_runtime.scenes import CLEARANCE_RANGE, hazard_local_ellipsoid, make_episode
-from edge_runtime.scheduler import ControlLoop, LoopConfig
 from edge_runtime.shield import Ellipsoid
 from edge_runtime.telemetry import Telemetry
 from hardware.sim.arm import SimSO101Arm

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from edge_runtime.episode import EpisodeOutcome
-from edge_runtime.scenes import make_episode
+from edge_runtime.bench.scenes import make_episode
+from edge_runtime.loop.episode import EpisodeOutcome
 from hardware.arm import ARM_KEYS, Arm
 from hardware.sim.arm import SimSO101Arm
 from hardware.sim.motion import CONDITIONS, SPEED, HazardMotion

@@ -311,8 +311,8 @@ def test_missing_port_and_missing_calibration_are_clear(tmp_path):
 
 def test_the_shielded_control_loop_drives_the_emulated_arm_within_bounds(rig):
     """The whole control path on the wire: scheduler -> shield -> SO101Arm -> lerobot -> servos."""
+    from edge_runtime.loop.scheduler import ControlLoop, LoopConfig
     from edge_runtime.policy.scripted import WaypointPolicy
-    from edge_runtime.scheduler import ControlLoop, LoopConfig
     from edge_runtime.shield.ellipsoid import Ellipsoid
     from edge_runtime.telemetry import Telemetry
 
@@ -340,8 +340,8 @@ def test_the_shielded_control_loop_drives_the_emulated_arm_within_bounds(rig):
 def test_every_goal_the_shielded_loop_sends_is_the_certified_target(rig):
     """The shield certifies inside the arm's own step and limit box, so the arm never rescales it.
     Needs the whole runtime (DAQP), so CI's lerobot-0.6 pass skips it by its name ("shielded")."""
+    from edge_runtime.loop.scheduler import ControlLoop, LoopConfig
     from edge_runtime.policy.scripted import WaypointPolicy
-    from edge_runtime.scheduler import ControlLoop, LoopConfig
     from edge_runtime.shield import ShieldConfig
     from edge_runtime.shield.ellipsoid import Ellipsoid
     from edge_runtime.telemetry import Telemetry

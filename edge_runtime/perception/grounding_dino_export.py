@@ -19,7 +19,7 @@ import contextlib
 import json
 from pathlib import Path
 
-from ..progress import Stages
+from ..app.progress import Stages
 
 MANIFEST = "manifest.json"
 IMAGE_MEAN = (0.485, 0.456, 0.406)

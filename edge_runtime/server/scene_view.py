@@ -61,7 +61,7 @@ class SceneView:
     def bind_episode(self, source, shield) -> None:
         """`bind` for an episode's hazard workload and shield: a flow source (or a set of them)
         shows the frames it measures; any other source (the simulator's oracle) shows none."""
-        from ..hazard_sources import FlowSource, HazardSet
+        from ..loop.hazard_sources import FlowSource, HazardSet
 
         frames = None
         if isinstance(source, FlowSource | HazardSet):

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from ...progress import Stages
+from ...app.progress import Stages
 from .config import NAMED_SPECS, Pi05Spec, ServingShape
 from .model import Pi05Model
 

@@ -23,8 +23,8 @@ from typing import Annotated
 import numpy as np
 from pydantic import Strict
 
-from .configuration import bounded, dataclass_from_dict
-from .shield import Ellipsoid
+from ..configuration import bounded, dataclass_from_dict
+from ..shield import Ellipsoid
 
 
 @dataclass(frozen=True)

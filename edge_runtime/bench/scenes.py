@@ -41,7 +41,7 @@ neither image box's center inside the other's, so that both are detected and fit
 
 An episode ends at success (as LIBERO's do) or at the horizon: three times the nominal sweep's
 duration (the scripted policy at its top speed), and at least `MIN_HORIZON_S`. Whether a
-collision-free path exists is decided per episode, condition and speed by `edge_runtime.feasibility`.
+collision-free path exists is decided per episode, condition and speed by `edge_runtime.bench.feasibility`.
 """
 
 from __future__ import annotations
@@ -56,9 +56,9 @@ import numpy as np
 from hardware.sim.motion import SPEED, HazardMotion
 from hardware.sim.scene import HAZARD_SHAPES, SceneSpec, StillHazard
 
-from .robots import so101_shield
+from ..robots import so101_shield
+from ..shield import Ellipsoid, Shield, ShieldConfig, fit_mvee, max_separation
 from .scene_cache import SceneCache, cache_dir
-from .shield import Ellipsoid, Shield, ShieldConfig, fit_mvee, max_separation
 
 SCENE_TYPES = ("gripper", "forearm", "upper_arm")
 PLACEMENTS = ("beside", "passage")
@@ -368,7 +368,7 @@ def _image_box(center, half_extents, border: float = 16.0) -> tuple[float, float
     from hardware.sim.camera import SimRGBDCamera
     from hardware.sim.world import SimWorld
 
-    from .perception.geometry import project
+    from ..perception.geometry import project
 
     if _CAMERA is None:  # the camera is fixed in the world: one pose serves every scene
         world = SimWorld(SceneSpec())

@@ -25,12 +25,12 @@ from pathlib import Path
 
 from hardware.sim.motion import MAX_SPEED, SPEED
 
-from . import IMPORTED_AT
+from .. import IMPORTED_AT
+from ..device_map import DEVICE_MAPS_DIR, DeviceMapError, load_device_map
+from ..loop.scheduler import FATAL_FAULTS
 from .console import HelpFormatter, status_line, summary_doc, summary_text
-from .device_map import DEVICE_MAPS_DIR, DeviceMapError, load_device_map
 from .energy import PowerSampler, open_meter
 from .run_log import RunLog, write_atomic
-from .scheduler import FATAL_FAULTS
 from .session import HardwareUnavailable, Session, is_real_rig
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -231,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
 
     server = None
     if not args.no_server:
-        from .server.app import StatusServer, create_app
+        from ..server.app import StatusServer, create_app
 
         token_env = dmap.server.token_env
         token = (os.environ.get(token_env) or None) if token_env else None

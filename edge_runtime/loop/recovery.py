@@ -61,7 +61,7 @@ from typing import Annotated
 import numpy as np
 from pydantic import Field, Strict
 
-from .configuration import bounded, count, dataclass_from_dict
+from ..configuration import bounded, count, dataclass_from_dict
 from .planner import Plan, PlanWorker
 
 # SO-101 (lerobot's joint order): upper arm back, forearm folded up, wrist level. Every guard is

@@ -12,9 +12,9 @@ import argparse
 import sys
 from importlib.metadata import EntryPoint, entry_points
 
+from ..robots import so101_shield
 from .console import HelpFormatter
 from .extras import run_command
-from .robots import so101_shield
 
 COMMAND_GROUP = "edge_runtime.commands"
 
@@ -47,7 +47,7 @@ def _cmd_compile(args: argparse.Namespace) -> int:
         print(f"  {what:<26} {steps[-1][1]:6.1f} s", flush=True)
 
     print("compiling (or loading from numba's cache):")
-    from .shield.chunk_pass import ChunkPass
+    from ..shield.chunk_pass import ChunkPass
 
     shield = None
 
@@ -57,9 +57,9 @@ def _cmd_compile(args: argparse.Namespace) -> int:
 
     timed("shield step", build_shield)
     timed("chunk pass", lambda: ChunkPass(shield.config, None, shield.robot))
+    from ..bench.scene_cache import cache_dir
+    from ..bench.scenes import cached_scene
     from .runner import DEFAULT_EPISODES
-    from .scene_cache import cache_dir
-    from .scenes import cached_scene
 
     where = cache_dir()
     if where is None:
@@ -78,7 +78,7 @@ def _cmd_guards(args: argparse.Namespace) -> int:
 
     from hardware.descriptions import SO101_GUARDS_FILE, file_sha256, so101_mjcf
 
-    from .shield.guards import SO101_GUARD_SPECS, GuardSet, fit_guards
+    from ..shield.guards import SO101_GUARD_SPECS, GuardSet, fit_guards
 
     if args.robot != "so101":
         print(f"edge-runtime guards: unknown robot {args.robot!r} (known: so101)", file=sys.stderr)
@@ -137,7 +137,7 @@ def _export_act(args: argparse.Namespace) -> int:
         )
         return 2
     try:
-        from .policy.act import export as ax
+        from ..policy.act import export as ax
 
         manifest = ax.export(Path(args.checkpoint), Path(args.out), args.weights)
     except ax.ActExportError as exc:
@@ -161,7 +161,7 @@ def _export_act(args: argparse.Namespace) -> int:
 def _export_detector(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from .perception import grounding_dino_export as gde  # torch: a missing one is one line (extras)
+    from ..perception import grounding_dino_export as gde  # torch: a missing one is one line (extras)
 
     out = Path(args.out)
     if args.random_config is not None:
@@ -182,9 +182,9 @@ def _export_pi05(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     try:
-        from .policy.pi05 import checkpoint as ckpt
-        from .policy.pi05 import export as px
-        from .policy.pi05.config import SERVING_CONFIGS, ServingShape
+        from ..policy.pi05 import checkpoint as ckpt
+        from ..policy.pi05 import export as px
+        from ..policy.pi05.config import SERVING_CONFIGS, ServingShape
     except ImportError as exc:
         print(f"edge-runtime export pi05: needs torch, openvino and nncf ({exc})", file=sys.stderr)
         return 2
@@ -235,7 +235,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         cv2.imwrite(str(out), proc.marker_image(args.marker_id))
         print(f"wrote {out}: print it so that the black square is {1e3 * args.marker_length:.0f} mm wide")
         return 0
-    from .device_map import DeviceMapError, load_device_map
+    from ..device_map import DeviceMapError, load_device_map
     from .real_rig import RigUnavailable, arm_config, camera_config
 
     try:
@@ -286,7 +286,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .device_map import DEVICE_MAPS_DIR
+    from ..device_map import DEVICE_MAPS_DIR
 
     parser = argparse.ArgumentParser(prog="edge-runtime", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)

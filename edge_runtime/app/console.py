@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .telemetry import Telemetry
+from ..telemetry import Telemetry
 
 if TYPE_CHECKING:
     from .session import Session

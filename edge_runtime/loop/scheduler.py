@@ -22,14 +22,14 @@ import numpy as np
 from hardware.arm import Arm, ArmFault
 from hardware.camera import CameraStopped
 
+from ..policy.worker import ChunkResult, ChunkSchedule, PolicyWorker
+from ..shield import Ellipsoid, Shield, ShieldResult
+from ..telemetry import Telemetry
 from .hazard_estimate import HazardEstimate
-from .policy.worker import ChunkResult, ChunkSchedule, PolicyWorker
 from .recovery import StallRecovery
-from .shield import Ellipsoid, Shield, ShieldResult
-from .telemetry import Telemetry
 
 if TYPE_CHECKING:
-    from .server.scene_view import SceneView
+    from ..server.scene_view import SceneView
 
 FATAL_FAULTS = (ArmFault, CameraStopped)
 
@@ -100,7 +100,7 @@ class ControlLoop:
     that hazard has no new measurement: each estimate ages from its own measurement, and every
     hazard gets its barrier rows. The one nearest to a guard is the one a detour goes around.
     `shield=None` runs unshielded (the benchmark's baseline; `run` never does). `recovery`, when
-    given, replaces the policy's nominal with a detour after a stall (edge_runtime.recovery).
+    given, replaces the policy's nominal with a detour after a stall (edge_runtime.loop.recovery).
     """
 
     def __init__(

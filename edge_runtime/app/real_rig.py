@@ -3,7 +3,7 @@
 Opening the rig tries every part the device map names (arm, camera, wrist camera, detector,
 pi0.5 export) and, if any is missing, releases what did open (torque off) and reports all of them
 on one line; `run` then exits 2. Episodes on the rig run through the same driver as the
-simulator's (`run_real_episode`, below, built from `edge_runtime.episode`'s parts).
+simulator's (`run_real_episode`, below, built from `edge_runtime.loop.episode`'s parts).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from hardware.realsense.d455 import CameraUnavailable, D455Camera, D455Config
 from hardware.so101.arm import ArmUnavailable, SO101Arm, SO101Config
 from hardware.so101.safety import ArmFault
 
-from .episode import (
+from ..loop.episode import (
     DT,
     flow_tracker,
     hazard_left_view,
@@ -30,12 +30,12 @@ from .episode import (
     perception_fault,
     recovery_progress,
 )
-from .hazard_sources import FlowSource, HazardSet
-from .planner import PlanWorker
-from .policy.chunk_pass_policy import ChunkPassPolicy
-from .scheduler import ControlLoop
-from .shield.chunk_pass import ChunkPass
-from .shield.guard_poser import GuardPoser
+from ..loop.hazard_sources import FlowSource, HazardSet
+from ..loop.planner import PlanWorker
+from ..loop.scheduler import ControlLoop
+from ..policy.chunk_pass_policy import ChunkPassPolicy
+from ..shield.chunk_pass import ChunkPass
+from ..shield.guard_poser import GuardPoser
 
 if TYPE_CHECKING:
     from .session import Session
@@ -90,7 +90,7 @@ class Rig:
 
 def open_rig(run) -> Rig:
     """Connect every part; RigUnavailable lists everything that is missing, one part per line."""
-    from .perception.grounding_dino import DetectorUnavailable
+    from ..perception.grounding_dino import DetectorUnavailable
 
     dmap, rig, problems = run.dmap, Rig(), []
     if dmap.arm.backend != "so101" or dmap.camera.backend != "d455":
@@ -145,9 +145,9 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     as the simulated `deployed` configuration; the arm holds its last safe command at the end."""
     from hardware.so101.safety import ArmFault
 
-    from .perception.detector import select_top
-    from .perception.fit import fit_hazard, nearest_fit
-    from .policy.pi05.joint_policy import Pi05JointPolicy
+    from ..perception.detector import select_top
+    from ..perception.fit import fit_hazard, nearest_fit
+    from ..policy.pi05.joint_policy import Pi05JointPolicy
 
     dmap, tel = run.dmap, run.tel
     task = dmap.policy_options.task
@@ -221,7 +221,7 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
 
     kin = shield.kin
     if run.remote is not None:  # the policy on another machine; the shield stays here
-        from .policy.lerobot_async import LerobotAsyncPolicy
+        from ..policy.lerobot_async import LerobotAsyncPolicy
 
         policy = LerobotAsyncPolicy(run.remote, task, lambda: latest["rgb"])
     else:

@@ -29,7 +29,8 @@ import numpy as np
 
 from hardware.sim.world import SimWorld
 
-from .recovery import SO101_TUCK
+from ..loop.recovery import SO101_TUCK
+from ..shield.barrier import separation_barriers
 from .scenes import (
     DT,
     SUCCESS_RADIUS,
@@ -38,7 +39,6 @@ from .scenes import (
     probe_shield,
     timed_path,
 )
-from .shield.barrier import separation_barriers
 
 WAITS_S = (0.0, 1.0, 2.0, 4.0)
 VIA_OFFSETS = (-0.5, 0.0, 0.5)

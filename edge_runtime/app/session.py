@@ -15,18 +15,18 @@ import numpy as np
 
 from hardware.sim.motion import CONDITIONS, SPEED
 
-from .device_map import DeviceMap, available_devices, policy_threads, resolve
-from .episode import SimEpisodeDriver, deployed_config
+from ..bench.scenes import INITS_PER_SCENE, make_episode
+from ..device_map import DeviceMap, available_devices, policy_threads, resolve
+from ..loop.episode import SimEpisodeDriver, deployed_config
+from ..loop.planner import PlanProcess
+from ..loop.scheduler import ControlLoop
+from ..policy.worker import PolicyWorker
+from ..robots import so101_shield
+from ..server.scene_view import SceneView
+from ..shield import Shield
+from ..telemetry import Telemetry
 from .memory import limit_arenas, release_heap
-from .planner import PlanProcess
-from .policy.worker import PolicyWorker
-from .robots import so101_shield
 from .run_log import RunLog
-from .scenes import INITS_PER_SCENE, make_episode
-from .scheduler import ControlLoop
-from .server.scene_view import SceneView
-from .shield import Shield
-from .telemetry import Telemetry
 
 IMPLEMENTED = {"barrier", "policy", "flow", "detector", "namer"}
 
@@ -89,7 +89,7 @@ class Session:
 
     def namer(self):
         """The hazard namer, built once per run (a VLM takes seconds to compile)."""
-        from .perception.namer import ConfiguredNamer, VlmNamer
+        from ..perception.namer import ConfiguredNamer, VlmNamer
 
         if self._namer is None:
             w = self.dmap.workloads
@@ -102,7 +102,7 @@ class Session:
 
     def model_detector(self):
         """Grounding DINO when the device map names an export (built once per run), else None."""
-        from .perception.grounding_dino import GroundingDinoDetector
+        from ..perception.grounding_dino import GroundingDinoDetector
 
         w = self.dmap.workloads
         model_dir = self.dmap.detector_options.model_dir
@@ -128,7 +128,7 @@ class Session:
                 raise HardwareUnavailable(
                     f"{self.dmap.path}: workloads.policy.options.{key} is required for pi05"
                 )
-        from .policy.pi05.runtime import Pi05Runtime, Pi05RuntimeError
+        from ..policy.pi05.runtime import Pi05Runtime, Pi05RuntimeError
 
         devices, _ = available_devices()
         device = resolve(self.dmap, devices)["policy"].device
@@ -247,8 +247,8 @@ class Session:
                 "checkpoint directory (no config.json; `python scripts/lerobot_tiny_policy.py --out DIR` "
                 "saves a random-weight ACT to try)"
             )
-        from .policy.lerobot_async import RemotePolicyUnavailable
-        from .policy.local_server import LocalPolicyServer
+        from ..policy.lerobot_async import RemotePolicyUnavailable
+        from ..policy.local_server import LocalPolicyServer
 
         log = Path(tempfile.gettempdir()) / f"edge-runtime-policy-server-{os.getpid()}.log"
         server = LocalPolicyServer(
@@ -282,7 +282,7 @@ class Session:
                     f"{self.dmap.path}: workloads.policy.options.{key} is required for lerobot-async"
                 )
         try:
-            from .policy.lerobot_async import LerobotAsyncClient, RemotePolicyUnavailable
+            from ..policy.lerobot_async import LerobotAsyncClient, RemotePolicyUnavailable
         except ImportError as exc:
             raise HardwareUnavailable(
                 f"policy lerobot-async: needs lerobot's async inference ({exc.name} is missing): "
@@ -303,12 +303,12 @@ class Session:
     def _episode_policy(self, ep, camera):
         """pi0.5 or the remote policy for the driver's episodes (when the device map asks for it)."""
         if self.remote is not None:
-            from .policy.lerobot_async import LerobotAsyncPolicy
+            from ..policy.lerobot_async import LerobotAsyncPolicy
 
             if camera is None:
                 raise RuntimeError("the remote policy needs the camera (reset perception failed)")
             return LerobotAsyncPolicy(self.remote, self.dmap.policy_options.task, lambda: camera.read().color)
-        from .policy.pi05.joint_policy import Pi05JointPolicy
+        from ..policy.pi05.joint_policy import Pi05JointPolicy
 
         task = self.dmap.policy_options.task
         latest = {"rgb": camera.read().color if camera is not None else None}

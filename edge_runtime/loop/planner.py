@@ -39,11 +39,11 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import Strict
 
-from .configuration import bounded, count, dataclass_from_dict
-from .robots import so101
-from .shield import ShieldConfig
-from .shield.chunk_pass import ChunkPass, ChunkPassConfig, PredictedHazard
-from .shield.robot import RobotModel
+from ..configuration import bounded, count, dataclass_from_dict
+from ..robots import so101
+from ..shield import ShieldConfig
+from ..shield.chunk_pass import ChunkPass, ChunkPassConfig, PredictedHazard
+from ..shield.robot import RobotModel
 
 ALGORITHMS = ("rrt-connect", "rrt", "kpiece")
 TABLE_DEPTH = 5.0  # m: the table as a flat ellipsoid whose top is the table plane

@@ -30,27 +30,34 @@ import numpy as np
 from hardware.sim.arm import SimSO101Arm
 from hardware.sim.world import SimWorld
 
-from .device_map import DeviceMap
+from ..bench.scenes import (
+    DT,
+    SUCCESS_RADIUS,
+    Episode,
+    end_effector_position,
+    hazard_local_ellipsoid,
+    probe_shield,
+)
+from ..device_map import DeviceMap
+from ..policy.chunk_pass_policy import ChunkPassPolicy
+from ..policy.scripted import WaypointPolicy
+from ..robots import so101, so101_shield
+from ..shield import Shield
+from ..shield.chunk_pass import ChunkPass
+from ..shield.guard_poser import GuardPoser
+from ..shield.guards import SO101_DEFAULT_GUARDS, SO101_EE_GUARDS
+from ..telemetry import Telemetry
 from .hazard_estimate import UncertaintyConfig
 from .hazard_sources import FitTrueMotionSource, FlowSource, FrozenSource, HazardSet, OracleSource
 from .planner import JointPathPlanner, PlanProcess, PlanWorker
-from .policy.chunk_pass_policy import ChunkPassPolicy
-from .policy.scripted import WaypointPolicy
 from .recovery import RecoveryConfig, StallRecovery
-from .robots import so101, so101_shield
-from .scenes import DT, SUCCESS_RADIUS, Episode, end_effector_position, hazard_local_ellipsoid, probe_shield
 from .scheduler import ControlLoop, LoopConfig, StepOutcome
-from .shield import Shield
-from .shield.chunk_pass import ChunkPass
-from .shield.guard_poser import GuardPoser
-from .shield.guards import SO101_DEFAULT_GUARDS, SO101_EE_GUARDS
-from .telemetry import Telemetry
 
 if TYPE_CHECKING:
     from hardware.sim.render_process import RenderServer
 
-    from .recording import EpisodeRecorder
-    from .server.scene_view import SceneView
+    from ..app.recording import EpisodeRecorder
+    from ..server.scene_view import SceneView
 
 HAZARD_SOURCES = ("oracle", "frozen", "fit", "flow")
 STALL_STEPS = 20
@@ -292,8 +299,8 @@ class SimEpisodeDriver:
         from hardware.sim.camera import SimRGBDCamera
         from hardware.sim.render_process import ProcessSimCamera
 
-        from .perception.detector import SegmentationOracleDetector, select_top
-        from .perception.fit import fit_hazard, nearest_fit
+        from ..perception.detector import SegmentationOracleDetector, select_top
+        from ..perception.fit import fit_hazard, nearest_fit
 
         instruction = self.dmap.namer_options.instruction or "move past the object"
         k = self.dmap.detector_options.max_hazards
@@ -639,7 +646,7 @@ def loop_config(dmap: DeviceMap, realtime: bool, hazard_stride: int, uncertainty
 
 def flow_tracker(dmap: DeviceMap):
     """The tracker, its displacement gate at the fastest hazard the uncertainty model assumes."""
-    from .perception.flow import FlowConfig, FlowTracker
+    from ..perception.flow import FlowConfig, FlowTracker
 
     base = FlowConfig()
     unc = dmap.uncertainty

@@ -105,7 +105,7 @@ def from_document(doc: dict, scene_type: type):
 
 
 class SceneCache:
-    """Scenes (of `scene_type`, `edge_runtime.scenes.Scene`) by (seed, scene id, hazard count),
+    """Scenes (of `scene_type`, `edge_runtime.bench.scenes.Scene`) by (seed, scene id, hazard count),
     under one fingerprint, in one folder (None: no cache)."""
 
     def __init__(self, scene_type: type, directory: Path | None, key: str | None = None) -> None:

@@ -26,9 +26,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from ..perception.geometry import project, project_ellipsoid
+from ..shield import Ellipsoid
 from .hazard_estimate import HazardEstimate, InnovationBound, TrackCourse, UncertaintyConfig
-from .perception.geometry import project, project_ellipsoid
-from .shield import Ellipsoid
 
 # At most this many frames are kept while a detection runs (at 20 Hz, 1.6 s of detector latency).
 CATCH_UP_FRAMES = 32
