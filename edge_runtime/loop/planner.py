@@ -81,8 +81,10 @@ class PlannerConfig:
     # s: the straight path to the goal after a wait of up to this long, checked against the hazard
     # where its course puts it at each state's time: taken at once when no wait is needed, and
     # instead of a way around that meets the hazard where it will be by then (one that chases a
-    # receding hazard) or when none is found; 0: never wait
-    yield_max_s: bounded(0, 10) = 0.0
+    # receding hazard) or when none is found; 0: never wait. On dev seed 3107 (36 episodes per
+    # speed, with recovery.retreat_when_lost) guard-feasible success 32/34 -> 34/34 at 0.05 m/s,
+    # unchanged at 0.15, 0.3 and 0.5 m/s, no collision
+    yield_max_s: bounded(0, 10) = 4.0
     yield_step_s: bounded(0, 10, open_lo=True) = 0.5  # s between the waits tried
     seed: count(0, 2**31 - 1) = 0
 

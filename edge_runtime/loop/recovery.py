@@ -99,8 +99,9 @@ class RecoveryConfig:
     plan_ahead_tol: bounded(0, 1, open_lo=True) = 0.1  # rad (max over joints) the arm may creep meanwhile
     # A hazard estimate too uncertain to follow the policy by: go to the tuck pose (at `speed`)
     # instead of standing where the hazard was lost; a hazard lost beside the arm walks into a
-    # still arm (seeds 2127 and 2129 at 0.15 m/s).
-    retreat_when_lost: Annotated[bool, Strict()] = False
+    # still arm (seeds 2127 and 2129 at 0.15 m/s; both replayed without contact). On dev seed 3107
+    # (36 episodes per speed) it changed no guard-feasible outcome.
+    retreat_when_lost: Annotated[bool, Strict()] = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tuck", tuple(self.tuck))
