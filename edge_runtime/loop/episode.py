@@ -150,6 +150,7 @@ class EpisodeOutcome:
     plans: int = 0  # planned detours
     planner_fallbacks: int = 0  # plans that found nothing (the tuck detour ran)
     goal_waits: int = 0  # holds for a goal the hazard covered, each followed by a new plan
+    yields: int = 0  # yield plans: a wait for the hazard to pass, then the straight path
     plans_ahead: int = 0  # recoveries that took a plan asked for before the stall was confirmed
     plan_ms: list = field(default_factory=list)  # planning time per plan
     plan_length_rad: list = field(default_factory=list)  # each found path's joint-space length
@@ -614,6 +615,7 @@ class SimEpisodeDriver:
             plans=len(recovery.plans) if recovery is not None else 0,
             planner_fallbacks=recovery.fallbacks if recovery is not None else 0,
             goal_waits=recovery.goal_waits if recovery is not None else 0,
+            yields=recovery.yields if recovery is not None else 0,
             plans_ahead=recovery.ahead_taken if recovery is not None else 0,
             plan_ms=[p.ms for p in recovery.plans] if recovery is not None else [],
             plan_length_rad=[p.length_rad for p in recovery.plans if p.found] if recovery is not None else [],

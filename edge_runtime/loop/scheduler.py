@@ -272,7 +272,15 @@ class ControlLoop:
         plan = rec.plans[-1]
         tel.record_latency("planner", plan.ms)
         tel.count("plans")
-        if rec.taken == "followed":
+        if rec.taken == "followed" and plan.wait_s > 0:
+            tel.count("yields")
+            tel.event(
+                "plan",
+                "planner",
+                f"step {step}: yield: holding {plan.wait_s:.1f} s while the hazard passes, then "
+                f"straight to the goal ({plan.length_rad:.2f} rad; {plan.ms:.0f} ms, {plan.checks} checks)",
+            )
+        elif rec.taken == "followed":
             moved = plan.goal_moved_rad
             tel.event(
                 "plan",
