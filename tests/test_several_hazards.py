@@ -121,6 +121,29 @@ def test_a_deployed_two_hazard_episode_tracks_both_and_touches_neither():
     assert hazard_local_ellipsoid(world.model, world.hazard_bodies[1]).semi_axes.min() > 0
 
 
+def test_a_reset_fit_the_tracker_refuses_holds_the_episode_instead_of_ending_the_run(monkeypatch):
+    """A second hazard's fit whose centre pixel shows what lies behind it (measured: 60 mm behind
+    its centre, seed 2133) is refused by the tracker; the episode is a refused perception (the arm
+    holds, the reason is kept), not an exception that ends `evaluate` or `run`."""
+    from edge_runtime.loop import episode
+    from edge_runtime.perception.flow import FlowTracker
+    from profiling.episodes import run_episode
+
+    made = []
+
+    class Refusing(FlowTracker):
+        def reset(self, frame, ellipsoid):
+            made.append(self)
+            if len(made) == 2:
+                raise ValueError("the surface at the hazard's center pixel is 60 mm behind its center")
+            return super().reset(frame, ellipsoid)
+
+    monkeypatch.setattr(episode, "flow_tracker", lambda dmap: Refusing())
+    r = run_episode(SEED, 0, "orbit25", "deployed", hazards=2)
+    assert len(made) == 2 and r.fit_refused.startswith("fit not tracked: the surface")
+    assert not r.collision and not r.success and r.peak_displacement_mm < 1.0
+
+
 def test_reacquisition_fits_the_box_nearest_to_where_the_hazard_was_last_tracked():
     from edge_runtime.perception.detector import SegmentationOracleDetector
     from edge_runtime.perception.fit import nearest_fit

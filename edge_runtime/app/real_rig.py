@@ -169,7 +169,11 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     trackers = []
     for det in dets:  # a hazard each: fitted and tracked on its own
         tracker = flow_tracker(dmap)
-        tracker.reset(frame, fit_hazard([(frame, det)], arm=arm).ellipsoid)
+        try:
+            tracker.reset(frame, fit_hazard([(frame, det)], arm=arm).ellipsoid)
+        except ValueError as exc:  # a refused fit, or seeds off the hazard: nothing to shield by
+            tel.event("fault", "perception", f"hazard fit at reset refused: {exc}; the arm holds")
+            return {"episode": index, "steps": 0, "hazard": None}
         trackers.append(tracker)
     latest = {"rgb": frame.color}
 

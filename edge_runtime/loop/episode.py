@@ -343,7 +343,10 @@ class SimEpisodeDriver:
             if cfg.hazard == "flow":
                 for fit in fits:
                     tracker = flow_tracker(self.dmap)
-                    tracker.reset(frame, fit)
+                    try:
+                        tracker.reset(frame, fit)
+                    except ValueError as exc:  # seeds off the hazard (a fit of what is behind it)
+                        return Perception([], [], None, f"fit not tracked: {exc}")
                     trackers.append(tracker)
             # Off the clock the loop renders in this process: with this renderer, since making a
             # renderer's context (uploading the arm's meshes) takes over a second here.
