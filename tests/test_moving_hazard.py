@@ -535,8 +535,10 @@ def test_the_course_follows_a_straight_hazard_and_averages_a_circling_one():
         t = k * dt
         drift, spread = line.add(t, v * t)
         around = circle.add(t, r * np.array([np.cos(w * t), np.sin(w * t), 0.0]))
-        if k < 5:  # under half the window of track: no mean yet
+        if k * dt < line.min_share * 0.5 - 1e-9:  # too little of the window of track: no mean yet
             assert drift is None and around == (None, 0.0)
+        else:
+            assert drift is not None and around[0] is not None
     np.testing.assert_allclose(drift, v, atol=1e-9)
     assert spread == pytest.approx(0.0, abs=1e-9)
     c_drift, c_spread = around

@@ -190,8 +190,13 @@ class InnovationBound:
 class TrackCourse:
     """The recent accepted centres of one hazard: their mean motion and spread (`HazardEstimate.course`)."""
 
-    def __init__(self, window_s: float, capacity: int = 64) -> None:
+    def __init__(self, window_s: float, capacity: int = 64, min_share: float = 0.3) -> None:
+        """`min_share`: the share of the window the track must span before its mean is given. 0.3,
+        not 0.5: a hazard circling at 0.3 m/s stalled the arm 0.55 s after the reset, before half
+        a second of track, and the first plan took its tangent for its course (dev seed 3107, the
+        two circling-hazard episodes lost at 0.3 m/s: both reach the goal, in 4.2 and 4.6 s)."""
         self.window_s = window_s
+        self.min_share = min_share
         self.times = np.full(capacity, -math.inf)
         self.centers = np.zeros((capacity, 3))
         self._n = 0
@@ -202,7 +207,7 @@ class TrackCourse:
 
     def add(self, t: float, center: np.ndarray) -> tuple[np.ndarray | None, float]:
         """Add an accepted centre; (mean velocity, spread) over the window up to t, or (None, 0)
-        when the window holds too little track (under half of it) to average."""
+        when the window holds too little track (under `min_share` of it) to average."""
         if self.window_s <= 0:
             return None, 0.0
         i = self._n % len(self.times)
@@ -211,7 +216,7 @@ class TrackCourse:
         inside = self.times >= t - self.window_s - 1e-9
         first = int(np.argmin(np.where(inside, self.times, math.inf)))
         span = t - self.times[first]
-        if span < 0.5 * self.window_s:
+        if span < self.min_share * self.window_s:
             return None, 0.0
         drift = (self.centers[i] - self.centers[first]) / span
         line = self.centers[i][None] + (self.times[inside] - t)[:, None] * drift[None]
