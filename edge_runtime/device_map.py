@@ -14,13 +14,14 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, NoReturn, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from bounded_yaml import YamlInputError, clip, read_yaml, short
 from hardware.descriptions import SO101_GUARDS_FILE
 
+from .configuration import dataclass_from_dict
 from .loop.hazard_estimate import UncertaintyConfig
 from .loop.planner import PlannerConfig
 from .loop.recovery import RecoveryConfig
@@ -70,6 +71,10 @@ class DeviceMapError(ValueError):
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+S = TypeVar("S", bound=_Section)
+C = TypeVar("C")
 
 
 class ControlSection(_Section):
@@ -229,7 +234,7 @@ class NoOptions(_Section):
     pass
 
 
-OPTIONS = {
+OPTIONS: dict[str, type[_Section]] = {
     "policy": PolicyOptions,
     "detector": DetectorOptions,
     "namer": NamerOptions,
@@ -311,24 +316,29 @@ class DeviceMap:
     chunk_pass: ChunkPassConfig = field(default_factory=ChunkPassConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
 
+    def _options(self, name: str, kind: type[S]) -> S:
+        """A workload's options (its model's defaults where the map does not run it)."""
+        w = self.workloads.get(name)
+        opts = w.options if w is not None else kind()
+        if not isinstance(opts, kind):
+            raise DeviceMapError(f"{self.path}: workloads.{name}.options: not {kind.__name__}")
+        return opts
+
     @property
     def policy_options(self) -> PolicyOptions:
-        return self.workloads["policy"].options
+        return self._options("policy", PolicyOptions)
 
     @property
     def detector_options(self) -> DetectorOptions:
-        w = self.workloads.get("detector")
-        return w.options if w is not None else DetectorOptions()
+        return self._options("detector", DetectorOptions)
 
     @property
     def namer_options(self) -> NamerOptions:
-        w = self.workloads.get("namer")
-        return w.options if w is not None else NamerOptions()
+        return self._options("namer", NamerOptions)
 
     @property
     def flow_options(self) -> FlowOptions:
-        w = self.workloads.get("flow")
-        return w.options if w is not None else FlowOptions()
+        return self._options("flow", FlowOptions)
 
     @property
     def flow_stride(self) -> int:
@@ -339,11 +349,11 @@ class DeviceMap:
         return 1.0 / self.rate_hz
 
 
-def _fail(path: Path, key: str, value, why: str):
+def _fail(path: Path, key: str, value, why: str) -> NoReturn:
     raise DeviceMapError(f"{path}: {key}: {short(value)}: {why}")
 
 
-def _section(path: Path, model: type[_Section], key: str, raw):
+def _section(path: Path, model: type[S], key: str, raw) -> S:
     """`model` from `raw`; the first validation error as one DeviceMapError line."""
     if raw is None:
         raw = {}
@@ -438,9 +448,10 @@ def load_device_map(path: str | os.PathLike, check_models: bool = True) -> Devic
     arm = _section(path, ArmSection, "arm", doc.get("arm"))
     camera = _section(path, CameraSection, "camera", doc.get("camera"))
     if arm.calibration_dir is not None:
-        arm = arm.model_copy(update={"calibration_dir": _resolve(path, arm.calibration_dir)})
-        if not Path(arm.calibration_dir).is_dir():
-            _fail(path, "arm.calibration_dir", arm.calibration_dir, "directory not found")
+        calibration_dir = _resolve(path, arm.calibration_dir)
+        arm = arm.model_copy(update={"calibration_dir": calibration_dir})
+        if not Path(calibration_dir).is_dir():
+            _fail(path, "arm.calibration_dir", calibration_dir, "directory not found")
     # camera.extrinsics is checked when the camera connects: a missing file there is one of the
     # things `run` lists as missing (it comes from calibration), not a malformed map.
     if camera.extrinsics is not None:
@@ -487,23 +498,6 @@ def load_device_map(path: str | os.PathLike, check_models: bool = True) -> Devic
     # A tracked hazard's predicted radius (the chunk pass's, the planner's) grows only until its
     # next measurement: by default the flow cadence's longest stride, a still hazard's.
     remeasure_s = flow_stride(workloads) / float(rate)
-    sections = {}
-    for key, cls in (
-        ("recovery", RecoveryConfig),
-        ("uncertainty", UncertaintyConfig),
-        ("chunk_pass", ChunkPassConfig),
-        ("planner", PlannerConfig),
-    ):
-        raw = doc.get(key)
-        if raw is not None and not isinstance(raw, dict):
-            _fail(path, key, raw, "expected a mapping")
-        data = {"enabled": True, **raw} if raw is not None else {"enabled": False}
-        if key in ("chunk_pass", "planner"):
-            data.setdefault("remeasure_s", remeasure_s)
-        try:
-            sections[key] = cls.from_dict(data, where=f"{path}: {key}")
-        except ValueError as exc:
-            raise DeviceMapError(clip(str(exc), 400)) from None
     server = _section(path, ServerSection, "server", doc.get("server"))
     return DeviceMap(
         path,
@@ -514,11 +508,25 @@ def load_device_map(path: str | os.PathLike, check_models: bool = True) -> Devic
         workloads,
         shield,
         server,
-        sections["recovery"],
-        sections["uncertainty"],
-        sections["chunk_pass"],
-        sections["planner"],
+        _loop_section(path, doc, "recovery", RecoveryConfig, remeasure_s),
+        _loop_section(path, doc, "uncertainty", UncertaintyConfig, remeasure_s),
+        _loop_section(path, doc, "chunk_pass", ChunkPassConfig, remeasure_s),
+        _loop_section(path, doc, "planner", PlannerConfig, remeasure_s),
     )
+
+
+def _loop_section(path: Path, doc: dict, key: str, kind: type[C], remeasure_s: float) -> C:
+    """One of the loop's sections: present means enabled (its keys over the defaults), absent off."""
+    raw = doc.get(key)
+    if raw is not None and not isinstance(raw, dict):
+        _fail(path, key, raw, "expected a mapping")
+    data = {"enabled": True, **raw} if raw is not None else {"enabled": False}
+    if key in ("chunk_pass", "planner"):
+        data.setdefault("remeasure_s", remeasure_s)
+    try:
+        return dataclass_from_dict(kind, data, where=f"{path}: {key}")
+    except ValueError as exc:
+        raise DeviceMapError(clip(str(exc), 400)) from None
 
 
 @dataclass(frozen=True)

@@ -6,11 +6,13 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import mujoco
+
 from bounded_yaml import read_yaml_mapping
 from hardware.descriptions import SO101_ARM_JOINTS, SO101_EE_SITE, SO101_GUARDS_FILE, so101_mjcf
 
 from .shield import Shield, ShieldConfig
-from .shield.guards import GuardSet
+from .shield.guards import GuardSet, GuardSpec, fit_guards
 from .shield.robot import RobotModel
 
 
@@ -40,3 +42,19 @@ def so101_shield(
 ) -> Shield:
     """The SO-101's shield."""
     return Shield.for_robot(so101(guard_file, model_path), config, n_hazards)
+
+
+def fitted_robot(
+    name: str,
+    mjcf: str | os.PathLike,
+    joints: tuple[str, ...],
+    ee_site: str,
+    links: list[GuardSpec],
+    margin: float = 0.005,
+) -> RobotModel:
+    """Another arm's `RobotModel`, its guards fitted now from its model's geometry (one per link
+    spec, `margin` m over it): what the SO-101's committed guard file holds, for any MuJoCo arm."""
+    path = Path(mjcf)
+    model = mujoco.MjModel.from_xml_path(str(path))
+    guards = fit_guards(model, links, margin, distal_body=None)
+    return RobotModel(path, joints, ee_site, GuardSet(name, guards, margin=margin))

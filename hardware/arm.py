@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from abc import abstractmethod
 
+import numpy as np
+
 from hardware.descriptions import SO101_ARM_JOINTS, SO101_GRIPPER_JOINT
 from hardware.device import Device
 
@@ -29,3 +31,8 @@ class Arm(Device):
     @abstractmethod
     def send_action(self, action: dict[str, float]) -> dict[str, float]:
         """Send joint targets; returns what was actually sent (after the backend's own limits)."""
+
+    def next_target_bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The box (rad, per commanded joint) the next `send_action` passes unchanged, where the
+        backend clips or rate-limits targets (the shield then certifies inside it); None: no box."""
+        return None

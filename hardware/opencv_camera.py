@@ -6,6 +6,7 @@ The wrist view feeds the policy only; depth and extrinsics are not needed for it
 from __future__ import annotations
 
 import glob
+from typing import Any
 
 import numpy as np
 
@@ -22,7 +23,7 @@ class OpenCVColorCamera(Device):
     def __init__(self, source: int | str, width: int = 640, height: int = 480) -> None:
         self.source, self.width, self.height = source, width, height
         self.name = f"opencv-{source}"
-        self._cap = None
+        self._cap: Any = None  # cv2.VideoCapture while connected
 
     @property
     def is_connected(self) -> bool:

@@ -12,7 +12,7 @@ import argparse
 import sys
 from importlib.metadata import EntryPoint, entry_points
 
-from ..robots import so101_shield
+from ..robots import so101, so101_shield
 from .console import HelpFormatter
 from .extras import run_command
 
@@ -49,14 +49,10 @@ def _cmd_compile(args: argparse.Namespace) -> int:
     print("compiling (or loading from numba's cache):")
     from ..shield.chunk_pass import ChunkPass
 
-    shield = None
+    built = []  # the shield the chunk pass is then built for
 
-    def build_shield() -> None:
-        nonlocal shield
-        shield = so101_shield()
-
-    timed("shield step", build_shield)
-    timed("chunk pass", lambda: ChunkPass(shield.config, None, shield.robot))
+    timed("shield step", lambda: built.append(so101_shield()))
+    timed("chunk pass", lambda: ChunkPass(built[0].config, None, built[0].robot or so101()))
     from ..bench.scene_cache import cache_dir
     from ..bench.scenes import cached_scene
     from .runner import DEFAULT_EPISODES
@@ -244,7 +240,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     except (DeviceMapError, RigUnavailable) as exc:
         print(f"edge-runtime calibrate: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else Path(dmap.camera.extrinsics)
+    out = Path(args.out) if args.out else cam_cfg.extrinsics
     if args.from_pairs:
         pairs = proc.load_pairs(Path(args.from_pairs))
     else:

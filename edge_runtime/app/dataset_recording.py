@@ -24,6 +24,7 @@ import queue
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -94,7 +95,7 @@ class DatasetRecorder:
         self._queue: queue.Queue = queue.Queue()
         self._slots = threading.Semaphore(queue_size)
         self._dropped_in_episode = False
-        self._dataset = None
+        self._dataset: Any = None  # lerobot's LeRobotDataset, made at the first step
         self._image_shape: tuple | None = None
         self._thread = threading.Thread(target=self._drain, name="dataset-writer", daemon=True)
         self._thread.start()
@@ -200,7 +201,7 @@ class DatasetRecorder:
     def _open(self, rows: tuple[str, ...], color: np.ndarray | None) -> None:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-        shape = None if color is None else tuple(int(d) for d in color.shape)
+        shape = None if color is None else (int(color.shape[0]), int(color.shape[1]), int(color.shape[2]))
         self._image_shape = shape
         self._dataset = LeRobotDataset.create(
             self.repo_id,

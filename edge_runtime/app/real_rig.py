@@ -9,6 +9,7 @@ simulator's (`run_real_episode`, below, built from `edge_runtime.loop.episode`'s
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -34,10 +35,13 @@ from ..loop.hazard_sources import FlowSource, HazardSet
 from ..loop.planner import PlanWorker
 from ..loop.scheduler import ControlLoop
 from ..policy.chunk_pass_policy import ChunkPassPolicy
+from ..robots import so101
 from ..shield.chunk_pass import ChunkPass
 from ..shield.guard_poser import GuardPoser
 
 if TYPE_CHECKING:
+    from ..perception.detector import Detector
+    from ..policy.chunk import PolicyChunk
     from .session import Session
 
 
@@ -77,7 +81,7 @@ class Rig:
     arm: SO101Arm | None = None
     camera: D455Camera | None = None
     wrist: OpenCVColorCamera | None = None
-    detector: object | None = None
+    detector: Detector | None = None
 
     def close(self) -> None:
         for part in (self.wrist, self.camera, self.arm):
@@ -149,23 +153,26 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     from ..perception.fit import fit_hazard, nearest_fit
     from ..policy.pi05.joint_policy import Pi05JointPolicy
 
+    d455, robot, detector = rig.camera, rig.arm, rig.detector
+    if d455 is None or robot is None or detector is None:
+        raise RigUnavailable("the real rig is not connected (its arm, camera or detector is missing)")
     dmap, tel = run.dmap, run.tel
     task = dmap.policy_options.task
-    frame = rig.camera.read()
+    frame = d455.read()
     namer = run.namer()
     t0 = time.perf_counter()
     phrase = namer.name_hazard(dmap.namer_options.instruction or task, frame.color)
     tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
     k = dmap.detector_options.max_hazards
     t0 = time.perf_counter()
-    dets = select_top(rig.detector.detect(frame.color, phrase), k)
+    dets = select_top(detector.detect(frame.color, phrase), k)
     tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
     if not dets:
         tel.event("fault", "perception", f"no detection of {phrase!r} at reset; the arm holds")
         return {"episode": index, "steps": 0, "hazard": None}
     poser = GuardPoser.of(run.shield_for(1))  # the arm's own pixels are left out of each fit
-    obs = rig.arm.get_observation()
-    arm = poser.ellipsoids(np.radians([obs[key] for key in rig.arm.joint_keys]))
+    obs = robot.get_observation()
+    arm = poser.ellipsoids(np.radians([obs[key] for key in robot.joint_keys]))
     trackers = []
     for det in dets:  # a hazard each: fitted and tracked on its own
         tracker = flow_tracker(dmap)
@@ -176,12 +183,13 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
             return {"episode": index, "steps": 0, "hazard": None}
         trackers.append(tracker)
     latest = {"rgb": frame.color}
+    loop: ControlLoop  # built below; the callbacks read it once the episode runs
 
     class _Tee:
         """The D455 read once per flow update; the policy reads the same frame."""
 
         def read(self):
-            f = rig.camera.read()
+            f = d455.read()
             latest["rgb"] = f.color
             return f
 
@@ -195,7 +203,7 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
             of the box whose fit lies nearest to where this hazard's tracker last had it."""
             arm = poser.ellipsoids(loop.q)  # first: the arm as the frame saw it
             t0 = time.perf_counter()
-            again = select_top(rig.detector.detect(latest.color, phrase), k)
+            again = select_top(detector.detect(latest.color, phrase), k)
             tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
             return nearest_fit(latest, again, tracker.ellipsoid().center, arm)
 
@@ -224,12 +232,17 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         return [latest["rgb"]] + ([rig.wrist.read()] if rig.wrist is not None else [])
 
     kin = shield.kin
+    policy: Callable[[np.ndarray], PolicyChunk | np.ndarray]
     if run.remote is not None:  # the policy on another machine; the shield stays here
         from ..policy.lerobot_async import LerobotAsyncPolicy
 
         policy = LerobotAsyncPolicy(run.remote, task, lambda: latest["rgb"])
-    else:
+    elif (
+        run.pi05 is not None and task is not None
+    ):  # the session loaded both (it refuses pi0.5 without a task)
         policy = Pi05JointPolicy(run.pi05, task, images, (kin.lower, kin.upper))
+    else:
+        raise RigUnavailable(f"{dmap.path}: no policy for the real rig (pi0.5 not loaded, no policy server)")
     cfg = loop_config(dmap, True, dmap.flow_stride, dmap.uncertainty.enabled)
     recovery = None
     if dmap.recovery.enabled:
@@ -241,14 +254,14 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     if dmap.chunk_pass.enabled and shield is not None:
         policy = ChunkPassPolicy(
             policy,
-            ChunkPass(shield.config, dmap.chunk_pass, shield.robot),
+            ChunkPass(shield.config, dmap.chunk_pass, shield.robot or so101()),
             lambda: loop,
             passes,
             recovery_progress(recovery),
             cfg.prefetch,
         )
     loop = ControlLoop(
-        rig.arm,
+        robot,
         shield,
         policy,
         source,
@@ -262,7 +275,7 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
     )
     run.scene_view.bind_episode(source, shield)
     run.attach_loop(loop)
-    read_faults = rig.arm.read_faults
+    read_faults = robot.read_faults
     try:
         loop.run(steps)
     finally:
@@ -271,7 +284,7 @@ def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
         except ArmFault:
             pass
         loop.close()
-        held = rig.arm.read_faults - read_faults
+        held = robot.read_faults - read_faults
         if held:
             tel.count("arm_read_faults", held)
             tel.event("fault", "arm", f"{held} reads failed or were implausible; the arm held at each")

@@ -47,13 +47,14 @@ class RunLog:
         self.root = Path(root)
         self.keep_runs, self.keep_episodes = keep_runs, keep_episodes
         self.run_id = run_id or f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
-        self.dir = self.root / self.run_id
+        folder = self.root / self.run_id
+        self.dir: Path | None = folder
         self.warnings: list[str] = []
         self._warned: set[str] = set()
         try:
-            self.dir.mkdir(parents=True, exist_ok=True)
+            folder.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            self._warn("folder", f"cannot create the log folder {self.dir}: {exc}; episodes are not logged")
+            self._warn("folder", f"cannot create the log folder {folder}: {exc}; episodes are not logged")
             self.dir = None
         else:
             self.recover_killed_writes()

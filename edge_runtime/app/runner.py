@@ -313,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
             reporter.join(timeout=1.0)
             if sampler is not None:
                 sampler.stop()
-            if meter is not None:
+            if meter is not None and meter.idle_w is not None:
                 reading = meter.between(e0, meter.sample())
                 energy = {
                     "available": True,
@@ -334,7 +334,9 @@ def main(argv: list[str] | None = None) -> int:
                     print(
                         f"edge-runtime run: warning: {args.summary_json} not written: {exc}", file=sys.stderr
                     )
-            if args.dataset is not None and run.recorder is not None:
+            from .dataset_recording import DatasetRecorder
+
+            if isinstance(run.recorder, DatasetRecorder):
                 stats = run.recorder.close()
                 print(
                     f"dataset: {args.dataset}: {stats.episodes} episodes, {stats.steps} frames"
@@ -347,12 +349,12 @@ def main(argv: list[str] | None = None) -> int:
                     + (f"; {len(stats.errors)} write errors: {stats.errors[0]}" if stats.errors else "")
                 )
             elif run.recorder is not None:
-                stats = run.recorder.close()
-                dropped = stats.dropped_steps + stats.dropped_frames
+                written = run.recorder.close()
+                dropped = written.dropped_steps + written.dropped_frames
                 print(
-                    f"recording: {args.record}: {stats.steps} steps, {stats.frames} frames"
+                    f"recording: {args.record}: {written.steps} steps, {written.frames} frames"
                     + (f", {dropped} dropped (the writer fell behind)" if dropped else "")
-                    + (f", {len(stats.errors)} write errors: {stats.errors[0]}" if stats.errors else "")
+                    + (f", {len(written.errors)} write errors: {written.errors[0]}" if written.errors else "")
                 )
             if server is not None:
                 run.stop_event.wait(max(0.0, args.serve_after))  # a stop signal ends the wait

@@ -10,6 +10,7 @@ import tempfile
 import threading
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -27,6 +28,11 @@ from ..shield import Shield
 from ..telemetry import Telemetry
 from .memory import limit_arenas, release_heap
 from .run_log import RunLog
+
+if TYPE_CHECKING:
+    from ..policy.pi05.runtime import Pi05Runtime
+    from .dataset_recording import DatasetRecorder
+    from .recording import EpisodeRecorder
 
 IMPLEMENTED = {"barrier", "policy", "flow", "detector", "namer"}
 
@@ -69,12 +75,16 @@ class Session:
         self._shields = {1: self.shield}
         self.flow_threads = dmap.flow_options.apply()  # OpenCV's pool is per process: set it once
         self.worker = PolicyWorker()  # one policy thread for the whole run
-        self.pi05 = None  # Pi05Runtime when the device map's policy is pi0.5 (compiled once per run)
+        self.pi05: Pi05Runtime | None = (
+            None  # Pi05Runtime when the device map's policy is pi0.5 (compiled once per run)
+        )
         self.remote = None  # LerobotAsyncClient when the policy is served by a lerobot PolicyServer
         self.policy_server = None  # LocalPolicyServer when this run serves a local checkpoint
         self._namer = None
         self._detector = None
-        self.recorder = None  # an EpisodeRecorder when the run writes a rerun recording
+        self.recorder: EpisodeRecorder | DatasetRecorder | None = (
+            None  # a rerun recording or a lerobot dataset
+        )
         self._plan_processes: dict[str, PlanProcess] = {}
         limit_arenas()
         self.render_server = None  # real time in simulation: one render process for the run
@@ -132,12 +142,16 @@ class Session:
 
         devices, _ = available_devices()
         device = resolve(self.dmap, devices)["policy"].device
+        if device is None or opts.export is None:
+            raise HardwareUnavailable(
+                f"{self.dmap.path}: no device for the pi0.5 policy (requested and fallbacks)"
+            )
         try:
             self.pi05 = Pi05Runtime(
                 Path(opts.export),
                 device=device,
                 steps=opts.steps,
-                cache_dir=opts.cache_dir,
+                cache_dir=None if opts.cache_dir is None else Path(opts.cache_dir),
                 properties=opts.openvino_properties(device, default_threads=policy_threads()),
             )
         except (Pi05RuntimeError, OSError, ValueError) as exc:

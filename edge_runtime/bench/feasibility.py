@@ -162,14 +162,14 @@ def _ascend(pos, inv, hc, hs, z, iterations: int = 12) -> tuple[np.ndarray, np.n
         trial = z + (step / np.maximum(gn, 1e-12))[:, None] * g
         trial /= np.linalg.norm(trial, axis=1, keepdims=True)
         ct = separation_barriers(pos, inv, hc, hs, trial)
-        better = ct.h > c.h
+        better = np.asarray(ct.h) > np.asarray(c.h)
         z = np.where(better[:, None], trial, z)
         h = np.where(better, ct.h, c.h)
         step = np.where(better, np.minimum(step * 1.5, 1.0), step * 0.5)
         c = separation_barriers(pos, inv, hc, hs, z) if better.any() else c
         if np.all(h > 0.0) or np.all(step < 1e-4):
             break
-    return z, c.h
+    return z, np.asarray(c.h)
 
 
 def execute_path(ep: Episode, condition: str, path: np.ndarray) -> tuple[bool, bool]:

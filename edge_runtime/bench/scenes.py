@@ -292,7 +292,9 @@ def _one_hazard_scene(seed: int, scene_id: int, variant: int = 0) -> Scene:
         if np.linalg.norm(xy) < 0.07 + width:  # keep clear of the base
             continue
         spec = SceneSpec(shape, (width, width, half_h), (float(xy[0]), float(xy[1])))
-        hz = Ellipsoid(np.array([xy[0], xy[1], half_h]), np.eye(3), [width * 1.5, width * 1.5, half_h * 1.3])
+        hz = Ellipsoid(
+            np.array([xy[0], xy[1], half_h]), np.eye(3), np.array([width * 1.5, width * 1.5, half_h * 1.3])
+        )
         if not (_guards_clear(q_start, hz, 0.03) and _guards_clear(q_goal, hz, 0.03)):
             continue
         # ...and the unshielded sweep must reach it (some guard overlaps it mid-sweep), or, in a
@@ -348,7 +350,9 @@ def _with_still_hazard(scene: Scene) -> Scene | None:
         still = StillHazard(
             str(rng.choice(HAZARD_SHAPES)), (width, width, half_h), (float(xy[0]), float(xy[1]))
         )
-        hz = Ellipsoid(np.array([xy[0], xy[1], half_h]), np.eye(3), [width * 1.5, width * 1.5, half_h * 1.3])
+        hz = Ellipsoid(
+            np.array([xy[0], xy[1], half_h]), np.eye(3), np.array([width * 1.5, width * 1.5, half_h * 1.3])
+        )
         if not (_guards_clear(scene.q_start, hz, 0.03) and _guards_clear(scene.q_goal, hz, 0.03)):
             continue
         two = replace(scene, spec=replace(scene.spec, still=(still,)))

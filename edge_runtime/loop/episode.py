@@ -48,14 +48,23 @@ from ..shield.guard_poser import GuardPoser
 from ..shield.guards import SO101_DEFAULT_GUARDS, SO101_EE_GUARDS
 from ..telemetry import Telemetry
 from .hazard_estimate import UncertaintyConfig
-from .hazard_sources import FitTrueMotionSource, FlowSource, FrozenSource, HazardSet, OracleSource
+from .hazard_sources import (
+    FitTrueMotionSource,
+    FlowSource,
+    FrozenSource,
+    HazardSet,
+    HazardSource,
+    OracleSource,
+)
 from .planner import JointPathPlanner, PlanProcess, PlanWorker
 from .recovery import RecoveryConfig, StallRecovery
 from .scheduler import ControlLoop, LoopConfig, StepOutcome
 
 if TYPE_CHECKING:
+    from hardware.camera import RGBDCamera
     from hardware.sim.render_process import RenderServer
 
+    from ..app.dataset_recording import DatasetRecorder
     from ..app.recording import EpisodeRecorder
     from ..server.scene_view import SceneView
 
@@ -207,7 +216,7 @@ class Perception:
 
     fits: list  # Ellipsoids, best detection first; empty when perception refused
     trackers: list
-    camera: object | None  # the camera the trackers read in the loop
+    camera: RGBDCamera | None  # the camera the trackers read in the loop
     refused: str | None = None
     frame: object | None = None  # the reset frame the fits came from
     reacquire: list = field(default_factory=list)  # per hazard, (frame) -> Ellipsoid | None
@@ -279,7 +288,7 @@ class SimEpisodeDriver:
         """One chunk pass per shield configuration (its own kinematics: it runs in the worker)."""
         key = id(shield)
         if key not in self.chunk_passes:
-            self.chunk_passes[key] = ChunkPass(shield.config, self.dmap.chunk_pass, shield.robot)
+            self.chunk_passes[key] = ChunkPass(shield.config, self.dmap.chunk_pass, shield.robot or so101())
         return self.chunk_passes[key]
 
     def plan_worker(self, shield: Shield | None) -> PlanWorker:
@@ -399,6 +408,7 @@ class SimEpisodeDriver:
         unc = self.dmap.uncertainty if cfg.uncertainty else UncertaintyConfig(enabled=False)
         radius = unc.fit_radius if unc.enabled else 0.0
         bodies = world.hazard_bodies
+        sources: list[HazardSource]
         if cfg.hazard in ("oracle", "frozen"):
             sources = []
             for i, b in enumerate(bodies):
@@ -409,6 +419,8 @@ class SimEpisodeDriver:
                     sources.append(
                         FrozenSource(local.transformed(np.eye(3), world.hazard_positions()[i]), radius)
                     )
+        elif perception is None:
+            raise ValueError(f"hazard {cfg.hazard!r} needs reset-time perception")
         elif cfg.hazard == "fit":
             # each fit follows the true motion of the hazard body nearest to it at reset
             starts = world.hazard_positions()
@@ -457,7 +469,7 @@ class SimEpisodeDriver:
         keep_commands: bool = False,
         keep_log: bool = False,
         on_step: Callable[[int], None] | None = None,
-        recorder: EpisodeRecorder | None = None,
+        recorder: EpisodeRecorder | DatasetRecorder | None = None,
         index: int = 0,
     ) -> EpisodeOutcome:
         world = SimWorld(ep.scene.spec, ep.motion(condition))
@@ -500,9 +512,19 @@ class SimEpisodeDriver:
         metrics = EpisodeMetrics(world, ep.q_goal, self.dmap.period)
         infeasible0 = shield.stats.infeasible if shield is not None else 0
         commands: list[np.ndarray] = []
-        logged = ("true", "commanded", "estimated", "radius", "targets", "q", "nominal", "h_min")
-        logged += ("phase", "held")
-        log = {k: [] for k in logged} if keep_log else None
+        logged = (
+            "true",
+            "commanded",
+            "estimated",
+            "radius",
+            "targets",
+            "q",
+            "nominal",
+            "h_min",
+            "phase",
+            "held",
+        )
+        log: dict[str, list] | None = {k: [] for k in logged} if keep_log else None
         camera = perception.camera if perception is not None else None
         if recorder is not None:
             rows = shield.row_names if shield is not None else ()
@@ -533,10 +555,12 @@ class SimEpisodeDriver:
                 """Copies for the recorder's writer thread (only when recording)."""
                 result, est = loop.last_result, loop.current_estimate(k)
                 guards = None
-                if shield is not None:
+                if shield is not None and guard_axes is not None:
                     pos, rot, _ = shield.guard_kinematics(world.arm_q())
                     guards = (pos, rot, guard_axes)
                 color = None
+                if recorder is None:
+                    return
                 if camera is not None and k % recorder.frame_every == 0:
                     color = camera.read().color
                 recorder.step(
@@ -576,7 +600,9 @@ class SimEpisodeDriver:
                     result = loop.last_result
                     log["nominal"].append(None if result is None else np.round(result.nominal, 5).tolist())
                     log["h_min"].append(None if result is None else round(result.min_h, 5))
-                    log["phase"].append(recovery.phase if outcome.recovering else "policy")
+                    log["phase"].append(
+                        recovery.phase if recovery is not None and outcome.recovering else "policy"
+                    )
                     log["held"].append(outcome.held)
                 if recorder is not None:
                     record_step(k, outcome)

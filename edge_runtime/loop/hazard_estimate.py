@@ -83,17 +83,21 @@ class HazardEstimate:
 @dataclass(frozen=True)
 class UncertaintyConfig:
     enabled: Annotated[bool, Strict()] = True
-    fit_radius: bounded(0, 0.5) = 0.01  # m
-    growth_mps: bounded(0, 2) = 0.02  # m/s: the growth floor while tracked
-    speed_error: bounded(0, 10) = 0.5  # the velocity estimate's error, as a share of the speed
-    max_speed: bounded(0, 5) = 0.5  # m/s: the fastest the hazard may move (growth once stale)
-    max_radius: bounded(0, 1) = 0.15  # m: past this the arm holds
+    fit_radius: Annotated[float, bounded(0, 0.5)] = 0.01  # m
+    growth_mps: Annotated[float, bounded(0, 2)] = 0.02  # m/s: the growth floor while tracked
+    speed_error: Annotated[float, bounded(0, 10)] = (
+        0.5  # the velocity estimate's error, as a share of the speed
+    )
+    max_speed: Annotated[float, bounded(0, 5)] = (
+        0.5  # m/s: the fastest the hazard may move (growth once stale)
+    )
+    max_radius: Annotated[float, bounded(0, 1)] = 0.15  # m: past this the arm holds
     # measurements whose prediction errors bound the growth (0: the speed_error model alone)
     innovation_window: Annotated[int, Strict()] = 3
     # s of accepted measurements the planner's and chunk pass's course is the mean motion of (0: the
     # velocity): about one turn of a circling hazard (25 mm at 0.15 m/s is 1.05 s). Over half a
     # turn the mean is the chord's 0.1 m/s, which the planner's 1.5 s carries 150 mm off the circle.
-    course_window_s: bounded(0, 10) = 1.0
+    course_window_s: Annotated[float, bounded(0, 10)] = 1.0
     extrapolate: Annotated[bool, Strict()] = (
         True  # move the center along the velocity estimate between updates
     )

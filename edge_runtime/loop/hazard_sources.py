@@ -22,13 +22,16 @@ import threading
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
 from ..perception.geometry import project, project_ellipsoid
 from ..shield import Ellipsoid
 from .hazard_estimate import HazardEstimate, InnovationBound, TrackCourse, UncertaintyConfig
+
+if TYPE_CHECKING:
+    from hardware.camera import RGBDFrame
 
 # At most this many frames are kept while a detection runs (at 20 Hz, 1.6 s of detector latency).
 CATCH_UP_FRAMES = 32
@@ -80,7 +83,7 @@ class PendingDetection:
     """A detection and fit begun on `frame`: on a thread of its own (in real time), or done inline
     and taken up once the frame time reaches `ready_t` (off the clock, what the detector takes)."""
 
-    frame: object
+    frame: RGBDFrame
     ready_t: float
     fit: Ellipsoid | None = None
     worker: threading.Thread | None = None
@@ -119,7 +122,7 @@ class FlowSource:
         stride: int,
         uncertainty: UncertaintyConfig,
         on_update=None,
-        arm_q: Callable[[], np.ndarray] | None = None,
+        arm_q: Callable[[], np.ndarray | None] | None = None,
         on_fault: Callable[[str], None] | None = None,
         reacquire: Callable[[object], Ellipsoid | None] | None = None,
         on_left_view: Callable[[str], None] | None = None,
@@ -136,7 +139,9 @@ class FlowSource:
         self._last_view: np.ndarray | None = None
         self._last_q: np.ndarray | None = None
         self._last_t: float | None = None
-        self.last_frame = None  # the newest frame measured (the dashboard's camera panel shows it)
+        self.last_frame: RGBDFrame | None = (
+            None  # the newest frame measured (the dashboard's camera panel shows it)
+        )
         self.faults = 0
         self.accepted = 0  # measurements accepted since the reset
         # A lost hazard (a measurement rejected and the tracker's own search empty) is looked for
@@ -172,7 +177,8 @@ class FlowSource:
         if np.count_nonzero(np.isfinite(depth) & (depth > 0)) < 0.5 * depth.size:
             return "invalid depth: under half the frame has a finite, positive depth"
         view = frame.color[::8, ::8]
-        q = None if self.arm_q is None else np.array(self.arm_q(), dtype=float)
+        got = None if self.arm_q is None else self.arm_q()  # None: not measured yet
+        q = None if got is None else np.array(got, dtype=float)
         frozen = (
             self._last_view is not None
             and q is not None
@@ -191,6 +197,8 @@ class FlowSource:
         return t - self._last_reacquire_t >= self.reacquire_every_s
 
     def _detect_again(self, frame) -> Ellipsoid | None:
+        if self.reacquire is None:
+            return None
         try:
             return self.reacquire(frame)
         except ValueError:  # refused fit, or the hazard outside the image
@@ -481,6 +489,13 @@ class FlowSource:
         )
 
 
+class HazardSource(Protocol):
+    """The loop's hazard workload for one hazard: called at each hazard update, it gives the
+    estimate now, or None when there is no new measurement (the loop ages the one it holds)."""
+
+    def __call__(self) -> HazardEstimate | None: ...
+
+
 @runtime_checkable
 class FrameMeasured(Protocol):
     """A source that can measure a frame it is handed (so that several share one camera read)."""
@@ -499,7 +514,7 @@ class HazardSet:
         if not sources:
             raise ValueError("a HazardSet needs at least one source")
         self.sources, self.camera = list(sources), camera
-        self.last_frame = None  # the newest frame of `camera` its sources measured
+        self.last_frame: RGBDFrame | None = None  # the newest frame of `camera` its sources measured
         self.stride = min(getattr(s, "stride", 1) for s in self.sources)
         # which sources measure a frame of this camera: decided once, not on the 20 Hz path
         self._framed = [

@@ -54,39 +54,49 @@ TABLE_CLEARANCE = 0.005  # m: guards stay this far above the table
 class PlannerConfig:
     enabled: Annotated[bool, Strict()] = False
     algorithm: Literal["rrt-connect", "rrt", "kpiece"] = "rrt-connect"
-    max_checks: count(10, 1_000_000) = 3000  # per attempt (and as many again to shorten its path)
-    attempts: count(1, 100) = 6  # seeded attempts; the shortest path is kept
-    budget_s: bounded(0, 30, open_lo=True) = 1.0  # real time: all attempts together, later ones dropped
-    clearance: bounded(0, 0.2) = 0.01  # m, beyond the shield's margin and the uncertainty radius
-    horizon_s: bounded(0, 10) = 1.5  # s of the hazard's predicted motion a path is checked against
-    samples: count(1, 50) = 4  # times over the horizon
+    max_checks: Annotated[int, count(10, 1_000_000)] = (
+        3000  # per attempt (and as many again to shorten its path)
+    )
+    attempts: Annotated[int, count(1, 100)] = 6  # seeded attempts; the shortest path is kept
+    budget_s: Annotated[float, bounded(0, 30, open_lo=True)] = (
+        1.0  # real time: all attempts together, later ones dropped
+    )
+    clearance: Annotated[float, bounded(0, 0.2)] = (
+        0.01  # m, beyond the shield's margin and the uncertainty radius
+    )
+    horizon_s: Annotated[float, bounded(0, 10)] = (
+        1.5  # s of the hazard's predicted motion a path is checked against
+    )
+    samples: Annotated[int, count(1, 50)] = 4  # times over the horizon
     # s: a tracked hazard's radius grows at most this long (a device map's default: the flow
     # cadence's longest stride)
-    remeasure_s: bounded(0, 10) = 0.25
-    resolution: bounded(0, 0.5, open_lo=True) = 0.03  # rad between the states checked on a motion
+    remeasure_s: Annotated[float, bounded(0, 10)] = 0.25
+    resolution: Annotated[float, bounded(0, 0.5, open_lo=True)] = (
+        0.03  # rad between the states checked on a motion
+    )
     # Off the clock a plan reaches the arm after its checks at this cost each (rounded up to
     # control steps): the hold a real-time arm has while the planner thread works. The default is
     # above what `profile --workload planner` measures beside the loop on a 2-core laptop.
-    check_cost_s: bounded(0, 0.01) = 6e-5
+    check_cost_s: Annotated[float, bounded(0, 0.01)] = 6e-5
     # A goal the predicted hazard covers (a receding hazard come to rest near it) is replaced by
     # the nearest clear pose within this many radians of it (max over joints; 0: refuse such goals).
-    goal_search_rad: bounded(0, 1) = 0.3
-    goal_samples: count(1, 10_000) = 256
+    goal_search_rad: Annotated[float, bounded(0, 1)] = 0.3
+    goal_samples: Annotated[int, count(1, 10_000)] = 256
     # rad (max over joints) over which a path leaving an end closer than the clearance must regain
     # it; 0: the whole path only keeps what the closer end has. 1.0, not 0.2: a stalled arm beside
     # a circling hazard has its whole swept region to regain, and 0.2 rad left no way through, so
     # the flat floor let the path slide along the boundary (dev seed 3101, 36 episodes per speed:
     # circling-hazard success at 0.15 m/s 7 of 12 -> 12 of 12 with the 1 s course window)
-    escape_rad: bounded(0, 2) = 1.0
+    escape_rad: Annotated[float, bounded(0, 2)] = 1.0
     # s: the straight path to the goal after a wait of up to this long, checked against the hazard
     # where its course puts it at each state's time: taken at once when no wait is needed, and
     # instead of a way around that meets the hazard where it will be by then (one that chases a
     # receding hazard) or when none is found; 0: never wait. On dev seed 3107 (36 episodes per
     # speed, with recovery.retreat_when_lost) guard-feasible success 32/34 -> 34/34 at 0.05 m/s,
     # unchanged at 0.15, 0.3 and 0.5 m/s, no collision
-    yield_max_s: bounded(0, 10) = 4.0
-    yield_step_s: bounded(0, 10, open_lo=True) = 0.5  # s between the waits tried
-    seed: count(0, 2**31 - 1) = 0
+    yield_max_s: Annotated[float, bounded(0, 10)] = 4.0
+    yield_step_s: Annotated[float, bounded(0, 10, open_lo=True)] = 0.5  # s between the waits tried
+    seed: Annotated[int, count(0, 2**31 - 1)] = 0
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "planner") -> PlannerConfig:
@@ -148,7 +158,8 @@ class JointPathPlanner:
             np.array([TABLE_CLEARANCE]),
         )
         self._hazards: list[PredictedHazard] = []
-        self._rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # every row of one check
+        # every row of one check (centres, shapes, margins), set per plan by `_set_hazards`
+        self._rows = (np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0))
         self._floor = 0.0  # the lowest clearance a state may have (m, below the full clearance)
         # The funnel: ends closer than the clearance (poses, and what each has); None: flat floor.
         self._ends: tuple[np.ndarray, np.ndarray] | None = None
@@ -217,9 +228,10 @@ class JointPathPlanner:
         start_clear, goal_clear = self._clearance(q0), self._clearance(goal)
         asked, moved = goal, 0.0
         if goal_clear < -(self.config.clearance + growth * self.config.horizon_s):
-            goal = self._clear_goal_near(goal)
-            if goal is None:
+            near = self._clear_goal_near(goal)
+            if near is None:
                 return Plan("invalid goal", None, 0.0, (time.perf_counter() - t0) * 1e3, 2 + cfg.goal_samples)
+            goal = near
             goal_clear, moved = self._clearance(goal), float(np.max(np.abs(goal - asked)))
         self._floor = min(0.0, start_clear, goal_clear) - 1e-3
         close = [(end, c) for end, c in ((q0, start_clear), (goal, goal_clear)) if c < 0.0]
@@ -247,7 +259,9 @@ class JointPathPlanner:
                 self._ends = None  # no way through the funnel: the flat floor from now on
             if late() or self._unpaid(before, best, self.checks):
                 break
-        if waited is not None and (best is None or not self._clear_in_time(q0, best.waypoints, estimates)):
+        if waited is not None and (
+            best is None or best.waypoints is None or not self._clear_in_time(q0, best.waypoints, estimates)
+        ):
             # the way around meets the hazard where it will be by then (it chases a receding one)
             return self._yield_plan(q0, goal, (waited[0], waited[1] + used), t0)
         ms = (time.perf_counter() - t0) * 1e3
@@ -265,6 +279,9 @@ class JointPathPlanner:
         from every hazard where its course puts it at each state's time, past `horizon_s` (the
         search checked the sweep up to then; states within it are not checked again, at times
         between its samples)."""
+        if self.follow_speed is None:
+            return True  # no timing to judge by (the yield search never runs without one)
+        speed = self.follow_speed
         poses, times = [], []
         t, prev = 0.0, q0
         for w in waypoints:
@@ -272,8 +289,8 @@ class JointPathPlanner:
             k = max(1, math.ceil(leg / self.config.resolution))
             for a in np.linspace(0.0, 1.0, k + 1)[1:]:
                 poses.append(prev + a * (w - prev))
-                times.append(t + a * leg / self.follow_speed)
-            t, prev = t + leg / self.follow_speed, w
+                times.append(t + a * leg / speed)
+            t, prev = t + leg / speed, w
         later = [i for i, ti in enumerate(times) if ti > self.config.horizon_s]
         if not later:
             return True
@@ -560,18 +577,22 @@ class PlanWorker:
                 why = self.process.error or "a plan is still pending"
                 self._result = Plan(f"error: {why}", None, 0.0, 0.0, 0)
             return
+        planner = self.planner
+        if planner is None:  # only a planner process was given, and it runs in real time only
+            self._result = Plan("error: no planner for an off-the-clock plan", None, 0.0, 0.0, 0)
+            return
         if not self.realtime:
-            self._result = self.planner.plan(q0, goal, estimate)
-            cost = self._result.checks * self.planner.config.check_cost_s
+            self._result = planner.plan(q0, goal, estimate)
+            cost = self._result.checks * planner.config.check_cost_s
             self._due = math.ceil(cost / self.step_s - 1e-9)
             return
-        budget = self.planner.config.budget_s
+        budget = planner.config.budget_s
 
         self._cancel.clear()
 
         def work() -> None:
             try:
-                self._result = self.planner.plan(q0, goal, estimate, budget, self._cancel.is_set)
+                self._result = planner.plan(q0, goal, estimate, budget, self._cancel.is_set)
             except Exception as exc:  # a planner fault is a failed plan: the detour takes over
                 self._result = Plan(f"error: {type(exc).__name__}: {exc}", None, 0.0, 0.0, 0)
 

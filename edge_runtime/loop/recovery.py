@@ -72,31 +72,39 @@ SO101_TUCK: tuple[float | None, ...] = (None, -0.3, -1.45, 0.0, None)
 @dataclass(frozen=True)
 class RecoveryConfig:
     enabled: Annotated[bool, Strict()] = False
-    tuck: Annotated[tuple[bounded(-10, 10) | None, ...], Field(min_length=1, max_length=16)] = SO101_TUCK
-    progress_min: bounded(0, 1, open_lo=True) = 0.25
-    stall_steps: count(1, 10_000) = 10
+    tuck: Annotated[
+        tuple[Annotated[float, bounded(-10, 10)] | None, ...], Field(min_length=1, max_length=16)
+    ] = SO101_TUCK
+    progress_min: Annotated[float, bounded(0, 1, open_lo=True)] = 0.25
+    stall_steps: Annotated[int, count(1, 10_000)] = 10
     # steps (0.5 s at 20 Hz); 0: consecutive steps only. 10, not 20: a tracked hazard's radius
     # shrinks at each measurement and lets a step through, so a crawl restarted the consecutive
     # count and took the whole second to show (dev seeds 3103 and 3105 at 0.05 m/s, 70 blocked
     # episodes: success 65 -> 66 of 70, median time 1.94x / 2.27x -> 1.76x / 1.92x unshielded)
-    stall_window: count(0, 10_000) = 10
+    stall_window: Annotated[int, count(0, 10_000)] = 10
     # rad/s (max over joints), within the SO-101's 4 deg a step at 20 Hz (1.4 rad/s). 1.2, not the
     # policy's 0.8: on dev seed 3101 (36 episodes) blocked scenes took a median 4.18 s against 4.78 s,
     # same success, no collision; the shield still filters every step of the detour.
-    speed: bounded(0, 10, open_lo=True) = 1.2
-    swing_margin: bounded(0, 3.2, open_lo=True) = 0.3
-    waypoint_tol: bounded(0, 1, open_lo=True) = 0.03
+    speed: Annotated[float, bounded(0, 10, open_lo=True)] = 1.2
+    swing_margin: Annotated[float, bounded(0, 3.2, open_lo=True)] = 0.3
+    waypoint_tol: Annotated[float, bounded(0, 1, open_lo=True)] = 0.03
     # share of the steps asked toward a waypoint that counts as getting closer (0: any 1 mrad). Off:
     # 0.2 on dev seeds 3103/3105 at 0.05 m/s kept blocked success (43/48, 44/46) and was slower
-    follow_progress: bounded(0, 1) = 0.0
-    max_steps: count(1, 100_000) = 100
-    cooldown_steps: count(1, 100_000) = 20
-    replan_steps: count(1, 10_000) = 10
-    replans: count(0, 100) = 0  # off: on fresh seed 2069 replanning cost more episodes than it saved
-    goal_wait_steps: count(1, 10_000) = 10  # a covered goal: hold this long, then plan again
-    goal_waits: count(0, 100) = 6  # ... this many times per recovery, then the tuck detour
-    plan_ahead: count(0, 10_000) = 0  # steps of a suspected stall before the path is asked for; 0: off
-    plan_ahead_tol: bounded(0, 1, open_lo=True) = 0.1  # rad (max over joints) the arm may creep meanwhile
+    follow_progress: Annotated[float, bounded(0, 1)] = 0.0
+    max_steps: Annotated[int, count(1, 100_000)] = 100
+    cooldown_steps: Annotated[int, count(1, 100_000)] = 20
+    replan_steps: Annotated[int, count(1, 10_000)] = 10
+    replans: Annotated[int, count(0, 100)] = (
+        0  # off: on fresh seed 2069 replanning cost more episodes than it saved
+    )
+    goal_wait_steps: Annotated[int, count(1, 10_000)] = 10  # a covered goal: hold this long, then plan again
+    goal_waits: Annotated[int, count(0, 100)] = 6  # ... this many times per recovery, then the tuck detour
+    plan_ahead: Annotated[int, count(0, 10_000)] = (
+        0  # steps of a suspected stall before the path is asked for; 0: off
+    )
+    plan_ahead_tol: Annotated[float, bounded(0, 1, open_lo=True)] = (
+        0.1  # rad (max over joints) the arm may creep meanwhile
+    )
     # A hazard estimate too uncertain to follow the policy by: go to the tuck pose (at `speed`)
     # instead of standing where the hazard was lost; a hazard lost beside the arm walks into a
     # still arm (seeds 2127 and 2129 at 0.15 m/s; both replayed without contact). On dev seed 3107
@@ -164,13 +172,13 @@ class StallRecovery:
         self.handed_back = False  # set for one step when a detour ends: the policy restarts
         self.planner = planner
         self.planning = False  # a plan was asked for and has not come back yet
-        self._fallback: tuple | None = None  # the tuck detour's arguments, should the plan fail
+        self._fallback: tuple = ()  # the tuck detour's arguments, should the plan fail
         self.plans: list[Plan] = []  # this episode's plans (bounded by its recoveries)
         # what this recovery did with its last plan: "followed" (a stuck one is replanned), "wait", "tuck"
         self.taken: str | None = None
         self.fallbacks = 0  # plans that found nothing: the tuck detour ran instead
         self.goal: np.ndarray | None = None  # the policy's goal, where known (a planner's target)
-        self._plan_goal: np.ndarray | None = None  # this recovery's planned-for goal
+        self._plan_goal = np.zeros(n_joints)  # this recovery's planned-for goal (set by `start`)
         self.replans = 0  # this recovery's replans
         self.waiting = 0  # steps left to hold for a covered goal before planning again
         self._goal_waits_left = 0
@@ -184,6 +192,13 @@ class StallRecovery:
         self.ahead_taken = 0  # this episode's recoveries that started from a plan asked ahead
         self.ahead_dropped = 0  # ... and plans asked ahead that were cancelled or went stale
         self._resubmit = False  # a plan is due once the planner has dropped an abandoned one
+
+    @property
+    def _worker(self) -> PlanWorker:
+        """The planner, in the states that only a recovery with one reaches."""
+        if self.planner is None:
+            raise RuntimeError("this recovery has no planner")
+        return self.planner
 
     @property
     def active(self) -> bool:
@@ -207,8 +222,8 @@ class StallRecovery:
         """After a policy step: True when this step completes a stall (a detour should start)."""
         if not self.config.enabled or self.active:
             return False
-        if self.planner is not None and self.planner.abandoned:
-            self.planner.poll()  # drains an abandoned plan's answer
+        if self.planner is not None and self._worker.abandoned:
+            self._worker.poll()  # drains an abandoned plan's answer
         if self.cooldown > 0:
             self.cooldown -= 1
             return False
@@ -260,7 +275,7 @@ class StallRecovery:
             self.planner is not None
             and m > 0
             and self._ahead is None
-            and not self.planner.busy
+            and not self._worker.busy
             and self.ready
             and (self.stalled_for >= m or self._stalling(m))
         )
@@ -269,17 +284,20 @@ class StallRecovery:
         """Ask for the path a confirmed stall would ask for, from here, before it is confirmed."""
         self._ahead = (np.array(q, dtype=float), np.array(goal, dtype=float))
         self._ahead_plan, self._ahead_age = None, 0
-        self.planner.submit(q, goal, estimate)
+        self._worker.submit(q, goal, estimate)
 
     def _age_ahead(self, q: np.ndarray) -> None:
         """Poll a plan asked ahead; cancel it once the suspicion lapses, the arm has left its start
         or it has waited too long since it came back."""
+        if self._ahead is None:
+            return
+        start = self._ahead[0]
         if self._ahead_plan is None:
-            self._ahead_plan = self.planner.poll()
+            self._ahead_plan = self._worker.poll()
         else:
             self._ahead_age += 1
         lapsed = self.stalled_for == 0 and not self._stalling(self.config.plan_ahead)
-        left = float(np.max(np.abs(q - self._ahead[0]))) > self.config.plan_ahead_tol
+        left = float(np.max(np.abs(q - start))) > self.config.plan_ahead_tol
         if lapsed or left or self._ahead_age > self.config.stall_steps:
             self._drop_ahead()
 
@@ -287,7 +305,7 @@ class StallRecovery:
         if self._ahead is None:
             return
         if self._ahead_plan is None:
-            self.planner.abandon()  # the search stops; the loop does not wait for it
+            self._worker.abandon()  # the search stops; the loop does not wait for it
         self._ahead, self._ahead_plan, self._ahead_age = None, None, 0
         self.ahead_dropped += 1
 
@@ -341,10 +359,10 @@ class StallRecovery:
                 return
             self._drop_ahead()
             self.planning = True
-            if self.planner.busy:  # an abandoned search is still ending: ask once it has
+            if self._worker.busy:  # an abandoned search is still ending: ask once it has
                 self._resubmit = True
             else:
-                self.planner.submit(q, goal, estimate)
+                self._worker.submit(q, goal, estimate)
             return
         self._drop_ahead()
         self._tuck_detour(q, nominal, hazard_center, hazard_radius, hazard_velocity)
@@ -393,7 +411,7 @@ class StallRecovery:
         self.planning = False
         self.plans.append(plan)
         self._best, self._since_best = math.inf, 0
-        if plan.found:
+        if plan.found and plan.waypoints is not None:
             self.taken = "followed"
             self.waypoints = [np.asarray(w, dtype=float) for w in plan.waypoints]
             if self.limits is not None:
@@ -418,13 +436,13 @@ class StallRecovery:
         cfg = self.config
         self.steps_in += 1
         if self.planning:
-            plan = self.planner.poll()
+            plan = self._worker.poll()
             if self._resubmit:  # an abandoned search was ending: ask now, from where the arm is
-                if self.planner.busy:
+                if self._worker.busy:
                     return q.copy()
                 self._resubmit = False
                 if estimate is not None:
-                    self.planner.submit(q, self._plan_goal, estimate)
+                    self._worker.submit(q, self._plan_goal, estimate)
                     return q.copy()
                 self.planning = False  # nothing to plan against: the tuck detour
                 self.fallbacks += 1
@@ -489,12 +507,12 @@ class StallRecovery:
         self.waypoints = []
         self._best, self._since_best = math.inf, 0
         self.planning = True
-        self.planner.submit(q, self._plan_goal, estimate)
+        self._worker.submit(q, self._plan_goal, estimate)
 
     def close(self) -> None:
         """End a plan in progress (the episode is over)."""
         if self.planner is not None:
-            self.planner.close()
+            self._worker.close()
         self.planning = self._resubmit = False
 
     def finish(self) -> None:

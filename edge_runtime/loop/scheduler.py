@@ -29,6 +29,7 @@ from .hazard_estimate import HazardEstimate
 from .recovery import StallRecovery
 
 if TYPE_CHECKING:
+    from ..policy.chunk import PolicyChunk
     from ..server.scene_view import SceneView
 
 FATAL_FAULTS = (ArmFault, CameraStopped)
@@ -107,8 +108,8 @@ class ControlLoop:
         self,
         arm: Arm,
         shield: Shield | None,
-        policy: Callable[[np.ndarray], np.ndarray],
-        hazard_source: Callable[[], HazardEstimate | tuple[Ellipsoid, np.ndarray]],
+        policy: Callable[[np.ndarray], PolicyChunk | np.ndarray],
+        hazard_source: Callable[[], HazardEstimate | tuple[Ellipsoid, np.ndarray] | list | None],
         telemetry: Telemetry,
         config: LoopConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
@@ -136,7 +137,7 @@ class ControlLoop:
         self.sleep = sleep
         self.recovery = recovery
         self.keys = tuple(arm.joint_keys)  # the arm says which joints it takes
-        self._arm_bounds = getattr(arm, "next_target_bounds", None)  # looked up once, not per step
+        self._arm_bounds = arm.next_target_bounds  # bound once, not looked up per step
         self.schedule = ChunkSchedule(
             policy,
             background=self.config.background_policy,
@@ -207,14 +208,16 @@ class ControlLoop:
         t0 = time.perf_counter()
         try:
             got = self.hazard_source()
-            several = isinstance(got, list)
-            got = got if several else [got]
-            if held is not None and len(got) != len(held):
-                raise ValueError(f"{len(got)} hazard estimates after {len(held)}")
+            items = got if isinstance(got, list) else [got]
+            if held is not None and len(items) != len(held):
+                raise ValueError(f"{len(items)} hazard estimates after {len(held)}")
             fresh: list[HazardEstimate | None] = []
-            for est in got:
-                if est is not None and not isinstance(est, HazardEstimate):
-                    est = HazardEstimate(est[0], np.asarray(est[1], dtype=float))
+            for item in items:
+                est: HazardEstimate | None
+                if item is None or isinstance(item, HazardEstimate):
+                    est = item
+                else:
+                    est = HazardEstimate(item[0], np.asarray(item[1], dtype=float))
                 if est is not None and not (
                     np.all(np.isfinite(est.ellipsoid.center))
                     and np.all(np.isfinite(est.velocity))
@@ -233,15 +236,18 @@ class ControlLoop:
             self.telemetry.event("fault", "hazard", f"{type(exc).__name__}: {exc}; kept last estimate")
             return
         ms = (time.perf_counter() - t0) * 1e3
-        if held is None:
-            self.estimates, self._estimate_steps = list(fresh), [step] * len(fresh)
+        if held is None:  # every hazard measured (checked above)
+            estimates = [e for e in fresh if e is not None]
+            self._estimate_steps = [step] * len(estimates)
         else:
-            for i, est in enumerate(fresh):
-                if est is not None:
-                    self.estimates[i], self._estimate_steps[i] = est, step
-        self._stride = min(self.config.stride_for(e) for e in self.estimates)
+            estimates = held
+            for i, new in enumerate(fresh):
+                if new is not None:
+                    estimates[i], self._estimate_steps[i] = new, step
+        self.estimates = estimates
+        self._stride = min(self.config.stride_for(e) for e in estimates)
         if self.view is not None and self.q is not None:
-            self.view.offer(step, self.q, self.estimates)
+            self.view.offer(step, self.q, estimates)
         if not record:  # the reset-time estimate (first frame, fit) is not a loop update
             return
         self.telemetry.record_latency("hazard", ms)
@@ -268,6 +274,8 @@ class ControlLoop:
     def _report_plan(self, step: int) -> None:
         """A plan the recovery took this step: its time, length and outcome to telemetry."""
         rec, tel = self.recovery, self.telemetry
+        if rec is None:
+            return
         self._plans_seen = len(rec.plans)
         plan = rec.plans[-1]
         tel.record_latency("planner", plan.ms)
@@ -285,7 +293,8 @@ class ControlLoop:
             tel.event(
                 "plan",
                 "planner",
-                f"step {step}: {len(plan.waypoints)} waypoints, {plan.length_rad:.2f} rad, "
+                f"step {step}: {0 if plan.waypoints is None else len(plan.waypoints)} waypoints, "
+                f"{plan.length_rad:.2f} rad, "
                 f"{plan.ms:.0f} ms, {plan.checks} checks"
                 + (f"; to a clear pose {moved:.2f} rad from the covered goal" if moved else ""),
             )
@@ -333,16 +342,17 @@ class ControlLoop:
         nominal, recovering = self._nominal(step, q, ests)
         uncertain = [i for i, e in enumerate(ests) if e.too_uncertain] if ests is not None else []
         est = None if ests is None else ests[uncertain[0] if uncertain else self.primary]
-        if uncertain:
+        if ests is not None and uncertain:
             # No cap a moving hazard could outrun: hold still against the largest margin the arm
             # can keep, and let the barrier program back the arm away from it.
             if not self.stale_hold:
+                lost = ests[uncertain[0]]
                 tel.count("stale_holds")
                 tel.event(
                     "stale_hold",
                     "hazard",
-                    f"hazard estimate radius {1e3 * est.radius:.0f} mm > {1e3 * est.max_radius:.0f} mm "
-                    f"(last measurement {'rejected' if est.stale else 'old'}); holding until it is measured",
+                    f"hazard estimate radius {1e3 * lost.radius:.0f} mm > {1e3 * lost.max_radius:.0f} mm "
+                    f"(last measurement {'rejected' if lost.stale else 'old'}); holding until it is measured",
                 )
             self.stale_hold = True
             ests = [
@@ -363,17 +373,17 @@ class ControlLoop:
         self.last_result = None
         t0 = time.perf_counter()
         halted = self.paused or (self.halt is not None and self.halt.is_set())
-        if nominal is None or (self.shield is not None and est is None) or halted:
+        if nominal is None or (self.shield is not None and ests is None) or halted:
             held = True
             if nominal is None and not halted:
                 tel.count("chunks_late")
                 tel.event("chunk_late", "policy", f"no chunk covers step {step}; holding")
             target = self.last_safe
-        elif self.shield is None:
+        elif self.shield is None or ests is None:
             target = np.asarray(nominal, dtype=float)
         else:
             try:
-                bounds = self._arm_bounds() if self._arm_bounds is not None else None
+                bounds = self._arm_bounds()
                 target, result = self.shield.filter_joint_target(
                     q,
                     nominal,
@@ -413,7 +423,7 @@ class ControlLoop:
             tel.record_latency("barrier", barrier_ms)
         self.last_safe = self._send(target)
         rec = self.recovery
-        if rec is not None and not held and not recovering and est is not None:
+        if rec is not None and not held and not recovering and est is not None and ests is not None:
             want = np.asarray(nominal, dtype=float)
             intent = self.schedule.intent(step)  # a chunk pass moved this target: judge by the intent
             if intent is not None and not np.array_equal(intent, want):
@@ -432,7 +442,7 @@ class ControlLoop:
                 why = "the chunk pass predicts a stall" if predicted else "stalled"
                 how = "planning a way around" if rec.planning else RECOVERY_TAKEN[rec.taken]
                 tel.event("recovery", "barrier", f"{why} at step {step}; {how}")
-            elif ahead:
+            elif ahead and goal is not None:
                 rec.plan_ahead(q, goal, against)
                 tel.count("plans_ahead")
         return StepOutcome(

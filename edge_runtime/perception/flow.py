@@ -116,9 +116,10 @@ class FlowTracker:
         self.uv0 = uv[0]
         self.c0 = ray_plane(self.uv0, self.intr, self.ext, self.p0[2])
         gray = _gray(frame.color)
-        self.template = self._patch(gray, self.uv0)
-        if self.template is None:
+        template = self._patch(gray, self.uv0)
+        if template is None:
             raise ValueError(f"projected hazard center {self.uv0.round(1)} is outside the image")
+        self.template = template
         n = self._seed(frame.depth, self.uv0)
         if n < cfg.min_points:
             raise ValueError(f"only {n} seed pixels agree with the center depth (need {cfg.min_points})")
@@ -303,4 +304,6 @@ class FlowTracker:
     def ellipsoid(self) -> Ellipsoid:
         """The transported hazard: the reset shape at the current center."""
         ref = self.reference
+        if ref is None:
+            raise RuntimeError("the flow tracker has not been reset on a fit")
         return Ellipsoid(self.center, ref.rotation, ref.semi_axes)

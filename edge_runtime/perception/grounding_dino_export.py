@@ -87,7 +87,8 @@ def tiny_random_checkpoint(out: Path, seed: int = 0) -> Path:
 
     torch.manual_seed(seed)
     out.mkdir(parents=True, exist_ok=True)
-    backbone = SwinConfig(
+    # transformers' configs take these through **kwargs; its stubs name only the declared ones
+    backbone = SwinConfig(  # type: ignore[call-arg]
         embed_dim=24,
         depths=[1, 1, 1, 1],
         num_heads=[1, 1, 2, 2],
@@ -103,7 +104,7 @@ def tiny_random_checkpoint(out: Path, seed: int = 0) -> Path:
         intermediate_size=64,
         max_position_embeddings=64,
     )
-    cfg = GroundingDinoConfig(
+    cfg = GroundingDinoConfig(  # type: ignore[call-arg]
         backbone_config=backbone,
         text_config=text,
         d_model=32,

@@ -31,6 +31,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 
@@ -155,8 +156,8 @@ class LerobotAsyncClient:
             options.actions_per_chunk,
             options.server_device,
         )
-        self._channel = None
-        self._stub = None
+        self._channel: Any = None  # grpc channel and its stub, while connected
+        self._stub: Any = None
         self._lock = threading.Lock()
         self._retry_at = -math.inf
         self._backoff = options.backoff_s[0]
@@ -282,7 +283,7 @@ class LerobotAsyncPolicy:
     def observation(self, q: np.ndarray) -> dict:
         """lerobot's raw observation: `<joint>.pos` in degrees, the camera frame, the task."""
         deg = np.degrees(np.asarray(q, dtype=float))
-        obs = {f"{j}.pos": float(v) for j, v in zip(SO101_JOINTS[: self.n], deg, strict=True)}
+        obs: dict[str, Any] = {f"{j}.pos": float(v) for j, v in zip(SO101_JOINTS[: self.n], deg, strict=True)}
         obs["gripper.pos"] = float(self.gripper)
         obs[self.client.options.camera_key] = self.image()
         obs["task"] = self.task

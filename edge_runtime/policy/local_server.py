@@ -24,6 +24,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import BinaryIO
 
 from .lerobot_async import RemotePolicyUnavailable
 
@@ -65,7 +66,7 @@ class LocalPolicyServer:
         self.exits: list[str] = []  # why each earlier child ended (exit code, log tail)
         self._stopping = threading.Event()
         self._watch: threading.Thread | None = None
-        self._log = None
+        self._log: BinaryIO | None = None
         self._at_exit = False  # stop() is registered to run at interpreter exit
 
     @property
@@ -101,8 +102,9 @@ class LocalPolicyServer:
         except OSError as exc:
             raise RemotePolicyUnavailable(f"policy server: cannot start {self.python}: {exc}") from None
         deadline = time.monotonic() + self.start_timeout_s
-        while not _listening(self.host, self.port):
-            code = self.proc.poll()
+        proc = self.proc
+        while proc is not None and not _listening(self.host, self.port):
+            code = proc.poll()
             if code is not None:
                 tail = self.log_tail()
                 self.stop()

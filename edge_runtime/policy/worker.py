@@ -101,7 +101,7 @@ class ChunkSchedule:
 
     def __init__(
         self,
-        policy: Callable[[np.ndarray], np.ndarray],
+        policy: Callable[[np.ndarray], PolicyChunk | np.ndarray],
         background: bool = True,
         prefetch: int = 4,
         on_chunk: Callable[[ChunkResult], None] | None = None,
@@ -138,9 +138,10 @@ class ChunkSchedule:
                 self.worker.request(self.policy, obs, step - 1)
 
     def _remaining(self, step: int) -> int:
-        if self.current is None:
+        cur = self.current
+        if cur is None or cur.actions is None:
             return 0
-        return len(self.current.actions) - (step - self.current.request_step - 1)
+        return len(cur.actions) - (step - cur.request_step - 1)
 
     def target(self, step: int, obs: np.ndarray) -> np.ndarray | None:
         """The target for this step, or None when no chunk covers it (the loop then holds)."""
@@ -161,11 +162,11 @@ class ChunkSchedule:
                 done = self.worker.poll(self.wait_late_s)  # off the clock: wait rather than hold
                 if done is not None:
                     self._accept(done)
-        remaining = self._remaining(step)
-        self.late = remaining <= 0
-        if self.late:
+        self.late = self._remaining(step) <= 0
+        cur = self.current
+        if self.late or cur is None or cur.actions is None:
             return None
-        return self.current.actions[step - self.current.request_step - 1]
+        return cur.actions[step - cur.request_step - 1]
 
     def intent(self, step: int) -> np.ndarray | None:
         """The policy's own target for this step when a chunk pass changed it (else None)."""
@@ -186,7 +187,12 @@ class ChunkSchedule:
     def blocked(self, step: int) -> bool:
         """Whether the chunk this step executes was predicted to stall (by a chunk pass)."""
         cur = self.current
-        return cur is not None and cur.blocked and 0 <= step - cur.request_step - 1 < len(cur.actions)
+        return (
+            cur is not None
+            and cur.actions is not None
+            and cur.blocked
+            and 0 <= step - cur.request_step - 1 < len(cur.actions)
+        )
 
     def prime(self, obs: np.ndarray, step: int, timeout: float = 10.0) -> bool:
         """Before the loop starts: wait for the first chunk (an episode has no command to hold yet)."""

@@ -60,7 +60,11 @@ def bounded_protocol(max_connections: int, head_timeout_s: float) -> type[H11Pro
             open_ = [c for c in self.connections if not c.transport.is_closing()]  # closed, not yet lost
             if len(open_) <= max_connections:
                 return
-            idle = [c for c in open_ if c is not self and c.waiting_since is not None]
+            idle = [
+                c
+                for c in open_
+                if c is not self and isinstance(c, BoundedH11Protocol) and c.waiting_since is not None
+            ]
             victim = min(idle, key=lambda c: (c.room_rank, c.waiting_since)) if idle else self
             victim.transport.close()
 

@@ -10,12 +10,16 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from ..perception.geometry import project_ellipsoid
 from ..shield.guard_poser import GuardPoser
+
+if TYPE_CHECKING:
+    from hardware.camera import RGBDFrame
 
 # Colours none of the simulated objects has (the hazard is red, the goal marker green, the arm yellow).
 HAZARD_RGB = (255, 0, 220)  # magenta
@@ -26,7 +30,7 @@ GUARD_RGB = (0, 200, 255)  # cyan
 @dataclass(frozen=True)
 class SceneOffer:
     step: int
-    frame: object  # hardware.camera.RGBDFrame
+    frame: RGBDFrame
     q: np.ndarray
     estimates: tuple  # HazardEstimate per hazard, as the loop held them at `step`
 
@@ -46,14 +50,14 @@ class SceneView:
 
     def __init__(self, quality: int = 75) -> None:
         self.quality = int(quality)
-        self._frames: Callable[[], object | None] | None = None
+        self._frames: Callable[[], RGBDFrame | None] | None = None
         self._poser: GuardPoser | None = None
         self._offer: SceneOffer | None = None
         self._image: tuple[SceneOffer, SceneImage] | None = None  # (the offer it was drawn from, image)
         self._lock = threading.Lock()  # the poser's MjData and the cache, across server threads
         self._posers: dict[int, GuardPoser] = {}  # per shield (a run keeps its shields)
 
-    def bind(self, frames: Callable[[], object | None] | None, poser: GuardPoser | None) -> None:
+    def bind(self, frames: Callable[[], RGBDFrame | None] | None, poser: GuardPoser | None) -> None:
         """An episode starts: `frames()` returns the frame its hazard workload read last (None
         before the first one, or when the hazard is not tracked on a camera)."""
         self._frames, self._poser, self._offer = frames, poser, None

@@ -86,7 +86,7 @@ def separation_barrier(
         np.asarray(hazard_shape, dtype=float)[None],
         np.asarray(z, dtype=float)[None],
     )
-    return BarrierCoefficients(float(c.h[0]), c.twist[0], c.z_rate[0], c.hazard_position[0])
+    return BarrierCoefficients(float(np.asarray(c.h)[0]), c.twist[0], c.z_rate[0], c.hazard_position[0])
 
 
 def max_separation(
@@ -122,4 +122,4 @@ def max_separation(
             step = min(step * 1.5, 1.0)
         else:
             step *= 0.5
-    return cur.h, z
+    return float(cur.h), z

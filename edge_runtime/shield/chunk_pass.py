@@ -71,18 +71,24 @@ class ChunkPassConfig:
     t = 0 the chunk; `policy/pi05/guidance.py`)."""
 
     enabled: Annotated[bool, Strict()] = False
-    buffer: bounded(0, 0.1) = 0.02  # m: corrected waypoints keep this far above the margin
-    activation: bounded(0, 0.5, open_lo=True) = 0.05  # m: rows farther above their margin are left out
-    smoothness: bounded(0, 1000) = 4.0  # weight of the change of correction between waypoints
-    sqp_iterations: count(1, 20) = 3
-    plane_iterations: count(1, 200) = 30
+    buffer: Annotated[float, bounded(0, 0.1)] = 0.02  # m: corrected waypoints keep this far above the margin
+    activation: Annotated[float, bounded(0, 0.5, open_lo=True)] = (
+        0.05  # m: rows farther above their margin are left out
+    )
+    smoothness: Annotated[float, bounded(0, 1000)] = (
+        4.0  # weight of the change of correction between waypoints
+    )
+    sqp_iterations: Annotated[int, count(1, 20)] = 3
+    plane_iterations: Annotated[int, count(1, 200)] = 30
     kernel: Literal["compiled", "numpy"] = "compiled"  # numpy: the reference the tests compare
-    steer_max_speed: bounded(0, 10) = 0.025  # m/s: a hazard faster than this is yielded to (brake only)
+    steer_max_speed: Annotated[float, bounded(0, 10)] = (
+        0.025  # m/s: a hazard faster than this is yielded to (brake only)
+    )
     guidance: Annotated[bool, Strict()] = False
-    flow_times: tuple[bounded(0, 1), bounded(0, 1)] = (0.3, 0.6)
+    flow_times: tuple[Annotated[float, bounded(0, 1)], Annotated[float, bounded(0, 1)]] = (0.3, 0.6)
     # s: a tracked hazard's predicted radius grows at most this long (a device map's default: the
     # flow cadence's longest stride)
-    remeasure_s: bounded(0, 10) = 0.25
+    remeasure_s: Annotated[float, bounded(0, 10)] = 0.25
 
     def __post_init__(self) -> None:
         if self.kernel not in ("compiled", "numpy"):
@@ -172,6 +178,7 @@ class ChunkPass:
             np.empty((3, 3)), np.empty((self.k, 3)), np.empty((self.k, 3, 3)), np.zeros((self.k, 6, self.n))
         )  # fmt: skip
         self._frames: dict[int, tuple] = {}  # per chunk length: stacked MuJoCo frames, outputs
+        self._pose_h: dict[int, np.ndarray] = {}  # per hazard row count: `evaluate_pose`'s output
         self._qp: dict[int, tuple] = {}  # per chunk length: Hessian and step-difference rows
         if self.config.kernel == "compiled":  # load the compiled kernel now, not on the first chunk
             q = np.clip(np.zeros(self.n), self.lower, self.upper)
@@ -249,10 +256,9 @@ class ChunkPass:
         from . import chunk_kernel
 
         r_n = len(centers)
-        key = ("pose", r_n)
-        if key not in self._frames:
-            self._frames[key] = np.empty((r_n, self.k))
-        h = self._frames[key]
+        if r_n not in self._pose_h:
+            self._pose_h[r_n] = np.empty((r_n, self.k))
+        h = self._pose_h[r_n]
         kin = self.shield.kin
         data = kin.data
         data.qpos[kin.qpos_adr] = q
@@ -283,9 +289,9 @@ class ChunkPass:
 
     def evaluate_numpy(self, waypoints: np.ndarray, hazard: PredictedHazard, z0: np.ndarray | None = None):
         t_n, k = len(waypoints), self.k
-        pos = np.empty((t_n, k, 3))
-        rot = np.empty((t_n, k, 3, 3))
-        jac = np.empty((t_n, k, 6, self.n))
+        pos: np.ndarray = np.empty((t_n, k, 3))
+        rot: np.ndarray = np.empty((t_n, k, 3, 3))
+        jac: np.ndarray = np.empty((t_n, k, 6, self.n))
         for t, q in enumerate(waypoints):
             pos[t], rot[t], jac[t] = self.shield.guard_kinematics(q)
         inv = (rot * self._inv_axes[None, :, None, :]) @ rot.swapaxes(-1, -2)

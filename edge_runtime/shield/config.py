@@ -24,8 +24,8 @@ MAX_HAZARD_MARGIN = 10.0  # m
 MAX_GUARDS = 64  # an arm's links, with room; each guard is one row per hazard
 
 
-_Rate = bounded(0, 1000, open_lo=True)
-_Weight = bounded(0, 1e6, open_lo=True)
+_Rate = Annotated[float, bounded(0, 1000, open_lo=True)]
+_Weight = Annotated[float, bounded(0, 1e6, open_lo=True)]
 
 
 @dataclass(frozen=True)
@@ -36,16 +36,20 @@ class ShieldConfig:
     alpha: _Rate = 10.0
     command_weight: _Weight = 1.0 / 25.0
     z_weight: _Weight = 1.0
-    z_gain: bounded(0, 1000) = 10.0
-    dt: bounded(0, 1, open_lo=True) = 0.05
-    command_limit: bounded(0, 1000, open_lo=True) | None = None  # |u_i| <= limit (rad/s or m/s, rad/s)
-    margin: bounded(0, 0.5) = 0.0  # every row keeps its plane this far (m) from the hazard, on top of h >= 0
+    z_gain: Annotated[float, bounded(0, 1000)] = 10.0
+    dt: Annotated[float, bounded(0, 1, open_lo=True)] = 0.05
+    command_limit: Annotated[float, bounded(0, 1000, open_lo=True)] | None = (
+        None  # |u_i| <= limit (rad/s or m/s, rad/s)
+    )
+    margin: Annotated[float, bounded(0, 0.5)] = (
+        0.0  # every row keeps its plane this far (m) from the hazard, on top of h >= 0
+    )
     failure_policy: Literal["nominal", "hold", "least-violation"] = "least-violation"
     hazard_velocity: Annotated[bool, Strict()] = False
     solver: Literal["daqp", "osqp"] = "daqp"
     command_space: Literal["joint-velocity", "ee-twist"] = "joint-velocity"
     guards: Annotated[tuple[str, ...], Field(max_length=MAX_GUARDS)] = SO101_DEFAULT_GUARDS
-    pinv_damping: bounded(0, 1) = 1e-3
+    pinv_damping: Annotated[float, bounded(0, 1)] = 1e-3
     # "compiled": the step in one numba pass (step_kernel), joint-velocity command space only;
     # "numpy": the reference path it is tested against (and what ee-twist always runs).
     step: Literal["compiled", "numpy"] = "compiled"

@@ -129,7 +129,8 @@ class GuardSet:
 
 
 def _geom_points(model: mujoco.MjModel, geom_id: int) -> np.ndarray:
-    """Vertices of one geom in its own frame (meshes: all vertices; boxes: corners)."""
+    """Points of one geom in its own frame whose hull holds it (meshes: all vertices; boxes:
+    corners; cylinders and capsules: rings of 16 around their axis, a capsule's caps included)."""
     gtype = model.geom_type[geom_id]
     if gtype == mujoco.mjtGeom.mjGEOM_MESH:
         mid = model.geom_dataid[geom_id]
@@ -141,6 +142,18 @@ def _geom_points(model: mujoco.MjModel, geom_id: int) -> np.ndarray:
         return signs * size
     if gtype == mujoco.mjtGeom.mjGEOM_SPHERE:
         return np.vstack([np.eye(3), -np.eye(3)]) * size[0]
+    if gtype == mujoco.mjtGeom.mjGEOM_CYLINDER or gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        r, half = float(size[0]), float(size[1])
+        # a ring of n points lies inside its circle by cos(pi / n): grown by that, the hull holds it
+        n = 16
+        around = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+        unit = np.column_stack([np.cos(around), np.sin(around)]) / np.cos(np.pi / n)
+        levels = [(r, half), (r, -half)]
+        if gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:  # the caps: rings up each hemisphere, then its pole
+            for phi in np.linspace(0.0, np.pi / 2, 5)[1:]:
+                lift = r * np.sin(phi) / np.cos(np.pi / 8)
+                levels += [(r * np.cos(phi), half + lift), (r * np.cos(phi), -half - lift)]
+        return np.vstack([np.column_stack([rad * unit, np.full(n, z)]) for rad, z in levels])
     raise ValueError(f"geom {geom_id}: type {int(gtype)} not supported for guard fitting")
 
 

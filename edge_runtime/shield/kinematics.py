@@ -44,6 +44,9 @@ def kinematic_model(path: str | os.PathLike) -> mujoco.MjModel:
                 spec.delete(geom)
         for mesh in list(spec.meshes):
             spec.delete(mesh)
+        # A body whose mass came from its mesh geoms has none left; the kinematics never read it
+        spec.compiler.boundmass = max(spec.compiler.boundmass, 1e-6)
+        spec.compiler.boundinertia = max(spec.compiler.boundinertia, 1e-12)
         return spec.compile()
     except Exception as exc:  # MuJoCo raises ValueError with the parser's message
         raise ValueError(f"cannot load MuJoCo model {path}: {exc}") from None
@@ -78,8 +81,12 @@ class ArmKinematics:
                 raise ValueError(f"joint {name!r} must be a hinge or slide joint")
             self.qpos_adr[i] = self.model.jnt_qposadr[jid]
             self._dof_adr[i] = self.model.jnt_dofadr[jid]
-        self.lower = np.array([self.model.jnt_range[self._jid(n)][0] for n in joints])
-        self.upper = np.array([self.model.jnt_range[self._jid(n)][1] for n in joints])
+        # an unlimited joint (a continuous one: MuJoCo keeps range 0 0) has a full turn either way
+        ids = [self._jid(n) for n in joints]
+        limited = np.array([bool(self.model.jnt_limited[j]) for j in ids])
+        ranges = np.array([self.model.jnt_range[j] for j in ids], dtype=float).reshape(len(ids), 2)
+        self.lower = np.where(limited, ranges[:, 0], -2 * np.pi)
+        self.upper = np.where(limited, ranges[:, 1], 2 * np.pi)
         self.ee_site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, ee_site)
         if self.ee_site < 0:
             raise ValueError(f"end-effector site {ee_site!r} not found in the MuJoCo model")

@@ -23,13 +23,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .backends import SolveStatus
+from .backends import SolverBackend, SolveStatus
 from .backends.daqp_backend import DaqpBackend, solve_dense
 from .backends.osqp_backend import OsqpBackend, quiet_stdout
 
 SOLVERS = ("daqp", "osqp")
 FAILURE_POLICIES = ("nominal", "hold", "least-violation")
-BACKENDS = {"daqp": DaqpBackend, "osqp": OsqpBackend}
+BACKENDS: dict[str, type[SolverBackend]] = {"daqp": DaqpBackend, "osqp": OsqpBackend}
 _INF = 1e30
 
 __all__ = ["BarrierProgram", "BarrierRow", "QPSolution", "SolveStatus", "quiet_stdout"]
@@ -71,10 +71,10 @@ class BarrierProgram:
         self,
         n_u: int,
         n_rows: int,
-        command_weight: np.ndarray,
+        command_weight: float | np.ndarray,
         z_weight: float = 1.0,
-        u_min: np.ndarray | None = None,
-        u_max: np.ndarray | None = None,
+        u_min: float | np.ndarray | None = None,
+        u_max: float | np.ndarray | None = None,
         solver: str = "daqp",
         active_tol: float = 1e-7,
         feasibility_tol: float = 1e-6,
@@ -108,7 +108,7 @@ class BarrierProgram:
         # Row i's z-rate block sits at A[i, n + 3i : n + 3i + 3].
         rows_idx = np.arange(n_rows)[:, None]
         self._a_z_index = (rows_idx, n_u + 3 * rows_idx + np.arange(3)[None, :])
-        self.backend = BACKENDS[solver]()
+        self.backend: SolverBackend = BACKENDS[solver]()
 
     @property
     def row_z_rates(self) -> np.ndarray:

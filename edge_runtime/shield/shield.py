@@ -41,7 +41,7 @@ class Shield:
         self.n_hazards = n_hazards
         cfg = self.config
         if cfg.command_space == "joint-velocity":
-            self.space = JointVelocitySpace(kinematics.n)
+            self.space: JointVelocitySpace | EndEffectorTwistSpace = JointVelocitySpace(kinematics.n)
         else:
             self.space = EndEffectorTwistSpace(cfg.pinv_damping)
         self._frames = kinematics.frame_set(
@@ -156,25 +156,24 @@ class Shield:
         hazard_margins = self.margins_with_growth(hazard_margins, hazard_margin_rates)
         if self._kernel is not None:
             return self._kernel.step(q, u_nom, False, hazards, hazard_velocities, hazard_margins, None, t0)
-        q = as_floats(q)
-        u_nom = as_floats(u_nom)
+        qf, uf = as_floats(q), as_floats(u_nom)
         n = self.space.n
         if not (
-            q is not None
-            and u_nom is not None
-            and q.shape == (self.kin.n,)
-            and u_nom.shape == (n,)
-            and np.all(np.abs(q) < MAX_JOINT_RAD)
-            and np.all(np.abs(u_nom) < MAX_COMMAND)
+            qf is not None
+            and uf is not None
+            and qf.shape == (self.kin.n,)
+            and uf.shape == (n,)
+            and np.all(np.abs(qf) < MAX_JOINT_RAD)
+            and np.all(np.abs(uf) < MAX_COMMAND)
             and finite_rows(hazard_velocities, (self.n_hazards, 3), MAX_HAZARD_SPEED)
             and finite_rows(hazard_margins, (self.n_hazards,), MAX_HAZARD_MARGIN)
         ):
-            return self._hold(u_nom, SolveStatus.INVALID_INPUT, t0)
-        self.assemble(q, u_nom, hazards, hazard_velocities, hazard_margins)
+            return self._hold(uf, SolveStatus.INVALID_INPUT, t0)
+        self.assemble(qf, uf, hazards, hazard_velocities, hazard_margins)
         if not self._loaded_finite:
             self._z_ready = False  # start again from the best planes at the next step
-            return self._hold(u_nom, SolveStatus.SOLVER_ERROR, t0)
-        return self.solve_loaded(u_nom, t0)
+            return self._hold(uf, SolveStatus.SOLVER_ERROR, t0)
+        return self.solve_loaded(uf, t0)
 
     def margins_with_growth(
         self, margins: Sequence[float] | None, rates: Sequence[float] | None
@@ -222,12 +221,12 @@ class Shield:
         inv_shapes = (rot * self._inv_axes[:, None, :]) @ rot.transpose(0, 2, 1)
         gmap = self.space.map(jac)
         k = len(self.guards)
-        use_velocity = cfg.hazard_velocity and hazard_velocities is not None
+        velocities = hazard_velocities if cfg.hazard_velocity else None
         for j, hz in enumerate(hazards):
             self._hz_centers[j * k : (j + 1) * k] = hz.center
             self._hz_shapes[j * k : (j + 1) * k] = hz.shape_matrix
-            if use_velocity:
-                self._hz_vel[j * k : (j + 1) * k] = hazard_velocities[j]
+            if velocities is not None:
+                self._hz_vel[j * k : (j + 1) * k] = velocities[j]
             extra = 0.0 if hazard_margins is None else max(0.0, float(hazard_margins[j]))
             self._margin[j * k : (j + 1) * k] = cfg.margin + extra
         if self.n_hazards > 1:
@@ -238,7 +237,7 @@ class Shield:
         # h - margin is the distance from the plane to the hazard grown by a margin-ball (its
         # Minkowski sum): the support function grows by exactly the margin in every direction.
         bias = cfg.alpha * (c.h - self._margin)
-        if use_velocity:
+        if velocities is not None:
             bias = bias + np.vecdot(c.hazard_position, self._hz_vel)
         # The z update keeps z on the unit sphere and discards zdot's radial part, so the row may
         # only count the tangent part of dh/dz (its radial part would be slack that never acts).
@@ -330,12 +329,13 @@ class Shield:
                 target_bounds, t0,
             )  # fmt: skip
             return self._kernel.sent_target(result), result
-        q, q_target = as_floats(q), as_floats(q_target)
-        if q is None or q_target is None or q.shape != (n,) or q_target.shape != (n,):
+        qf, target = as_floats(q), as_floats(q_target)
+        if qf is None or target is None or qf.shape != (n,) or target.shape != (n,):
             # Never broadcast: a (1,) target is not "every joint to this angle".
             result = self._hold(None, SolveStatus.INVALID_INPUT, time.perf_counter())
-            base = q if q is not None and q.shape == (n,) else np.full(n, np.nan)
+            base = qf if qf is not None and qf.shape == (n,) else np.full(n, np.nan)
             return base + dt * result.command, result
+        q, q_target = qf, target
         narrowed = False
         if target_bounds is not None and np.all(np.isfinite(q)):
             lo, hi = bounds_pair(target_bounds)

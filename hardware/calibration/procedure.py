@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from hardware.camera import Extrinsics, Intrinsics
+from hardware.camera import Extrinsics, Intrinsics, RGBDFrame
 
 ARUCO_DICT = "DICT_4X4_50"
 MAX_RMS_MM = 10.0
@@ -124,7 +124,7 @@ def load_pairs(path: Path) -> list[Pair]:
 
 
 def touch_marker_session(
-    read_frame: Callable[[], object],
+    read_frame: Callable[[], RGBDFrame],
     read_joints: Callable[[], dict[str, float]],
     n_pairs: int,
     marker_length: float,

@@ -57,7 +57,9 @@ def depth_to_metres(z16: np.ndarray, depth_scale: float) -> np.ndarray:
 def connected_devices(rs=None) -> list[tuple[str, str]]:
     """(name, serial) of every RealSense the SDK enumerates."""
     if rs is None:
-        import pyrealsense2 as rs
+        import pyrealsense2
+
+        rs = pyrealsense2
     out = []
     for dev in rs.context().query_devices():
         out.append((dev.get_info(rs.camera_info.name), dev.get_info(rs.camera_info.serial_number)))

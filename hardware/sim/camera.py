@@ -7,19 +7,29 @@ Depth is rendered in metres along the optical axis and is registered to color by
 from __future__ import annotations
 
 import math
+from typing import Any, Protocol
 
 import mujoco
 import numpy as np
 
 from hardware.camera import Extrinsics, Intrinsics, RGBDCamera, RGBDFrame
 
-from .world import SimWorld
-
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0])  # MuJoCo cameras look along -z with y up
 
 
+class CameraWorld(Protocol):
+    """What the camera reads of a world: its MuJoCo model and data, and the simulated time (a
+    `SimWorld`, or the render process's copy of its state)."""
+
+    model: Any
+    data: Any
+
+    @property
+    def time(self) -> float: ...
+
+
 class SimRGBDCamera(RGBDCamera):
-    def __init__(self, world: SimWorld, camera: str = "external") -> None:
+    def __init__(self, world: CameraWorld, camera: str = "external") -> None:
         self.world = world
         self.camera = camera
         self.name = f"sim-{camera}"

@@ -27,6 +27,7 @@ import multiprocessing as mp
 import os
 import time
 from multiprocessing import shared_memory
+from typing import Any
 
 import numpy as np
 
@@ -110,7 +111,8 @@ def _serve_run(jobs, errors, warm) -> None:
             continue
         if job is None:
             return
-        _render_episode(*job, errors, parent)
+        scene, camera, shm_name, nq, height, width = job
+        _render_episode(scene, camera, shm_name, nq, height, width, errors, parent)
 
 
 def _render_episode(scene, camera, shm_name, nq, height, width, errors, parent) -> None:
@@ -171,7 +173,7 @@ def _render_episode(scene, camera, shm_name, nq, height, width, errors, parent) 
         if cam is not None:
             cam.disconnect()
         views.control[3] = 2  # done with this block
-        views = header = None
+        views = header = None  # type: ignore[assignment]  # the block closes only once no view holds it
         try:
             shm.close()
         except BufferError:  # a view still alive at exit: the OS frees the mapping with the process
@@ -187,9 +189,9 @@ class RenderServer:
     def __init__(self, warm=None) -> None:
         self.warm = warm  # a SceneSpec whose model is compiled at start (the arm's meshes)
         self._ctx = mp.get_context("spawn")
-        self._proc = None
-        self._jobs = None
-        self.errors = None
+        self._proc: Any = None  # the render process once started
+        self._jobs: Any = None  # its job queue
+        self.errors: Any = None  # its error queue
 
     @property
     def process(self):
@@ -255,7 +257,7 @@ class ProcessSimCamera(RGBDCamera):
         self._last_t = -1e9
         self._shm: shared_memory.SharedMemory | None = None
         self._views: _Views | None = None
-        self._proc = None
+        self._proc: Any = None
         self.last_render_ms = float("nan")
 
     @property
@@ -353,13 +355,14 @@ class ProcessSimCamera(RGBDCamera):
 
     def disconnect(self) -> None:
         proc, self._proc = self._proc, None
-        if proc is not None and self.server is not None:
-            self._views.control[3] = 1  # the server ends this episode and acknowledges
+        views = self._views
+        if proc is not None and views is not None and self.server is not None:
+            views.control[3] = 1  # the server ends this episode and acknowledges
             deadline = time.monotonic() + 5.0
-            while self._views.control[3] != 2 and proc.is_alive() and time.monotonic() < deadline:
+            while views.control[3] != 2 and proc.is_alive() and time.monotonic() < deadline:
                 time.sleep(0.005)
-        elif proc is not None:
-            self._views.control[3] = 1
+        elif proc is not None and views is not None:
+            views.control[3] = 1
             proc.join(timeout=5.0)
             if proc.is_alive():
                 proc.kill()

@@ -32,6 +32,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -75,7 +76,7 @@ class SO101Config:
 
 def lerobot_calibration_dir() -> Path:
     """Where lerobot keeps SO-101 follower calibrations (it honours $HF_LEROBOT_CALIBRATION)."""
-    base = os.environ.get("HF_LEROBOT_CALIBRATION")
+    base: str | Path | None = os.environ.get("HF_LEROBOT_CALIBRATION")
     if base is None:
         home = (
             os.environ.get("HF_LEROBOT_HOME")
@@ -142,7 +143,7 @@ class SO101Arm(Arm):
             list(SO101_ARM_JOINTS), config.max_speed_deg_s, config.reading_slack_deg, config.implausible_trip
         )
         self.bus_health = BusHealth(config.bus_window, config.bus_max_failed)
-        self.bus = None
+        self.bus: Any = None  # lerobot's FeetechMotorsBus while connected
         self._last_obs: dict[str, float] | None = None
         self._reads = 0
         self.stale_discards = 0  # times late answers were found waiting before a question, and dropped
@@ -290,8 +291,8 @@ class SO101Arm(Arm):
                     failed.pop(motor, None)
                 except Exception as exc:
                     failed[motor] = exc
-        for motor, exc in failed.items():
-            log.warning("torque off failed on %s: %s", motor, exc)
+        for motor, err in failed.items():
+            log.warning("torque off failed on %s: %s", motor, err)
 
     def _abandon_transaction(self) -> None:
         """A transaction cut short (Ctrl-C or SIGTERM between a packet and its answer) leaves the
@@ -355,6 +356,8 @@ class SO101Arm(Arm):
             )
         if self.watchdog.failed(why):
             self._trip(f"no answer for {self.config.hold_s:.2f} s ({self.watchdog.last_error})")
+        if self._last_obs is None:
+            raise ArmFault(f"SO-101: no good reading since connecting ({why})")
         return dict(self._last_obs)
 
     def _discard_stale_input(self) -> None:
@@ -384,6 +387,8 @@ class SO101Arm(Arm):
             raise ArmFault(f"SO-101 faulted earlier: {self.faulted}")
         if self.passive:
             raise ArmUnavailable("SO-101 was connected with torque off (read only)")
+        if self.guard.last is None:
+            raise ArmUnavailable("SO-101 has not been read since connecting")
         previous = self.guard.last.copy()
         requested = previous.copy()
         keys = [*ARM_KEYS, GRIPPER_KEY]

@@ -31,6 +31,7 @@ import threading
 import time
 import tty
 from dataclasses import dataclass, field
+from typing import Any
 
 PING, READ, WRITE, SYNC_READ, SYNC_WRITE = 0x01, 0x02, 0x03, 0x82, 0x83
 BROADCAST = 0xFE
@@ -132,8 +133,8 @@ class FeetechEmulator:
         self, ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6), start: dict[int, int] | None = None
     ) -> None:
         self._ids, self._start = tuple(ids), dict(start or {})
-        self._conn = None
-        self._proc = None
+        self._conn: Any = None  # a multiprocessing Connection while the emulator runs
+        self._proc: Any = None  # its process
         self._lock = threading.Lock()
         self._final: dict | None = None  # the bus as it stood when closed: still readable after
         self.port = ""

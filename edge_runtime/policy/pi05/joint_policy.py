@@ -10,12 +10,16 @@ has none; then the joint limits stand in, so that random actions stay inside the
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..chunk import PolicyChunk
-from .guidance import ChunkGuide
+from .guidance import ChunkGuide, GuidanceRecord
 from .runtime import Pi05Observation, Pi05Runtime, Pi05RuntimeError
+
+if TYPE_CHECKING:
+    from ...shield.chunk_pass import ChunkPass
 
 
 class Pi05JointPolicy:
@@ -27,8 +31,8 @@ class Pi05JointPolicy:
         joint_limits: tuple[np.ndarray, np.ndarray],
     ) -> None:
         self.runtime, self.task, self.images = runtime, task, images
-        self.chunk_pass = None  # set by attach_guidance
-        self.last_guidance = None
+        self.chunk_pass: ChunkPass | None = None  # set by attach_guidance
+        self.last_guidance: GuidanceRecord | None = None
         lo, hi = (np.asarray(v, dtype=float) for v in joint_limits)
         self.n = lo.size
         stats = runtime.manifest.get("normalization")
@@ -72,7 +76,7 @@ class Pi05JointPolicy:
         """The flow-loop guide for one call from joints q against `estimate` (a HazardEstimate);
         None for a hazard the chunk pass yields to (faster than its steer_max_speed)."""
         cp = self.chunk_pass
-        if float(np.linalg.norm(estimate.velocity)) > cp.config.steer_max_speed:
+        if cp is None or float(np.linalg.norm(estimate.velocity)) > cp.config.steer_max_speed:
             return None
         hazard = cp.predict(estimate, self.runtime.shape.chunk_size)
         return ChunkGuide(

@@ -17,6 +17,7 @@ attention output and MLP, which no action depends on, are not computed.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -34,6 +35,9 @@ class _Holder(nn.Module):
         super().__init__()
         for name, child in children.items():
             setattr(self, name, child)
+
+    def __getattr__(self, name: str) -> Any:  # its children are set by name: no static type to give
+        return super().__getattr__(name)
 
 
 def _gelu_tanh(x: torch.Tensor) -> torch.Tensor:
@@ -193,6 +197,12 @@ def time_frequencies(spec: Pi05Spec) -> torch.Tensor:
 class Pi05Model(nn.Module):
     """pi0.5 with lerobot's parameter names; `sample_actions` is the eager reference."""
 
+    # f16 hi/lo splits of the frequency tables, registered as buffers
+    time_freq_hi: torch.Tensor
+    time_freq_lo: torch.Tensor
+    rope_freq_hi: torch.Tensor
+    rope_freq_lo: torch.Tensor
+
     def __init__(self, spec: Pi05Spec) -> None:
         super().__init__()
         self.spec = spec
@@ -219,11 +229,11 @@ class Pi05Model(nn.Module):
             self.register_buffer(f"{name}_lo", lo, persistent=False)
 
     @property
-    def _pg(self) -> nn.Module:
+    def _pg(self) -> Any:  # a tree of `_Holder`s named as lerobot names it
         return self.paligemma_with_expert.paligemma.model
 
     @property
-    def _expert(self) -> GemmaStack:
+    def _expert(self) -> Any:
         return self.paligemma_with_expert.gemma_expert.model
 
     def embed_prefix(self, images: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:

@@ -10,6 +10,9 @@ own residual check (`BarrierProgram.meets_constraints`).
 from __future__ import annotations
 
 from enum import Enum
+from typing import Protocol
+
+import numpy as np
 
 
 class SolveStatus(str, Enum):
@@ -28,3 +31,13 @@ class SolveStatus(str, Enum):
     def has_solution(self) -> bool:
         """Whether x is worth a residual check."""
         return self in (SolveStatus.OPTIMAL, SolveStatus.INACCURATE)
+
+
+class SolverBackend(Protocol):
+    """What the program asks of a backend: solve its loaded buffers, forget warm starts."""
+
+    name: str
+
+    def solve(self, p, f: np.ndarray | None = None) -> tuple[np.ndarray | None, SolveStatus, int]: ...
+
+    def reset(self) -> None: ...

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from . import SolveStatus
@@ -27,10 +29,10 @@ class DaqpBackend:
     name = "daqp"
 
     def __init__(self) -> None:
-        self._model = None
+        self._model: Any = None  # daqp.daqp, set up on the first solve
         self._f: np.ndarray | None = None
         self._cold = True
-        self._sense: np.ndarray | None = None
+        self._sense = np.zeros(0)  # the rows' senses, shaped on the first solve
 
     def solve(self, p, f: np.ndarray | None = None) -> tuple[np.ndarray | None, SolveStatus, int]:
         """Solve the program `p`; `f` (= -hdiag * target) when the caller has it already."""

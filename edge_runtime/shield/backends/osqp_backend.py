@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+from typing import Any
 
 import numpy as np
 
@@ -37,7 +38,7 @@ class OsqpBackend:
     name = "osqp"
 
     def __init__(self) -> None:
-        self._solver = None
+        self._solver: Any = None  # osqp.OSQP, set up on the first solve
 
     def reset(self) -> None:
         self._solver = None  # the next solve sets up a fresh workspace
