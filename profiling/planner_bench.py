@@ -26,7 +26,8 @@ import numpy as np
 from edge_runtime.bench.scenes import INITS_PER_SCENE, hazard_local_ellipsoid, make_episode, probe_shield
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
 from edge_runtime.loop.hazard_estimate import HazardEstimate
-from edge_runtime.loop.planner import JointPathPlanner, PlanProcess
+from edge_runtime.loop.plan_worker import PlanProcess
+from edge_runtime.loop.planner import JointPathPlanner
 from edge_runtime.robots import so101_shield
 from hardware.sim.world import SimWorld
 

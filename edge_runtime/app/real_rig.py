@@ -32,7 +32,7 @@ from ..loop.episode import (
     recovery_progress,
 )
 from ..loop.hazard_sources import FlowSource, HazardSet
-from ..loop.planner import PlanWorker
+from ..loop.plan_worker import PlanWorker
 from ..loop.scheduler import ControlLoop
 from ..policy.chunk_pass_policy import ChunkPassPolicy
 from ..robots import so101

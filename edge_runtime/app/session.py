@@ -19,7 +19,7 @@ from hardware.sim.motion import CONDITIONS, SPEED
 from ..bench.scenes import INITS_PER_SCENE, make_episode
 from ..device_map import DeviceMap, available_devices, policy_threads, resolve
 from ..loop.episode import SimEpisodeDriver, deployed_config
-from ..loop.planner import PlanProcess
+from ..loop.plan_worker import PlanProcess
 from ..loop.scheduler import ControlLoop
 from ..policy.worker import PolicyWorker
 from ..robots import so101_shield

@@ -56,7 +56,8 @@ from .hazard_sources import (
     HazardSource,
     OracleSource,
 )
-from .planner import JointPathPlanner, PlanProcess, PlanWorker
+from .plan_worker import PlanProcess, PlanWorker
+from .planner import JointPathPlanner
 from .recovery import RecoveryConfig, StallRecovery
 from .scheduler import ControlLoop, LoopConfig, StepOutcome
 

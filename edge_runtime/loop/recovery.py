@@ -62,7 +62,8 @@ import numpy as np
 from pydantic import Field, Strict
 
 from ..configuration import bounded, count, dataclass_from_dict
-from .planner import Plan, PlanWorker
+from .plan_worker import PlanWorker
+from .planner import Plan
 
 # SO-101 (lerobot's joint order): upper arm back, forearm folded up, wrist level. Every guard is
 # then within 10 cm of the pan axis and over 20 cm above the table.
