@@ -21,10 +21,11 @@ passes the per-step shield, so the certificate is the shield's, never the plan's
 
 Planning stops after `max_checks` validity checks (the same path on every machine: `evaluate`
 and `run --no-realtime` are reproducible) or, in real time, after `budget_s` of wall time;
-`plan_worker.PlanWorker` runs it beside the loop there (a thread, or `PlanProcess`), so the 20 Hz loop never waits on it, and the arm
-holds until the plan comes. Off the clock the plan is computed at once but handed over only after
-the steps its checks would take at `check_cost_s` each, so the benchmark charges that hold too. A
-planner that finds nothing gives status "no path" and the recovery falls back to its tuck detour.
+`plan_worker.PlanWorker` runs it beside the loop there (a thread, or `PlanProcess`), so the
+20 Hz loop never waits on it, and the arm holds until the plan comes. Off the clock the plan is
+computed at once but handed over only after the steps its checks would take at `check_cost_s`
+each, so the benchmark charges that hold too. A planner that finds nothing gives status "no
+path" and the recovery falls back to its tuck detour.
 """
 
 from __future__ import annotations
