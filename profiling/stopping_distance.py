@@ -40,7 +40,7 @@ import numpy as np
 from edge_runtime.app.console import HelpFormatter
 from edge_runtime.bench.scenes import INITS_PER_SCENE, hazard_local_ellipsoid, make_episode, probe_shield
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-from edge_runtime.loop.episode import loop_config
+from edge_runtime.loop.assembly import loop_config
 from edge_runtime.loop.hazard_estimate import HazardEstimate
 from edge_runtime.shield import Ellipsoid, max_separation
 from hardware.sim.arm import SimSO101Arm

@@ -196,7 +196,7 @@ def test_a_waypoint_the_arm_only_creeps_toward_is_given_up_after_a_second():
 
 def test_the_so101_pan_turns_clockwise_and_recovery_knows_it():
     from edge_runtime.bench.scenes import end_effector_position
-    from edge_runtime.loop.episode import pan_frame
+    from edge_runtime.loop.assembly import pan_frame
 
     origin, sign, offset = pan_frame(None)
     assert sign == -1.0 and abs(offset) < 1e-3  # pan 0 points along +x

@@ -9,7 +9,7 @@ import pytest
 
 from edge_runtime.bench.scenes import DT, hazard_local_ellipsoid, make_episode, probe_shield, timed_path
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-from edge_runtime.loop.episode import make_recovery
+from edge_runtime.loop.assembly import make_recovery
 from edge_runtime.loop.hazard_estimate import HazardEstimate
 from edge_runtime.loop.plan_worker import PlanProcess, PlanWorker
 from edge_runtime.loop.planner import JointPathPlanner, PlannerConfig

@@ -22,8 +22,7 @@ from hardware.realsense.d455 import CameraUnavailable, D455Camera, D455Config
 from hardware.so101.arm import ArmUnavailable, SO101Arm, SO101Config
 from hardware.so101.safety import ArmFault
 
-from ..loop.episode import (
-    DT,
+from ..loop.assembly import (
     flow_tracker,
     hazard_left_view,
     loop_config,
@@ -31,6 +30,7 @@ from ..loop.episode import (
     perception_fault,
     recovery_progress,
 )
+from ..loop.episode import DT
 from ..loop.hazard_sources import FlowSource, HazardSet
 from ..loop.plan_worker import PlanWorker
 from ..loop.scheduler import ControlLoop
