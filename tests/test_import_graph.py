@@ -123,7 +123,12 @@ def test_the_control_path_reaches_neither_the_app_shell_nor_the_benchmark():
     """The 20 Hz path (the loop's step, the hazard sources, the shield) imports nothing from
     `edge_runtime/app/` or `edge_runtime/bench/`, at any depth: the tree's folders are its layers."""
     graph = import_graph()
-    for start in ("edge_runtime.loop.scheduler", "edge_runtime.loop.hazard_sources", "edge_runtime.shield"):
+    control = (
+        "edge_runtime.loop.scheduler",
+        "edge_runtime.loop.hazard_sources",
+        "edge_runtime.loop.hazard_set",
+    )
+    for start in (*control, "edge_runtime.shield"):
         above = sorted(
             m for m in _reached(graph, start) if m.startswith(("edge_runtime.app", "edge_runtime.bench"))
         )

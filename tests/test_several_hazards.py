@@ -6,7 +6,8 @@ import pytest
 
 from edge_runtime.bench.scenes import CLEARANCE_RANGE, hazard_local_ellipsoid, make_episode
 from edge_runtime.loop.hazard_estimate import HazardEstimate
-from edge_runtime.loop.hazard_sources import FrozenSource, HazardSet
+from edge_runtime.loop.hazard_set import HazardSet
+from edge_runtime.loop.hazard_sources import FrozenSource
 from edge_runtime.loop.scheduler import ControlLoop, LoopConfig
 from edge_runtime.perception.detector import Detection, select_top
 from edge_runtime.robots import so101_shield

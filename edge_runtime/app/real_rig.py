@@ -31,7 +31,8 @@ from ..loop.assembly import (
     recovery_progress,
 )
 from ..loop.episode import DT
-from ..loop.hazard_sources import FlowSource, HazardSet
+from ..loop.hazard_set import HazardSet
+from ..loop.hazard_sources import FlowSource
 from ..loop.plan_worker import PlanWorker
 from ..loop.scheduler import ControlLoop
 from ..policy.chunk_pass_policy import ChunkPassPolicy

@@ -56,11 +56,11 @@ from .assembly import (
     recovery_progress,
 )
 from .hazard_estimate import UncertaintyConfig
+from .hazard_set import HazardSet
 from .hazard_sources import (
     FitTrueMotionSource,
     FlowSource,
     FrozenSource,
-    HazardSet,
     HazardSource,
     OracleSource,
 )

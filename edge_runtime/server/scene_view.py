@@ -65,7 +65,8 @@ class SceneView:
     def bind_episode(self, source, shield) -> None:
         """`bind` for an episode's hazard workload and shield: a flow source (or a set of them)
         shows the frames it measures; any other source (the simulator's oracle) shows none."""
-        from ..loop.hazard_sources import FlowSource, HazardSet
+        from ..loop.hazard_set import HazardSet
+        from ..loop.hazard_sources import FlowSource
 
         frames = None
         if isinstance(source, FlowSource | HazardSet):
