@@ -11,10 +11,11 @@ import gc
 import json
 from pathlib import Path
 
+from edge_runtime.bench.configurations import benchmark_configs
 from edge_runtime.bench.feasibility import find_path
 from edge_runtime.bench.scenes import make_episode
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
-from edge_runtime.loop.episode import EpisodeOutcome, SimEpisodeDriver, benchmark_configs
+from edge_runtime.loop.episode import EpisodeOutcome, SimEpisodeDriver
 from hardware.sim.motion import SPEED
 
 __all__ = ["CONFIGS", "EpisodeOutcome", "run_episode", "run_scene_condition"]

@@ -25,7 +25,7 @@ from test_pi05 import train_tokenizer  # noqa: E402
 from test_so101 import deg_to_raw, raw_to_deg, write_calibration  # noqa: E402
 
 from edge_runtime.app.real_rig import (  # noqa: E402
-    Rig,
+    RigParts,
     arm_config,
     camera_config,
     run_real_episode,
@@ -153,7 +153,7 @@ class _RigOnTheBench:
         self._stop = threading.Event()
         self._pusher: threading.Thread | None = None
 
-    def open_rig(self, run) -> Rig:
+    def open_rig(self, run) -> RigParts:
         run.load_policy()
         sw = SoftwareD455(baseline=0.0, width=SIZE[0], height=SIZE[1], fx=FX)
         depth, color = _scene(second=len(self.boxes) > 1)
@@ -175,7 +175,7 @@ class _RigOnTheBench:
         )
         arm = SO101Arm(arm_config(run.dmap))
         arm.connect()
-        return Rig(arm=arm, camera=cam, detector=FixedBox(self.boxes))
+        return RigParts(arm=arm, camera=cam, detector=FixedBox(self.boxes))
 
     def close(self) -> None:
         self._stop.set()

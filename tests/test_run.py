@@ -208,13 +208,13 @@ def test_a_stop_sent_while_the_next_episode_resets_is_not_lost(monkeypatch):
 
     run = Session(load_device_map(DEVICE_MAPS_DIR / "sim.yaml"), False, 0, None)
     driver = run.driver
-    perceive = driver._perceive
+    perceive = driver.perceive
 
     def stop_during_reset(*a, **k):
         run.request_halt()  # what POST /control/stop does, from the server's thread
         return perceive(*a, **k)
 
-    monkeypatch.setattr(driver, "_perceive", stop_during_reset)
+    monkeypatch.setattr(driver, "perceive", stop_during_reset)
     summary = run.run_episode(0)
     c = run.tel.counters
     assert c["holds"] == c["steps"] == summary["steps"] > 0 and not summary["success"]
@@ -259,13 +259,13 @@ def test_a_stop_signal_ends_the_episode_at_the_next_step_and_logs_it_interrupted
 
         monkeypatch.setattr(run.tel, "step", step)
     else:
-        perceive = run.driver._perceive
+        perceive = run.driver.perceive
 
         def end_during_reset(*a, **k):
             run.request_end()
             return perceive(*a, **k)
 
-        monkeypatch.setattr(run.driver, "_perceive", end_during_reset)
+        monkeypatch.setattr(run.driver, "perceive", end_during_reset)
     with pytest.raises(KeyboardInterrupt):
         run.run_episode(0)
     summary = run.summaries[-1]

@@ -2,14 +2,15 @@
 
 Opening the rig tries every part the device map names (arm, camera, wrist camera, detector,
 pi0.5 export) and, if any is missing, releases what did open (torque off) and reports all of them
-on one line; `run` then exits 2. Episodes on the rig run through the same driver as the
-simulator's (`run_real_episode`, below, built from `edge_runtime.loop.episode`'s parts).
+on one line; `run` then exits 2. An episode on the rig (`run_real_episode`) is assembled exactly as
+a simulated one (`loop.assembly.EpisodeAssembly`: the same reset perception, hazard source,
+shield, recovery, chunk pass and loop) on a `RealRig` instead of a `SimRig`.
 """
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -22,27 +23,16 @@ from hardware.realsense.d455 import CameraUnavailable, D455Camera, D455Config
 from hardware.so101.arm import ArmUnavailable, SO101Arm, SO101Config
 from hardware.so101.safety import ArmFault
 
-from ..loop.assembly import (
-    flow_tracker,
-    hazard_left_view,
-    loop_config,
-    make_recovery,
-    perception_fault,
-    recovery_progress,
-)
-from ..loop.episode import DT
+from ..loop.assembly import EpisodeHooks
+from ..loop.episode_config import deployed_config
 from ..loop.hazard_set import HazardSet
-from ..loop.hazard_sources import FlowSource
-from ..loop.plan_worker import PlanWorker
-from ..loop.scheduler import ControlLoop
-from ..policy.chunk_pass_policy import ChunkPassPolicy
-from ..robots import so101
-from ..shield.chunk_pass import ChunkPass
-from ..shield.guard_poser import GuardPoser
+from ..policy.factory import ImageFeed, episode_policy
 
 if TYPE_CHECKING:
+    from hardware.camera import RGBDFrame
+
+    from ..loop.scheduler import ControlLoop
     from ..perception.detector import Detector
-    from ..policy.chunk import PolicyChunk
     from .session import Session
 
 
@@ -78,7 +68,9 @@ def camera_config(dmap) -> D455Config:
 
 
 @dataclass
-class Rig:
+class RigParts:
+    """What `open_rig` connected, kept for the whole run."""
+
     arm: SO101Arm | None = None
     camera: D455Camera | None = None
     wrist: OpenCVColorCamera | None = None
@@ -93,11 +85,71 @@ class Rig:
                     pass
 
 
-def open_rig(run) -> Rig:
+class RealRig:
+    """One episode's view of the connected parts, as a `loop.rig.Rig`. The camera is read once per
+    flow update (on the loop's thread); the policy takes that same frame rather than a read of its
+    own, and where the arm is comes from the loop's last reading once the loop runs (a detection
+    thread must not share the servo bus with it)."""
+
+    realtime = True
+    hold_faults: tuple[type[BaseException], ...] = (ArmFault,)
+
+    def __init__(self, parts: RigParts) -> None:
+        if parts.camera is None or parts.arm is None or parts.detector is None:
+            raise RigUnavailable("the real rig is not connected (its arm, camera or detector is missing)")
+        self.arm, self.camera, self.wrist, self.detector = (
+            parts.arm,
+            parts.camera,
+            parts.wrist,
+            parts.detector,
+        )
+        self._latest: np.ndarray | None = None
+        self._loop: ControlLoop | None = None
+
+    def read(self) -> RGBDFrame:
+        frame = self.camera.read()
+        self._latest = frame.color
+        return frame
+
+    def reset_frame(self, track: bool) -> RGBDFrame:
+        return self.read()
+
+    def arm_q(self) -> np.ndarray:
+        if self._loop is not None and self._loop.q is not None:
+            return self._loop.q
+        obs = self.arm.get_observation()
+        return np.radians([obs[key] for key in self.arm.joint_keys])
+
+    def reset_detector(self) -> Detector:
+        return self.detector
+
+    @contextmanager
+    def redetector(self, hazard: int) -> Iterator[Detector]:
+        yield self.detector
+
+    def perception_done(self, tracking: bool) -> RealRig | None:
+        return self if tracking else None
+
+    def bind_loop(self, loop: ControlLoop | None) -> None:
+        self._loop = loop
+
+    def image_feed(self) -> ImageFeed:
+        def latest() -> np.ndarray:
+            if self._latest is None:
+                raise RuntimeError("no camera frame yet")
+            return self._latest
+
+        def images() -> list[np.ndarray]:
+            return [latest()] + ([self.wrist.read()] if self.wrist is not None else [])
+
+        return ImageFeed(latest, images)
+
+
+def open_rig(run) -> RigParts:
     """Connect every part; RigUnavailable lists everything that is missing, one part per line."""
     from ..perception.grounding_dino import DetectorUnavailable
 
-    dmap, rig, problems = run.dmap, Rig(), []
+    dmap, rig, problems = run.dmap, RigParts(), []
     if dmap.arm.backend != "so101" or dmap.camera.backend != "d455":
         raise RigUnavailable("the real rig needs arm.backend: so101 and camera.backend: d455 together")
     try:
@@ -145,149 +197,35 @@ def open_rig(run) -> Rig:
     return rig
 
 
-def run_real_episode(run: Session, rig: Rig, index: int, steps: int) -> dict:
-    """One episode on the real rig: the same perception, hazard source, shield, recovery and loop
-    as the simulated `deployed` configuration; the arm holds its last safe command at the end."""
-    from hardware.so101.safety import ArmFault
-
-    from ..perception.detector import select_top
-    from ..perception.fit import fit_hazard, nearest_fit
-    from ..policy.pi05.joint_policy import Pi05JointPolicy
-
-    d455, robot, detector = rig.camera, rig.arm, rig.detector
-    if d455 is None or robot is None or detector is None:
-        raise RigUnavailable("the real rig is not connected (its arm, camera or detector is missing)")
-    dmap, tel = run.dmap, run.tel
+def run_real_episode(run: Session, parts: RigParts, index: int, steps: int) -> dict:
+    """One episode on the real rig: the simulated `deployed` configuration's perception, hazard
+    source, shield, recovery and loop; the arm holds its last safe command at the end."""
+    rig, dmap, tel = RealRig(parts), run.dmap, run.tel
+    assembly, cfg = run.assembly, deployed_config(dmap)
     task = dmap.policy_options.task
-    frame = d455.read()
-    namer = run.namer()
-    t0 = time.perf_counter()
-    phrase = namer.name_hazard(dmap.namer_options.instruction or task, frame.color)
-    tel.record_latency("namer", (time.perf_counter() - t0) * 1e3)
-    k = dmap.detector_options.max_hazards
-    t0 = time.perf_counter()
-    dets = select_top(detector.detect(frame.color, phrase), k)
-    tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
-    if not dets:
-        tel.event("fault", "perception", f"no detection of {phrase!r} at reset; the arm holds")
+    perception = assembly.perceive(rig, cfg, run.namer(), dmap.namer_options.instruction or task or "")
+    if perception.refused is not None:
+        tel.event("fault", "perception", f"{perception.refused}; the arm holds this episode")
         return {"episode": index, "steps": 0, "hazard": None}
-    poser = GuardPoser.of(run.shield_for(1))  # the arm's own pixels are left out of each fit
-    obs = robot.get_observation()
-    arm = poser.ellipsoids(np.radians([obs[key] for key in robot.joint_keys]))
-    trackers = []
-    for det in dets:  # a hazard each: fitted and tracked on its own
-        tracker = flow_tracker(dmap)
-        try:
-            tracker.reset(frame, fit_hazard([(frame, det)], arm=arm).ellipsoid)
-        except ValueError as exc:  # a refused fit, or seeds off the hazard: nothing to shield by
-            tel.event("fault", "perception", f"hazard fit at reset refused: {exc}; the arm holds")
-            return {"episode": index, "steps": 0, "hazard": None}
-        trackers.append(tracker)
-    latest = {"rgb": frame.color}
-    loop: ControlLoop  # built below; the callbacks read it once the episode runs
-
-    class _Tee:
-        """The D455 read once per flow update; the policy reads the same frame."""
-
-        def read(self):
-            f = d455.read()
-            latest["rgb"] = f.color
-            return f
-
-    def on_update(r) -> None:
-        if not r.accepted:
-            tel.event("flow_hold", "flow", r.reason)
-
-    def reacquire_for(tracker):
-        def reacquire(latest):
-            """The hazard lost for long: the detector again on the latest frame, and a fresh fit
-            of the box whose fit lies nearest to where this hazard's tracker last had it."""
-            arm = poser.ellipsoids(loop.q)  # first: the arm as the frame saw it
-            t0 = time.perf_counter()
-            again = select_top(detector.detect(latest.color, phrase), k)
-            tel.record_latency("detector", (time.perf_counter() - t0) * 1e3)
-            return nearest_fit(latest, again, tracker.ellipsoid().center, arm)
-
-        return reacquire
-
-    camera = _Tee()
-    sources = [
-        FlowSource(
-            tracker,
-            camera,
-            dmap.flow_stride,
-            dmap.uncertainty,
-            on_update,
-            arm_q=lambda: loop.q,
-            on_fault=lambda why: perception_fault(tel, why),
-            on_left_view=lambda why: hazard_left_view(tel, why),
-            reacquire=reacquire_for(tracker),
-            reacquire_in_background=True,  # a Grounding DINO call takes about half a second
-        )
-        for tracker in trackers
-    ]
-    source = sources[0] if len(sources) == 1 else HazardSet(sources, camera)
-    shield = run.shield_for(len(sources))
-
-    def images() -> list[np.ndarray]:
-        return [latest["rgb"]] + ([rig.wrist.read()] if rig.wrist is not None else [])
-
-    kin = shield.kin
-    policy: Callable[[np.ndarray], PolicyChunk | np.ndarray]
-    if run.remote is not None:  # the policy on another machine; the shield stays here
-        from ..policy.lerobot_async import LerobotAsyncPolicy
-
-        policy = LerobotAsyncPolicy(run.remote, task, lambda: latest["rgb"])
-    elif (
-        run.pi05 is not None and task is not None
-    ):  # the session loaded both (it refuses pi0.5 without a task)
-        policy = Pi05JointPolicy(run.pi05, task, images, (kin.lower, kin.upper))
-    else:
-        raise RigUnavailable(f"{dmap.path}: no policy for the real rig (pi0.5 not loaded, no policy server)")
-    cfg = loop_config(dmap, True, dmap.flow_stride, dmap.uncertainty.enabled)
-    recovery = None
-    if dmap.recovery.enabled:
-        planner = None
-        if dmap.planner.enabled:
-            planner = PlanWorker(None, True, DT, process=run.plan_process(shield))
-        recovery = make_recovery(dmap, shield, planner)
-    passes: list[dict] = []  # the chunk pass's records (bounded by the episode's chunks)
-    if dmap.chunk_pass.enabled and shield is not None:
-        policy = ChunkPassPolicy(
-            policy,
-            ChunkPass(shield.config, dmap.chunk_pass, shield.robot or so101()),
-            lambda: loop,
-            passes,
-            recovery_progress(recovery),
-            cfg.prefetch,
-        )
-    loop = ControlLoop(
-        robot,
-        shield,
-        policy,
-        source,
-        tel,
-        cfg,
-        worker=run.worker,
-        recovery=recovery,
-        halt=run.halt_switch,
-        view=run.scene_view,
-        end=run.end_switch,
-    )
-    run.scene_view.bind_episode(source, shield)
-    run.attach_loop(loop)
-    read_faults = robot.read_faults
+    source = assembly.source(rig, cfg, perception)
+    shield = assembly.shield_for(cfg, len(source) if isinstance(source, HazardSet) else 1)
+    kin = shield.kin if shield is not None else run.shield.kin
     try:
-        loop.run(steps)
+        policy = episode_policy(task, (kin.lower, kin.upper), rig.image_feed(), run.pi05, run.remote)
+    except ValueError as exc:
+        raise RigUnavailable(f"{dmap.path}: no policy for the real rig ({exc})") from None
+    recovery = assembly.recovery_for(cfg, shield)
+    read_faults = rig.arm.read_faults
+    try:
+        ran = assembly.run_episode(
+            rig, cfg, shield, policy, source, steps, recovery, EpisodeHooks(run.attach_loop)
+        )
     finally:
-        try:
-            loop.hold()
-        except ArmFault:
-            pass
-        loop.close()
-        held = robot.read_faults - read_faults
+        held = rig.arm.read_faults - read_faults
         if held:
             tel.count("arm_read_faults", held)
             tel.event("fault", "arm", f"{held} reads failed or were implausible; the arm held at each")
     tel.count("episodes")
-    return {"episode": index, "steps": loop.steps_done, "hazard": phrase}
+    if ran.forced:
+        raise KeyboardInterrupt
+    return {"episode": index, "steps": ran.loop.steps_done, "hazard": perception.phrase}

@@ -12,15 +12,15 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from hardware.sim.motion import CONDITIONS, SPEED
 
 from ..bench.scenes import INITS_PER_SCENE, make_episode
 from ..device_map import DeviceMap, available_devices, policy_threads, resolve
+from ..loop.assembly import EpisodeAssembly
 from ..loop.episode import SimEpisodeDriver, deployed_config
 from ..loop.plan_worker import PlanProcess
 from ..loop.scheduler import ControlLoop
+from ..policy.factory import episode_policy
 from ..policy.worker import PolicyWorker
 from ..robots import so101_shield
 from ..server.scene_view import SceneView
@@ -68,11 +68,10 @@ class Session:
         self.halt_switch = threading.Event()  # read by every loop at every step: no stop is lost
         self.end_switch = threading.Event()  # a stop signal came: every loop ends at its next step
         self._driver: SimEpisodeDriver | None = None
-        self._rig_loop: ControlLoop | None = None
+        self._assembly: EpisodeAssembly | None = None  # the real rig's episodes (the driver's in sim)
         self.summaries: list[dict] = []
         self.tel.enter_phase("loading the arm model")
         self.shield = so101_shield(dmap.shield)  # one model for the whole run; z is reset per episode
-        self._shields = {1: self.shield}
         self.flow_threads = dmap.flow_options.apply()  # OpenCV's pool is per process: set it once
         self.worker = PolicyWorker()  # one policy thread for the whole run
         self.pi05: Pi05Runtime | None = (
@@ -314,28 +313,11 @@ class Session:
         cam = self.dmap.camera
         return (cam.height or 480, cam.width or 640)
 
-    def _episode_policy(self, ep, camera):
+    def _episode_policy(self, ep, rig):
         """pi0.5 or the remote policy for the driver's episodes (when the device map asks for it)."""
-        if self.remote is not None:
-            from ..policy.lerobot_async import LerobotAsyncPolicy
-
-            if camera is None:
-                raise RuntimeError("the remote policy needs the camera (reset perception failed)")
-            return LerobotAsyncPolicy(self.remote, self.dmap.policy_options.task, lambda: camera.read().color)
-        from ..policy.pi05.joint_policy import Pi05JointPolicy
-
-        task = self.dmap.policy_options.task
-        latest = {"rgb": camera.read().color if camera is not None else None}
-
-        def images() -> list[np.ndarray]:
-            if latest["rgb"] is None:
-                raise RuntimeError("no camera frame for pi0.5 (reset perception failed)")
-            if camera is not None and hasattr(camera, "publish"):
-                latest["rgb"] = camera.read().color  # the streaming camera is read off the loop thread
-            return [latest["rgb"]]
-
         kin = self.shield.kin
-        return Pi05JointPolicy(self.pi05, task, images, (kin.lower, kin.upper))
+        task = self.dmap.policy_options.task
+        return episode_policy(task, (kin.lower, kin.upper), rig.image_feed(), self.pi05, self.remote)
 
     def plan_process(self, shield: Shield) -> PlanProcess:
         """The run's planner process for this shield's configuration (started once, in real time:
@@ -381,18 +363,33 @@ class Session:
         return self._driver
 
     @property
-    def loop(self) -> ControlLoop | None:
-        return self._driver.loop if self._driver is not None else self._rig_loop
+    def assembly(self) -> EpisodeAssembly:
+        """How this run's episodes are assembled: the simulated driver, or the same assembly on
+        the real rig."""
+        if not is_real_rig(self.dmap):
+            return self.driver
+        if self._assembly is None:
+            self._assembly = EpisodeAssembly(
+                self.dmap,
+                self.tel,
+                realtime=True,
+                worker=self.worker,
+                halt=self.halt_switch,
+                end=self.end_switch,
+                view=self.scene_view,
+                plan_process=self.plan_process,
+                shield=self.shield,
+            )
+        return self._assembly
 
-    def shield_for(self, n_hazards: int) -> Shield:
-        """The run's shield for an episode with `n_hazards` hazards (each count built once)."""
-        if n_hazards not in self._shields:
-            self._shields[n_hazards] = so101_shield(self.dmap.shield, n_hazards=n_hazards)
-        return self._shields[n_hazards]
+    @property
+    def loop(self) -> ControlLoop | None:
+        """The episode's loop while it runs (and the last one after), so that halt reaches it."""
+        built = self._driver if self._driver is not None else self._assembly
+        return built.loop if built is not None else None
 
     def attach_loop(self, loop: ControlLoop) -> None:
-        """The real rig's episode loop, so that halt, resume and exit reach it."""
-        self._rig_loop = loop
+        """The loop is built: a halt that came before it holds it from its first step."""
         loop.paused = self.halted
 
     def run_episode(self, index: int) -> dict:

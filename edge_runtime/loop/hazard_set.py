@@ -30,7 +30,7 @@ class HazardSet:
             raise ValueError("a HazardSet needs at least one source")
         self.sources, self.camera = list(sources), camera
         self.last_frame: RGBDFrame | None = None  # the newest frame of `camera` its sources measured
-        self.stride = min(getattr(s, "stride", 1) for s in self.sources)
+        self.stride = min(s.stride for s in self.sources)
         # which sources measure a frame of this camera: decided once, not on the 20 Hz path
         self._framed = [
             camera is not None and isinstance(s, FrameMeasured) and s.camera is camera for s in self.sources

@@ -493,4 +493,6 @@ class HazardSource(Protocol):
     """The loop's hazard workload for one hazard: called at each hazard update, it gives the
     estimate now, or None when there is no new measurement (the loop ages the one it holds)."""
 
+    stride: int  # control steps between its measurements when the hazard is still
+
     def __call__(self) -> HazardEstimate | None: ...
