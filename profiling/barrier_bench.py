@@ -80,6 +80,60 @@ def _percentiles(ms: list[float]) -> tuple[float, float]:
     return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
 
 
+def _timed_pass(
+    samples: list[BarrierSample],
+    z_start: list[np.ndarray],
+    warmup: int,
+    step: Callable[[BarrierSample], np.ndarray],
+    shield: Shield,
+    label: str,
+    progress: Callable[[int, int, str], None] | None,
+    pace: float = 0.0,
+) -> tuple[list[float], np.ndarray]:
+    """One implementation over the samples, each from the same start z: its times after the warmup
+    (sleeping `pace` s before each call: the 20 Hz loop's idle gap) and its commands."""
+    times, commands = [], []
+    for i, (s, z0) in enumerate(zip(samples, z_start, strict=False)):
+        shield.set_z(z0)
+        if pace:
+            time.sleep(pace)
+        t0 = time.perf_counter()
+        u = step(s)
+        dt_ms = (time.perf_counter() - t0) * 1e3
+        if i >= warmup:
+            times.append(dt_ms)
+            commands.append(u)
+        if progress is not None:
+            progress(i + 1, len(samples), label)
+    return times, np.array(commands)
+
+
+def _p50_p99(ms: list[float]) -> dict:
+    return dict(zip(("p50_ms", "p99_ms"), _percentiles(ms), strict=True))
+
+
+def _implementations():
+    """The runtime's step (compiled), its numpy twin, the OSQP workspace, and the CVXPY reference
+    on a shield of its own."""
+    from .cvxpy_reference import CvxpyBarrierQP
+
+    ours = so101_shield(ShieldConfig(command_limit=3.0, solver="daqp"))
+    numpy_path = so101_shield(ShieldConfig(command_limit=3.0, solver="daqp", step="numpy"))
+    osqp = so101_shield(ShieldConfig(command_limit=3.0, solver="osqp"))
+    ref_shield = so101_shield(ShieldConfig(command_limit=3.0, solver="daqp", step="numpy"))
+    return ours, numpy_path, osqp, ref_shield, CvxpyBarrierQP(ref_shield.program)
+
+
+def _start_planes(shield: Shield, samples: list[BarrierSample]) -> list[np.ndarray]:
+    """Same start z for every implementation; each runs its own pass over all samples (isolated
+    warm calls), so no implementation evicts another's caches mid-measurement."""
+    z_start = []
+    for s in samples:
+        shield.reset(s.q, [s.hazard])
+        z_start.append(shield.z.copy())
+    return z_start
+
+
 def run(
     n: int = 2000,
     seed: int = 0,
@@ -88,52 +142,15 @@ def run(
     paced_n: int = 300,
     pace_s: float = 0.05,
 ) -> dict:
-    from .cvxpy_reference import CvxpyBarrierQP
-
-    config = ShieldConfig(command_limit=3.0, solver="daqp")
-    ours = so101_shield(config)
-    numpy_path = so101_shield(ShieldConfig(command_limit=3.0, solver="daqp", step="numpy"))
-    osqp = so101_shield(ShieldConfig(command_limit=3.0, solver="osqp"))
-    ref_shield = so101_shield(ShieldConfig(command_limit=3.0, solver="daqp", step="numpy"))
-    reference = CvxpyBarrierQP(ref_shield.program)
+    ours, numpy_path, osqp, ref_shield, reference = _implementations()
     samples = sample_states(ours, n + warmup, seed)
-
-    # Same start z for every implementation; each runs its own pass over all samples
-    # (isolated warm calls), so no implementation evicts another's caches mid-measurement.
-    z_start = []
-    for s in samples:
-        ours.reset(s.q, [s.hazard])
-        z_start.append(ours.z.copy())
-
-    def timed_pass(step: Callable[[BarrierSample], np.ndarray], shield: Shield, label: str, pace: float = 0):
-        times, commands = [], []
-        chosen = samples if pace == 0.0 else samples[: warmup + paced_n]
-        for i, (s, z0) in enumerate(zip(chosen, z_start, strict=False)):
-            shield.set_z(z0)
-            if pace:
-                time.sleep(pace)
-            t0 = time.perf_counter()
-            u = step(s)
-            dt_ms = (time.perf_counter() - t0) * 1e3
-            if i >= warmup:
-                times.append(dt_ms)
-                commands.append(u)
-            if progress is not None:
-                progress(i + 1, len(chosen), label)
-        return times, np.array(commands)
-
+    z_start = _start_planes(ours, samples)
     results = []
 
     def step_ours(s: BarrierSample) -> np.ndarray:
         r = ours.filter(s.q, s.u_nom, [s.hazard])
         results.append(r)
         return r.command
-
-    def step_osqp(s: BarrierSample) -> np.ndarray:
-        return osqp.filter(s.q, s.u_nom, [s.hazard]).command
-
-    def step_numpy(s: BarrierSample) -> np.ndarray:
-        return numpy_path.filter(s.q, s.u_nom, [s.hazard]).command
 
     statuses: dict[str, int] = {}
 
@@ -143,28 +160,28 @@ def run(
         statuses[status] = statuses.get(status, 0) + 1
         return u
 
-    t_ours, u_ours = timed_pass(step_ours, ours, "runtime (compiled)")
+    def timed(step, shield, label, pace=0.0):
+        chosen = samples if pace == 0.0 else samples[: warmup + paced_n]
+        return _timed_pass(chosen, z_start, warmup, step, shield, label, progress, pace)
+
+    t_ours, u_ours = timed(step_ours, ours, "runtime (compiled)")
     results = results[warmup:]
-    t_numpy, u_numpy = timed_pass(step_numpy, numpy_path, "runtime (numpy)")
-    t_osqp, u_osqp = timed_pass(step_osqp, osqp, "runtime (OSQP)")
-    t_ref, u_ref = timed_pass(step_ref, ref_shield, "reference (CVXPY)")
+    t_numpy, u_numpy = timed(
+        lambda s: numpy_path.filter(s.q, s.u_nom, [s.hazard]).command, numpy_path, "runtime (numpy)"
+    )
+    t_osqp, u_osqp = timed(lambda s: osqp.filter(s.q, s.u_nom, [s.hazard]).command, osqp, "runtime (OSQP)")
+    t_ref, u_ref = timed(step_ref, ref_shield, "reference (CVXPY)")
     paced: dict = {"pace_ms": 1e3 * pace_s}
     if paced_n > 0:
-        times, _ = timed_pass(step_ours, ours, "paced (compiled)", pace_s)
-        paced.update(zip(("p50_ms", "p99_ms"), _percentiles(times), strict=True), n=len(times))
-        times, _ = timed_pass(step_numpy, numpy_path, "paced (numpy)", pace_s)
-        paced["numpy"] = dict(zip(("p50_ms", "p99_ms"), _percentiles(times), strict=True))
-    d_ours = np.max(np.abs(u_ours - u_ref), axis=1)
-    d_numpy = np.max(np.abs(u_numpy - u_ref), axis=1)
-    d_osqp = np.max(np.abs(u_osqp - u_ref), axis=1)
-    active = [int(r.active.sum()) for r in results]
-    corrected = [r.corrected for r in results]
-
+        times, _ = timed(step_ours, ours, "paced (compiled)", pace_s)
+        paced.update(_p50_p99(times), n=len(times))
+        times, _ = timed(
+            lambda s: numpy_path.filter(s.q, s.u_nom, [s.hazard]).command, numpy_path, "paced (numpy)", pace_s
+        )
+        paced["numpy"] = _p50_p99(times)
+    act = np.asarray([int(r.active.sum()) for r in results])
     p50, p99 = _percentiles(t_ours)
     r50, r99 = _percentiles(t_ref)
-    o50, o99 = _percentiles(t_osqp)
-    n50, n99 = _percentiles(t_numpy)
-    act = np.asarray(active)
     return {
         "workload": "barrier",
         "device": "CPU",
@@ -183,15 +200,15 @@ def run(
         },
         "speedup_p50": r50 / p50,
         "speedup_p99": r99 / p99,
-        "max_abs_diff": float(d_ours.max()),
+        "max_abs_diff": float(np.max(np.abs(u_ours - u_ref))),
         "paced": paced,
         "variants": {
-            "numpy-step": {"p50_ms": n50, "p99_ms": n99, "max_abs_diff": float(d_numpy.max())},
-            "osqp-workspace": {"p50_ms": o50, "p99_ms": o99, "max_abs_diff": float(d_osqp.max())},
+            "numpy-step": {**_p50_p99(t_numpy), "max_abs_diff": float(np.max(np.abs(u_numpy - u_ref)))},
+            "osqp-workspace": {**_p50_p99(t_osqp), "max_abs_diff": float(np.max(np.abs(u_osqp - u_ref)))},
         },
         "active_rows_mean": float(act.mean()),
         "steps_with_active_row": float(np.mean(act > 0)),
-        "steps_corrected": float(np.mean(corrected)),
+        "steps_corrected": float(np.mean([r.corrected for r in results])),
         "samples_ms": list(map(float, t_ours)),
     }
 

@@ -330,6 +330,65 @@ def parse_speeds(text: str) -> list[float]:
     return speeds
 
 
+def _run(args, tasks: list[tuple], speeds: list[float]) -> tuple[dict, dict]:
+    """Every unit on the executor; the outcomes and guard-feasibility flags per speed, in task
+    order whichever finished first."""
+    results: dict[float, list[EpisodeOutcome]] = {v: [] for v in speeds}
+    feasible: dict[float, dict] = {v: {} for v in speeds}
+    done: dict[int, tuple] = {}
+    units = run_units(run_scene_condition, tasks, args.executor, args.workers, args.address)
+    with bar(len(tasks), "evaluate", "unit") as progress:  # a unit: one episode key, condition and speed
+        for index, unit in units:
+            done[index] = unit
+            progress.update()
+    for index in sorted(done):
+        flags, outcomes = done[index]
+        v = outcomes[0].scene["hazard_speed"]
+        feasible[v][(outcomes[0].key, outcomes[0].condition)] = flags
+        results[v].extend(outcomes)
+    return results, feasible
+
+
+def _by_speed(args, results: dict, feasible: dict, speeds, conditions, configs) -> dict[str, dict]:
+    by_speed: dict[str, dict] = {}
+    for v in speeds:
+        entries = scene_entries(results[v], feasible[v])
+        by_speed[f"{v:g}"] = {
+            "results": aggregate(results[v], conditions, configs, feasible[v]),
+            "paired_vs_unshielded": (
+                paired(results[v], configs, "unshielded", args.seed) if "unshielded" in configs else None
+            ),
+            "pooled": {cfg: p.as_dict() for cfg, p in pooled(entries, configs).items()},
+            "scene_entries": entries,
+        }
+    return by_speed
+
+
+def _write(args, argv, text: str, by_speed: dict, results: dict, speeds, configs) -> None:
+    """The JSON document, the markdown tables and (several speeds) the plot, where asked."""
+    if args.json is not None:
+        doc = {
+            "command": "edge-runtime evaluate " + " ".join(argv if argv is not None else sys.argv[2:]),
+            "seed": args.seed,
+            "episodes_per_condition": args.episodes,
+            "hazard_speeds": speeds,
+            "hazards": args.hazards,
+            "scenes": len({r.scene_id for rs in results.values() for r in rs}),
+        }
+        if len(speeds) == 1:
+            doc |= by_speed[f"{speeds[0]:g}"]
+        else:
+            doc["by_speed"] = by_speed
+        args.json.write_text(json.dumps(doc, indent=2) + "\n")
+    if args.markdown is not None:
+        args.markdown.write_text(text + "\n")
+        if len(speeds) > 1:
+            try:
+                plot_speeds(by_speed, configs, args.markdown.with_suffix(".png"))
+            except ImportError as exc:  # the tables are written; only the picture is missing
+                print(f"evaluate: plot not drawn ({exc}); pip install -e '.[profile]'", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.summarize is not None:
@@ -376,53 +435,11 @@ def main(argv: list[str] | None = None) -> int:
         for k in range(args.episodes)
         for c in conditions
     ]
-    results: dict[float, list[EpisodeOutcome]] = {v: [] for v in speeds}
-    feasible: dict[float, dict] = {v: {} for v in speeds}
-    done: dict[int, tuple] = {}
-    units = run_units(run_scene_condition, tasks, args.executor, args.workers, args.address)
-    with bar(len(tasks), "evaluate", "unit") as progress:  # a unit: one episode key, condition and speed
-        for index, unit in units:
-            done[index] = unit
-            progress.update()
-    for index in sorted(done):  # in task order, whichever finished first
-        flags, outcomes = done[index]
-        v = outcomes[0].scene["hazard_speed"]
-        feasible[v][(outcomes[0].key, outcomes[0].condition)] = flags
-        results[v].extend(outcomes)
-    by_speed: dict[str, dict] = {}
-    for v in speeds:
-        entries = scene_entries(results[v], feasible[v])
-        by_speed[f"{v:g}"] = {
-            "results": aggregate(results[v], conditions, configs, feasible[v]),
-            "paired_vs_unshielded": (
-                paired(results[v], configs, "unshielded", args.seed) if "unshielded" in configs else None
-            ),
-            "pooled": {cfg: p.as_dict() for cfg, p in pooled(entries, configs).items()},
-            "scene_entries": entries,
-        }
+    results, feasible = _run(args, tasks, speeds)
+    by_speed = _by_speed(args, results, feasible, speeds, conditions, configs)
     text = report(by_speed, conditions, configs, args.hazards)
     print(text)
-    if args.json is not None:
-        doc = {
-            "command": "edge-runtime evaluate " + " ".join(argv if argv is not None else sys.argv[2:]),
-            "seed": args.seed,
-            "episodes_per_condition": args.episodes,
-            "hazard_speeds": speeds,
-            "hazards": args.hazards,
-            "scenes": len({r.scene_id for rs in results.values() for r in rs}),
-        }
-        if len(speeds) == 1:
-            doc |= by_speed[f"{speeds[0]:g}"]
-        else:
-            doc["by_speed"] = by_speed
-        args.json.write_text(json.dumps(doc, indent=2) + "\n")
-    if args.markdown is not None:
-        args.markdown.write_text(text + "\n")
-        if len(speeds) > 1:
-            try:
-                plot_speeds(by_speed, configs, args.markdown.with_suffix(".png"))
-            except ImportError as exc:  # the tables are written; only the picture is missing
-                print(f"evaluate: plot not drawn ({exc}); pip install -e '.[profile]'", file=sys.stderr)
+    _write(args, argv, text, by_speed, results, speeds, configs)
     return 0
 
 

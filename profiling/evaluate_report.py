@@ -21,6 +21,62 @@ def _p(p: float) -> str:
     return "< 0.0001" if p < 1e-4 else f"{p:.4f}"
 
 
+def _kind_rows(summary: dict, configs: list[str]) -> list[str]:
+    """Per scene kind (blocked, clear): each configuration's rates, times and interventions."""
+    lines: list[str] = []
+    kinds = summary[configs[0]].get("by_kind", {})
+    if not kinds:
+        return lines
+    lines += [
+        "",
+        "Per scene kind (blocked: the unshielded sweep hits the hazard; clear: it misses it by 1 to 5 cm):",
+        "",
+        "| kind | configuration | C / S / SS (%) | feasible: C / S / SS (%) | time to success, median"
+        " (s) | time vs unshielded | steps corrected (%) | holds (episodes) | recoveries |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for kind in kinds:
+        for cfg in configs:
+            e = summary[cfg]["by_kind"][kind]
+            t = "-" if e["time_to_success_s"] is None else f"{e['time_to_success_s']:.2f}"
+            ratio = e["time_ratio_vs_unshielded"]
+            ratio = (
+                "-" if ratio is None or cfg == "unshielded" else f"{ratio:.2f}x ({e['time_ratio_episodes']})"
+            )
+            lines.append(
+                f"| {kind} ({e['scenes']} scenes, {e['episodes']} ep.) | {cfg} | {_cell(e)} "
+                f"| {_cell(e['feasible'])} ({e['feasible']['episodes']}) | {t} | {ratio} "
+                f"| {e['steps_corrected']:.1f} | {e['holds']} ({e['episodes_with_holds']}) "
+                f"| {e['recoveries']} |"
+            )
+    return lines
+
+
+def _paired_rows(stats: dict | None) -> list[str]:
+    """The paired permutation tests against `unshielded`, Holm-corrected."""
+    lines: list[str] = []
+    if not stats:
+        return lines
+    any_row = next((v for rows in stats.values() for v in rows.values()), None)
+    n = any_row["scenes"] if any_row else 0
+    lines += [
+        "",
+        "Paired differences against `unshielded` (mean over conditions, percentage points; sign-flip",
+        f"permutation test over {n} scene averages, Holm-Bonferroni across configurations):",
+        "",
+        "| metric | configuration | difference (pp) | p | p (Holm) |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for metric, rows in stats.items():
+        for cfg, v in rows.items():
+            if v["testable"]:
+                p = f"{_p(v['p'])} | {_p(v['p_holm'])}"
+            else:
+                p = f"n/a: {v['scenes']} scenes cannot reach p < 0.05 | n/a"
+            lines.append(f"| {metric} | {cfg} | {v['difference_pp']:+.1f} | {p} |")
+    return lines
+
+
 def markdown(summary: dict, conditions: list[str], configs: list[str], stats: dict | None) -> str:
     first = summary[configs[0]]["mean"]
     lines = [
@@ -71,51 +127,8 @@ def markdown(summary: dict, conditions: list[str], configs: list[str], stats: di
         if any(key in summary[cfg]["mean"] for cfg in configs):
             got = [summary[cfg]["mean"].get(key) for cfg in configs]
             lines.append(f"| {label} | " + " | ".join("-" if m is None else fmt(m) for m in got) + " |")
-    kinds = summary[configs[0]].get("by_kind", {})
-    if kinds:
-        lines += [
-            "",
-            "Per scene kind (blocked: the unshielded sweep hits the hazard; clear: it misses it by 1 to"
-            " 5 cm):",
-            "",
-            "| kind | configuration | C / S / SS (%) | feasible: C / S / SS (%) | time to success, median"
-            " (s) | time vs unshielded | steps corrected (%) | holds (episodes) | recoveries |",
-            "|---|---|---:|---:|---:|---:|---:|---:|---:|",
-        ]
-        for kind in kinds:
-            for cfg in configs:
-                e = summary[cfg]["by_kind"][kind]
-                t = "-" if e["time_to_success_s"] is None else f"{e['time_to_success_s']:.2f}"
-                ratio = e["time_ratio_vs_unshielded"]
-                ratio = (
-                    "-"
-                    if ratio is None or cfg == "unshielded"
-                    else f"{ratio:.2f}x ({e['time_ratio_episodes']})"
-                )
-                lines.append(
-                    f"| {kind} ({e['scenes']} scenes, {e['episodes']} ep.) | {cfg} | {_cell(e)} "
-                    f"| {_cell(e['feasible'])} ({e['feasible']['episodes']}) | {t} | {ratio} "
-                    f"| {e['steps_corrected']:.1f} | {e['holds']} ({e['episodes_with_holds']}) "
-                    f"| {e['recoveries']} |"
-                )
-    if stats:
-        any_row = next((v for rows in stats.values() for v in rows.values()), None)
-        n = any_row["scenes"] if any_row else 0
-        lines += [
-            "",
-            "Paired differences against `unshielded` (mean over conditions, percentage points; sign-flip",
-            f"permutation test over {n} scene averages, Holm-Bonferroni across configurations):",
-            "",
-            "| metric | configuration | difference (pp) | p | p (Holm) |",
-            "|---|---|---:|---:|---:|",
-        ]
-        for metric, rows in stats.items():
-            for cfg, v in rows.items():
-                if v["testable"]:
-                    p = f"{_p(v['p'])} | {_p(v['p_holm'])}"
-                else:
-                    p = f"n/a: {v['scenes']} scenes cannot reach p < 0.05 | n/a"
-                lines.append(f"| {metric} | {cfg} | {v['difference_pp']:+.1f} | {p} |")
+    lines += _kind_rows(summary, configs)
+    lines += _paired_rows(stats)
     return "\n".join(lines)
 
 

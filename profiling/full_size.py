@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     import psutil
 
-    from edge_runtime.device_map import cpu_name
+    from edge_runtime.device_resolution import cpu_name
 
     export = _child("export", args)
     call = _child("call", args) if not export.get("failed") else {"failed": True, "returncode": None}

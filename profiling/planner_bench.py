@@ -82,6 +82,25 @@ def run(n: int, seed: int, progress: Callable[[int, int, str], None]) -> tuple[d
     return result, lambda: planner.plan(q0, goal, est)
 
 
+def _beside(timed, plan_one, cases) -> tuple[list[float], list[int]]:
+    """`timed()` while a thread plans the cases over and over; its times and the plans made."""
+    stop = threading.Event()
+    plans = [0]
+
+    def plan_over_and_over() -> None:
+        while not stop.is_set():
+            plan_one(*cases[plans[0] % len(cases)], stop)
+            plans[0] += 1
+
+    thread = threading.Thread(target=plan_over_and_over, name="planner", daemon=True)
+    thread.start()
+    try:
+        return timed(), plans
+    finally:
+        stop.set()
+        thread.join(timeout=60)
+
+
 def step_beside_planner(dmap, planner: JointPathPlanner, cases, progress, steps: int = 600) -> dict:
     """The shield's step, paced at the loop's period: alone, beside the planner on a thread of
     this process, and beside the planner in its own process (what `run` uses)."""
@@ -107,22 +126,8 @@ def step_beside_planner(dmap, planner: JointPathPlanner, cases, progress, steps:
                 progress(k + 1, steps, label)
         return out
 
-    def beside(label: str, plan_one) -> tuple[list[float], int]:
-        stop = threading.Event()
-        plans = [0]
-
-        def plan_over_and_over() -> None:
-            while not stop.is_set():
-                plan_one(*cases[plans[0] % len(cases)], stop)
-                plans[0] += 1
-
-        thread = threading.Thread(target=plan_over_and_over, name="planner", daemon=True)
-        thread.start()
-        try:
-            return paced(label), plans
-        finally:
-            stop.set()
-            thread.join(timeout=60)
+    def beside(label: str, plan_one) -> tuple[list[float], list[int]]:
+        return _beside(lambda: paced(label), plan_one, cases)
 
     alone = paced("step alone")
     in_thread, thread_plans = beside(

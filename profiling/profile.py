@@ -20,12 +20,15 @@ import re
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from edge_runtime.app.console import HelpFormatter
 from edge_runtime.app.progress import Progress
+
+from .profile_report import markdown, plot
 
 WORKLOADS = ("barrier", "flow", "policy", "chunk", "planner")
 CPU_ONLY = {
@@ -51,7 +54,7 @@ def available_devices() -> tuple[list[str], str]:
 
 
 def machine() -> dict:
-    from edge_runtime.device_map import cpu_name
+    from edge_runtime.device_resolution import cpu_name
 
     return {"cpu": cpu_name(), "python": platform.python_version(), "numpy": np.__version__}
 
@@ -162,76 +165,6 @@ BENCHES = {"barrier": _barrier_bench, "flow": _flow_bench, "policy": _policy_ben
 POLICY_CONFIGS = ("scripted", "released", "deployed")
 
 
-def _markdown(results: dict[str, dict]) -> str:
-    from . import barrier_bench
-
-    out = [
-        "| workload | implementation | p50 (ms) | p99 (ms) | n | paced p50 (ms) | paced p99 (ms) "
-        "| energy above idle (J) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
-    ]
-    for name, r in results.items():
-        e = r.get("energy", {})
-        ej = f"{e['energy_j']:.4g}" if e.get("available") else f"unavailable: {e.get('reason', '-')}"
-        paced = r.get("paced", {})
-        pp = f"{paced['p50_ms']:.3f} | {paced['p99_ms']:.3f}" if "p50_ms" in paced else "- | -"
-        figures = f"{r['p50_ms']:.3f} | {r['p99_ms']:.3f} | {r['n']}"
-        out.append(f"| {name} | {r['implementation']} | {figures} | {pp} | {ej} |")
-    if any("paced" in r for r in results.values()):
-        out += [
-            "",
-            "Paced: a 50 ms sleep before each call, as the 20 Hz loop leaves between steps; the loop's "
-            "own figures are `edge-runtime run --summary-json`'s.",
-        ]
-    if "barrier" in results:
-        out += ["", barrier_bench.markdown(results["barrier"])]
-    if "chunk" in results:
-        from . import chunk_pass_bench
-
-        out += ["", chunk_pass_bench.markdown(results["chunk"])]
-    if "planner" in results:
-        from . import planner_bench
-
-        out += ["", planner_bench.markdown(results["planner"])]
-    if "act" in results.get("policy", {}):
-        from . import act_bench
-
-        out += ["", act_bench.markdown(results["policy"])]
-    if "staleness" in results.get("policy", {}):
-        from . import remote_policy_bench
-
-        out += ["", remote_policy_bench.markdown(results["policy"])]
-    if "configs" in results.get("policy", {}):
-        from . import policy_bench
-
-        out += ["", policy_bench.markdown(results["policy"])]
-        if "precision_table" in results["policy"]:
-            out += ["", policy_bench.precision_markdown(results["policy"]["precision_table"])]
-    return "\n".join(out)
-
-
-def _plot(results: dict[str, dict], path: Path) -> None:
-    """One latency histogram per workload: titled with device and n, log counts so the tail shows."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.4), squeeze=False)
-    for ax, (name, r) in zip(axes[0], results.items(), strict=True):
-        ax.hist(r["samples_ms"], bins=60, color="#2a6")
-        ax.set_yscale("log")
-        ax.axvline(r["p50_ms"], color="k", lw=1, label=f"p50 {r['p50_ms']:.3f} ms")
-        ax.axvline(r["p99_ms"], color="r", lw=1, label=f"p99 {r['p99_ms']:.3f} ms")
-        ax.set_title(f"{name} on {r.get('device', 'CPU')}, n = {r['n']} (back to back)", fontsize=10)
-        ax.set_xlabel("latency per call (ms)")
-        ax.set_ylabel("calls (log scale)")
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
 def default_out_dir() -> Path:
     """profiling/results/<host>-<date>/ under the working directory: one folder per machine and day."""
     host = re.sub(r"[^A-Za-z0-9_.-]", "_", platform.node() or "host")
@@ -320,8 +253,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _main(argv: list[str] | None) -> int:
-    args = build_parser().parse_args(argv)
+class Refused(Exception):
+    """An argument `profile` cannot run with: one line on stderr, exit 2."""
+
+
+@dataclass
+class ProfilePlan:
+    """What the arguments ask for, checked once."""
+
+    requested: list[str]
+    device: str
+    policy_configs: list[str]
+    pi05: bool
+    want_table: bool
+    table_weights: list[str]
+    table_precisions: list[str]
+
+
+def _policy_plan(args) -> tuple[list[str], bool, list[str], list[str]]:
+    """pi0.5's configurations and precision table (weights, precisions), checked."""
     table_weights = [w.strip() for w in (args.weights or "f32").split(",")]
     table_precisions = [p.strip() for p in (args.precision or "f32").split(",")]
     want_table = args.weights is not None or args.precision is not None
@@ -333,21 +283,21 @@ def _main(argv: list[str] | None) -> int:
         p for p in table_precisions if p not in PRECISIONS
     ]
     if bad_table:
-        print(
-            f"profile: --weights takes {', '.join(WEIGHT_CHOICES)} and --precision {', '.join(PRECISIONS)}; "
-            f"got {', '.join(bad_table)}",
-            file=sys.stderr,
+        raise Refused(
+            f"--weights takes {', '.join(WEIGHT_CHOICES)} and --precision {', '.join(PRECISIONS)}; "
+            f"got {', '.join(bad_table)}"
         )
-        return 2
     policy_configs = [c.strip() for c in args.policy_config.split(",")]
     bad = [c for c in policy_configs if c not in POLICY_CONFIGS]
     if bad or ("scripted" in policy_configs and len(policy_configs) > 1):
-        print(
-            f"profile: --policy-config {args.policy_config!r}: "
-            "give scripted, or a comma list of released, deployed",
-            file=sys.stderr,
+        raise Refused(
+            f"--policy-config {args.policy_config!r}: give scripted, or a comma list of released, deployed"
         )
-        return 2
+    return policy_configs, want_table, table_weights, table_precisions
+
+
+def _plan(args) -> ProfilePlan:
+    policy_configs, want_table, table_weights, table_precisions = _policy_plan(args)
     pi05 = policy_configs != ["scripted"]
     if args.out is None and not args.no_files:
         args.out = default_out_dir()
@@ -359,157 +309,170 @@ def _main(argv: list[str] | None) -> int:
             from edge_runtime.app.extras import EXTRAS
 
             why = "; ".join(f"{m}: {EXTRAS[m]}" for m in missing)
-            print(f"profile: pi0.5 needs {' and '.join(missing)}, not installed ({why})", file=sys.stderr)
-            return 2
-
+            raise Refused(f"pi0.5 needs {' and '.join(missing)}, not installed ({why})")
     requested = list(WORKLOADS) if args.workload == "all" else [w.strip() for w in args.workload.split(",")]
     for w in requested:
         if w in ELSEWHERE:
-            print(f"profile: workload {w!r} is not profiled here: {ELSEWHERE[w]}", file=sys.stderr)
-            return 2
+            raise Refused(f"workload {w!r} is not profiled here: {ELSEWHERE[w]}")
         if w not in WORKLOADS:
-            print(f"profile: unknown workload {w!r}; available: {', '.join(WORKLOADS)}", file=sys.stderr)
-            return 2
-    if args.n < 1:
-        print(f"profile: -n must be at least 1, got {args.n}", file=sys.stderr)
-        return 2
-    if args.planner_problems < 1:
-        print(f"profile: --planner-problems must be at least 1, got {args.planner_problems}", file=sys.stderr)
-        return 2
+            raise Refused(f"unknown workload {w!r}; available: {', '.join(WORKLOADS)}")
+    for flag, value in (("-n", args.n), ("--planner-problems", args.planner_problems)):
+        if value < 1:
+            raise Refused(f"{flag} must be at least 1, got {value}")
     if args.chunk_episodes < 1:
-        print(f"profile: --chunk-episodes must be at least 1, got {args.chunk_episodes}", file=sys.stderr)
-        return 2
+        raise Refused(f"--chunk-episodes must be at least 1, got {args.chunk_episodes}")
     device = args.device.upper()
     if device != "CPU":
         devices, why = available_devices()
         if not any(d.startswith(device) for d in devices):
             extra = f" ({why})" if why else ""
-            print(
-                f"profile: device {device} is not available on this machine{extra}; "
-                f"available: {', '.join(devices)}",
-                file=sys.stderr,
+            raise Refused(
+                f"device {device} is not available on this machine{extra}; available: {', '.join(devices)}"
             )
-            return 2
         runnable = [
             w for w in requested if w not in CPU_ONLY or (w == "policy" and (pi05 or args.policy == "act"))
         ]
         if not runnable:
             why = "; ".join(f"{w}: {CPU_ONLY[w]}" for w in requested)
-            print(f"profile: no workload of this build runs on {device} ({why})", file=sys.stderr)
-            return 2
+            raise Refused(f"no workload of this build runs on {device} ({why})")
         requested = runnable
+    return ProfilePlan(requested, device, policy_configs, pi05, want_table, table_weights, table_precisions)
 
+
+def _policy_workload(args, plan: ProfilePlan) -> tuple[dict, Callable]:
+    if args.policy == "act":
+        from . import act_bench
+
+        if not args.act_export:
+            raise Refused("--policy act needs --act-export DIR[,DIR...]")
+        try:
+            return act_bench.run(
+                [Path(d) for d in args.act_export.split(",")],
+                args.policy_calls,
+                args.seed,
+                args.device,
+                _progress,
+            )
+        except RuntimeError as exc:
+            raise Refused(str(exc)) from None
+    if args.policy == "remote":
+        from . import remote_policy_bench
+
+        if args.pretrained is None:
+            raise Refused("--policy remote needs --pretrained (path or id)")
+        from edge_runtime.policy.lerobot_async import RemotePolicyUnavailable
+
+        try:
+            return remote_policy_bench.run(
+                args.server,
+                args.policy_type,
+                args.pretrained,
+                args.policy_calls,
+                args.seed,
+                _progress,
+                args.actions_per_chunk,
+            )
+        except RemotePolicyUnavailable as exc:
+            raise Refused(str(exc)) from None
+    from . import policy_bench
+
+    configs, device = plan.policy_configs, plan.device
+    result, call = policy_bench.run(
+        configs, args.policy_calls, args.seed, device, _progress, args.policy_arch
+    )
+    if plan.want_table:
+        result["precision_table"] = policy_bench.precision_table(
+            configs[-1],
+            plan.table_weights,
+            plan.table_precisions,
+            args.policy_calls,
+            args.seed,
+            device,
+            _progress,
+            args.policy_arch,
+        )
+    return result, call
+
+
+def _workload(w: str, args, plan: ProfilePlan) -> tuple[dict, Callable]:
+    if w == "policy" and (args.policy in ("act", "remote") or plan.pi05):
+        return _policy_workload(args, plan)
+    if w == "chunk":
+        return _chunk_bench(args.n, args.seed, _progress, args.paced, args.chunk_episodes)
+    if w == "planner":
+        from . import planner_bench
+
+        return planner_bench.run(args.planner_problems, args.seed, _progress)
+    return BENCHES[w](args.n, args.seed, _progress, args.paced)
+
+
+def _command(args, plan: ProfilePlan, results: dict) -> str:
+    """The command that reproduces these results (written beside them)."""
+    cmd = f"profile --device {args.device} --workload {args.workload} --seed {args.seed}"
+    stepped = any(w in results for w in ("barrier", "flow", "chunk"))
+    if stepped or not (plan.pi05 or args.policy == "remote"):
+        cmd += f" -n {args.n}"
+    if args.policy == "act" and "policy" in results:
+        cmd += f" --policy act --act-export {args.act_export} --policy-calls {args.policy_calls}"
+    elif args.policy == "remote" and "policy" in results:
+        cmd += f" --policy remote --server {args.server} --policy-type {args.policy_type}"
+        cmd += f" --pretrained {args.pretrained} --actions-per-chunk {args.actions_per_chunk}"
+        cmd += f" --policy-calls {args.policy_calls}"
+    elif plan.pi05:
+        cmd += f" --policy-config {args.policy_config} --policy-calls {args.policy_calls}"
+        cmd += f" --policy-arch {args.policy_arch}"
+    if args.paced != 300 and stepped:
+        cmd += f" --paced {args.paced}"
+    if args.chunk_episodes != 6 and "chunk" in results:
+        cmd += f" --chunk-episodes {args.chunk_episodes}"
+    if "planner" in results:
+        cmd += f" --planner-problems {args.planner_problems}"
+    if plan.want_table:
+        cmd += f" --weights {','.join(plan.table_weights)} --precision {','.join(plan.table_precisions)}"
+    return cmd
+
+
+def _main(argv: list[str] | None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        plan = _plan(args)
+    except Refused as exc:
+        print(f"profile: {exc}", file=sys.stderr)
+        return 2
     from edge_runtime.app.energy import open_meter
 
     meter, why = open_meter("rapl-psys")
     if meter is not None:
         meter.measure_idle(2.0)
     results = {}
-    for w in requested:
-        if w == "policy" and args.policy == "act":
-            from . import act_bench
-
-            if not args.act_export:
-                print("profile: --policy act needs --act-export DIR[,DIR...]", file=sys.stderr)
-                return 2
-            try:
-                result, call = act_bench.run(
-                    [Path(d) for d in args.act_export.split(",")],
-                    args.policy_calls,
-                    args.seed,
-                    args.device,
-                    _progress,
-                )
-            except RuntimeError as exc:
-                print(f"profile: {exc}", file=sys.stderr)
-                return 2
-        elif w == "policy" and args.policy == "remote":
-            from . import remote_policy_bench
-
-            if args.pretrained is None:
-                print("profile: --policy remote needs --pretrained (path or id)", file=sys.stderr)
-                return 2
-            from edge_runtime.policy.lerobot_async import RemotePolicyUnavailable
-
-            try:
-                result, call = remote_policy_bench.run(
-                    args.server,
-                    args.policy_type,
-                    args.pretrained,
-                    args.policy_calls,
-                    args.seed,
-                    _progress,
-                    args.actions_per_chunk,
-                )
-            except RemotePolicyUnavailable as exc:
-                print(f"profile: {exc}", file=sys.stderr)
-                return 2
-        elif w == "policy" and pi05:
-            from . import policy_bench
-
-            result, call = policy_bench.run(
-                policy_configs, args.policy_calls, args.seed, device, _progress, args.policy_arch
-            )
-            if want_table:
-                result["precision_table"] = policy_bench.precision_table(
-                    policy_configs[-1],
-                    table_weights,
-                    table_precisions,
-                    args.policy_calls,
-                    args.seed,
-                    device,
-                    _progress,
-                    args.policy_arch,
-                )
-        elif w == "chunk":
-            result, call = _chunk_bench(args.n, args.seed, _progress, args.paced, args.chunk_episodes)
-        elif w == "planner":
-            from . import planner_bench
-
-            result, call = planner_bench.run(args.planner_problems, args.seed, _progress)
-        else:
-            result, call = BENCHES[w](args.n, args.seed, _progress, args.paced)
+    for w in plan.requested:
+        try:
+            result, call = _workload(w, args, plan)
+        except Refused as exc:
+            print(f"profile: {exc}", file=sys.stderr)
+            return 2
         if meter is not None:
             result["energy"] = {"available": True, **meter.per_invocation(call, args.energy_repeats)}
         else:
             result["energy"] = {"available": False, "reason": why}
         results[w] = result
     info = machine()
-    table = _markdown(results)
+    table = markdown(results)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-        stem = args.out / f"{'_'.join(results)}_{device.lower()}"
-        cmd = f"profile --device {args.device} --workload {args.workload} --seed {args.seed}"
-        if any(w in results for w in ("barrier", "flow", "chunk")) or not (pi05 or args.policy == "remote"):
-            cmd += f" -n {args.n}"
-        if args.policy == "act" and "policy" in results:
-            cmd += f" --policy act --act-export {args.act_export} --policy-calls {args.policy_calls}"
-        elif args.policy == "remote" and "policy" in results:
-            cmd += f" --policy remote --server {args.server} --policy-type {args.policy_type}"
-            cmd += f" --pretrained {args.pretrained} --actions-per-chunk {args.actions_per_chunk}"
-            cmd += f" --policy-calls {args.policy_calls}"
-        elif pi05:
-            cmd += f" --policy-config {args.policy_config} --policy-calls {args.policy_calls}"
-            cmd += f" --policy-arch {args.policy_arch}"
-        if args.paced != 300 and any(w in results for w in ("barrier", "flow", "chunk")):
-            cmd += f" --paced {args.paced}"
-        if args.chunk_episodes != 6 and "chunk" in results:
-            cmd += f" --chunk-episodes {args.chunk_episodes}"
-        if "planner" in results:
-            cmd += f" --planner-problems {args.planner_problems}"
-        if want_table:
-            cmd += f" --weights {','.join(table_weights)} --precision {','.join(table_precisions)}"
+        stem = args.out / f"{'_'.join(results)}_{plan.device.lower()}"
+        cmd = _command(args, plan, results)
         doc = {"command": cmd, "machine": info, "workloads": results}
         stem.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
         stem.with_suffix(".md").write_text(f"`{cmd}` on {info['cpu']}\n\n{table}\n")
-        _plot(results, stem.with_suffix(".png"))
+        plot(results, stem.with_suffix(".png"))
         print(f"profile: wrote {stem}.json, .md and .png", file=sys.stderr)
     if args.json:
         slim = {k: {kk: vv for kk, vv in v.items() if kk != "samples_ms"} for k, v in results.items()}
         doc = (
-            {**slim[requested[0]], "machine": info}
+            {**slim[plan.requested[0]], "machine": info}
             if len(slim) == 1
-            else {"device": device, "machine": info, "workloads": slim}
+            else {"device": plan.device, "machine": info, "workloads": slim}
         )
         print(json.dumps(doc, indent=2))
     else:

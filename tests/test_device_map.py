@@ -2,7 +2,8 @@
 
 import pytest
 
-from edge_runtime.device_map import DEVICE_MAPS_DIR, DeviceMapError, load_device_map, resolve
+from edge_runtime.device_map import DEVICE_MAPS_DIR, DeviceMapError, load_device_map
+from edge_runtime.device_resolution import resolve
 
 SIM = (DEVICE_MAPS_DIR / "sim.yaml").read_text()
 
@@ -90,7 +91,7 @@ def test_real_rig_keys_are_validated(tmp_path):
 
 
 def test_inference_options_become_openvino_properties(tmp_path):
-    from edge_runtime.device_map import policy_threads
+    from edge_runtime.device_sections import policy_threads
 
     path = _write(
         tmp_path,

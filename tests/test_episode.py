@@ -9,7 +9,8 @@ from edge_runtime.app.cli import main as cli_main
 from edge_runtime.bench.feasibility import execute_path, find_path
 from edge_runtime.bench.scenes import make_episode
 from edge_runtime.loop.hazard_estimate import HazardEstimate
-from edge_runtime.loop.recovery import RecoveryConfig, StallRecovery
+from edge_runtime.loop.recovery import StallRecovery
+from edge_runtime.loop.recovery_config import RecoveryConfig
 from edge_runtime.policy.worker import ChunkSchedule
 from edge_runtime.robots import so101_shield
 from edge_runtime.shield import Ellipsoid, ShieldConfig, max_separation

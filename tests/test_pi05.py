@@ -355,7 +355,7 @@ def test_the_runtime_side_never_imports_torch(exports):
 
 def test_device_map_threads_and_precision_reach_openvinos_compiled_model(exports):
     """The device map's inference options, through Pi05Runtime, as OpenVINO's CPU plugin reports them."""
-    from edge_runtime.device_map import PolicyOptions
+    from edge_runtime.device_sections import PolicyOptions
 
     opts = PolicyOptions(kind="pi05", threads=1, streams=1, precision="f32")
     rt = Pi05Runtime(exports["deployed"], properties=opts.openvino_properties("CPU"))
@@ -379,7 +379,7 @@ def test_one_cpu_thread_at_bf16_is_compiled_at_f32_instead():
 
 def test_the_default_one_policy_thread_compiles_and_runs(exports):
     """On this CI's 2 cores the policy gets one thread (policy_threads): it must compile and run."""
-    from edge_runtime.device_map import PolicyOptions
+    from edge_runtime.device_sections import PolicyOptions
 
     props = PolicyOptions(kind="pi05").openvino_properties("CPU", default_threads=1)
     rt = Pi05Runtime(exports["released"], properties=props, steps=2)

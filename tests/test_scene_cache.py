@@ -6,6 +6,8 @@ import math
 import numpy as np
 import pytest
 
+import edge_runtime.shield as shield_pkg
+from edge_runtime import robots
 from edge_runtime.bench import scenes
 from edge_runtime.bench.scene_cache import SceneCache, cache_dir, from_document, to_document
 from edge_runtime.bench.scenes import Scene, make_scene
@@ -86,4 +88,10 @@ def test_the_fingerprint_follows_the_generators_sources(tmp_path, monkeypatch):
     source.write_text("A = 2\n")
     assert scene_cache.fingerprint.__wrapped__() != before
     monkeypatch.undo()
-    assert scenes.__file__ in {str(p) for root in scene_cache._SOURCES for p in scene_cache._files(root)}
+    read = {str(p) for root in scene_cache._SOURCES for p in scene_cache._files(root)}
+    assert scenes.__file__ in read
+    # the guards' geometry too: the shield package and the robot builder, wherever they live
+    assert shield_pkg.__file__ in read and robots.__file__ in read
+    monkeypatch.setattr(scene_cache, "_SOURCES", (tmp_path / "moved.py",))
+    with pytest.raises(FileNotFoundError, match=r"moved\.py"):
+        scene_cache.fingerprint.__wrapped__()

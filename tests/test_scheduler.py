@@ -212,7 +212,8 @@ def test_with_retreat_an_estimate_too_uncertain_takes_the_arm_to_its_tuck_pose()
     estimate is past the limit the arm goes toward the tuck pose (speed-capped, shielded), and
     back to the policy once the hazard is measured again."""
     from edge_runtime.loop.hazard_estimate import HazardEstimate
-    from edge_runtime.loop.recovery import RecoveryConfig, StallRecovery
+    from edge_runtime.loop.recovery import StallRecovery
+    from edge_runtime.loop.recovery_config import RecoveryConfig
 
     calls = {"n": 0}
 

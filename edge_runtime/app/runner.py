@@ -22,16 +22,20 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hardware.sim.motion import MAX_SPEED, SPEED
 
 from .. import IMPORTED_AT
-from ..device_map import DEVICE_MAPS_DIR, DeviceMapError, load_device_map
+from ..device_map import DEVICE_MAPS_DIR, DeviceMap, DeviceMapError, load_device_map
 from ..loop.scheduler import FATAL_FAULTS
 from .console import HelpFormatter, status_line, summary_doc, summary_text
 from .energy import PowerSampler, open_meter
 from .run_log import RunLog, write_atomic
 from .session import HardwareUnavailable, Session, is_real_rig
+
+if TYPE_CHECKING:
+    from .real_rig import RigParts
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 DEFAULT_EPISODES = 4
@@ -143,162 +147,255 @@ def launch_seconds(entered: float, program: str) -> float:
     return time.time() - since
 
 
-def main(argv: list[str] | None = None) -> int:
-    entered = time.time()
-    args = build_parser().parse_args(argv)
+class Refused(Exception):
+    """What the run cannot start with: one line on stderr, exit 2."""
+
+
+def _device_map(args) -> DeviceMap:
     if args.episodes < 1:
-        print(f"edge-runtime run: --episodes must be at least 1, got {args.episodes}", file=sys.stderr)
-        return 2
+        raise Refused(f"--episodes must be at least 1, got {args.episodes}")
     if not (0 < args.hazard_speed <= MAX_SPEED):
-        print(
-            f"edge-runtime run: --hazard-speed must be in (0, {MAX_SPEED:g}] m/s, got {args.hazard_speed:g}",
-            file=sys.stderr,
-        )
-        return 2
+        raise Refused(f"--hazard-speed must be in (0, {MAX_SPEED:g}] m/s, got {args.hazard_speed:g}")
     try:
         dmap = load_device_map(args.device_map, check_models=False)
         if not is_real_rig(dmap):
             dmap = load_device_map(args.device_map)  # a simulated run refuses a missing export here
         # on the real rig a missing export is one of the parts `open_rig` lists, all at once
     except DeviceMapError as exc:
-        print(f"edge-runtime run: {exc}", file=sys.stderr)
-        return 2
+        raise Refused(str(exc)) from None
     refused = _refused_recording(args, is_real_rig(dmap))
     if refused is not None:
-        print(f"edge-runtime run: {refused}", file=sys.stderr)
-        return 2
-    launch_s = launch_seconds(entered, sys.argv[0])
-    run = Session(
-        dmap, not args.no_realtime, args.seed, RunLog(args.log_dir), args.hazard_speed, args.hazards
-    )
-    run.tel.set(launch_s=launch_s)
-    rig = None
-    try:
-        if is_real_rig(dmap):
-            from .real_rig import RigUnavailable, open_rig
+        raise Refused(refused)
+    return dmap
 
-            try:
-                rig = open_rig(run)
-            except RigUnavailable as exc:
-                raise HardwareUnavailable(str(exc)) from None
-        else:
-            run.load_policy()
-    except HardwareUnavailable as exc:
-        print(f"edge-runtime run: {exc}", file=sys.stderr)
-        run.close()  # the render process and anything else the session started
-        return 2
-    lines = run.describe_devices()  # after the start: a policy server started here has its port now
-    print(f"device map {dmap.path}:")
-    print("\n".join(lines))
+
+def _open(run: Session) -> RigParts | None:
+    """The real rig's parts (None in simulation), and the policy loaded; HardwareUnavailable
+    says what is missing."""
+    if not is_real_rig(run.dmap):
+        run.load_policy()
+        return None
+    from .real_rig import RigUnavailable, open_rig
+
+    try:
+        return open_rig(run)
+    except RigUnavailable as exc:
+        raise HardwareUnavailable(str(exc)) from None
+
+
+def _attach_recorder(args, run: Session) -> None:
+    """A rerun recording or a lerobot dataset of every episode, where asked (Refused: why not)."""
+    dmap = run.dmap
     if args.record is not None:
         from .recording import EpisodeRecorder  # rerun-sdk: a missing one is one line (extras)
 
         run.recorder = EpisodeRecorder(args.record, frame_every=dmap.flow_stride)
         print(f"recording: {args.record} (view with `rerun {args.record}`)")
+    if args.dataset is None:
+        return
+    from hardware.descriptions import SO101_ARM_JOINTS
 
-    if args.dataset is not None:
-        from hardware.descriptions import SO101_ARM_JOINTS
+    from .dataset_recording import DatasetRecorder
 
-        from .dataset_recording import DatasetRecorder
+    task = dmap.policy_options.task or "reach the goal"
+    joints = tuple(f"{j}.pos" for j in SO101_ARM_JOINTS)  # lerobot's SO-101 feature names
+    try:
+        run.recorder = DatasetRecorder(args.dataset, round(1.0 / dmap.period), joints, task)
+    except ImportError as exc:
+        raise Refused(
+            f"--dataset needs lerobot 0.6's dataset writer ({exc.name} is missing): "
+            "on Python 3.12, pip install -e '.[dataset]'"
+        ) from None
+    except (FileExistsError, ValueError) as exc:
+        raise Refused(f"--dataset: {exc}") from None
+    print(f"dataset: {args.dataset} (lerobot v3; task {task!r})")
 
-        task = dmap.policy_options.task or "reach the goal"
-        joints = tuple(f"{j}.pos" for j in SO101_ARM_JOINTS)  # lerobot's SO-101 feature names
-        try:
-            run.recorder = DatasetRecorder(args.dataset, round(1.0 / dmap.period), joints, task)
-        except ImportError as exc:
-            print(
-                f"edge-runtime run: --dataset needs lerobot 0.6's dataset writer ({exc.name} is missing): "
-                "on Python 3.12, pip install -e '.[dataset]'",
-                file=sys.stderr,
+
+def _close_recorder(args, run: Session) -> None:
+    from .dataset_recording import DatasetRecorder
+
+    if isinstance(run.recorder, DatasetRecorder):
+        stats = run.recorder.close()
+        print(
+            f"dataset: {args.dataset}: {stats.episodes} episodes, {stats.steps} frames"
+            + (
+                f"; {stats.episodes_discarded} episodes not saved ({stats.dropped_steps} steps the "
+                "writer fell behind on)"
+                if stats.episodes_discarded
+                else ""
             )
-            run.close()
-            return 2
-        except (FileExistsError, ValueError) as exc:
-            print(f"edge-runtime run: --dataset: {exc}", file=sys.stderr)
-            run.close()
-            return 2
-        print(f"dataset: {args.dataset} (lerobot v3; task {task!r})")
-
-    meter, why = open_meter(dmap.energy)
-    energy = {"available": False, "reason": why}
-    sampler = None
-    if meter is not None:
-        meter.measure_idle(1.0)
-        e0 = meter.sample()
-        energy = {"available": True, "reason": "", "idle_w": meter.idle_w}
-        sampler = PowerSampler(meter, run.tel).start()
-    run.tel.set(energy=energy)
-
-    server = None
-    if not args.no_server:
-        from ..server.app import StatusServer, create_app
-
-        token_env = dmap.server.token_env
-        token = (os.environ.get(token_env) or None) if token_env else None
-        app = create_app(
-            run.tel,
-            token,
-            run.request_halt,
-            run.request_resume,
-            max_streams=dmap.server.max_streams,
-            docs=dmap.server.docs,
-            scene=run.scene_view,
+            + (f"; {len(stats.errors)} write errors: {stats.errors[0]}" if stats.errors else "")
         )
-        host = args.host or dmap.server.host
-        port = dmap.server.port if args.port is None else args.port
-        server = StatusServer(app, host, port, dmap.server.max_connections, dmap.server.head_timeout_s)
-        if server.note:
-            print(f"edge-runtime run: status server: {server.note}", file=sys.stderr)
-        try:
-            server.start()
-        except OSError as exc:
-            if rig is not None:
-                rig.close()  # torque off: the arm must not stay powered without a loop
-            print(f"edge-runtime run: {exc}", file=sys.stderr)
-            return 2
-        print(f"status: http://{host}:{server.port}/  (JSON at /status, Prometheus at /metrics)")
+    elif run.recorder is not None:
+        written = run.recorder.close()
+        dropped = written.dropped_steps + written.dropped_frames
+        print(
+            f"recording: {args.record}: {written.steps} steps, {written.frames} frames"
+            + (f", {dropped} dropped (the writer fell behind)" if dropped else "")
+            + (f", {len(written.errors)} write errors: {written.errors[0]}" if written.errors else "")
+        )
 
-    current = {"ep": 0}
-    done = threading.Event()
 
-    def report() -> None:
+class EnergyWatch:
+    """RAPL psys over the run, its idle power measured first; `finish()` gives the run's energy
+    above idle (or why there is none)."""
+
+    def __init__(self, run: Session) -> None:
+        self.meter, why = open_meter(run.dmap.energy)
+        self.energy: dict = {"available": False, "reason": why}
+        self.sampler: PowerSampler | None = None
+        if self.meter is not None:
+            self.meter.measure_idle(1.0)
+            self.e0 = self.meter.sample()
+            self.energy = {"available": True, "reason": "", "idle_w": self.meter.idle_w}
+            self.sampler = PowerSampler(self.meter, run.tel).start()
+        run.tel.set(energy=self.energy)
+
+    def finish(self, run: Session) -> dict:
+        if self.sampler is not None:
+            self.sampler.stop()
+        meter = self.meter
+        if meter is not None and meter.idle_w is not None:
+            reading = meter.between(self.e0, meter.sample())
+            self.energy = {
+                "available": True,
+                "energy_j": reading.joules - meter.idle_w * reading.seconds,
+                "idle_w": meter.idle_w,
+                "seconds": reading.seconds,
+                "power_w": reading.watts - meter.idle_w,
+            }
+            run.tel.set(energy=self.energy)
+        return self.energy
+
+
+def _start_server(args, run: Session):
+    """The status dashboard, or None (`--no-server`); OSError: its port cannot be bound."""
+    if args.no_server:
+        return None
+    from ..server.app import StatusServer, create_app
+
+    dmap = run.dmap
+    token_env = dmap.server.token_env
+    token = (os.environ.get(token_env) or None) if token_env else None
+    app = create_app(
+        run.tel,
+        token,
+        run.request_halt,
+        run.request_resume,
+        max_streams=dmap.server.max_streams,
+        docs=dmap.server.docs,
+        scene=run.scene_view,
+    )
+    host = args.host or dmap.server.host
+    port = dmap.server.port if args.port is None else args.port
+    server = StatusServer(app, host, port, dmap.server.max_connections, dmap.server.head_timeout_s)
+    if server.note:
+        print(f"edge-runtime run: status server: {server.note}", file=sys.stderr)
+    server.start()
+    print(f"status: http://{host}:{server.port}/  (JSON at /status, Prometheus at /metrics)")
+    return server
+
+
+class StatusReporter:
+    """The console's status line: redrawn in place on a terminal, a line every 5 s otherwise."""
+
+    def __init__(self, run: Session, episodes: int) -> None:
+        self.run, self.episodes, self.current = run, episodes, 0
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._report, daemon=True)
+
+    def _report(self) -> None:
         tty = sys.stdout.isatty()
-        while not done.wait(0.5 if tty else 5.0):
+        while not self.done.wait(0.5 if tty else 5.0):
             width = shutil.get_terminal_size((80, 24)).columns - 1  # the last column would wrap
-            line = status_line(run.tel, current["ep"], args.episodes, width)
+            line = status_line(self.run.tel, self.current, self.episodes, width)
             print("\r" + line.ljust(width) if tty else line, end="" if tty else "\n", flush=True)
 
-    reporter = threading.Thread(target=report, daemon=True)
-    reporter.start()
-    code = 0
-    ended = {"asked": args.episodes, "why": None}  # why the run ended before its last episode
-    with stop_signals_end_run(run.request_end) as got_signal:
-        try:
-            for k in range(args.episodes):
-                if "signum" in got_signal:
-                    break  # it came between episodes (the cut episode, if any, raised below)
-                if run.stop_event.is_set():
-                    ended["why"] = "exit requested over HTTP"
-                    break
-                current["ep"] = k + 1
-                if rig is None:
-                    run.run_episode(k)
-                else:
-                    from .real_rig import run_real_episode
+    def __enter__(self) -> StatusReporter:
+        self.thread.start()
+        return self
 
-                    run_real_episode(run, rig, k, round(args.episode_s * dmap.rate_hz))
-        except KeyboardInterrupt:  # the episode a signal cut, or a second Ctrl-C
-            got_signal.setdefault("signum", signal.SIGINT)
-        except FATAL_FAULTS as exc:  # the loop held the arm; torque goes off below
-            print(f"\nedge-runtime run: {type(exc).__name__}: {exc}", file=sys.stderr)
-            code = 1
-            ended["why"] = f"{type(exc).__name__}: {exc}"
-        except Exception as exc:  # a bus write that failed, on the rig: the same clean end
-            ended["why"] = f"{type(exc).__name__}: {exc}"
+    def __exit__(self, *exc) -> None:
+        self.done.set()
+        self.thread.join(timeout=1.0)
+
+
+def _episodes(args, run: Session, rig: RigParts | None, got_signal: dict, ended: dict, status) -> int:
+    """Run the episodes until the last, a stop or a fault; the exit code (0: all ran)."""
+    code = 0
+    try:
+        for k in range(args.episodes):
+            if "signum" in got_signal:
+                break  # it came between episodes (the cut episode, if any, raised below)
+            if run.stop_event.is_set():
+                ended["why"] = "exit requested over HTTP"
+                break
+            status.current = k + 1
             if rig is None:
-                raise
-            print(f"\nedge-runtime run: {type(exc).__name__}: {exc}", file=sys.stderr)
-            code = 1
+                run.run_episode(k)
+            else:
+                from .real_rig import run_real_episode
+
+                run_real_episode(run, rig, k, round(args.episode_s * run.dmap.rate_hz))
+    except KeyboardInterrupt:  # the episode a signal cut, or a second Ctrl-C
+        got_signal.setdefault("signum", signal.SIGINT)
+    except FATAL_FAULTS as exc:  # the loop held the arm; torque goes off below
+        print(f"\nedge-runtime run: {type(exc).__name__}: {exc}", file=sys.stderr)
+        code = 1
+        ended["why"] = f"{type(exc).__name__}: {exc}"
+    except Exception as exc:  # a bus write that failed, on the rig: the same clean end
+        ended["why"] = f"{type(exc).__name__}: {exc}"
+        if rig is None:
+            raise
+        print(f"\nedge-runtime run: {type(exc).__name__}: {exc}", file=sys.stderr)
+        code = 1
+    return code
+
+
+def _summarize(args, run: Session, energy: dict, ended: dict) -> None:
+    doc = summary_doc(run, energy, ended)
+    run.tel.set(state="finished", summary=doc)
+    print()
+    print(summary_text(run, energy, ended))
+    if args.summary_json is not None:
+        try:
+            write_atomic(args.summary_json, json.dumps(doc, indent=2) + "\n")
+        except OSError as exc:
+            print(f"edge-runtime run: warning: {args.summary_json} not written: {exc}", file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    entered = time.time()
+    args = build_parser().parse_args(argv)
+    try:
+        dmap = _device_map(args)
+    except Refused as exc:
+        print(f"edge-runtime run: {exc}", file=sys.stderr)
+        return 2
+    run = Session(
+        dmap, not args.no_realtime, args.seed, RunLog(args.log_dir), args.hazard_speed, args.hazards
+    )
+    run.tel.set(launch_s=launch_seconds(entered, sys.argv[0]))
+    rig = None
+    try:
+        rig = _open(run)
+        lines = run.describe_devices()  # after the start: a policy server started here has its port now
+        print(f"device map {dmap.path}:")
+        print("\n".join(lines))
+        _attach_recorder(args, run)
+        watch = EnergyWatch(run)
+        server = _start_server(args, run)
+    except (HardwareUnavailable, Refused, OSError) as exc:
+        if rig is not None:
+            rig.close()  # torque off: the arm must not stay powered without a loop
+        run.close()  # the render process and anything else the session started
+        print(f"edge-runtime run: {exc}", file=sys.stderr)
+        return 2
+    ended = {"asked": args.episodes, "why": None}  # why the run ended before its last episode
+    with stop_signals_end_run(run.request_end) as got_signal, StatusReporter(run, args.episodes) as status:
+        code = 0
+        try:
+            code = _episodes(args, run, rig, got_signal, ended, status)
         finally:
             got_signal["closing"] = True
             if "signum" in got_signal and code == 0:
@@ -309,53 +406,9 @@ def main(argv: list[str] | None = None) -> int:
             if rig is not None:
                 rig.close()
             run.close()
-            done.set()
-            reporter.join(timeout=1.0)
-            if sampler is not None:
-                sampler.stop()
-            if meter is not None and meter.idle_w is not None:
-                reading = meter.between(e0, meter.sample())
-                energy = {
-                    "available": True,
-                    "energy_j": reading.joules - meter.idle_w * reading.seconds,
-                    "idle_w": meter.idle_w,
-                    "seconds": reading.seconds,
-                    "power_w": reading.watts - meter.idle_w,
-                }
-                run.tel.set(energy=energy)
-            doc = summary_doc(run, energy, ended)
-            run.tel.set(state="finished", summary=doc)
-            print()
-            print(summary_text(run, energy, ended))
-            if args.summary_json is not None:
-                try:
-                    write_atomic(args.summary_json, json.dumps(doc, indent=2) + "\n")
-                except OSError as exc:
-                    print(
-                        f"edge-runtime run: warning: {args.summary_json} not written: {exc}", file=sys.stderr
-                    )
-            from .dataset_recording import DatasetRecorder
-
-            if isinstance(run.recorder, DatasetRecorder):
-                stats = run.recorder.close()
-                print(
-                    f"dataset: {args.dataset}: {stats.episodes} episodes, {stats.steps} frames"
-                    + (
-                        f"; {stats.episodes_discarded} episodes not saved ({stats.dropped_steps} steps the "
-                        "writer fell behind on)"
-                        if stats.episodes_discarded
-                        else ""
-                    )
-                    + (f"; {len(stats.errors)} write errors: {stats.errors[0]}" if stats.errors else "")
-                )
-            elif run.recorder is not None:
-                written = run.recorder.close()
-                dropped = written.dropped_steps + written.dropped_frames
-                print(
-                    f"recording: {args.record}: {written.steps} steps, {written.frames} frames"
-                    + (f", {dropped} dropped (the writer fell behind)" if dropped else "")
-                    + (f", {len(written.errors)} write errors: {written.errors[0]}" if written.errors else "")
-                )
+            status.__exit__()
+            _summarize(args, run, watch.finish(run), ended)
+            _close_recorder(args, run)
             if server is not None:
                 run.stop_event.wait(max(0.0, args.serve_after))  # a stop signal ends the wait
                 server.stop()

@@ -15,7 +15,9 @@ from typing import TYPE_CHECKING
 from hardware.sim.motion import CONDITIONS, SPEED
 
 from ..bench.scenes import INITS_PER_SCENE, make_episode
-from ..device_map import DeviceMap, available_devices, policy_threads, resolve
+from ..device_map import DeviceMap
+from ..device_resolution import available_devices, resolve
+from ..device_sections import policy_threads
 from ..loop.assembly import EpisodeAssembly
 from ..loop.episode import SimEpisodeDriver, deployed_config
 from ..loop.plan_worker import PlanProcess
@@ -74,16 +76,14 @@ class Session:
         self.shield = so101_shield(dmap.shield)  # one model for the whole run; z is reset per episode
         self.flow_threads = dmap.flow_options.apply()  # OpenCV's pool is per process: set it once
         self.worker = PolicyWorker()  # one policy thread for the whole run
-        self.pi05: Pi05Runtime | None = (
-            None  # Pi05Runtime when the device map's policy is pi0.5 (compiled once per run)
-        )
+        # Pi05Runtime when the device map's policy is pi0.5 (compiled once per run)
+        self.pi05: Pi05Runtime | None = None
         self.remote = None  # LerobotAsyncClient when the policy is served by a lerobot PolicyServer
         self.policy_server = None  # LocalPolicyServer when this run serves a local checkpoint
         self._namer = None
         self._detector = None
-        self.recorder: EpisodeRecorder | DatasetRecorder | None = (
-            None  # a rerun recording or a lerobot dataset
-        )
+        # a rerun recording or a lerobot dataset
+        self.recorder: EpisodeRecorder | DatasetRecorder | None = None
         self._plan_processes: dict[str, PlanProcess] = {}
         limit_arenas()
         self.render_server = None  # real time in simulation: one render process for the run

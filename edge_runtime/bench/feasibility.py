@@ -29,7 +29,7 @@ import numpy as np
 
 from hardware.sim.world import SimWorld
 
-from ..loop.recovery import SO101_TUCK
+from ..loop.recovery_config import SO101_TUCK
 from ..shield.barrier import separation_barriers
 from .scenes import (
     DT,

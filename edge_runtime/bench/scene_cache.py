@@ -35,11 +35,12 @@ from hardware.sim.scene import SceneSpec, StillHazard
 
 CACHE_ENV = "EDGE_RUNTIME_CACHE"
 FORMAT = 1
-_PACKAGE = Path(__file__).resolve().parent
+_PACKAGE = Path(__file__).resolve().parents[1]  # edge_runtime/
 _HARDWARE = DESCRIPTIONS_DIR.parent
 # What a scene's draw reads: its generator, the guards' geometry, the world it is checked in.
 _SOURCES = (
-    _PACKAGE / "scenes.py",
+    _PACKAGE / "bench" / "scenes.py",
+    _PACKAGE / "bench" / "visibility.py",
     _PACKAGE / "robots.py",
     _PACKAGE / "shield",
     _HARDWARE / "sim",
@@ -60,6 +61,8 @@ def cache_dir() -> Path | None:
 
 
 def _files(root: Path) -> list[Path]:
+    if not root.exists():  # a moved source would silently drop out of the fingerprint
+        raise FileNotFoundError(f"scene cache: {root} (a source the fingerprint reads) is gone")
     if root.is_file():
         return [root]
     return sorted(p for p in root.rglob("*") if p.is_file() and "__pycache__" not in p.parts)

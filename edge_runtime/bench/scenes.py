@@ -59,6 +59,7 @@ from hardware.sim.scene import HAZARD_SHAPES, SceneSpec, StillHazard
 from ..robots import so101_shield
 from ..shield import Ellipsoid, Shield, ShieldConfig, fit_mvee, max_separation
 from .scene_cache import SceneCache, cache_dir
+from .visibility import boxes_overlap, image_box
 
 SCENE_TYPES = ("gripper", "forearm", "upper_arm")
 PLACEMENTS = ("beside", "passage")
@@ -325,7 +326,7 @@ def _with_still_hazard(scene: Scene) -> Scene | None:
     probe = probe_shield()
     rng = np.random.default_rng([scene.seed, scene.scene_id, 7919, 2])
     first = np.array(scene.spec.hazard_position)
-    first_box = _image_box((*scene.spec.hazard_position, scene.spec.hazard_height), scene.spec.hazard_size)
+    first_box = image_box((*scene.spec.hazard_position, scene.spec.hazard_height), scene.spec.hazard_size)
     for attempt in range(400):
         # 1 to 5 cm from the sweep first; where the camera cannot see such a spot apart from the
         # first hazard, up to 10 cm, then 30 (`Scene.still_clearance` says how far it stands)
@@ -344,8 +345,8 @@ def _with_still_hazard(scene: Scene) -> Scene | None:
         xy = c[:2] + side * (reach + width + rng.uniform(0.02, widest)) * radial[:2]
         if np.linalg.norm(xy - first) < STILL_APART or np.linalg.norm(xy) < 0.07 + width:
             continue
-        box = _image_box((xy[0], xy[1], half_h), (width, width, half_h))
-        if box is None or first_box is None or _overlap(box, first_box):
+        box = image_box((xy[0], xy[1], half_h), (width, width, half_h))
+        if box is None or first_box is None or boxes_overlap(box, first_box):
             continue  # the camera must see both, apart
         still = StillHazard(
             str(rng.choice(HAZARD_SHAPES)), (width, width, half_h), (float(xy[0]), float(xy[1]))
@@ -360,51 +361,6 @@ def _with_still_hazard(scene: Scene) -> Scene | None:
         if gap is not None and CLEARANCE_RANGE[0] <= gap <= widest:
             return replace(two, still_clearance=gap)
     return None
-
-
-_CAMERA = None
-
-
-def _image_box(center, half_extents, border: float = 16.0) -> tuple[float, float, float, float] | None:
-    """The external camera's pixel box of an axis-aligned box, or None unless it lies wholly in
-    view with `border` pixels to spare."""
-    global _CAMERA
-    from hardware.sim.camera import SimRGBDCamera
-    from hardware.sim.world import SimWorld
-
-    from ..perception.geometry import project
-
-    if _CAMERA is None:  # the camera is fixed in the world: one pose serves every scene
-        world = SimWorld(SceneSpec())
-        world.reset(np.zeros(5))
-        cam = SimRGBDCamera(world)
-        _CAMERA = (cam.intrinsics, cam.extrinsics())
-    intr, ext = _CAMERA
-    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
-    uv, depth = project(np.asarray(center, dtype=float) + signs * np.asarray(half_extents), intr, ext)
-    x0, y0 = uv.min(axis=0)
-    x1, y1 = uv.max(axis=0)
-    if (
-        np.any(depth <= 0.05)
-        or x0 < border
-        or y0 < border
-        or x1 > intr.width - border
-        or y1 > intr.height - border
-    ):
-        return None
-    return float(x0), float(y0), float(x1), float(y1)
-
-
-def _overlap(a, b) -> bool:
-    """Whether either box's center falls in the other box: the fit reads the depth layer at its
-    box's center, so that center must see its own object."""
-
-    def inside(box, x, y) -> bool:
-        return box[0] <= x <= box[2] and box[1] <= y <= box[3]
-
-    return inside(a, 0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3])) or inside(
-        b, 0.5 * (a[0] + a[2]), 0.5 * (a[1] + a[3])
-    )
 
 
 def _direct_sweep_touches(scene: Scene, min_displacement: float = 0.01) -> bool:

@@ -31,7 +31,8 @@ from .hazard_set import HazardSet
 from .hazard_sources import FlowSource, HazardSource
 from .plan_worker import PlanProcess, PlanWorker
 from .planner import JointPathPlanner
-from .recovery import RecoveryConfig, StallRecovery
+from .recovery import StallRecovery
+from .recovery_config import RecoveryConfig
 from .rig import Perception, Rig, no_estimate, reset_perception
 from .scheduler import ControlLoop, LoopConfig, StepOutcome
 

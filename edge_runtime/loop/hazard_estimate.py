@@ -85,12 +85,10 @@ class UncertaintyConfig:
     enabled: Annotated[bool, Strict()] = True
     fit_radius: Annotated[float, bounded(0, 0.5)] = 0.01  # m
     growth_mps: Annotated[float, bounded(0, 2)] = 0.02  # m/s: the growth floor while tracked
-    speed_error: Annotated[float, bounded(0, 10)] = (
-        0.5  # the velocity estimate's error, as a share of the speed
-    )
-    max_speed: Annotated[float, bounded(0, 5)] = (
-        0.5  # m/s: the fastest the hazard may move (growth once stale)
-    )
+    # the velocity estimate's error, as a share of the speed
+    speed_error: Annotated[float, bounded(0, 10)] = 0.5
+    # m/s: the fastest the hazard may move (growth once stale)
+    max_speed: Annotated[float, bounded(0, 5)] = 0.5
     max_radius: Annotated[float, bounded(0, 1)] = 0.15  # m: past this the arm holds
     # measurements whose prediction errors bound the growth (0: the speed_error model alone)
     innovation_window: Annotated[int, Strict()] = 3
@@ -98,9 +96,8 @@ class UncertaintyConfig:
     # velocity): about one turn of a circling hazard (25 mm at 0.15 m/s is 1.05 s). Over half a
     # turn the mean is the chord's 0.1 m/s, which the planner's 1.5 s carries 150 mm off the circle.
     course_window_s: Annotated[float, bounded(0, 10)] = 1.0
-    extrapolate: Annotated[bool, Strict()] = (
-        True  # move the center along the velocity estimate between updates
-    )
+    # move the center along the velocity estimate between updates
+    extrapolate: Annotated[bool, Strict()] = True
 
     def __post_init__(self) -> None:
         for name, hi in (

@@ -139,9 +139,8 @@ class FlowSource:
         self._last_view: np.ndarray | None = None
         self._last_q: np.ndarray | None = None
         self._last_t: float | None = None
-        self.last_frame: RGBDFrame | None = (
-            None  # the newest frame measured (the dashboard's camera panel shows it)
-        )
+        # the newest frame measured (the dashboard's camera panel shows it)
+        self.last_frame: RGBDFrame | None = None
         self.faults = 0
         self.accepted = 0  # measurements accepted since the reset
         # A lost hazard (a measurement rejected and the tracker's own search empty) is looked for

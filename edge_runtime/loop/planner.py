@@ -54,26 +54,21 @@ TABLE_CLEARANCE = 0.005  # m: guards stay this far above the table
 class PlannerConfig:
     enabled: Annotated[bool, Strict()] = False
     algorithm: Literal["rrt-connect", "rrt", "kpiece"] = "rrt-connect"
-    max_checks: Annotated[int, count(10, 1_000_000)] = (
-        3000  # per attempt (and as many again to shorten its path)
-    )
+    # per attempt (and as many again to shorten its path)
+    max_checks: Annotated[int, count(10, 1_000_000)] = 3000
     attempts: Annotated[int, count(1, 100)] = 6  # seeded attempts; the shortest path is kept
-    budget_s: Annotated[float, bounded(0, 30, open_lo=True)] = (
-        1.0  # real time: all attempts together, later ones dropped
-    )
-    clearance: Annotated[float, bounded(0, 0.2)] = (
-        0.01  # m, beyond the shield's margin and the uncertainty radius
-    )
-    horizon_s: Annotated[float, bounded(0, 10)] = (
-        1.5  # s of the hazard's predicted motion a path is checked against
-    )
+    # real time: all attempts together, later ones dropped
+    budget_s: Annotated[float, bounded(0, 30, open_lo=True)] = 1.0
+    # m, beyond the shield's margin and the uncertainty radius
+    clearance: Annotated[float, bounded(0, 0.2)] = 0.01
+    # s of the hazard's predicted motion a path is checked against
+    horizon_s: Annotated[float, bounded(0, 10)] = 1.5
     samples: Annotated[int, count(1, 50)] = 4  # times over the horizon
     # s: a tracked hazard's radius grows at most this long (a device map's default: the flow
     # cadence's longest stride)
     remeasure_s: Annotated[float, bounded(0, 10)] = 0.25
-    resolution: Annotated[float, bounded(0, 0.5, open_lo=True)] = (
-        0.03  # rad between the states checked on a motion
-    )
+    # rad between the states checked on a motion
+    resolution: Annotated[float, bounded(0, 0.5, open_lo=True)] = 0.03
     # Off the clock a plan reaches the arm after its checks at this cost each (rounded up to
     # control steps): the hold a real-time arm has while the planner thread works. The default is
     # above what `profile --workload planner` measures beside the loop on a 2-core laptop.

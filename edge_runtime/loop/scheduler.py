@@ -26,6 +26,7 @@ from ..policy.worker import ChunkResult, ChunkSchedule, PolicyWorker
 from ..shield import Ellipsoid, Shield, ShieldResult
 from ..telemetry import Telemetry
 from .hazard_estimate import HazardEstimate
+from .plan_report import RECOVERY_TAKEN, report_plan
 from .recovery import StallRecovery
 
 if TYPE_CHECKING:
@@ -33,15 +34,6 @@ if TYPE_CHECKING:
     from ..server.scene_view import SceneView
 
 FATAL_FAULTS = (ArmFault, CameraStopped)
-
-
-# how a recovery started, by what it did at once with a plan asked ahead (None: no plan, the tuck)
-RECOVERY_TAKEN = {
-    "followed": "following the path planned ahead",
-    "wait": "waiting for the covered goal",
-    "tuck": "detour via the tuck pose",
-    None: "detour via the tuck pose",
-}
 
 
 @dataclass(frozen=True)
@@ -272,43 +264,9 @@ class ControlLoop:
         return self.estimates[self.primary].at(elapsed, self.config.extrapolate)
 
     def _report_plan(self, step: int) -> None:
-        """A plan the recovery took this step: its time, length and outcome to telemetry."""
-        rec, tel = self.recovery, self.telemetry
-        if rec is None:
-            return
-        self._plans_seen = len(rec.plans)
-        plan = rec.plans[-1]
-        tel.record_latency("planner", plan.ms)
-        tel.count("plans")
-        if rec.taken == "followed" and plan.wait_s > 0:
-            tel.count("yields")
-            tel.event(
-                "plan",
-                "planner",
-                f"step {step}: yield: holding {plan.wait_s:.1f} s while the hazard passes, then "
-                f"straight to the goal ({plan.length_rad:.2f} rad; {plan.ms:.0f} ms, {plan.checks} checks)",
-            )
-        elif rec.taken == "followed":
-            moved = plan.goal_moved_rad
-            tel.event(
-                "plan",
-                "planner",
-                f"step {step}: {0 if plan.waypoints is None else len(plan.waypoints)} waypoints, "
-                f"{plan.length_rad:.2f} rad, "
-                f"{plan.ms:.0f} ms, {plan.checks} checks"
-                + (f"; to a clear pose {moved:.2f} rad from the covered goal" if moved else ""),
-            )
-        elif rec.taken == "wait":
-            tel.count("goal_waits")
-            tel.event(
-                "plan",
-                "planner",
-                f"step {step}: the goal is covered by the hazard ({plan.ms:.0f} ms); "
-                f"holding {rec.config.goal_wait_steps} steps, then planning again",
-            )
-        else:
-            tel.count("planner_fallbacks")
-            tel.event("plan", "planner", f"step {step}: {plan.status} after {plan.ms:.0f} ms; tuck detour")
+        if self.recovery is not None:
+            self._plans_seen = len(self.recovery.plans)
+            report_plan(self.telemetry, self.recovery, step)
 
     def _nominal(self, step: int, q: np.ndarray, ests) -> tuple[np.ndarray | None, bool]:
         rec = self.recovery
@@ -333,42 +291,68 @@ class ControlLoop:
 
     def step(self, step: int) -> StepOutcome:
         """One control step (no pacing): observe, hazard, nominal target, barrier, send."""
-        tel = self.telemetry
         q = self._read_q()
         if self.last_safe is None:
             self.last_safe = q.copy()  # the first command starts from the measured position
         self._update_hazard(step)
         ests = self.current_estimates(step)
         nominal, recovering = self._nominal(step, q, ests)
+        ests, est, nominal = self._unless_lost(ests, nominal)
+        target, held, corrected, min_h, active, est, barrier_ms = self._filtered(step, q, nominal, ests, est)
+        sent = self.last_safe = self._send(target)
+        if self.recovery is not None and not held and not recovering and est is not None and ests is not None:
+            self._watch_stall(step, q, nominal, sent, est, ests, active)
+        return StepOutcome(
+            self.last_safe,
+            held,
+            active,
+            recovering,
+            barrier_ms,
+            min_h,
+            est.ellipsoid.center if est is not None else (math.nan,) * 3,
+            corrected,
+            0.0 if est is None else est.radius,
+            self.stale_hold,
+        )
+
+    def _unless_lost(self, ests, nominal):
+        """The estimates and the nominal as they stand, unless a hazard's estimate grew too
+        uncertain to follow the policy by: then that one at its largest margin, and the arm holds
+        (or retreats). Returns (estimates, the one a detour goes around, nominal)."""
         uncertain = [i for i, e in enumerate(ests) if e.too_uncertain] if ests is not None else []
-        est = None if ests is None else ests[uncertain[0] if uncertain else self.primary]
-        if ests is not None and uncertain:
-            # No cap a moving hazard could outrun: hold still against the largest margin the arm
-            # can keep, and let the barrier program back the arm away from it.
-            if not self.stale_hold:
-                lost = ests[uncertain[0]]
-                tel.count("stale_holds")
-                tel.event(
-                    "stale_hold",
-                    "hazard",
-                    f"hazard estimate radius {1e3 * lost.radius:.0f} mm > {1e3 * lost.max_radius:.0f} mm "
-                    f"(last measurement {'rejected' if lost.stale else 'old'}); holding until it is measured",
-                )
-            self.stale_hold = True
-            ests = [
-                HazardEstimate(e.ellipsoid, e.velocity, e.max_radius, 0.0, e.max_radius, 0.0, True)
-                if e.too_uncertain
-                else e
-                for e in ests
-            ]
-            est = ests[uncertain[0]]
-            rec = self.recovery
-            if rec is not None and rec.config.enabled and rec.config.retreat_when_lost:
-                nominal = rec.retreat(self.last_safe)
-            elif nominal is not None:
-                nominal = self.last_safe
-        else:
+        if ests is None or not uncertain:
             self.stale_hold = False
+            return ests, None if ests is None else ests[self.primary], nominal
+        # No cap a moving hazard could outrun: hold still against the largest margin the arm
+        # can keep, and let the barrier program back the arm away from it.
+        if not self.stale_hold:
+            lost = ests[uncertain[0]]
+            self.telemetry.count("stale_holds")
+            self.telemetry.event(
+                "stale_hold",
+                "hazard",
+                f"hazard estimate radius {1e3 * lost.radius:.0f} mm > {1e3 * lost.max_radius:.0f} mm "
+                f"(last measurement {'rejected' if lost.stale else 'old'}); holding until it is measured",
+            )
+        self.stale_hold = True
+        ests = [
+            HazardEstimate(e.ellipsoid, e.velocity, e.max_radius, 0.0, e.max_radius, 0.0, True)
+            if e.too_uncertain
+            else e
+            for e in ests
+        ]
+        rec = self.recovery
+        if rec is not None and rec.config.enabled and rec.config.retreat_when_lost:
+            nominal = rec.retreat(self.last_safe)
+        elif nominal is not None:
+            nominal = self.last_safe
+        return ests, ests[uncertain[0]], nominal
+
+    def _filtered(self, step: int, q: np.ndarray, nominal, ests, est):
+        """The barrier's target for the nominal, or the last safe command where there is nothing to
+        filter or a workload failed (held). Returns (target, held, corrected, min h, a row active,
+        the hazard nearest a guard, barrier ms)."""
+        tel = self.telemetry
         held, corrected, min_h, active = False, False, math.nan, False
         self.last_result = None
         t0 = time.perf_counter()
@@ -421,42 +405,37 @@ class ControlLoop:
             tel.count("holds")
         elif self.shield is not None:
             tel.record_latency("barrier", barrier_ms)
-        self.last_safe = self._send(target)
-        rec = self.recovery
-        if rec is not None and not held and not recovering and est is not None and ests is not None:
-            want = np.asarray(nominal, dtype=float)
-            intent = self.schedule.intent(step)  # a chunk pass moved this target: judge by the intent
-            if intent is not None and not np.array_equal(intent, want):
-                want, active = intent, True
-            predicted = rec.ready and self.schedule.blocked(step)
-            stalled = rec.observe(q, want, self.last_safe, active) or predicted
-            ahead = not stalled and rec.wants_plan_ahead
-            if stalled or ahead:
-                goal = rec.goal if rec.goal is not None else self.schedule.chunk_end()
-                against = est if len(ests) == 1 else ests  # the planner keeps clear of every hazard
-            if stalled:
-                radius = float(np.max(est.ellipsoid.semi_axes[:2])) + est.radius
-                # the tuck detour swings past the nearest hazard
-                rec.start(q, want, est.ellipsoid.center, radius, est.velocity, against, goal)
-                tel.count("recoveries")
-                why = "the chunk pass predicts a stall" if predicted else "stalled"
-                how = "planning a way around" if rec.planning else RECOVERY_TAKEN[rec.taken]
-                tel.event("recovery", "barrier", f"{why} at step {step}; {how}")
-            elif ahead and goal is not None:
-                rec.plan_ahead(q, goal, against)
-                tel.count("plans_ahead")
-        return StepOutcome(
-            self.last_safe,
-            held,
-            active,
-            recovering,
-            barrier_ms,
-            min_h,
-            est.ellipsoid.center if est is not None else (math.nan,) * 3,
-            corrected,
-            0.0 if est is None else est.radius,
-            self.stale_hold,
-        )
+        return target, held, corrected, min_h, active, est, barrier_ms
+
+    def _watch_stall(
+        self, step: int, q: np.ndarray, nominal, sent: np.ndarray, est, ests, active: bool
+    ) -> None:
+        """After a filtered step: a stall (seen, or predicted by the chunk pass) starts the
+        recovery's detour; a stall coming asks the planner for a path ahead."""
+        rec, tel = self.recovery, self.telemetry
+        assert rec is not None
+        want = np.asarray(nominal, dtype=float)
+        intent = self.schedule.intent(step)  # a chunk pass moved this target: judge by the intent
+        if intent is not None and not np.array_equal(intent, want):
+            want, active = intent, True
+        predicted = rec.ready and self.schedule.blocked(step)
+        stalled = rec.observe(q, want, sent, active) or predicted
+        ahead = not stalled and rec.wants_plan_ahead
+        if not (stalled or ahead):
+            return
+        goal = rec.goal if rec.goal is not None else self.schedule.chunk_end()
+        against = est if len(ests) == 1 else ests  # the planner keeps clear of every hazard
+        if stalled:
+            radius = float(np.max(est.ellipsoid.semi_axes[:2])) + est.radius
+            # the tuck detour swings past the nearest hazard
+            rec.start(q, want, est.ellipsoid.center, radius, est.velocity, against, goal)
+            tel.count("recoveries")
+            why = "the chunk pass predicts a stall" if predicted else "stalled"
+            how = "planning a way around" if rec.planning else RECOVERY_TAKEN[rec.taken]
+            tel.event("recovery", "barrier", f"{why} at step {step}; {how}")
+        elif goal is not None:
+            rec.plan_ahead(q, goal, against)
+            tel.count("plans_ahead")
 
     def run(self, steps: int, on_step: Callable[[int, StepOutcome], None] | None = None) -> None:
         """Run `steps` paced steps (or as fast as possible when not realtime)."""

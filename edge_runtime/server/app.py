@@ -236,7 +236,6 @@ def create_app(
         redoc_url=None,
         openapi_url="/openapi.json" if docs else None,
     )
-    expected = token.encode() if token else None
     status_text = SharedSnapshot(lambda: json.dumps(_clean(tel.snapshot())), interval / 2)
     metrics_text = SharedSnapshot(lambda: prometheus_text(tel), interval / 2)
     slots = StreamSlots(max_streams)
@@ -244,13 +243,21 @@ def create_app(
     app.add_middleware(StreamGate, slots=slots)
     app.state.status_snapshot = status_text
     app.state.metrics_text = metrics_text
+    _status_routes(app, status_text, metrics_text, slots, max_streams, interval)
+    _page_routes(app, scene)
+    _control_routes(app, token.encode() if token else None, on_stop, on_resume)
+    return app
 
-    def _authorize(authorization: str | None) -> None:
-        if expected is None:
-            raise HTTPException(403, "control endpoints are disabled: no token configured (server.token_env)")
-        given = bearer_token(authorization)
-        if given is None or not hmac.compare_digest(given, expected):
-            raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
+
+def _status_routes(
+    app: FastAPI,
+    status_text: SharedSnapshot,
+    metrics_text: SharedSnapshot,
+    slots: StreamSlots,
+    max_streams: int,
+    interval: float,
+) -> None:
+    """/status (JSON), /metrics (Prometheus) and /events (the status as server-sent events)."""
 
     @app.get("/status")
     async def status() -> Response:
@@ -277,6 +284,10 @@ def create_app(
                 await asyncio.sleep(interval)
 
         return _CountedStream(stream(), slots.release)
+
+
+def _page_routes(app: FastAPI, scene: SceneView | None) -> None:
+    """The dashboard, its static files and the camera panel's image."""
 
     @app.get("/camera.jpg", responses={200: {"content": {"image/jpeg": {}}}, 404: {}})
     def camera() -> Response:
@@ -306,6 +317,19 @@ def create_app(
             raise HTTPException(404, f"no static file {name!r}")
         return FileResponse(path, media_type=STATIC_FILES[name])
 
+
+def _control_routes(
+    app: FastAPI, expected: bytes | None, on_stop: Callable[[], None], on_resume: Callable[[], None]
+) -> None:
+    """Stop and resume, behind the bearer token (none configured: disabled)."""
+
+    def _authorize(authorization: str | None) -> None:
+        if expected is None:
+            raise HTTPException(403, "control endpoints are disabled: no token configured (server.token_env)")
+        given = bearer_token(authorization)
+        if given is None or not hmac.compare_digest(given, expected):
+            raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
+
     @app.post("/control/stop")
     async def stop(authorization: str | None = Header(default=None)) -> dict:
         _authorize(authorization)
@@ -317,8 +341,6 @@ def create_app(
         _authorize(authorization)
         on_resume()
         return {"ok": True, "state": "running"}
-
-    return app
 
 
 class StatusServer:

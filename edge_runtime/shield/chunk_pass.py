@@ -72,18 +72,15 @@ class ChunkPassConfig:
 
     enabled: Annotated[bool, Strict()] = False
     buffer: Annotated[float, bounded(0, 0.1)] = 0.02  # m: corrected waypoints keep this far above the margin
-    activation: Annotated[float, bounded(0, 0.5, open_lo=True)] = (
-        0.05  # m: rows farther above their margin are left out
-    )
-    smoothness: Annotated[float, bounded(0, 1000)] = (
-        4.0  # weight of the change of correction between waypoints
-    )
+    # m: rows farther above their margin are left out
+    activation: Annotated[float, bounded(0, 0.5, open_lo=True)] = 0.05
+    # weight of the change of correction between waypoints
+    smoothness: Annotated[float, bounded(0, 1000)] = 4.0
     sqp_iterations: Annotated[int, count(1, 20)] = 3
     plane_iterations: Annotated[int, count(1, 200)] = 30
     kernel: Literal["compiled", "numpy"] = "compiled"  # numpy: the reference the tests compare
-    steer_max_speed: Annotated[float, bounded(0, 10)] = (
-        0.025  # m/s: a hazard faster than this is yielded to (brake only)
-    )
+    # m/s: a hazard faster than this is yielded to (brake only)
+    steer_max_speed: Annotated[float, bounded(0, 10)] = 0.025
     guidance: Annotated[bool, Strict()] = False
     flow_times: tuple[Annotated[float, bounded(0, 1)], Annotated[float, bounded(0, 1)]] = (0.3, 0.6)
     # s: a tracked hazard's predicted radius grows at most this long (a device map's default: the

@@ -128,29 +128,55 @@ class CompiledStep:
         self.q_sent = q if q_ok else np.full(n, np.nan)
         if not (q_ok and cmd is not None and cmd.shape == (n,)):
             return shield._hold(None if from_target else cmd, SolveStatus.INVALID_INPUT, t0)
+        if not self._load(from_target, hazards, velocities, margins, bounds):
+            return self._invalid(q, cmd, from_target, t0)
+        if not shield._z_ready and self._valid(q, cmd, from_target):
+            shield.reset(q, hazards)  # as the numpy path does: only from a state that will be solved
+        self.qpos[kin.qpos_adr] = q
+        self._mj_kinematics(kin.model, kin.data)
+        xpos, xmat, xanchor, xaxis = self.mj
+        k = self.kernel
+        code = k.prepare_step(
+            q, cmd, self.params, self.mode, self.bounds, self.hazards, xpos, xmat, xanchor, xaxis,
+            self.guard_body, self.jac_map, self.guard_geom, self.box, program.hdiag, shield.z, program.A,
+            program.lower, program.upper, program.target, self.f, shield._zdot_nom, self.out, self.active,
+            self.scratch,
+        )  # fmt: skip
+        if code == k.SCREENED:
+            return self._result(SolveStatus.OPTIMAL, 0.0, 0, t0)
+        if code != k.NEEDS_SOLVE:  # invalid or non-finite: the step's box is not needed any more
+            program.lower[:n], program.upper[:n] = self.box
+            if code == k.INVALID_INPUT:
+                return self._invalid(q, cmd, from_target, t0)
+            shield._z_ready = False  # non-finite rows: start again from the best planes next step
+            return shield._hold(self.u_nom.copy(), SolveStatus.SOLVER_ERROR, t0)
+        return self._solve(t0)
+
+    def _load(self, from_target, hazards, velocities, margins, bounds) -> bool:
+        """The step's inputs into the kernel's buffers; False where one is malformed."""
+        n, h_n = self.n, self.shield.n_hazards
         mode = self.mode
         mode[0] = from_target
         mode[2] = self.use_velocity and velocities is not None
         mode[3] = velocities is not None
         hz = self.hazards
-        h_n = shield.n_hazards
         if velocities is not None:
             if not hasattr(velocities, "__len__") or len(velocities) != h_n:
-                return self._invalid(q, cmd, from_target, t0)
+                return False
             for j in range(h_n):
                 v = as_floats(velocities[j])
                 if v is None or v.shape != (3,):
-                    return self._invalid(q, cmd, from_target, t0)
+                    return False
                 self._hz_vel[j][:] = v
         if margins is not None:
             if not hasattr(margins, "__len__") or len(margins) != h_n:
-                return self._invalid(q, cmd, from_target, t0)
+                return False
             for j in range(h_n):
                 m = margins[j]
                 if type(m) is not float:
                     m = as_floats(m)
                     if m is None or m.shape != ():
-                        return self._invalid(q, cmd, from_target, t0)
+                        return False
                 hz[j, 15] = m
         else:
             hz[:, 15] = 0.0
@@ -163,25 +189,11 @@ class CompiledStep:
         for j, ell in enumerate(hazards):
             self._hz_center[j][:] = ell.center
             self._hz_shape[j][:] = ell.shape_matrix
-        if not shield._z_ready and self._valid(q, cmd, from_target):
-            shield.reset(q, hazards)  # as the numpy path does: only from a state that will be solved
-        self.qpos[kin.qpos_adr] = q
-        self._mj_kinematics(kin.model, kin.data)
-        xpos, xmat, xanchor, xaxis = self.mj
-        k = self.kernel
-        code = k.prepare_step(
-            q, cmd, self.params, mode, self.bounds, hz, xpos, xmat, xanchor, xaxis, self.guard_body,
-            self.jac_map, self.guard_geom, self.box, program.hdiag, shield.z, program.A, program.lower,
-            program.upper, program.target, self.f, shield._zdot_nom, self.out, self.active, self.scratch,
-        )  # fmt: skip
-        if code == k.SCREENED:
-            return self._result(SolveStatus.OPTIMAL, 0.0, 0, t0)
-        if code != k.NEEDS_SOLVE:  # invalid or non-finite: the step's box is not needed any more
-            program.lower[:n], program.upper[:n] = self.box
-            if code == k.INVALID_INPUT:
-                return self._invalid(q, cmd, from_target, t0)
-            shield._z_ready = False  # non-finite rows: start again from the best planes next step
-            return shield._hold(self.u_nom.copy(), SolveStatus.SOLVER_ERROR, t0)
+        return True
+
+    def _solve(self, t0: float) -> ShieldResult:
+        """The loaded program solved, its answer certified by the kernel (or the failure policy)."""
+        shield, program, k, n = self.shield, self.shield.program, self.kernel, self.n
         try:
             s0 = time.perf_counter()
             x, status, iters = program.backend.solve(program, self.f)

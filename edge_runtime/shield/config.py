@@ -38,12 +38,10 @@ class ShieldConfig:
     z_weight: _Weight = 1.0
     z_gain: Annotated[float, bounded(0, 1000)] = 10.0
     dt: Annotated[float, bounded(0, 1, open_lo=True)] = 0.05
-    command_limit: Annotated[float, bounded(0, 1000, open_lo=True)] | None = (
-        None  # |u_i| <= limit (rad/s or m/s, rad/s)
-    )
-    margin: Annotated[float, bounded(0, 0.5)] = (
-        0.0  # every row keeps its plane this far (m) from the hazard, on top of h >= 0
-    )
+    # |u_i| <= limit (rad/s or m/s, rad/s)
+    command_limit: Annotated[float, bounded(0, 1000, open_lo=True)] | None = None
+    # every row keeps its plane this far (m) from the hazard, on top of h >= 0
+    margin: Annotated[float, bounded(0, 0.5)] = 0.0
     failure_policy: Literal["nominal", "hold", "least-violation"] = "least-violation"
     hazard_velocity: Annotated[bool, Strict()] = False
     solver: Literal["daqp", "osqp"] = "daqp"

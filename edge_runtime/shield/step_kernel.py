@@ -138,6 +138,8 @@ def joint_gradient(norm_a, a0, a1, a2, g0, g1, g2, w0, w1, w2, z0, z1, z2, jg, o
         out[i] = t0 * jg[0, i] + t1 * jg[1, i] + t2 * jg[2, i] + t3 * jg[3, i] + t4 * jg[4, i] + t5 * jg[5, i]
 
 
+# A compiled kernel, exempt from the 80-line rule for functions: one call per control step, and
+# every split would be a call numba does not inline across the buffers it shares.
 @njit(cache=True, nogil=True)
 def prepare_step(
     q, q_cmd, params, mode, bounds, hazards, xpos, xmat, xanchor, xaxis, guard_body, jac_map, guard_geom,
