@@ -260,3 +260,31 @@ def test_a_hazard_row_short_of_the_waypoints_is_refused_not_read_past(setting):
         cp.evaluate(plan[:5], short)
     with pytest.raises(ValueError, match="planes"):
         cp.evaluate(plan[:3], short, np.zeros((2, 3)))
+
+
+def test_the_pass_solves_with_the_shields_solver_and_osqp_steers_as_daqp_does(setting, monkeypatch):
+    """`solver: osqp` reaches the chunk pass's SQP steps (it once called DAQP whatever the map
+    said); both solvers steer the same risky chunk clear, to nearly the same targets."""
+    from dataclasses import replace
+
+    from edge_runtime.shield import chunk_pass as chunk_pass_module
+
+    cp, plan, est, _ = setting
+    dmap = load_device_map(DEVICE_MAPS_DIR / "sim.yaml")
+    q0, chunk = _risky_chunk(cp, plan, est)
+    used: list[str] = []
+    solve = chunk_pass_module.solve_problem
+
+    def recorded(problem, solver):
+        used.append(solver)
+        return solve(problem, solver)
+
+    monkeypatch.setattr(chunk_pass_module, "solve_problem", recorded)
+    by_osqp = ChunkPass(replace(dmap.shield, solver="osqp"), None, so101()).correct(q0, chunk, est)
+    assert used and set(used) == {"osqp"}
+    used.clear()
+    by_daqp = cp.correct(q0, chunk, est)
+    assert set(used) == {"daqp"}
+    assert by_osqp.status == by_daqp.status == "corrected"
+    assert by_osqp.min_margin_after >= -1e-4
+    assert np.max(np.abs(by_osqp.targets - by_daqp.targets)) < 1e-3

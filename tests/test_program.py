@@ -143,3 +143,21 @@ def test_hazard_count_mismatch_is_an_error():
     shield = so101_shield()
     with pytest.raises(ValueError, match="1 hazard"):
         shield.filter(np.zeros(5), np.zeros(5), [Ellipsoid.sphere([0.2, 0, 0.1], 0.03)] * 2)
+
+
+@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+def test_the_least_violation_resolve_uses_the_configured_solver(solver, monkeypatch):
+    """`solver: osqp` reaches the least-violation re-solve too (it once always called DAQP): the
+    same answer, u_0 at its bound and the rest nominal, from the solver the map names."""
+    from edge_runtime.shield import program as program_module
+
+    used: list[str] = []
+    solve = program_module.solve_problem
+    monkeypatch.setattr(program_module, "solve_problem", lambda p, s: used.append(s) or solve(p, s))
+    shield = so101_shield(ShieldConfig(command_limit=1.0, failure_policy="least-violation", solver=solver))
+    u_nom = np.array([-0.5, 0.2, 0.1, 0.0, 0.3])
+    a_u, a_z, bias = _infeasible_rows(shield)
+    shield.program.load(u_nom, np.zeros((5, 3)), a_u, a_z, bias)
+    r = shield.solve_loaded(u_nom, 0.0)
+    assert used == [solver] and r.fallback == "least-violation"
+    assert np.isclose(r.command[0], 1.0, atol=1e-5) and np.allclose(r.command[1:], u_nom[1:], atol=1e-5)

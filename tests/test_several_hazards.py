@@ -126,7 +126,7 @@ def test_a_reset_fit_the_tracker_refuses_holds_the_episode_instead_of_ending_the
     """A second hazard's fit whose centre pixel shows what lies behind it (measured: 60 mm behind
     its centre, seed 2133) is refused by the tracker; the episode is a refused perception (the arm
     holds, the reason is kept), not an exception that ends `evaluate` or `run`."""
-    from edge_runtime.loop import episode
+    from edge_runtime.loop import assembly
     from edge_runtime.perception.flow import FlowTracker
     from profiling.episodes import run_episode
 
@@ -139,7 +139,7 @@ def test_a_reset_fit_the_tracker_refuses_holds_the_episode_instead_of_ending_the
                 raise ValueError("the surface at the hazard's center pixel is 60 mm behind its center")
             return super().reset(frame, ellipsoid)
 
-    monkeypatch.setattr(episode, "flow_tracker", lambda dmap: Refusing())
+    monkeypatch.setattr(assembly, "flow_tracker", lambda dmap: Refusing())
     r = run_episode(SEED, 0, "orbit25", "deployed", hazards=2)
     assert len(made) == 2 and r.fit_refused.startswith("fit not tracked: the surface")
     assert not r.collision and not r.success and r.peak_displacement_mm < 1.0

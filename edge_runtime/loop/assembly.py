@@ -26,6 +26,7 @@ from ..shield.chunk_pass import ChunkPass
 from ..shield.guard_poser import GuardPoser
 from ..telemetry import Telemetry
 from .episode_config import EpisodeConfig
+from .estimate_holder import EstimateHolder
 from .hazard_estimate import UncertaintyConfig
 from .hazard_set import HazardSet
 from .hazard_sources import FlowSource, HazardSource
@@ -209,12 +210,13 @@ class EpisodeAssembly:
         hooks = hooks or EpisodeHooks()
         lc = loop_config(self.dmap, rig.realtime, source.stride if source is not None else 1, cfg.uncertainty)
         passes: list[dict] = []
-        built: list[ControlLoop] = []  # the chunk pass reads the loop it is built into
+        held = EstimateHolder(lc.period, lc.extrapolate)  # the chunk pass reads it from the worker
         if cfg.chunk_pass and shield is not None:
             policy = ChunkPassPolicy(
                 policy,
                 self.chunk_pass_for(shield),
-                lambda: built[0],
+                held,
+                self.tel,
                 passes,
                 recovery_progress(recovery),
                 lc.prefetch,
@@ -233,8 +235,8 @@ class EpisodeAssembly:
             halt=self.halt,
             view=self.view,
             end=self.end,
+            holder=held,
         )
-        built.append(loop)
         self.loop = loop
         rig.bind_loop(loop)
         if hooks.on_loop is not None:

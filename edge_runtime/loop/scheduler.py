@@ -25,6 +25,7 @@ from hardware.camera import CameraStopped
 from ..policy.worker import ChunkResult, ChunkSchedule, PolicyWorker
 from ..shield import Ellipsoid, Shield, ShieldResult
 from ..telemetry import Telemetry
+from .estimate_holder import EstimateHolder
 from .hazard_estimate import HazardEstimate
 from .plan_report import RECOVERY_TAKEN, report_plan
 from .recovery import StallRecovery
@@ -111,6 +112,7 @@ class ControlLoop:
         halt: threading.Event | None = None,
         view: SceneView | None = None,
         end: threading.Event | None = None,
+        holder: EstimateHolder | None = None,
     ) -> None:
         """`halt`, when set, holds the arm at every step it is set: the run's stop switch, read
         by this loop directly so that a stop sent while this loop is being built is not lost.
@@ -138,9 +140,8 @@ class ControlLoop:
             worker=worker,
             wait_late_s=0.0 if self.config.realtime else 10.0,
         )
-        self.estimates: list[HazardEstimate] | None = None  # one per hazard, once all are measured
-        self._estimate_steps: list[int] = []
-        self.primary = 0  # the hazard nearest to a guard at the last filtered step
+        # one estimate per hazard, once all are measured; readable from the policy worker
+        self.held = holder or EstimateHolder(self.config.period, self.config.extrapolate)
         self._stride = 1
         self.stale_hold = False  # the estimate is too uncertain to follow the policy by
         self._plans_seen = 0
@@ -151,6 +152,17 @@ class ControlLoop:
         self.periods_ms: list[float] = []
         self.steps_done = 0
         self.last_result: ShieldResult | None = None
+
+    @property
+    def estimates(self) -> list[HazardEstimate] | None:
+        """Every hazard's last measurement (None until all are measured)."""
+        held = self.held.held
+        return None if held is None else list(held.estimates)
+
+    @property
+    def primary(self) -> int:
+        """The hazard nearest to a guard at the last filtered step."""
+        return self.held.primary
 
     @property
     def estimate(self) -> HazardEstimate | None:
@@ -194,8 +206,9 @@ class ControlLoop:
     def _update_hazard(self, step: int, record: bool = True) -> None:
         if self.shield is None:
             return  # unshielded (the benchmark's baseline): nothing reads an estimate
-        held = self.estimates
-        if held is not None and step - min(self._estimate_steps) < self._stride:
+        snapshot = self.held.held
+        held = None if snapshot is None else snapshot.estimates
+        if snapshot is not None and step - min(snapshot.steps) < self._stride:
             return
         t0 = time.perf_counter()
         try:
@@ -228,15 +241,15 @@ class ControlLoop:
             self.telemetry.event("fault", "hazard", f"{type(exc).__name__}: {exc}; kept last estimate")
             return
         ms = (time.perf_counter() - t0) * 1e3
-        if held is None:  # every hazard measured (checked above)
+        if snapshot is None:  # every hazard measured (checked above)
             estimates = [e for e in fresh if e is not None]
-            self._estimate_steps = [step] * len(estimates)
+            steps = [step] * len(estimates)
         else:
-            estimates = held
+            estimates, steps = list(snapshot.estimates), list(snapshot.steps)
             for i, new in enumerate(fresh):
                 if new is not None:
-                    estimates[i], self._estimate_steps[i] = new, step
-        self.estimates = estimates
+                    estimates[i], steps[i] = new, step
+        self.held.publish(estimates, steps)
         self._stride = min(self.config.stride_for(e) for e in estimates)
         if self.view is not None and self.q is not None:
             self.view.offer(step, self.q, estimates)
@@ -249,19 +262,11 @@ class ControlLoop:
     def current_estimates(self, step: int) -> list[HazardEstimate] | None:
         """Every hazard's held estimate at this step: aged (radius grown) and, if configured,
         extrapolated from its own measurement."""
-        if self.estimates is None:
-            return None
-        period, ex = self.config.period, self.config.extrapolate
-        return [
-            e.at((step - k) * period, ex) for e, k in zip(self.estimates, self._estimate_steps, strict=True)
-        ]
+        return self.held.all_at(step)
 
     def current_estimate(self, step: int) -> HazardEstimate | None:
         """The nearest hazard's held estimate at this step (see `current_estimates`)."""
-        if self.estimates is None:
-            return None
-        elapsed = (step - self._estimate_steps[self.primary]) * self.config.period
-        return self.estimates[self.primary].at(elapsed, self.config.extrapolate)
+        return self.held.at(step)
 
     def _report_plan(self, step: int) -> None:
         if self.recovery is not None:
@@ -380,8 +385,8 @@ class ControlLoop:
                 self.last_result = result
                 k = len(self.shield.guards)
                 if len(ests) > 1 and np.size(result.h) == len(ests) * k and np.all(np.isfinite(result.h)):
-                    self.primary = int(np.argmin(result.h)) // k  # rows are hazard-major
-                    est = ests[self.primary]
+                    self.held.primary = int(np.argmin(result.h)) // k  # rows are hazard-major
+                    est = ests[self.held.primary]
                 ms = (time.perf_counter() - t0) * 1e3
                 min_h, corrected, active = result.min_h, result.corrected, bool(result.active.any())
                 if result.status == "invalid_input":
@@ -484,7 +489,7 @@ class ControlLoop:
             o = outcome
             h = self.last_result.h if self.last_result is not None else None
             tel.step(jitter_ms, o.barrier_ms, o.min_h, o.hazard_center, o.corrected, o.radius, period_ms, h)
-            self.steps_done = k + 1
+            self.steps_done = self.held.steps_done = k + 1
             if on_step is not None:
                 on_step(k, outcome)
 

@@ -19,12 +19,15 @@ For pi0.5 with guidance the same pass also runs inside its flow loop (`policy/pi
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from ..shield.chunk_pass import ChunkPass
 from .chunk import PolicyChunk, PolicyTiming
+
+if TYPE_CHECKING:
+    from ..loop.hazard_estimate import HazardEstimate
 
 
 class RealizedProgress:
@@ -57,6 +60,18 @@ class RealizedProgress:
         return sum(r for r, _ in self._chunks) / max(sum(a for _, a in self._chunks), 1e-12)
 
 
+class EstimateReadout(Protocol):
+    """The loop's held estimates as another thread reads them (`loop.estimate_holder`)."""
+
+    steps_done: int
+
+    def at(self, step: int) -> HazardEstimate | None: ...
+
+
+class LatencySink(Protocol):
+    def record_latency(self, name: str, ms: float) -> None: ...
+
+
 class ChunkPassPolicy:
     """A policy whose every chunk goes through the chunk pass before the schedule sees it.
     `passes` collects one record per chunk for the logs."""
@@ -65,25 +80,27 @@ class ChunkPassPolicy:
         self,
         policy,
         chunk_pass: ChunkPass,
-        loop: Callable,
+        estimates: EstimateReadout,
+        telemetry: LatencySink,
         passes: list,
         progress_min: float | None = None,
         prefetch: int = 4,
         window: int = 3,
     ) -> None:
-        """`loop()`: the ControlLoop (its estimate, step count and telemetry). `progress_min`:
-        the recovery's; None (no recovery) marks nothing blocked."""
-        self.policy, self.chunk_pass, self.loop, self.passes = policy, chunk_pass, loop, passes
+        """`estimates`: the loop's held estimates and step count, safe to read from the worker.
+        `progress_min`: the recovery's; None (no recovery) marks nothing blocked."""
+        self.policy, self.chunk_pass, self.estimates, self.passes = policy, chunk_pass, estimates, passes
+        self.telemetry = telemetry
         self.progress_min, self.prefetch = progress_min, prefetch
         self.realized = RealizedProgress(window)
         if chunk_pass.config.guidance and hasattr(policy, "attach_guidance"):
             policy.attach_guidance(chunk_pass)  # pi0.5: the same pass inside its flow loop
 
     def __call__(self, q: np.ndarray) -> PolicyChunk:
-        loop = self.loop()
+        held = self.estimates
         guidance = None
         if getattr(self.policy, "guided", False):  # pi0.5 with guidance: the flow loop sees the hazard
-            out = self.policy(q, estimate=loop.current_estimate(loop.steps_done))
+            out = self.policy(q, estimate=held.at(held.steps_done))
             guidance = self.policy.last_guidance
         else:
             out = self.policy(q)
@@ -92,13 +109,13 @@ class ChunkPassPolicy:
             if isinstance(out, PolicyChunk)
             else PolicyChunk(np.asarray(out, dtype=float), PolicyTiming(0.0))
         )
-        step = loop.steps_done  # after the call: the estimate as fresh as it is now
-        est = loop.current_estimate(step)
+        step = held.steps_done  # after the call: the estimate as fresh as it is now
+        est = held.at(step)
         if est is None:
             return chunk
         q = np.asarray(q, dtype=float)
         r = self.chunk_pass.correct(q, chunk.actions, est)
-        loop.telemetry.record_latency("chunk_pass", r.ms)
+        self.telemetry.record_latency("chunk_pass", r.ms)
         share = self.realized.observe(step, q, chunk.actions if r.changed else None)
         blocked = False
         if r.changed and self.progress_min is not None:

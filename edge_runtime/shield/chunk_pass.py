@@ -54,6 +54,7 @@ import numpy as np
 from pydantic import Strict
 
 from ..configuration import bounded, count, dataclass_from_dict
+from .backends.problem import QPProblem, solve_problem
 from .barrier import separation_barriers
 from .compiled_step import kernel_geometry
 from .config import ShieldConfig
@@ -164,6 +165,7 @@ class ChunkPass:
         self.config = config or ChunkPassConfig()
         kin = self.shield.kin
         self.n, self.dt = kin.n, shield_config.dt
+        self.solver = shield_config.solver  # the per-step shield's QP solver, for the SQP's steps too
         self.lower, self.upper = kin.lower.copy(), kin.upper.copy()
         limit = shield_config.command_limit
         self.step = np.full(self.n, np.inf if limit is None else limit * self.dt)
@@ -405,8 +407,6 @@ class ChunkPass:
         box on d as rows. `relax`: the barrier rows share one slack s >= 0 at cost
         RELAX_WEIGHT * s^2, so that a chunk that cannot reach its margin within the step bounds
         still moves as far out as it can (the per-step shield's own fallback does the same)."""
-        import daqp
-
         cfg = self.config
         t_n, n = x.shape
         big_n = t_n * n
@@ -447,11 +447,10 @@ class ChunkPass:
         upper = np.concatenate((hi, row_hi))
         lower = np.concatenate((lo, row_lo))
         upper, lower = np.where(np.isfinite(upper), upper, _INF), np.where(np.isfinite(lower), lower, -_INF)
-        sense = np.zeros(len(upper), dtype=np.int32)
-        sol, _, flag, _ = daqp.solve(hess, np.zeros(n_x), rows, upper, lower, sense)
-        if int(flag) not in (1, 2):
+        sol, _, _ = solve_problem(QPProblem(hess, np.zeros(n_x), rows, lower, upper), self.solver)
+        if sol is None:
             return np.zeros_like(x), len(rows), False
-        y = np.asarray(sol)[:big_n]
+        y = sol[:big_n]
         d = basis @ y if basis is not None else y
         return d.reshape(t_n, n), len(rows), True
 

@@ -87,7 +87,7 @@ class CompiledStep:
         self.out = np.zeros(step_kernel.out_size(n, n_rows))
         self.u_nom, self.command = self.out[:n], self.out[n : 2 * n]
         self.active = np.zeros(n_rows, dtype=np.bool_)
-        shield._h = self.out[2 * n : 2 * n + n_rows]  # the kernel writes h where the shield keeps it
+        shield.state.h = self.out[2 * n : 2 * n + n_rows]  # the kernel writes h where the shield keeps it
         self.scratch = np.zeros(step_kernel.scratch_size(n, k, n_x))
         # MjData's arrays are views of its buffers: take them once, not per step.
         self.mj = (data.xpos, data.xmat, data.xanchor, data.xaxis)
@@ -110,7 +110,7 @@ class CompiledStep:
         )  # fmt: skip
         program.reset()
         shield.z[:] = z
-        shield._z_ready = False
+        shield.state.z_ready = False
         shield.stats = ShieldStats()
 
     def sent_target(self, result: ShieldResult) -> np.ndarray:
@@ -127,10 +127,10 @@ class CompiledStep:
         q_ok = q is not None and q.shape == (n,)
         self.q_sent = q if q_ok else np.full(n, np.nan)
         if not (q_ok and cmd is not None and cmd.shape == (n,)):
-            return shield._hold(None if from_target else cmd, SolveStatus.INVALID_INPUT, t0)
+            return shield.hold_result(None if from_target else cmd, SolveStatus.INVALID_INPUT, t0)
         if not self._load(from_target, hazards, velocities, margins, bounds):
             return self._invalid(q, cmd, from_target, t0)
-        if not shield._z_ready and self._valid(q, cmd, from_target):
+        if not shield.state.z_ready and self._valid(q, cmd, from_target):
             shield.reset(q, hazards)  # as the numpy path does: only from a state that will be solved
         self.qpos[kin.qpos_adr] = q
         self._mj_kinematics(kin.model, kin.data)
@@ -139,8 +139,8 @@ class CompiledStep:
         code = k.prepare_step(
             q, cmd, self.params, self.mode, self.bounds, self.hazards, xpos, xmat, xanchor, xaxis,
             self.guard_body, self.jac_map, self.guard_geom, self.box, program.hdiag, shield.z, program.A,
-            program.lower, program.upper, program.target, self.f, shield._zdot_nom, self.out, self.active,
-            self.scratch,
+            program.lower, program.upper, program.target, self.f, shield.state.zdot_nom, self.out,
+            self.active, self.scratch,
         )  # fmt: skip
         if code == k.SCREENED:
             return self._result(SolveStatus.OPTIMAL, 0.0, 0, t0)
@@ -148,8 +148,8 @@ class CompiledStep:
             program.lower[:n], program.upper[:n] = self.box
             if code == k.INVALID_INPUT:
                 return self._invalid(q, cmd, from_target, t0)
-            shield._z_ready = False  # non-finite rows: start again from the best planes next step
-            return shield._hold(self.u_nom.copy(), SolveStatus.SOLVER_ERROR, t0)
+            shield.state.z_ready = False  # non-finite rows: start again from the best planes next step
+            return shield.hold_result(self.u_nom.copy(), SolveStatus.SOLVER_ERROR, t0)
         return self._solve(t0)
 
     def _load(self, from_target, hazards, velocities, margins, bounds) -> bool:
@@ -215,7 +215,7 @@ class CompiledStep:
             finally:
                 program.lower[:n], program.upper[:n] = self.box
         if accepted < 0:
-            shield._z_ready = False  # reset from the best planes at the next step
+            shield.state.z_ready = False  # reset from the best planes at the next step
         return self._result(status, solve_ms, iters, t0)
 
     def _nominal(self, q, cmd, from_target) -> np.ndarray:
@@ -230,7 +230,7 @@ class CompiledStep:
         return bool(np.all(np.abs(q) < MAX_JOINT_RAD) and np.all(np.abs(u) < MAX_COMMAND))
 
     def _invalid(self, q, cmd, from_target, t0) -> ShieldResult:
-        return self.shield._hold(self._nominal(q, cmd, from_target), SolveStatus.INVALID_INPUT, t0)
+        return self.shield.hold_result(self._nominal(q, cmd, from_target), SolveStatus.INVALID_INPUT, t0)
 
     def _result(self, status: SolveStatus, solve_ms: float, iters: int, t0: float) -> ShieldResult:
         shield = self.shield
@@ -239,7 +239,7 @@ class CompiledStep:
             nominal=self.u_nom.copy(),
             status=status,
             fallback=None,
-            h=shield._h.copy(),
+            h=shield.state.h.copy(),
             active=self.active.copy(),
             row_names=shield.row_names,
             corrected=bool(self.out[-1]),

@@ -24,8 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .backends import SolverBackend, SolveStatus
-from .backends.daqp_backend import DaqpBackend, solve_dense
+from .backends.daqp_backend import DaqpBackend
 from .backends.osqp_backend import OsqpBackend, quiet_stdout
+from .backends.problem import QPProblem, solve_problem
 
 SOLVERS = ("daqp", "osqp")
 FAILURE_POLICIES = ("nominal", "hold", "least-violation")
@@ -203,7 +204,8 @@ class BarrierProgram:
         a = np.hstack((self.A, np.eye(p)))
         target = np.concatenate((self.target, np.zeros(p)))
         # Slacks need no bound: a negative one would only tighten its row and add cost.
-        x, status, iters = solve_dense(hdiag, target, a, self.upper, self.lower, self.sense)
+        problem = QPProblem(np.diag(hdiag), -hdiag * target, a, self.lower, self.upper)
+        x, status, iters = solve_problem(problem, self.backend.name)
         if x is not None and not self.meets_constraints(a, x):
             x, status = None, SolveStatus.SOLVER_ERROR
         solve_ms = (time.perf_counter() - t0) * 1e3

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -19,6 +20,17 @@ from .kinematics import ArmKinematics, FramePoint
 from .program import BarrierProgram, QPSolution, SolveStatus
 from .result import ShieldResult, ShieldStats
 from .robot import RobotModel
+
+
+@dataclass
+class StepState:
+    """What a filtered step leaves for the next, whichever implementation ran it (the numpy step
+    here, the compiled one in `compiled_step`): whether the separating planes z are ready to warm
+    start from, their nominal rates, and each row's h (the kernel writes it in place)."""
+
+    z_ready: bool
+    zdot_nom: np.ndarray  # (rows, 3)
+    h: np.ndarray  # (rows,)
 
 
 class Shield:
@@ -63,9 +75,7 @@ class Shield:
             solver=cfg.solver,
         )
         self.z = np.tile([1.0, 0.0, 0.0], (n_rows, 1))  # replaced by reset() before first use
-        self._z_ready = False
-        self._zdot_nom = np.zeros((n_rows, 3))
-        self._h = np.zeros(n_rows)
+        self.state = StepState(False, np.zeros((n_rows, 3)), np.zeros(n_rows))
         k = len(self.guards)
         self._hz_centers = np.zeros((n_rows, 3))
         self._hz_shapes = np.zeros((n_rows, 3, 3))
@@ -105,7 +115,7 @@ class Shield:
         if z.shape != self.z.shape or not np.all(np.isfinite(z)):
             raise ValueError(f"z must be finite with shape {self.z.shape}, got {z.shape}")
         self.z[:] = z / np.linalg.norm(z, axis=1, keepdims=True)
-        self._z_ready = True
+        self.state.z_ready = True
 
     def guard_poses(self, q: np.ndarray) -> list[Ellipsoid]:
         """World-frame guarded ellipsoids at joint state q (for display and tests)."""
@@ -122,7 +132,7 @@ class Shield:
             for ell in worlds:
                 _, self.z[i] = max_separation(ell.center, ell.shape_matrix, hz.center, hz.shape_matrix)
                 i += 1
-        self._z_ready = True
+        self.state.z_ready = True
 
     def _check_hazards(self, hazards: Sequence[Ellipsoid]) -> Sequence[Ellipsoid]:
         if isinstance(hazards, Ellipsoid):
@@ -168,11 +178,11 @@ class Shield:
             and finite_rows(hazard_velocities, (self.n_hazards, 3), MAX_HAZARD_SPEED)
             and finite_rows(hazard_margins, (self.n_hazards,), MAX_HAZARD_MARGIN)
         ):
-            return self._hold(uf, SolveStatus.INVALID_INPUT, t0)
+            return self.hold_result(uf, SolveStatus.INVALID_INPUT, t0)
         self.assemble(qf, uf, hazards, hazard_velocities, hazard_margins)
         if not self._loaded_finite:
-            self._z_ready = False  # start again from the best planes at the next step
-            return self._hold(uf, SolveStatus.SOLVER_ERROR, t0)
+            self.state.z_ready = False  # start again from the best planes at the next step
+            return self.hold_result(uf, SolveStatus.SOLVER_ERROR, t0)
         return self.solve_loaded(uf, t0)
 
     def margins_with_growth(
@@ -193,11 +203,13 @@ class Shield:
         grown = base + np.maximum(rate, 0.0) / self.config.alpha
         return [float(m) if math.isfinite(m) else math.nan for m in grown]
 
-    def _hold(self, u_nom: np.ndarray | None, status: SolveStatus, t0: float) -> ShieldResult:
+    def hold_result(self, u_nom: np.ndarray | None, status: SolveStatus, t0: float) -> ShieldResult:
         """A zero command: what the shield sends when it cannot certify anything."""
         n = self.space.n
         nominal = u_nom if u_nom is not None and u_nom.shape == (n,) else np.full(n, np.nan)
-        sol = QPSolution(np.zeros(n), self._zdot_nom, status, np.zeros(len(self.row_names), bool), 0.0, 0)
+        sol = QPSolution(
+            np.zeros(n), self.state.zdot_nom, status, np.zeros(len(self.row_names), bool), 0.0, 0
+        )
         return self._finish(sol, nominal, "hold", t0, integrate=False)
 
     def assemble(
@@ -210,7 +222,7 @@ class Shield:
     ) -> None:
         """Kinematics and barrier coefficients for one step, loaded into the program
         (inputs already validated by `filter`; exposed so a benchmark can time it alone)."""
-        if not self._z_ready:
+        if not self.state.z_ready:
             self.reset(q, hazards)
         cfg = self.config
         kin = self.kin
@@ -242,10 +254,12 @@ class Shield:
         # The z update keeps z on the unit sphere and discards zdot's radial part, so the row may
         # only count the tangent part of dh/dz (its radial part would be slack that never acts).
         z_rate = c.z_rate - np.vecdot(c.z_rate, self.z)[:, None] * self.z
-        np.multiply(z_rate, cfg.z_gain, out=self._zdot_nom)
-        self._h[:] = c.h
-        self._loaded_finite = bool(np.isfinite(a_u.sum() + z_rate.sum() + bias.sum() + self._zdot_nom.sum()))
-        self.program.load(u_nom, self._zdot_nom, a_u, z_rate, bias)
+        np.multiply(z_rate, cfg.z_gain, out=self.state.zdot_nom)
+        self.state.h[:] = c.h
+        self._loaded_finite = bool(
+            np.isfinite(a_u.sum() + z_rate.sum() + bias.sum() + self.state.zdot_nom.sum())
+        )
+        self.program.load(u_nom, self.state.zdot_nom, a_u, z_rate, bias)
 
     def solve_loaded(self, u_nom: np.ndarray, t0: float) -> ShieldResult:
         """Solve the loaded program, apply the failure policy, integrate z."""
@@ -269,10 +283,10 @@ class Shield:
                 )
             elif fallback != "least-violation":
                 u = self.program.clip_command(u_nom) if fallback == "nominal" else np.zeros(n)
-                sol = QPSolution(u, self._zdot_nom, sol.status, sol.active, sol.solve_ms, sol.iterations)
+                sol = QPSolution(u, self.state.zdot_nom, sol.status, sol.active, sol.solve_ms, sol.iterations)
         if not self.program.command_in_box(sol.u):  # the last word: nothing leaves outside the box
             sol = QPSolution(
-                np.zeros(n), self._zdot_nom, SolveStatus.SOLVER_ERROR, sol.active, sol.solve_ms, 0
+                np.zeros(n), self.state.zdot_nom, SolveStatus.SOLVER_ERROR, sol.active, sol.solve_ms, 0
             )
             fallback = "hold"
         return self._finish(sol, u_nom, fallback, t0, integrate=True)
@@ -285,14 +299,14 @@ class Shield:
             z += dt * (zdot - np.vecdot(zdot, z)[:, None] * z)
             z /= np.sqrt(np.vecdot(z, z))[:, None]
             if not np.all(np.isfinite(z)):
-                self._z_ready = False  # reset from the best planes at the next step
+                self.state.z_ready = False  # reset from the best planes at the next step
         corrected = not bool(np.max(np.abs(command - u_nom)) <= 1e-6)  # NaN nominal: corrected
         result = ShieldResult(
             command=command,
             nominal=np.array(u_nom, dtype=float),
             status=sol.status,
             fallback=fallback,
-            h=self._h.copy(),
+            h=self.state.h.copy(),
             active=sol.active,
             row_names=self.row_names,
             corrected=corrected,
@@ -332,7 +346,7 @@ class Shield:
         qf, target = as_floats(q), as_floats(q_target)
         if qf is None or target is None or qf.shape != (n,) or target.shape != (n,):
             # Never broadcast: a (1,) target is not "every joint to this angle".
-            result = self._hold(None, SolveStatus.INVALID_INPUT, time.perf_counter())
+            result = self.hold_result(None, SolveStatus.INVALID_INPUT, time.perf_counter())
             base = qf if qf is not None and qf.shape == (n,) else np.full(n, np.nan)
             return base + dt * result.command, result
         q, q_target = qf, target

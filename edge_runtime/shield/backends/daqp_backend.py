@@ -12,16 +12,6 @@ from . import SolveStatus
 _FLAGS = {1: SolveStatus.OPTIMAL, 2: SolveStatus.OPTIMAL, -1: SolveStatus.INFEASIBLE}
 
 
-def solve_dense(hdiag, target, a, upper, lower, sense) -> tuple[np.ndarray | None, SolveStatus, int]:
-    """min 1/2 x' diag(hdiag) x - (hdiag * target)' x  s.t.  lower <= [x_box; a x] <= upper
-    (a one-off problem: the least-violation re-solve, whose shape differs from the program's)."""
-    import daqp
-
-    x, _, flag, info = daqp.solve(np.diag(hdiag), -hdiag * target, a, upper, lower, sense)
-    status = _FLAGS.get(int(flag), SolveStatus.SOLVER_ERROR)
-    return (np.asarray(x) if status.has_solution else None), status, int(info.get("iterations", 0))
-
-
 class DaqpBackend:
     """A `daqp.Model` set up once for the program's shape; each solve updates its data (the
     Hessian never changes) and starts from the previous active set, which DAQP keeps."""

@@ -34,6 +34,17 @@ def _bounds(b: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
+def osqp_status(text: str) -> SolveStatus:
+    """OSQP's status text as a `SolveStatus`."""
+    if text == "solved":
+        return SolveStatus.OPTIMAL
+    if text == "solved inaccurate":
+        return SolveStatus.INACCURATE
+    if "infeasible" in text:
+        return SolveStatus.INFEASIBLE
+    return SolveStatus.SOLVER_ERROR
+
+
 class OsqpBackend:
     name = "osqp"
 
@@ -90,16 +101,8 @@ class OsqpBackend:
                 u=_bounds(p.upper, n),
             )
             res = self._solver.solve(raise_error=False)
-        text = res.info.status
         iters = int(res.info.iter)
-        if text == "solved":
-            status = SolveStatus.OPTIMAL
-        elif text == "solved inaccurate":
-            status = SolveStatus.INACCURATE
-        elif "infeasible" in text:
-            status = SolveStatus.INFEASIBLE
-        else:
-            status = SolveStatus.SOLVER_ERROR
+        status = osqp_status(res.info.status)
         if not status.has_solution:
             self.reset()
         return (np.asarray(res.x) if status.has_solution else None), status, iters
