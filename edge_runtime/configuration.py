@@ -1,15 +1,16 @@
 """Configuration dataclasses from plain mappings (YAML sections), validated once at the edge.
 
-Each dataclass declares its bounds on its fields (`Annotated[float, bounded(0, 1)]`); pydantic checks
-a mapping against them here, strictly (a `true` is no number, a string no float). Code that
-builds a configuration directly gets the dataclass's own `__post_init__` checks only.
+Each dataclass declares its bounds on its fields (`Annotated[float, bounded(0, 1)]`), once; pydantic
+checks them, strictly (a `true` is no number, a string no float), both on a mapping read from a
+file (`dataclass_from_dict`) and on a configuration built in code (`check_bounds`, called from the
+dataclass's `__post_init__`, which adds only the checks that span fields).
 """
 
 from __future__ import annotations
 
 from dataclasses import fields
 from functools import cache
-from typing import Any, TypeVar
+from typing import Any, TypeVar, get_type_hints
 
 from pydantic import Field, TypeAdapter, ValidationError
 
@@ -33,6 +34,29 @@ def count(lo: int, hi: int) -> Any:
 @cache
 def _adapter(cls: type) -> TypeAdapter:
     return TypeAdapter(cls)
+
+
+_FIELD_ADAPTERS: dict[type, tuple[tuple[str, TypeAdapter], ...]] = {}
+
+
+def _field_adapters(cls: type) -> tuple[tuple[str, TypeAdapter], ...]:
+    """One adapter per field, built once per class (its annotations read with their bounds)."""
+    if cls not in _FIELD_ADAPTERS:
+        hints = get_type_hints(cls, include_extras=True)
+        _FIELD_ADAPTERS[cls] = tuple((f.name, TypeAdapter(hints[f.name])) for f in fields(cls))
+    return _FIELD_ADAPTERS[cls]
+
+
+def check_bounds(instance: object, where: str) -> None:
+    """Every field of a configuration dataclass against the bounds and choices it declares; a
+    ValueError names `where.field`, the value and the bound."""
+    for name, adapter in _field_adapters(type(instance)):
+        value = getattr(instance, name)
+        try:
+            adapter.validate_python(value)
+        except ValidationError as exc:
+            msg = exc.errors(include_url=False)[0]["msg"]
+            raise ValueError(f"{where}.{name}: {short(value)}: {msg}") from None
 
 
 def dataclass_from_dict(cls: type[T], data: dict, where: str) -> T:

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .shield.hazard_input import row_margin
+
 # Prometheus histogram bucket upper bounds (ms).
 BUCKETS_MS = (0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 25.0, 50.0, 100.0, 250.0, 500.0, 1000.0, 2500.0)
 
@@ -186,7 +188,7 @@ class Telemetry:
             row[:] = np.nan
             row[0] = self._clock() - self.started
             row[1], row[2], row[3], row[4] = period_ms, jitter_ms, barrier_ms, min_h
-            row[5] = self.shield_margin_m + hazard_radius
+            row[5] = row_margin(self.shield_margin_m, hazard_radius)
             if h is not None:
                 n = min(len(h), MAX_H_ROWS)
                 row[6 : 6 + n] = h[:n]

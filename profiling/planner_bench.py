@@ -29,6 +29,7 @@ from edge_runtime.loop.hazard_estimate import HazardEstimate
 from edge_runtime.loop.plan_worker import PlanProcess
 from edge_runtime.loop.planner import JointPathPlanner
 from edge_runtime.robots import so101_shield
+from edge_runtime.shield.hazard_input import HazardInput
 from hardware.sim.world import SimWorld
 
 
@@ -118,9 +119,7 @@ def step_beside_planner(dmap, planner: JointPathPlanner, cases, progress, steps:
             if wait > 0:
                 time.sleep(wait)
             t0 = time.perf_counter()
-            shield.filter_joint_target(
-                q0, target, [est.ellipsoid], hazard_velocities=[est.velocity], hazard_margins=[est.radius]
-            )
+            shield.filter_joint_target(q0, target, [HazardInput(est.ellipsoid, est.velocity, est.radius)])
             out.append((time.perf_counter() - t0) * 1e3)
             if (k + 1) % 50 == 0:
                 progress(k + 1, steps, label)

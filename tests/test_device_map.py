@@ -186,3 +186,50 @@ def test_a_tracked_hazards_remeasure_time_follows_the_flow_cadence(tmp_path):
     assert dmap.planner.remeasure_s == pytest.approx(0.4) and dmap.chunk_pass.remeasure_s == pytest.approx(
         0.25
     )
+
+
+def _upper_bounds(cls):
+    """(field, its declared upper bound) for every bounded number field of a config dataclass."""
+    import typing
+    from dataclasses import fields
+
+    import annotated_types
+
+    hints = typing.get_type_hints(cls, include_extras=True)
+    for f in fields(cls):
+        hint = hints[f.name]
+        for meta in getattr(hint, "__metadata__", ()):
+            for c in getattr(meta, "metadata", ()):
+                if isinstance(c, annotated_types.Le) and typing.get_args(hint)[0] in (int, float):
+                    yield f.name, typing.get_args(hint)[0], c.le
+
+
+@pytest.mark.parametrize("section", ["shield", "uncertainty", "recovery", "planner", "chunk_pass"])
+def test_a_config_built_in_code_meets_the_same_bounds_as_a_device_map(section):
+    """One set of bounds per field: past its declared bound a value is refused whether it comes
+    from a YAML section or from code (they once disagreed: shield.margin <= 0.5 from a file,
+    < 1.0 from code)."""
+    from edge_runtime.loop.hazard_estimate import UncertaintyConfig
+    from edge_runtime.loop.planner import PlannerConfig
+    from edge_runtime.loop.recovery_config import RecoveryConfig
+    from edge_runtime.shield import ShieldConfig
+    from edge_runtime.shield.chunk_pass import ChunkPassConfig
+
+    cls = {
+        "shield": ShieldConfig,
+        "uncertainty": UncertaintyConfig,
+        "recovery": RecoveryConfig,
+        "planner": PlannerConfig,
+        "chunk_pass": ChunkPassConfig,
+    }[section]
+    bounded = list(_upper_bounds(cls))
+    assert len(bounded) >= 3
+    for name, kind, hi in bounded:
+        over = kind(hi + 1) if kind is int else hi * 1.5 + 0.1
+        with pytest.raises(ValueError, match=rf"{section}\.{name}"):
+            cls(**{name: over})
+        with pytest.raises(ValueError, match=rf"{section}\.{name}"):
+            cls.from_dict({name: over}, where=section)
+        if section == "shield" and name in ("alpha", "dt"):
+            continue  # alpha * dt <= 1 spans the two fields: each bound alone breaks it
+        cls(**{name: kind(hi)})  # the bound itself is allowed

@@ -14,6 +14,7 @@ from edge_runtime.loop.recovery_config import RecoveryConfig
 from edge_runtime.policy.worker import ChunkSchedule
 from edge_runtime.robots import so101_shield
 from edge_runtime.shield import Ellipsoid, ShieldConfig, max_separation
+from edge_runtime.shield.hazard_input import HazardInput
 from hardware.sim.motion import CONDITIONS
 from profiling.episodes import run_episode
 
@@ -90,7 +91,7 @@ def _drive_into_sphere(hazard_velocity: bool, speed_hazard: float, margin: float
         _, _, jac = shield.kin.end_effector()
         u_nom = np.linalg.pinv(jac[:3]) @ (0.2 * toward)
         hazard = Ellipsoid.sphere(center, 0.03)
-        r = shield.filter(q, u_nom, [hazard], hazard_velocities=[v_o], hazard_margins=[margin])
+        r = shield.filter(q, u_nom, [HazardInput(hazard, v_o, margin)])
         q = q + shield.config.dt * r.command
         center = center + shield.config.dt * v_o
         for g in shield.guard_poses(q):

@@ -15,6 +15,7 @@ from edge_runtime.perception.flow import FlowTracker, TrackResult
 from edge_runtime.robots import so101_shield
 from edge_runtime.shield import Ellipsoid, ShieldConfig, max_separation
 from edge_runtime.shield.chunk_pass import PredictedHazard
+from edge_runtime.shield.hazard_input import HazardInput
 from hardware.camera import RGBDFrame
 from profiling.evaluate import parse_speeds
 from profiling.perception_report import rendered_sequence
@@ -64,20 +65,16 @@ def test_a_growing_margin_enters_the_row_as_rate_over_alpha(compiled):
     hazard = Ellipsoid.sphere(shield.guard_poses(q)[0].center + np.array([0.09, 0.0, 0.0]), 0.03)
     shield.reset(q, [hazard])
     z = shield.z.copy()
-    grown, r1 = shield.filter_joint_target(
-        q, target, [hazard], hazard_margins=[0.01], hazard_margin_rates=[0.3]
-    )
+    grown, r1 = shield.filter_joint_target(q, target, [HazardInput(hazard, margin=0.01, margin_rate=0.3)])
     shield.z[:] = z
     same, r2 = shield.filter_joint_target(
-        q, target, [hazard], hazard_margins=[0.01 + 0.3 / shield.config.alpha]
+        q, target, [HazardInput(hazard, margin=0.01 + 0.3 / shield.config.alpha)]
     )
     assert np.allclose(grown, same, atol=1e-12) and r1.status == r2.status
     shield.z[:] = z
-    still, _ = shield.filter_joint_target(q, target, [hazard], hazard_margins=[0.01])
+    still, _ = shield.filter_joint_target(q, target, [HazardInput(hazard, margin=0.01)])
     assert not np.allclose(still, grown)  # the rate changes the certified command
-    _, bad = shield.filter_joint_target(
-        q, target, [hazard], hazard_margins=[0.01], hazard_margin_rates=[np.nan]
-    )
+    _, bad = shield.filter_joint_target(q, target, [HazardInput(hazard, margin=0.01, margin_rate=np.nan)])
     assert bad.status == "invalid_input"
 
 
@@ -100,7 +97,7 @@ def _approach(rates: bool, speed: float = 0.3, steps: int = 14) -> float:
         t = k * shield.config.dt
         radius = unc.fit_radius + rate * t
         q, _ = shield.filter_joint_target(
-            q, q, [seen], hazard_margins=[radius], hazard_margin_rates=[rate] if rates else None
+            q, q, [HazardInput(seen, margin=radius, margin_rate=rate if rates else 0.0)]
         )
         true = Ellipsoid.sphere(start + direction * speed * (t + shield.config.dt), 0.025)
         for g in shield.guard_poses(q):

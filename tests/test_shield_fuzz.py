@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from edge_runtime.robots import so101_shield
 from edge_runtime.shield import Ellipsoid, Shield, ShieldConfig
 from edge_runtime.shield.config import STATUSES
+from edge_runtime.shield.hazard_input import HazardInput
 from edge_runtime.shield.program import QPSolution, SolveStatus
 
 LIMIT = 3.0
@@ -96,7 +97,7 @@ def _assert_not_poisoned(shield: Shield, fresh: Shield) -> None:
 def test_filter_survives_any_numbers(shields, q, u, hazard, velocity, margin):
     shield, fresh = shields
     hz = _ellipsoid_or_none(hazard) or HAZARD
-    result = shield.filter(q, u, [hz], hazard_velocities=[velocity], hazard_margins=[margin])
+    result = shield.filter(q, u, [HazardInput(hz, velocity, margin)])
     _assert_sound(result.command, result.status, 5)
     if result.status != "optimal":
         assert result.fallback is not None
@@ -157,8 +158,9 @@ def test_no_failure_policy_sends_outside_the_box(monkeypatch, policy, step):
 
 @pytest.mark.parametrize("step", ["compiled", "numpy"])
 def test_inputs_that_are_not_what_they_claim_are_invalid_input_not_exceptions(step):
-    """A Python int past float range, bounds that are no pair, a scalar where one value per hazard
-    is due: the step answers invalid_input (or ignores the bounds) and holds; it never raises."""
+    """A Python int past float range, bounds that are no pair, a scalar where a hazard's velocity
+    vector is due, a list where its margin is: the step answers invalid_input (or ignores the
+    bounds) and holds; it never raises."""
     shield = so101_shield(ShieldConfig(step=step))
     q = np.array([0.3, 0.2, 0.4, 0.1, 0.0])
     hazard = [Ellipsoid.sphere([0.3, 0.0, 0.05], 0.03)]
@@ -166,6 +168,6 @@ def test_inputs_that_are_not_what_they_claim_are_invalid_input_not_exceptions(st
     assert r.status == "invalid_input" and np.array_equal(target, q)
     target, r = shield.filter_joint_target(q, q, hazard, target_bounds=())
     assert r.status != "invalid_input" and np.allclose(target, q)  # no bounds to narrow by
-    for kw in ({"hazard_velocities": 0.1}, {"hazard_margins": 0.1}):
-        target, r = shield.filter_joint_target(q, q + 0.01, hazard, **kw)
-        assert r.status == "invalid_input" and np.array_equal(target, q), kw
+    for bad in (HazardInput(hazard[0], velocity=0.1), HazardInput(hazard[0], margin=[0.1, 0.2])):
+        target, r = shield.filter_joint_target(q, q + 0.01, [bad])
+        assert r.status == "invalid_input" and np.array_equal(target, q), bad

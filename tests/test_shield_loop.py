@@ -5,6 +5,7 @@ import pytest
 
 from edge_runtime.robots import so101_shield
 from edge_runtime.shield import Ellipsoid, Shield, ShieldConfig, max_separation
+from edge_runtime.shield.hazard_input import HazardInput
 
 
 def _min_true_distance(shield: Shield, q: np.ndarray, hazard: Ellipsoid) -> float:
@@ -69,7 +70,7 @@ def test_hazard_velocity_term_reacts_earlier_to_an_approaching_hazard():
         q = q0.copy()
         worst = np.inf
         for t in range(30):
-            r = shield.filter(q, np.zeros(5), [hazard_at(t)], hazard_velocities=[vel])
+            r = shield.filter(q, np.zeros(5), [HazardInput(hazard_at(t), vel)])
             q = q + 0.05 * r.command
             worst = min(worst, _min_true_distance(probe, q, hazard_at(t + 1)))
         results[use] = worst

@@ -8,6 +8,7 @@ from conftest import random_rotation
 
 from edge_runtime.robots import so101_shield
 from edge_runtime.shield import Ellipsoid, Shield, ShieldConfig
+from edge_runtime.shield.hazard_input import HazardInput
 from profiling.barrier_bench import sample_states
 
 
@@ -55,8 +56,9 @@ def test_compiled_step_matches_the_numpy_path_over_whole_sequences(options):
         for _ in range(20):
             target = q + 0.05 * sample.u_nom + rng.normal(scale=0.002, size=5)
             bounds = (q - rng.uniform(0.02, 0.2, 5), q + rng.uniform(0.02, 0.2, 5))
-            out_c, res_c = compiled.filter_joint_target(q, target, hazards, velocity, margins, bounds)
-            out_r, res_r = reference.filter_joint_target(q, target, hazards, velocity, margins, bounds)
+            inputs = [HazardInput(h, v, m) for h, v, m in zip(hazards, velocity, margins, strict=True)]
+            out_c, res_c = compiled.filter_joint_target(q, target, inputs, bounds)
+            out_r, res_r = reference.filter_joint_target(q, target, inputs, bounds)
             assert res_c.status == res_r.status and res_c.fallback == res_r.fallback
             np.testing.assert_allclose(out_c, out_r, atol=tol, rtol=0)
             np.testing.assert_allclose(res_c.command, res_r.command, atol=tol / 0.05, rtol=0)
@@ -134,19 +136,19 @@ def test_invalid_inputs_hold_in_both_paths(q, target):
 def test_bad_per_hazard_inputs_are_rejected_like_the_numpy_path():
     compiled, reference = _pair(command_limit=3.0, hazard_velocity=True)
     q = np.array([0.0, -0.5, 0.5, 0.3, 0.0])
-    hazard = [Ellipsoid.sphere((0.3, 0.0, 0.1), 0.03)]
-    for velocity, margins in (
-        ([np.full(3, np.nan)], None),
-        ([np.zeros(2)], None),
-        ([np.zeros(3), np.zeros(3)], None),
-        ([np.full(3, 1e3)], None),
-        (None, [np.nan]),
-        (None, [50.0]),
-        (None, [0.01, 0.02]),
+    ball = Ellipsoid.sphere((0.3, 0.0, 0.1), 0.03)
+    for hazards in (
+        [HazardInput(ball, np.full(3, np.nan))],
+        [HazardInput(ball, np.zeros(2))],
+        [HazardInput(ball, np.full(3, 1e3))],
+        [HazardInput(ball, margin=np.nan)],
+        [HazardInput(ball, margin=50.0)],
+        [HazardInput(ball, margin=np.array([0.01, 0.02]))],
+        [HazardInput(ball, margin=0.01, margin_rate=np.inf)],
     ):
-        res_c = compiled.filter(q, np.zeros(5), hazard, velocity, margins)
-        res_r = reference.filter(q, np.zeros(5), hazard, velocity, margins)
-        assert res_c.status == res_r.status == "invalid_input", (velocity, margins)
+        res_c = compiled.filter(q, np.zeros(5), hazards)
+        res_r = reference.filter(q, np.zeros(5), hazards)
+        assert res_c.status == res_r.status == "invalid_input", hazards
 
 
 def test_the_compiled_step_is_ready_before_the_first_loop_step():

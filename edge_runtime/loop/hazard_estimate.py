@@ -23,7 +23,7 @@ from typing import Annotated
 import numpy as np
 from pydantic import Strict
 
-from ..configuration import bounded, dataclass_from_dict
+from ..configuration import bounded, check_bounds, count, dataclass_from_dict
 from ..shield import Ellipsoid
 
 
@@ -89,9 +89,9 @@ class UncertaintyConfig:
     speed_error: Annotated[float, bounded(0, 10)] = 0.5
     # m/s: the fastest the hazard may move (growth once stale)
     max_speed: Annotated[float, bounded(0, 5)] = 0.5
-    max_radius: Annotated[float, bounded(0, 1)] = 0.15  # m: past this the arm holds
+    max_radius: Annotated[float, bounded(0, 1, open_lo=True)] = 0.15  # m: past this the arm holds
     # measurements whose prediction errors bound the growth (0: the speed_error model alone)
-    innovation_window: Annotated[int, Strict()] = 3
+    innovation_window: Annotated[int, count(0, 1000)] = 3
     # s of accepted measurements the planner's and chunk pass's course is the mean motion of (0: the
     # velocity): about one turn of a circling hazard (25 mm at 0.15 m/s is 1.05 s). Over half a
     # turn the mean is the chord's 0.1 m/s, which the planner's 1.5 s carries 150 mm off the circle.
@@ -100,21 +100,7 @@ class UncertaintyConfig:
     extrapolate: Annotated[bool, Strict()] = True
 
     def __post_init__(self) -> None:
-        for name, hi in (
-            ("fit_radius", 0.5),
-            ("growth_mps", 2),
-            ("speed_error", 10),
-            ("max_speed", 5),
-            ("course_window_s", 10),
-        ):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= hi):
-                raise ValueError(f"uncertainty.{name} must be a number in [0, {hi}], got {v!r}")
-        if not (isinstance(self.max_radius, (int, float)) and 0 < self.max_radius <= 1):
-            raise ValueError(f"uncertainty.max_radius must be in (0, 1] m, got {self.max_radius!r}")
-        w = self.innovation_window
-        if not (isinstance(w, int) and not isinstance(w, bool) and 0 <= w <= 1000):
-            raise ValueError(f"uncertainty.innovation_window must be an integer in [0, 1000], got {w!r}")
+        check_bounds(self, "uncertainty")
 
     def growth(self, velocity: np.ndarray, stale: bool, innovation_mps: float = 0.0) -> float:
         """How fast the radius grows (m/s) for an estimate with this velocity. A stale estimate's

@@ -39,7 +39,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import Strict
 
-from ..configuration import bounded, count, dataclass_from_dict
+from ..configuration import bounded, check_bounds, count, dataclass_from_dict
 from ..robots import so101
 from ..shield import ShieldConfig
 from ..shield.chunk_pass import ChunkPass, ChunkPassConfig, PredictedHazard
@@ -92,6 +92,9 @@ class PlannerConfig:
     yield_max_s: Annotated[float, bounded(0, 10)] = 4.0
     yield_step_s: Annotated[float, bounded(0, 10, open_lo=True)] = 0.5  # s between the waits tried
     seed: Annotated[int, count(0, 2**31 - 1)] = 0
+
+    def __post_init__(self) -> None:
+        check_bounds(self, "planner")
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "planner") -> PlannerConfig:

@@ -4,13 +4,12 @@ again (`loop.recovery` says what each does)."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Annotated
 
 from pydantic import Field, Strict
 
-from ..configuration import bounded, count, dataclass_from_dict
+from ..configuration import bounded, check_bounds, count, dataclass_from_dict
 
 # SO-101 (lerobot's joint order): upper arm back, forearm folded up, wrist level. Every guard is
 # then within 10 cm of the pan axis and over 20 cm above the table.
@@ -58,22 +57,7 @@ class RecoveryConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tuck", tuple(self.tuck))
-        for name in ("speed", "waypoint_tol", "swing_margin"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"recovery.{name} must be a positive number, got {v!r}")
-        for name in ("stall_steps", "max_steps", "cooldown_steps", "replan_steps", "goal_wait_steps"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1):
-                raise ValueError(f"recovery.{name} must be a positive integer, got {v!r}")
-        if not (isinstance(self.progress_min, (int, float)) and 0 < self.progress_min < 1):
-            raise ValueError(f"recovery.progress_min must be in (0, 1), got {self.progress_min!r}")
-        if not all(v is None or (isinstance(v, (int, float)) and math.isfinite(v)) for v in self.tuck):
-            raise ValueError(f"recovery.tuck must be numbers (rad) or null, got {self.tuck!r}")
-        for name in ("replans", "goal_waits", "stall_window", "plan_ahead"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 0):
-                raise ValueError(f"recovery.{name} must be a non-negative integer, got {v!r}")
+        check_bounds(self, "recovery")
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "recovery") -> RecoveryConfig:

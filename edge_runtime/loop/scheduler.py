@@ -24,6 +24,7 @@ from hardware.camera import CameraStopped
 
 from ..policy.worker import ChunkResult, ChunkSchedule, PolicyWorker
 from ..shield import Ellipsoid, Shield, ShieldResult
+from ..shield.hazard_input import HazardInput
 from ..telemetry import Telemetry
 from .estimate_holder import EstimateHolder
 from .hazard_estimate import HazardEstimate
@@ -35,6 +36,9 @@ if TYPE_CHECKING:
     from ..server.scene_view import SceneView
 
 FATAL_FAULTS = (ArmFault, CameraStopped)
+# Off the clock a chunk lands at the step it was asked at, however loaded the machine (a first
+# call's numba compile included; 10 s once let a chunk land late under load), short of a hang.
+OFF_CLOCK_WAIT_S = 120.0
 
 
 @dataclass(frozen=True)
@@ -138,7 +142,7 @@ class ControlLoop:
             prefetch=self.config.prefetch,
             on_chunk=self._on_chunk,
             worker=worker,
-            wait_late_s=0.0 if self.config.realtime else 10.0,
+            wait_late_s=0.0 if self.config.realtime else OFF_CLOCK_WAIT_S,
         )
         # one estimate per hazard, once all are measured; readable from the policy worker
         self.held = holder or EstimateHolder(self.config.period, self.config.extrapolate)
@@ -172,10 +176,6 @@ class ControlLoop:
     @property
     def hazard(self) -> Ellipsoid | None:
         return None if self.estimate is None else self.estimate.ellipsoid
-
-    @property
-    def hazard_velocity(self) -> np.ndarray:
-        return np.zeros(3) if self.estimate is None else self.estimate.velocity
 
     def _on_chunk(self, result: ChunkResult) -> None:
         tel = self.telemetry
@@ -373,15 +373,8 @@ class ControlLoop:
         else:
             try:
                 bounds = self._arm_bounds()
-                target, result = self.shield.filter_joint_target(
-                    q,
-                    nominal,
-                    [e.ellipsoid for e in ests],
-                    hazard_velocities=[e.velocity for e in ests],
-                    hazard_margins=[e.radius for e in ests],
-                    target_bounds=bounds,
-                    hazard_margin_rates=[e.growth_mps for e in ests],
-                )
+                hazards = [HazardInput(e.ellipsoid, e.velocity, e.radius, e.growth_mps) for e in ests]
+                target, result = self.shield.filter_joint_target(q, nominal, hazards, bounds)
                 self.last_result = result
                 k = len(self.shield.guards)
                 if len(ests) > 1 and np.size(result.h) == len(ests) * k and np.all(np.isfinite(result.h)):
@@ -448,7 +441,7 @@ class ControlLoop:
         tel = self.telemetry
         tel.enter_phase("first chunk")
         q0 = self._read_q()
-        if not self.schedule.prime(q0, 0):
+        if not self.schedule.prime(q0, 0, timeout=10.0 if cfg.realtime else OFF_CLOCK_WAIT_S):
             tel.event("fault", "policy", "no first chunk before the episode started; holding")
         self._update_hazard(0, record=False)
         if self.recovery is not None:

@@ -53,11 +53,12 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import Strict
 
-from ..configuration import bounded, count, dataclass_from_dict
+from ..configuration import bounded, check_bounds, count, dataclass_from_dict
 from .backends.problem import QPProblem, solve_problem
 from .barrier import separation_barriers
 from .compiled_step import kernel_geometry
 from .config import ShieldConfig
+from .hazard_input import row_margin
 from .robot import RobotModel
 from .shield import Shield
 
@@ -89,10 +90,9 @@ class ChunkPassConfig:
     remeasure_s: Annotated[float, bounded(0, 10)] = 0.25
 
     def __post_init__(self) -> None:
-        if self.kernel not in ("compiled", "numpy"):
-            raise ValueError(f"chunk_pass.kernel must be 'compiled' or 'numpy', got {self.kernel!r}")
+        check_bounds(self, "chunk_pass")
         lo, hi = self.flow_times
-        if not (0 <= lo <= hi <= 1):
+        if not lo <= hi:
             raise ValueError(
                 f"chunk_pass.flow_times must be [lo, hi] with 0 <= lo <= hi <= 1, got {self.flow_times!r}"
             )
@@ -142,7 +142,7 @@ class PredictedHazard:
         centers, wider = estimate.course(times)
         aging = times if estimate.stale else np.minimum(times, remeasure_s)
         radii = np.minimum(cap, estimate.radius + wider + estimate.growth_mps * (estimate.age_s + aging))
-        return cls(centers, estimate.ellipsoid.shape_matrix, margin + radii)
+        return cls(centers, estimate.ellipsoid.shape_matrix, row_margin(margin, radii))
 
     @classmethod
     def along(

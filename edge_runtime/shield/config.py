@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
 from pydantic import Field, Strict
 
-from ..configuration import bounded, dataclass_from_dict
+from ..configuration import bounded, check_bounds, dataclass_from_dict
 from .guards import SO101_DEFAULT_GUARDS
-from .program import FAILURE_POLICIES, SOLVERS, SolveStatus
+from .program import SolveStatus
 
 COMMAND_SPACES = ("joint-velocity", "ee-twist")
 STEPS = ("compiled", "numpy")
@@ -53,38 +52,13 @@ class ShieldConfig:
     step: Literal["compiled", "numpy"] = "compiled"
 
     def __post_init__(self) -> None:
-        for name in ("alpha", "command_weight", "z_weight", "dt"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"shield.{name} must be a positive number, got {value!r}")
-        if not (math.isfinite(self.z_gain) and self.z_gain >= 0):
-            raise ValueError(f"shield.z_gain must be non-negative, got {self.z_gain!r}")
-        if self.command_limit is not None and not (
-            isinstance(self.command_limit, (int, float)) and 0 < self.command_limit < 1e6
-        ):
-            raise ValueError(f"shield.command_limit must be a positive number, got {self.command_limit!r}")
-        if not (isinstance(self.margin, (int, float)) and 0 <= self.margin < 1.0):
-            raise ValueError(f"shield.margin must be in [0, 1) m, got {self.margin!r}")
-        if self.failure_policy not in FAILURE_POLICIES:
-            raise ValueError(
-                f"shield.failure_policy {self.failure_policy!r} unknown; choose one of {FAILURE_POLICIES}"
-            )
-        if self.solver not in SOLVERS:
-            raise ValueError(f"shield.solver {self.solver!r} unknown; choose one of {SOLVERS}")
-        if self.command_space not in COMMAND_SPACES:
-            raise ValueError(
-                f"shield.command_space {self.command_space!r} unknown; choose one of {COMMAND_SPACES}"
-            )
-        if self.step not in STEPS:
-            raise ValueError(f"shield.step {self.step!r} unknown; choose one of {STEPS}")
+        object.__setattr__(self, "guards", tuple(self.guards))
+        check_bounds(self, "shield")
         if self.alpha * self.dt > 1.0:  # h_(k+1) >= (1 - alpha dt) h_k: past 1 the bound means nothing
             raise ValueError(
                 f"shield.alpha {self.alpha!r} times the step {self.dt!r} s must be at most 1 "
                 f"(alpha <= {1.0 / self.dt:g} at this rate)"
             )
-        object.__setattr__(self, "guards", tuple(self.guards))
-        if len(self.guards) > MAX_GUARDS:
-            raise ValueError(f"shield.guards names {len(self.guards)} guards; at most {MAX_GUARDS}")
         repeated = sorted(g for g, n in Counter(self.guards).items() if n > 1)
         if repeated:  # the same guard twice is the same row twice, not more protection
             raise ValueError(f"shield.guards names {', '.join(repeated)} more than once: {list(self.guards)}")

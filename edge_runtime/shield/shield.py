@@ -15,6 +15,7 @@ from .compiled_step import CompiledStep
 from .config import MAX_COMMAND, MAX_HAZARD_MARGIN, MAX_HAZARD_SPEED, MAX_JOINT_RAD, ShieldConfig
 from .ellipsoid import Ellipsoid
 from .guards import GuardedEllipsoid
+from .hazard_input import HazardInput, row_margin, split_inputs
 from .inputs import as_floats, bounds_pair, finite_rows
 from .kinematics import ArmKinematics, FramePoint
 from .program import BarrierProgram, QPSolution, SolveStatus
@@ -146,24 +147,23 @@ class Shield:
     # -- the step -----------------------------------------------------------------
 
     def filter(
-        self,
-        q: np.ndarray,
-        u_nom: np.ndarray,
-        hazards: Sequence[Ellipsoid],
-        hazard_velocities: Sequence[np.ndarray] | None = None,
-        hazard_margins: Sequence[float] | None = None,
-        hazard_margin_rates: Sequence[float] | None = None,
+        self, q: np.ndarray, u_nom: np.ndarray, hazards: Sequence[HazardInput | Ellipsoid]
     ) -> ShieldResult:
-        """Filter one command u_nom at joint state q. Never raises on bad numbers: invalid
-        inputs give a hold (zero command) with status "invalid_input".
+        """Filter one command u_nom at joint state q against each hazard. Never raises on bad
+        numbers: invalid inputs give a hold (zero command) with status "invalid_input".
 
-        `hazard_margins` (m, one per hazard) is each estimate's uncertainty radius: the rows then
-        keep their planes that much farther from the hazard, on top of `config.margin`.
-        `hazard_margin_rates` (m/s) is how fast each radius grows: the row then certifies
-        dh/dt - d(delta)/dt >= -alpha (h - delta) (`margins_with_growth`)."""
+        A hazard's `margin` (m) is its estimate's uncertainty radius: its rows keep their planes
+        that much farther from it, on top of `config.margin`. Its `margin_rate` (m/s) is how fast
+        that radius grows: the row then certifies dh/dt - d(delta)/dt >= -alpha (h - delta)
+        (`margins_with_growth`)."""
         t0 = time.perf_counter()
+        ellipsoids, hazard_velocities, hazard_margins, rates = split_inputs(hazards)
+        return self._filter(
+            q, u_nom, ellipsoids, hazard_velocities, self.margins_with_growth(hazard_margins, rates), t0
+        )
+
+    def _filter(self, q, u_nom, hazards, hazard_velocities, hazard_margins, t0: float) -> ShieldResult:
         hazards = self._check_hazards(hazards)
-        hazard_margins = self.margins_with_growth(hazard_margins, hazard_margin_rates)
         if self._kernel is not None:
             return self._kernel.step(q, u_nom, False, hazards, hazard_velocities, hazard_margins, None, t0)
         qf, uf = as_floats(q), as_floats(u_nom)
@@ -239,8 +239,8 @@ class Shield:
             self._hz_shapes[j * k : (j + 1) * k] = hz.shape_matrix
             if velocities is not None:
                 self._hz_vel[j * k : (j + 1) * k] = velocities[j]
-            extra = 0.0 if hazard_margins is None else max(0.0, float(hazard_margins[j]))
-            self._margin[j * k : (j + 1) * k] = cfg.margin + extra
+            extra = 0.0 if hazard_margins is None else float(hazard_margins[j])
+            self._margin[j * k : (j + 1) * k] = row_margin(cfg.margin, extra)
         if self.n_hazards > 1:
             g = self._guard_of_row
             pos, inv_shapes, gmap = pos[g], inv_shapes[g], gmap[g]
@@ -321,11 +321,8 @@ class Shield:
         self,
         q: np.ndarray,
         q_target: np.ndarray,
-        hazards: Sequence[Ellipsoid],
-        hazard_velocities: Sequence[np.ndarray] | None = None,
-        hazard_margins: Sequence[float] | None = None,
+        hazards: Sequence[HazardInput | Ellipsoid],
         target_bounds: tuple[np.ndarray, np.ndarray] | None = None,
-        hazard_margin_rates: Sequence[float] | None = None,
     ) -> tuple[np.ndarray, ShieldResult]:
         """Joint-position policies: u_nom = (q* - q)/dt, filtered, returned as q + dt u.
 
@@ -335,7 +332,8 @@ class Shield:
         if self.config.command_space != "joint-velocity":
             raise ValueError("filter_joint_target needs command_space 'joint-velocity'")
         n, dt = self.kin.n, self.config.dt
-        hazard_margins = self.margins_with_growth(hazard_margins, hazard_margin_rates)
+        hazards, hazard_velocities, margins, rates = split_inputs(hazards)
+        hazard_margins = self.margins_with_growth(margins, rates)
         if self._kernel is not None:
             t0 = time.perf_counter()
             result = self._kernel.step(
@@ -366,7 +364,7 @@ class Shield:
         try:
             with np.errstate(invalid="ignore", over="ignore"):
                 u_nom = (q_target - q) / dt
-            result = self.filter(q, u_nom, hazards, hazard_velocities, hazard_margins)
+            result = self._filter(q, u_nom, hazards, hazard_velocities, hazard_margins, time.perf_counter())
         finally:
             if narrowed:
                 self.program.restore_command_box()

@@ -212,7 +212,7 @@ def prepare_step(
             s, e, hazards[o, 0] - pos[g, 0], hazards[o, 1] - pos[g, 1], hazards[o, 2] - pos[g, 2], z0, z1, z2
         )
         joint_gradient(norm_a, a0, a1, a2, g0, g1, g2, w0, w1, w2, z0, z1, z2, jac[g], a_mat[p])
-        bias = alpha * (h_p - (margin + max(0.0, hazards[o, 15])))
+        bias = alpha * (h_p - (margin + max(0.0, hazards[o, 15])))  # hazard_input.row_margin, inlined
         if mode[2]:
             bias += (a0 * hazards[o, 12] + a1 * hazards[o, 13] + a2 * hazards[o, 14]) / norm_a
         radial = w0 * z0 + w1 * z1 + w2 * z2
