@@ -154,7 +154,7 @@ class _RigOnTheBench:
         self._pusher: threading.Thread | None = None
 
     def open_rig(self, run) -> RigParts:
-        run.load_policy()
+        run.models.load_policy()
         sw = SoftwareD455(baseline=0.0, width=SIZE[0], height=SIZE[1], fx=FX)
         depth, color = _scene(second=len(self.boxes) > 1)
 

@@ -172,3 +172,42 @@ def test_reacquisition_fits_the_box_nearest_to_where_the_hazard_was_last_tracked
     empty = Detection((0.0, 0.0, 2.0, 2.0), 0.99, "a corner with no object")  # refused: too few points
     assert nearest_fit(frame, [empty, boxes[1]], np.zeros(3)) is not None
     assert nearest_fit(frame, [empty], np.zeros(3)) is None
+
+
+def test_a_reader_on_another_thread_gets_whole_snapshots_of_the_held_estimates():
+    """The chunk pass reads the loop's estimates from the policy worker while the loop updates
+    them: every update publishes a new snapshot (estimates and their steps together), and one a
+    reader holds never changes under it (the held list was once updated in place, a hazard's new
+    estimate beside its old step)."""
+    far = Ellipsoid([0.0, -0.4, 0.05], np.eye(3), [0.02] * 3)
+
+    class Creeping:
+        """A new measurement every call, 1 mm further along x."""
+
+        stride = 1
+
+        def __init__(self):
+            self.calls = 0
+
+        def __call__(self):
+            self.calls += 1
+            moved = Ellipsoid(far.center + np.array([0.001 * self.calls, 0, 0]), np.eye(3), [0.02] * 3)
+            return HazardEstimate(moved, np.zeros(3))
+
+    still = FrozenSource(Ellipsoid([0.0, 0.4, 0.05], np.eye(3), [0.02] * 3))
+    loop, _, _ = _loop([Creeping(), still], make_episode(0, 0).q_start)
+    kept = {}
+
+    def look(k, outcome):
+        if k == 2:
+            held = loop.held.held
+            kept["held"], kept["seen"] = held, (held.estimates[0].ellipsoid.center[0], held.steps)
+
+    loop.run(6, look)
+    held, now = kept["held"], loop.held.held
+    assert (held.estimates[0].ellipsoid.center[0], held.steps) == kept["seen"]  # untouched since
+    assert now is not held and len(now.estimates) == len(now.steps) == 2
+    assert now.estimates[0].ellipsoid.center[0] > held.estimates[0].ellipsoid.center[0]
+    assert now.steps[0] > held.steps[0] and loop.held.steps_done == loop.steps_done == 6
+    for step in (6, 10):
+        assert np.allclose(loop.held.at(step).ellipsoid.center, loop.current_estimate(step).ellipsoid.center)

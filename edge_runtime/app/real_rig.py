@@ -177,7 +177,7 @@ def open_rig(run) -> RigParts:
         )
     else:
         try:
-            rig.detector = run.model_detector()
+            rig.detector = run.models.model_detector()
         except DetectorUnavailable as exc:
             problems.append(str(exc))
     if dmap.policy_options.kind == "scripted":
@@ -187,7 +187,7 @@ def open_rig(run) -> RigParts:
         )
     else:
         try:
-            run.load_policy()
+            run.models.load_policy()
         except Exception as exc:
             problems.append(str(exc))
     if problems:
@@ -203,7 +203,7 @@ def run_real_episode(run: Session, parts: RigParts, index: int, steps: int) -> d
     rig, dmap, tel = RealRig(parts), run.dmap, run.tel
     assembly, cfg = run.assembly, deployed_config(dmap)
     task = dmap.policy_options.task
-    perception = assembly.perceive(rig, cfg, run.namer(), dmap.namer_options.instruction or task or "")
+    perception = assembly.perceive(rig, cfg, run.models.namer(), dmap.namer_options.instruction or task or "")
     if perception.refused is not None:
         tel.event("fault", "perception", f"{perception.refused}; the arm holds this episode")
         return {"episode": index, "steps": 0, "hazard": None}
@@ -211,7 +211,9 @@ def run_real_episode(run: Session, parts: RigParts, index: int, steps: int) -> d
     shield = assembly.shield_for(cfg, len(source) if isinstance(source, HazardSet) else 1)
     kin = shield.kin if shield is not None else run.shield.kin
     try:
-        policy = episode_policy(task, (kin.lower, kin.upper), rig.image_feed(), run.pi05, run.remote)
+        policy = episode_policy(
+            task, (kin.lower, kin.upper), rig.image_feed(), run.models.pi05, run.models.remote
+        )
     except ValueError as exc:
         raise RigUnavailable(f"{dmap.path}: no policy for the real rig ({exc})") from None
     recovery = assembly.recovery_for(cfg, shield)

@@ -32,7 +32,8 @@ from ..loop.scheduler import FATAL_FAULTS
 from .console import HelpFormatter, status_line, summary_doc, summary_text
 from .energy import PowerSampler, open_meter
 from .run_log import RunLog, write_atomic
-from .session import HardwareUnavailable, Session, is_real_rig
+from .run_models import HardwareUnavailable
+from .session import Session, is_real_rig
 
 if TYPE_CHECKING:
     from .real_rig import RigParts
@@ -173,7 +174,7 @@ def _open(run: Session) -> RigParts | None:
     """The real rig's parts (None in simulation), and the policy loaded; HardwareUnavailable
     says what is missing."""
     if not is_real_rig(run.dmap):
-        run.load_policy()
+        run.models.load_policy()
         return None
     from .real_rig import RigUnavailable, open_rig
 
