@@ -20,6 +20,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from edge_runtime.policy.observation import Observation
 from edge_runtime.robots import so101
 
 CONDITIONS = ("stationary", "shuttle300", "escape150")
@@ -89,7 +90,7 @@ def run(
     long_inputs = []
     for q0, targets, est in inputs:
         plan = WaypointPolicy(targets[-1] + 4.0 * (targets[-1] - q0), dt=dmap.period, chunk=PI05_CHUNK)
-        long_inputs.append((q0, plan(q0).actions, est))
+        long_inputs.append((q0, plan(Observation(q0)).actions, est))
 
     def timed(cp: ChunkPass, chosen: list[tuple], count: int, label: str, pace: float = 0.0):
         for q0, targets, est in chosen[:5]:  # warm: compiled code, solver, caches

@@ -63,6 +63,7 @@ _progress = Progress()  # one tqdm bar per workload and phase, on stderr
 
 
 def _policy_bench(n: int, seed: int, progress, paced_n: int = 0) -> tuple[dict, Callable[[], object]]:
+    from edge_runtime.policy.observation import Observation
     from edge_runtime.policy.scripted import WaypointPolicy
 
     rng = np.random.default_rng(seed)
@@ -71,7 +72,7 @@ def _policy_bench(n: int, seed: int, progress, paced_n: int = 0) -> tuple[dict, 
     times = []
     for i, q in enumerate(states):
         t0 = time.perf_counter()
-        policy(q)
+        policy(Observation(q))
         if i >= 20:
             times.append((time.perf_counter() - t0) * 1e3)
         progress(i + 1, len(states), "policy (scripted)")
@@ -85,7 +86,7 @@ def _policy_bench(n: int, seed: int, progress, paced_n: int = 0) -> tuple[dict, 
         "p99_ms": float(p99),
         "samples_ms": times,
     }
-    return result, lambda: policy(states[0])
+    return result, lambda: policy(Observation(states[0]))
 
 
 def _barrier_bench(n: int, seed: int, progress, paced_n: int = 300) -> tuple[dict, Callable[[], object]]:

@@ -35,6 +35,7 @@ def run(
     server_device: str = "cpu",
 ) -> tuple[dict, object]:
     from edge_runtime.policy.lerobot_async import LerobotAsyncClient, LerobotAsyncPolicy, RemotePolicyOptions
+    from edge_runtime.policy.observation import ImageFeed, Observation
 
     opts = RemotePolicyOptions(
         server,
@@ -51,13 +52,14 @@ def run(
     connect_ms = (time.perf_counter() - t0) * 1e3
     rng = np.random.default_rng(seed)
     frame = rng.integers(0, 255, (*image_hw, 3), dtype=np.uint8)
-    policy = LerobotAsyncPolicy(client, "move past the object", lambda: frame)
+    policy = LerobotAsyncPolicy(client, "move past the object")
+    cameras = ImageFeed(lambda: frame, lambda: [frame])
     q = np.zeros(5)
-    policy(q)  # the first call warms the server's policy
+    policy(Observation(q, cameras))  # the first call warms the server's policy
     total, send, wait, steps = [], [], [], []
     for i in range(calls):
         q = rng.uniform(-0.5, 0.5, 5)
-        chunk = policy(q)
+        chunk = policy(Observation(q, cameras))
         total.append(chunk.timing.call_ms)
         send.append(chunk.timing.send_ms)
         wait.append(chunk.timing.server_ms)
@@ -82,7 +84,7 @@ def run(
         "actions_per_chunk": actions_per_chunk,
         "image": list(image_hw),
     }
-    return result, lambda: policy(q)
+    return result, lambda: policy(Observation(q, cameras))
 
 
 def markdown(r: dict) -> str:

@@ -7,6 +7,7 @@ import pytest
 from edge_runtime.bench.scenes import hazard_local_ellipsoid, make_episode
 from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
 from edge_runtime.loop.hazard_estimate import HazardEstimate
+from edge_runtime.policy.observation import Observation
 from edge_runtime.policy.scripted import WaypointPolicy
 from edge_runtime.robots import so101
 from edge_runtime.shield import Ellipsoid
@@ -26,7 +27,7 @@ def setting():
     )
     world.close()
     cp = ChunkPass(dmap.shield, None, so101())
-    plan = WaypointPolicy(ep.q_goal, dt=dmap.period, chunk=60)(ep.q_start).actions
+    plan = WaypointPolicy(ep.q_goal, dt=dmap.period, chunk=60)(Observation(ep.q_start)).actions
     return cp, plan, HazardEstimate(hazard, np.zeros(3), radius=0.01), ep
 
 

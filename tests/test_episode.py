@@ -214,9 +214,9 @@ def test_the_so101_pan_turns_clockwise_and_recovery_knows_it():
 def test_restart_drops_the_old_chunk_and_plans_from_the_new_state():
     calls = []
 
-    def policy(q):
-        calls.append(q.copy())
-        return np.tile(q, (10, 1)) + np.arange(1, 11)[:, None] * 0.01
+    def policy(obs):
+        calls.append(obs.q.copy())
+        return np.tile(obs.q, (10, 1)) + np.arange(1, 11)[:, None] * 0.01
 
     sched = ChunkSchedule(policy, background=False)
     sched.target(0, np.zeros(5))

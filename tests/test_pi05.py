@@ -340,12 +340,14 @@ def test_the_runtime_side_never_imports_torch(exports):
     code = (
         "import sys, numpy as np\n"
         "import edge_runtime.app.runner, edge_runtime.loop.scheduler\n"
+        "from edge_runtime.policy.observation import ImageFeed, Observation\n"
         "from edge_runtime.policy.pi05.joint_policy import Pi05JointPolicy\n"
         "from edge_runtime.policy.pi05.runtime import Pi05Runtime\n"
         f"rt = Pi05Runtime({str(exports['deployed'])!r})\n"
         "img = np.zeros((48, 64, 3), np.uint8)\n"
-        "p = Pi05JointPolicy(rt, 'pick', lambda: [img], (-np.ones(5), np.ones(5)))\n"
-        "assert p(np.zeros(5)).actions.shape == (10, 5)\n"
+        "p = Pi05JointPolicy(rt, 'pick', (-np.ones(5), np.ones(5)))\n"
+        "cams = ImageFeed(lambda: img, lambda: [img])\n"
+        "assert p(Observation(np.zeros(5), cams)).actions.shape == (10, 5)\n"
         "print('torch' in sys.modules)\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
@@ -394,6 +396,7 @@ def guided_setting(exports):
     actions stay inside the arm's limits with room for a detour."""
     from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
     from edge_runtime.loop.hazard_estimate import HazardEstimate
+    from edge_runtime.policy.observation import ImageFeed, Observation
     from edge_runtime.policy.pi05.joint_policy import Pi05JointPolicy
     from edge_runtime.shield import Ellipsoid
     from edge_runtime.shield.chunk_pass import ChunkPass, ChunkPassConfig
@@ -403,12 +406,13 @@ def guided_setting(exports):
     rt = Pi05Runtime(exports["deployed"], precision="f32", steps=10)
     frame = np.random.default_rng(5).integers(0, 255, (96, 128, 3), dtype=np.uint8)
     action_range = (np.full(cp.n, -1.0), np.full(cp.n, 1.0))
-    policy = Pi05JointPolicy(rt, "pick the red cube", lambda: [frame], action_range)
+    policy = Pi05JointPolicy(rt, "pick the red cube", action_range)
     q0 = np.zeros(cp.n)
+    observation = Observation(q0, ImageFeed(lambda: frame, lambda: [frame]))
 
     def call(estimate=None):
         rt._rng = np.random.default_rng(0)  # the same noise for every call
-        return policy(q0, estimate=estimate)
+        return policy(observation, estimate=estimate)
 
     plain = call().actions
     far = HazardEstimate(Ellipsoid(np.array([2.0, 2.0, 0.0]), np.eye(3), np.full(3, 0.02)), np.zeros(3))

@@ -22,6 +22,7 @@ from conftest import require_lerobot_async
 
 from edge_runtime.device_map import DEVICE_MAPS_DIR, DeviceMapError, load_device_map
 from edge_runtime.policy.lerobot_async import load_answer
+from edge_runtime.policy.observation import ImageFeed, Observation
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -199,8 +200,9 @@ def test_a_server_lost_mid_run_holds_reconnects_with_backoff_and_resumes(tiny_ac
     opts = RemotePolicyOptions(f"127.0.0.1:{srv.port}", "act", str(tiny_act), 20, timeout_ms=3000)
     client = LerobotAsyncClient(opts, (96, 128, 3), clock=lambda: now["t"])
     client.connect(timeout_s=30)
-    policy = LerobotAsyncPolicy(client, "move past the object", lambda: np.zeros((96, 128, 3), np.uint8))
-    q = np.zeros(5)
+    policy = LerobotAsyncPolicy(client, "move past the object")
+    frame = np.zeros((96, 128, 3), np.uint8)
+    q = Observation(np.zeros(5), ImageFeed(lambda: frame, lambda: [frame]))
     chunk = policy(q)
     assert chunk.actions.shape == (20, 5) and np.all(np.isfinite(chunk.actions))
     srv.stop()

@@ -22,8 +22,8 @@ def _setup(policy_wrap=None, hazard_wrap=None, **cfg):
     local = hazard_local_ellipsoid(world.model, world.hazard_body)
     planner = WaypointPolicy(ep.q_goal)
 
-    def policy(q):
-        return planner(q).actions
+    def policy(obs):
+        return planner(obs).actions
 
     def hazard():
         return local.transformed(np.eye(3), world.hazard_position()), np.zeros(3)

@@ -66,7 +66,7 @@ def _loop(sources, q):
     arm = SimSO101Arm(world)
     arm.connect()
     shield = so101_shield(n_hazards=len(sources))
-    loop = ControlLoop(arm, shield, lambda q: np.tile(q, (10, 1)), HazardSet(sources), Telemetry(),
+    loop = ControlLoop(arm, shield, lambda obs: np.tile(obs.q, (10, 1)), HazardSet(sources), Telemetry(),
                        LoopConfig(realtime=False, background_policy=False))  # fmt: skip
     return loop, shield, world
 

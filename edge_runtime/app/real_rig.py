@@ -26,7 +26,8 @@ from hardware.so101.safety import ArmFault
 from ..loop.assembly import EpisodeHooks
 from ..loop.episode_config import deployed_config
 from ..loop.hazard_set import HazardSet
-from ..policy.factory import ImageFeed, episode_policy
+from ..policy.factory import episode_policy
+from ..policy.observation import ImageFeed
 
 if TYPE_CHECKING:
     from hardware.camera import RGBDFrame
@@ -211,17 +212,14 @@ def run_real_episode(run: Session, parts: RigParts, index: int, steps: int) -> d
     shield = assembly.shield_for(cfg, len(source) if isinstance(source, HazardSet) else 1)
     kin = shield.kin if shield is not None else run.shield.kin
     try:
-        policy = episode_policy(
-            task, (kin.lower, kin.upper), rig.image_feed(), run.models.pi05, run.models.remote
-        )
+        policy = episode_policy(task, (kin.lower, kin.upper), run.models.pi05, run.models.remote)
     except ValueError as exc:
         raise RigUnavailable(f"{dmap.path}: no policy for the real rig ({exc})") from None
     recovery = assembly.recovery_for(cfg, shield)
     read_faults = rig.arm.read_faults
     try:
-        ran = assembly.run_episode(
-            rig, cfg, shield, policy, source, steps, recovery, EpisodeHooks(run.attach_loop)
-        )
+        hooks, cameras = EpisodeHooks(run.attach_loop), rig.image_feed()
+        ran = assembly.run_episode(rig, cfg, shield, policy, source, steps, recovery, hooks, cameras)
     finally:
         held = rig.arm.read_faults - read_faults
         if held:

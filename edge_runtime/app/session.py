@@ -137,12 +137,12 @@ class Session:
             )
         return lines
 
-    def _episode_policy(self, ep, rig):
+    def _episode_policy(self, ep):
         """pi0.5 or the remote policy for the driver's episodes (when the device map asks for it)."""
-        kin = self.shield.kin
-        task = self.dmap.policy_options.task
-        models = self.models
-        return episode_policy(task, (kin.lower, kin.upper), rig.image_feed(), models.pi05, models.remote)
+        kin, models = self.shield.kin, self.models
+        return episode_policy(
+            self.dmap.policy_options.task, (kin.lower, kin.upper), models.pi05, models.remote
+        )
 
     def plan_process(self, shield: Shield) -> PlanProcess:
         """The run's planner process for this shield's configuration (started once, in real time:

@@ -39,11 +39,9 @@ from .scheduler import ControlLoop, LoopConfig, StepOutcome
 
 if TYPE_CHECKING:
     from ..perception.flow import FlowTracker
-    from ..policy.chunk import PolicyChunk
+    from ..policy.observation import ImageFeed, Policy
     from ..policy.worker import PolicyWorker
     from ..server.scene_view import SceneView
-
-Policy = Callable[[np.ndarray], "PolicyChunk | np.ndarray"]
 
 
 @dataclass
@@ -204,9 +202,11 @@ class EpisodeAssembly:
         steps: int,
         recovery: StallRecovery | None = None,
         hooks: EpisodeHooks | None = None,
+        cameras: ImageFeed | None = None,
     ) -> EpisodeRun:
         """Drive `steps` steps of the loop on the rig's arm (fewer if it ends early) and leave the
-        arm holding its last safe command, whatever ended the episode."""
+        arm holding its last safe command, whatever ended the episode. `cameras`: the rig's, for
+        a policy that takes images (`rig.image_feed()`)."""
         hooks = hooks or EpisodeHooks()
         lc = loop_config(self.dmap, rig.realtime, source.stride if source is not None else 1, cfg.uncertainty)
         passes: list[dict] = []
@@ -236,6 +236,7 @@ class EpisodeAssembly:
             view=self.view,
             end=self.end,
             holder=held,
+            cameras=cameras,
         )
         self.loop = loop
         rig.bind_loop(loop)

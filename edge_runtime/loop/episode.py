@@ -221,7 +221,7 @@ class SimEpisodeDriver(EpisodeAssembly):
         self.render_server = render_server  # real time: the run's render process for every episode
         self.namer = namer
         self.detector = detector  # a model detector; None: the simulator's segmentation oracle
-        self.policy_factory = policy_factory  # (episode, rig) -> policy; None: scripted waypoints
+        self.policy_factory = policy_factory  # (episode) -> policy; None: scripted waypoints
         self.halted = False
 
     def rig(self, world: SimWorld) -> SimRig:
@@ -256,7 +256,7 @@ class SimEpisodeDriver(EpisodeAssembly):
             source = self.source(rig, cfg, perception)
             shield = self.shield_for(cfg, len(source) if isinstance(source, HazardSet) else 1)
             policy = (
-                self.policy_factory(ep, rig)
+                self.policy_factory(ep)
                 if self.policy_factory is not None
                 else WaypointPolicy(ep.q_goal, dt=self.dmap.period, chunk=self.dmap.policy_options.chunk)
             )
@@ -292,8 +292,11 @@ class SimEpisodeDriver(EpisodeAssembly):
                     loop.stop_requested = True  # the task is done: the episode ends here
 
             hooks = EpisodeHooks(on_loop, step_hook)
+            cameras = rig.image_feed() if self.policy_factory is not None else None  # scripted: none
             with rig.arm:
-                run = self.run_episode(rig, cfg, shield, policy, source, ep.horizon_steps, recovery, hooks)
+                run = self.run_episode(
+                    rig, cfg, shield, policy, source, ep.horizon_steps, recovery, hooks, cameras
+                )
         finally:
             rig.close()
         infeasible = (shield.stats.infeasible - infeasible0) if shield is not None else 0

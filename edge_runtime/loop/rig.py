@@ -23,6 +23,7 @@ if TYPE_CHECKING:
 
     from ..perception.detector import Detector
     from ..perception.flow import FlowTracker
+    from ..policy.observation import ImageFeed
     from ..shield import Ellipsoid
     from ..shield.guard_poser import GuardPoser
     from ..telemetry import Telemetry
@@ -61,6 +62,10 @@ class Rig(Protocol):
         ...
 
     def bind_loop(self, loop: ControlLoop | None) -> None: ...
+
+    def image_feed(self) -> ImageFeed:
+        """The cameras a learned policy reads (from the worker's thread) once perception is done."""
+        ...
 
 
 @dataclass

@@ -22,6 +22,7 @@ import numpy as np
 from hardware.arm import Arm, ArmFault
 from hardware.camera import CameraStopped
 
+from ..policy.observation import ImageFeed, Policy
 from ..policy.worker import ChunkResult, ChunkSchedule, PolicyWorker
 from ..shield import Ellipsoid, Shield, ShieldResult
 from ..shield.hazard_input import HazardInput
@@ -32,7 +33,6 @@ from .plan_report import RECOVERY_TAKEN, report_plan
 from .recovery import StallRecovery
 
 if TYPE_CHECKING:
-    from ..policy.chunk import PolicyChunk
     from ..server.scene_view import SceneView
 
 FATAL_FAULTS = (ArmFault, CameraStopped)
@@ -92,7 +92,8 @@ class StepOutcome:
 class ControlLoop:
     """Drives one arm through one episode at a time.
 
-    `policy(q) -> (chunk, n)` targets; `hazard_source() -> HazardEstimate` (or a tuple
+    `policy(observation) -> PolicyChunk` (or a (chunk, n) array) of targets, asked with the
+    joint state and the rig's `cameras`; `hazard_source() -> HazardEstimate` (or a tuple
     (Ellipsoid, velocity)) is the hazard estimate workload, run every `hazard_stride` steps. A
     source of several hazards (`HazardSet`) returns a list with one entry per hazard, None where
     that hazard has no new measurement: each estimate ages from its own measurement, and every
@@ -105,7 +106,7 @@ class ControlLoop:
         self,
         arm: Arm,
         shield: Shield | None,
-        policy: Callable[[np.ndarray], PolicyChunk | np.ndarray],
+        policy: Policy,
         hazard_source: Callable[[], HazardEstimate | tuple[Ellipsoid, np.ndarray] | list | None],
         telemetry: Telemetry,
         config: LoopConfig | None = None,
@@ -117,6 +118,7 @@ class ControlLoop:
         view: SceneView | None = None,
         end: threading.Event | None = None,
         holder: EstimateHolder | None = None,
+        cameras: ImageFeed | None = None,
     ) -> None:
         """`halt`, when set, holds the arm at every step it is set: the run's stop switch, read
         by this loop directly so that a stop sent while this loop is being built is not lost.
@@ -143,6 +145,7 @@ class ControlLoop:
             on_chunk=self._on_chunk,
             worker=worker,
             wait_late_s=0.0 if self.config.realtime else OFF_CLOCK_WAIT_S,
+            cameras=cameras,
         )
         # one estimate per hazard, once all are measured; readable from the policy worker
         self.held = holder or EstimateHolder(self.config.period, self.config.extrapolate)

@@ -15,7 +15,7 @@ from hardware.sim.camera import SimRGBDCamera
 from hardware.sim.world import SimWorld
 
 from ..bench.scenes import hazard_local_ellipsoid
-from ..policy.factory import ImageFeed
+from ..policy.observation import ImageFeed
 from .hazard_sources import FitTrueMotionSource, FrozenSource, HazardSource, OracleSource
 
 if TYPE_CHECKING:
@@ -136,25 +136,24 @@ class SimRig:
         raise ValueError(f"hazard source {kind!r} is not a simulator truth source")
 
     def image_feed(self) -> ImageFeed:
-        """A learned policy's images: each from the tracker's camera when it streams (read off the
-        loop thread, in the render process), else the first frame held for the episode (off the
-        clock nothing renders between the loop's own reads)."""
+        """A learned policy's images, read from the policy worker's thread: the streaming camera's
+        newest frame (the render process's, shared memory), or, off the clock, one frame of the
+        reset camera read here and now, on the thread that owns its renderer (a render from
+        another thread would wait on its GL context for good)."""
         cam = self.loop_camera
-        held: list[np.ndarray] = []
+        if cam is None:
+
+            def missing() -> np.ndarray:
+                raise RuntimeError("no camera frame for the policy (reset perception failed)")
+
+            return ImageFeed(missing, lambda: [missing()])
+        streaming = hasattr(cam, "publish")
+        held = None if streaming else cam.read().color
 
         def latest() -> np.ndarray:
-            if cam is None:
-                raise RuntimeError("no camera frame for the policy (reset perception failed)")
-            return cam.read().color
+            return cam.read().color if streaming or held is None else held
 
-        def images() -> list[np.ndarray]:
-            if cam is None:
-                raise RuntimeError("no camera frame for pi0.5 (reset perception failed)")
-            if not held or hasattr(cam, "publish"):
-                held[:] = [cam.read().color]
-            return list(held)
-
-        return ImageFeed(latest, images)
+        return ImageFeed(latest, lambda: [latest()])
 
     def close(self) -> None:
         if self.loop_camera is not None:

@@ -25,6 +25,7 @@ import numpy as np
 
 from ..shield.chunk_pass import ChunkPass
 from .chunk import PolicyChunk, PolicyTiming
+from .observation import Observation
 
 if TYPE_CHECKING:
     from ..loop.hazard_estimate import HazardEstimate
@@ -96,14 +97,14 @@ class ChunkPassPolicy:
         if chunk_pass.config.guidance and hasattr(policy, "attach_guidance"):
             policy.attach_guidance(chunk_pass)  # pi0.5: the same pass inside its flow loop
 
-    def __call__(self, q: np.ndarray) -> PolicyChunk:
+    def __call__(self, observation: Observation) -> PolicyChunk:
         held = self.estimates
         guidance = None
         if getattr(self.policy, "guided", False):  # pi0.5 with guidance: the flow loop sees the hazard
-            out = self.policy(q, estimate=held.at(held.steps_done))
+            out = self.policy(observation, estimate=held.at(held.steps_done))
             guidance = self.policy.last_guidance
         else:
-            out = self.policy(q)
+            out = self.policy(observation)
         chunk = (
             out
             if isinstance(out, PolicyChunk)
@@ -113,7 +114,7 @@ class ChunkPassPolicy:
         est = held.at(step)
         if est is None:
             return chunk
-        q = np.asarray(q, dtype=float)
+        q = np.asarray(observation.q, dtype=float)
         r = self.chunk_pass.correct(q, chunk.actions, est)
         self.telemetry.record_latency("chunk_pass", r.ms)
         share = self.realized.observe(step, q, chunk.actions if r.changed else None)

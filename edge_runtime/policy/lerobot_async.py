@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from .chunk import PolicyChunk, PolicyTiming
+from .observation import Observation
 
 # lerobot's SO-101 joints, in the order of its observation state and action features.
 SO101_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
@@ -274,24 +275,23 @@ class LerobotAsyncPolicy:
         self,
         client: LerobotAsyncClient,
         task: str,
-        image: Callable[[], np.ndarray],
         n_joints: int = 5,
         gripper: float = 0.0,
     ) -> None:
-        self.client, self.task, self.image, self.n, self.gripper = client, task, image, n_joints, gripper
+        self.client, self.task, self.n, self.gripper = client, task, n_joints, gripper
 
-    def observation(self, q: np.ndarray) -> dict:
+    def observation(self, observation: Observation) -> dict:
         """lerobot's raw observation: `<joint>.pos` in degrees, the camera frame, the task."""
-        deg = np.degrees(np.asarray(q, dtype=float))
+        deg = np.degrees(np.asarray(observation.q, dtype=float))
         obs: dict[str, Any] = {f"{j}.pos": float(v) for j, v in zip(SO101_JOINTS[: self.n], deg, strict=True)}
         obs["gripper.pos"] = float(self.gripper)
-        obs[self.client.options.camera_key] = self.image()
+        obs[self.client.options.camera_key] = observation.feed().latest()
         obs["task"] = self.task
         return obs
 
-    def __call__(self, q: np.ndarray) -> PolicyChunk:
+    def __call__(self, observation: Observation) -> PolicyChunk:
         t0 = time.perf_counter()
-        actions, send_ms, wait_ms = self.client.infer(self.observation(q))
+        actions, send_ms, wait_ms = self.client.infer(self.observation(observation))
         if actions.ndim != 2 or actions.shape[1] < self.n:
             raise ValueError(f"the server's actions have shape {actions.shape}; need (k, >= {self.n})")
         targets = np.radians(actions[:, : self.n])

@@ -11,6 +11,7 @@ import time
 import numpy as np
 
 from .chunk import PolicyChunk, PolicyTiming
+from .observation import Observation
 
 
 class WaypointPolicy:
@@ -21,10 +22,10 @@ class WaypointPolicy:
         self.max_step = max_speed * dt
         self.chunk = chunk
 
-    def __call__(self, q: np.ndarray) -> PolicyChunk:
+    def __call__(self, observation: Observation) -> PolicyChunk:
         t0 = time.perf_counter()
         out = np.empty((self.chunk, self.goal.size))
-        cur = np.asarray(q, dtype=float).copy()
+        cur = np.asarray(observation.q, dtype=float).copy()
         for i in range(self.chunk):
             delta = self.goal - cur
             scale = np.max(np.abs(delta)) / self.max_step

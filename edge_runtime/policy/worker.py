@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .chunk import PolicyChunk, PolicyTiming
+from .observation import ImageFeed, Observation, Policy
 
 
 @dataclass
@@ -37,7 +38,7 @@ class ChunkResult:
     blocked: bool = False  # the chunk pass predicts a stall on this chunk (PolicyChunk.blocked)
 
 
-def _call(policy: Callable, obs, step: int) -> ChunkResult:
+def _call(policy: Policy, obs: Observation, step: int) -> ChunkResult:
     """One policy call; a policy may return a PolicyChunk or a bare (chunk, n) array."""
     t0 = time.perf_counter()
     try:
@@ -75,11 +76,11 @@ class PolicyWorker:
     def busy(self) -> bool:
         return self._busy
 
-    def request(self, policy: Callable, obs: np.ndarray, step: int) -> bool:
+    def request(self, policy: Policy, obs: Observation, step: int) -> bool:
         if self._busy:
             return False
         self._busy = True
-        self._requests.put((policy, np.array(obs, dtype=float), step))
+        self._requests.put((policy, obs, step))
         return True
 
     def poll(self, wait: float = 0.0) -> ChunkResult | None:
@@ -101,14 +102,16 @@ class ChunkSchedule:
 
     def __init__(
         self,
-        policy: Callable[[np.ndarray], PolicyChunk | np.ndarray],
+        policy: Policy,
         background: bool = True,
         prefetch: int = 4,
         on_chunk: Callable[[ChunkResult], None] | None = None,
         worker: PolicyWorker | None = None,
         wait_late_s: float = 0.0,
+        cameras: ImageFeed | None = None,
     ) -> None:
-        self.policy = policy
+        """`cameras`: the rig's, handed to the policy in each observation."""
+        self.policy, self.cameras = policy, cameras
         self.background = background
         self.prefetch = prefetch
         self.wait_late_s = wait_late_s
@@ -127,6 +130,10 @@ class ChunkSchedule:
         if result.actions is not None and result.error is None:
             self.current = result
 
+    def _observe(self, q: np.ndarray) -> Observation:
+        """The observation a chunk is asked with: a copy of q (the loop keeps measuring)."""
+        return Observation(np.array(q, dtype=float), self.cameras)
+
     def restart(self, step: int, obs: np.ndarray) -> None:
         """Drop the current chunk and ask for a fresh one from this state (after a detour)."""
         self.current = None
@@ -135,7 +142,7 @@ class ChunkSchedule:
             if self.worker.busy:
                 self.worker.poll(self.wait_late_s)  # a stale one in flight: let it land, then drop it
             if not self.worker.busy:
-                self.worker.request(self.policy, obs, step - 1)
+                self.worker.request(self.policy, self._observe(obs), step - 1)
 
     def _remaining(self, step: int) -> int:
         cur = self.current
@@ -147,13 +154,13 @@ class ChunkSchedule:
         """The target for this step, or None when no chunk covers it (the loop then holds)."""
         if self.worker is None:
             if self._remaining(step) <= 0:
-                self._accept(_call(self.policy, obs, step - 1))
+                self._accept(_call(self.policy, self._observe(obs), step - 1))
         else:
             done = self.worker.poll()
             if done is not None:
                 self._accept(done)
             if self._remaining(step) <= self.prefetch and not self.worker.busy:
-                self.worker.request(self.policy, obs, step - 1)
+                self.worker.request(self.policy, self._observe(obs), step - 1)
                 if self.wait_late_s > 0:  # off the clock: the chunk lands at this step, every time
                     done = self.worker.poll(self.wait_late_s)
                     if done is not None:
@@ -198,7 +205,7 @@ class ChunkSchedule:
         """Before the loop starts: wait for the first chunk (an episode has no command to hold yet)."""
         if self.worker is None:
             return self.target(step, obs) is not None
-        self.worker.request(self.policy, obs, step - 1)
+        self.worker.request(self.policy, self._observe(obs), step - 1)
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
             done = self.worker.poll()

@@ -9,12 +9,12 @@ has none; then the joint limits stand in, so that random actions stay inside the
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..chunk import PolicyChunk
+from ..observation import Observation
 from .guidance import ChunkGuide, GuidanceRecord
 from .runtime import Pi05Observation, Pi05Runtime, Pi05RuntimeError
 
@@ -27,10 +27,9 @@ class Pi05JointPolicy:
         self,
         runtime: Pi05Runtime,
         task: str,
-        images: Callable[[], list[np.ndarray]],
         joint_limits: tuple[np.ndarray, np.ndarray],
     ) -> None:
-        self.runtime, self.task, self.images = runtime, task, images
+        self.runtime, self.task = runtime, task
         self.chunk_pass: ChunkPass | None = None  # set by attach_guidance
         self.last_guidance: GuidanceRecord | None = None
         lo, hi = (np.asarray(v, dtype=float) for v in joint_limits)
@@ -89,11 +88,13 @@ class Pi05JointPolicy:
             cp.config.flow_times,
         )
 
-    def __call__(self, q: np.ndarray, estimate=None) -> PolicyChunk:
+    def __call__(self, observation: Observation, estimate=None) -> PolicyChunk:
         """`estimate`: the hazard to guide against (only with a guiding chunk pass)."""
-        state = np.clip(self.to_unit(np.asarray(q, dtype=float), self._state), -1.0, 1.0)
+        q = np.asarray(observation.q, dtype=float)
+        state = np.clip(self.to_unit(q, self._state), -1.0, 1.0)
         guide = self.guide(q, estimate) if self.guided and estimate is not None else None
-        chunk = self.runtime(Pi05Observation(self.images(), state, self.task), guide=guide)
+        images = observation.feed().images()
+        chunk = self.runtime(Pi05Observation(images, state, self.task), guide=guide)
         self.last_guidance = guide.record if guide is not None else None
         targets = self.from_unit(np.clip(chunk.actions[:, : self.n], -1.0, 1.0), self._action)
         return PolicyChunk(targets, chunk.timing)
