@@ -18,6 +18,8 @@ from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
 from edge_runtime.loop.episode import EpisodeOutcome, SimEpisodeDriver
 from hardware.sim.motion import SPEED
 
+from .learned_policy import PolicyChoice, learned_driver
+
 __all__ = ["CONFIGS", "EpisodeOutcome", "run_episode", "run_scene_condition"]
 
 DEFAULT_MAP = DEVICE_MAPS_DIR / "sim.yaml"
@@ -25,12 +27,18 @@ CONFIGS = tuple(benchmark_configs(load_device_map(DEFAULT_MAP)))
 _DRIVERS: dict[str, SimEpisodeDriver] = {}
 
 
-def driver(device_map: str | Path | None = None) -> SimEpisodeDriver:
-    """One driver per worker process and device map (its shields are built once)."""
+def driver(device_map: str | Path | None = None, policy: PolicyChoice | None = None) -> SimEpisodeDriver:
+    """One driver per worker process, device map and policy (its shields are built once, a
+    checkpoint's server started once)."""
     path = str(device_map or DEFAULT_MAP)
-    if path not in _DRIVERS:
-        _DRIVERS[path] = SimEpisodeDriver(load_device_map(path), realtime=False)
-    return _DRIVERS[path]
+    policy = policy or PolicyChoice()
+    key = f"{path}|{policy.describe()}"
+    if key not in _DRIVERS:
+        dmap = load_device_map(path)
+        _DRIVERS[key] = (
+            learned_driver(dmap, policy) if policy.learned else SimEpisodeDriver(dmap, realtime=False)
+        )
+    return _DRIVERS[key]
 
 
 def run_episode(
@@ -43,11 +51,13 @@ def run_episode(
     device_map: str | Path | None = None,
     speed: float = SPEED,
     hazards: int = 1,
+    policy: PolicyChoice | None = None,
 ) -> EpisodeOutcome:
     """One episode under one configuration; `record`: write it to this rerun `.rrd` file;
     `device_map`: the shield, uncertainty, recovery and chunk-pass options (default sim.yaml);
-    `speed`: the hazard's commanded speed (m/s); `hazards`: 2 adds a still hazard to the scene."""
-    drv = driver(device_map)
+    `speed`: the hazard's commanded speed (m/s); `hazards`: 2 adds a still hazard to the scene;
+    `policy`: what drives the arm (default: the scripted sweep)."""
+    drv = driver(device_map, policy)
     configs = benchmark_configs(drv.dmap)
     if config not in configs:
         raise ValueError(f"unknown configuration {config!r}; choose from {', '.join(configs)}")
@@ -63,6 +73,7 @@ def run_episode(
 def run_scene_condition(task: tuple) -> tuple[dict, list[EpisodeOutcome]]:
     seed, key, condition, speed, configs, log_dir, record_dir, device_map, *rest = task
     hazards = rest[0] if rest else 1
+    policy = rest[1] if len(rest) > 1 else None
     ep = make_episode(seed, key, speed, hazards)
     flags = find_path(ep, condition).to_dict()  # searched at this speed
     outcomes = []
@@ -80,6 +91,7 @@ def run_scene_condition(task: tuple) -> tuple[dict, list[EpisodeOutcome]]:
             device_map=device_map,
             speed=speed,
             hazards=hazards,
+            policy=policy,
         )
         if log_dir is not None:
             path = Path(log_dir) / f"{name}_{tag}.json"

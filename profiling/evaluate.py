@@ -17,9 +17,10 @@ from edge_runtime.bench.scenes import INITS_PER_SCENE, SCENE_KINDS
 from edge_runtime.device_map import load_device_map
 from hardware.sim.motion import CONDITIONS, MAX_SPEED, SPEED
 
-from .episodes import CONFIGS, EpisodeOutcome, run_scene_condition
+from .episodes import CONFIGS, DEFAULT_MAP, EpisodeOutcome, run_scene_condition
 from .evaluate_report import plot_speeds, report, summarize
 from .executors import EXECUTORS, run_units
+from .learned_policy import PolicyChoice, learned_driver
 from .pooled import pooled
 
 METRICS = ("collision", "contact", "success", "safe_success", "stalled")
@@ -284,6 +285,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --executor ray: the cluster to use (ray://HEAD:10001, or auto on a node); "
         "none starts a local Ray",
     )
+    p.add_argument(
+        "--policy",
+        default="scripted",
+        help="what drives the arm: scripted (the timed sweep) or lerobot:DIR, a lerobot checkpoint "
+        "served on loopback by each worker (scripts/train_sim_policy.py trains one in simulation)",
+    )
+    p.add_argument(
+        "--policy-python",
+        metavar="PYTHON",
+        help="with --policy lerobot:DIR: the interpreter with lerobot 0.6 that serves it (default: this one)",
+    )
     p.add_argument("--json", type=Path, help="write results JSON here")
     p.add_argument(
         "--summarize",
@@ -373,6 +385,7 @@ def _write(args, argv, text: str, by_speed: dict, results: dict, speeds, configs
             "episodes_per_condition": args.episodes,
             "hazard_speeds": speeds,
             "hazards": args.hazards,
+            "policy": args.policy,
             "scenes": len({r.scene_id for rs in results.values() for r in rs}),
         }
         if len(speeds) == 1:
@@ -387,6 +400,20 @@ def _write(args, argv, text: str, by_speed: dict, results: dict, speeds, configs
                 plot_speeds(by_speed, configs, args.markdown.with_suffix(".png"))
             except ImportError as exc:  # the tables are written; only the picture is missing
                 print(f"evaluate: plot not drawn ({exc}); pip install -e '.[profile]'", file=sys.stderr)
+
+
+def _check_policy(policy: PolicyChoice, device_map: str | None) -> str | None:
+    """Serve the checkpoint once here before the workers do (each its own server): a missing
+    lerobot or a checkpoint its server cannot load is one line, not a traceback per worker."""
+    from edge_runtime.app.run_models import HardwareUnavailable
+
+    try:
+        drv = learned_driver(load_device_map(device_map or DEFAULT_MAP), policy)
+    except HardwareUnavailable as exc:
+        return f"--policy {policy.describe()}: {exc}"
+    drv.models.remote.close()
+    drv.models.policy_server.stop()
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -405,6 +432,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--stride must be at least 1, got {args.stride}")
         if args.address is not None and args.executor != "ray":
             raise ValueError("--address is for --executor ray")
+        policy = PolicyChoice.parse(args.policy, args.policy_python)
     except ValueError as exc:
         print(f"edge-runtime evaluate: {exc}", file=sys.stderr)
         return 2
@@ -429,8 +457,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"edge-runtime evaluate: {exc}", file=sys.stderr)
             return 2
         device_map = str(args.device_map)
+    if policy.learned and (refused := _check_policy(policy, device_map)) is not None:
+        print(f"edge-runtime evaluate: {refused}", file=sys.stderr)
+        return 2
     tasks = [
-        (args.seed, k, c, v, tuple(configs), log_dir, record_dir, device_map, args.hazards)
+        (args.seed, k, c, v, tuple(configs), log_dir, record_dir, device_map, args.hazards, policy)
         for v in speeds
         for k in range(args.episodes)
         for c in conditions

@@ -40,14 +40,15 @@ def test_a_run_writes_a_dataset_lerobot_loads_back(tmp_path, capsys):
     assert rows[0]["observation.images.camera"].shape == (3, 480, 640)  # lerobot hands images CHW
     assert rows[0]["task"] == "reach the goal"
     # The episode's frames are the log's steps: what was sent, what the policy asked, where the arm was.
+    # in degrees, as lerobot's SO-101 follower records them (the logs are in radians)
     sent = np.stack([r["action"].numpy() for r in rows])
-    np.testing.assert_allclose(sent, np.array(first["targets"]), atol=1e-5)
+    np.testing.assert_allclose(sent, np.degrees(first["targets"]), atol=1e-3)
     np.testing.assert_allclose(
-        np.stack([r["observation.state"].numpy() for r in rows]), first["q"], atol=1e-5
+        np.stack([r["observation.state"].numpy() for r in rows]), np.degrees(first["q"]), atol=2e-3
     )
     asked = np.stack([r["action.policy"].numpy() for r in rows])
     logged = np.array([np.full(5, np.nan) if v is None else v for v in first["nominal"]], dtype=float)
-    np.testing.assert_allclose(asked, logged, atol=1e-5)
+    np.testing.assert_allclose(asked, np.degrees(logged), atol=2e-3)
     recovering = [bool(r["shield.recovering"].item()) for r in rows]
     assert recovering == [p != "policy" for p in first["phase"]]
     assert [bool(r["shield.held"].item()) for r in rows] == first["held"]
@@ -89,6 +90,34 @@ def test_a_step_the_writer_could_not_take_discards_its_episode_not_the_dataset(t
     ds = LeRobotDataset("local/edge-runtime", root=tmp_path / "ds")
     assert ds.num_episodes == 2 and ds.num_frames == 7
     assert [bool(ds[i]["shield.intervened"].item()) for i in range(3)] == [True, False, True]
-    assert ds[3]["action"].tolist() == [0.0, 0.0] and ds[6]["action"].tolist() == [3.0, 3.0]
+    assert ds[3]["action"].tolist() == [0.0, 0.0]
+    np.testing.assert_allclose(ds[6]["action"].numpy(), np.degrees([3.0, 3.0]), rtol=1e-6)
     with pytest.raises(FileExistsError, match="exists already"):
         DatasetRecorder(tmp_path / "ds", 20, ("a", "b"), "again")
+
+
+def test_a_goal_conditioned_dataset_carries_each_episodes_goal_as_its_environment_state(tmp_path):
+    """What `scripts/train_sim_policy.py` trains on: the joints, and the episode's goal joints as
+    the environment state, both in degrees; an episode without its goal is refused at its start."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    rec = DatasetRecorder(tmp_path / "ds", 20, ("a.pos", "b.pos"), "reach the goal", goal=True)
+    with pytest.raises(ValueError, match="q_goal"):
+        rec.start_episode(0, {}, ("gripper",))
+    goals = ([0.5, -0.25], [1.0, 0.0])
+    for index, goal in enumerate(goals):
+        rec.start_episode(index, {"q_goal": goal}, ("gripper",))
+        for k in range(3):
+            rec.step(k, None, np.full(2, 0.1 * k), np.ones(1), state=np.full(2, 0.1 * k))
+        rec.end_episode({})
+    stats = rec.close()
+    assert stats.episodes == 2 and not stats.errors, stats
+    ds = LeRobotDataset("local/edge-runtime", root=tmp_path / "ds")
+    assert ds.features["observation.environment_state"]["names"] == ["goal_a.pos", "goal_b.pos"]
+    np.testing.assert_allclose(ds[2]["observation.state"].numpy(), np.degrees([0.2, 0.2]), rtol=1e-5)
+    np.testing.assert_allclose(
+        ds[2]["observation.environment_state"].numpy(), np.degrees(goals[0]), rtol=1e-5
+    )
+    np.testing.assert_allclose(
+        ds[4]["observation.environment_state"].numpy(), np.degrees(goals[1]), rtol=1e-5
+    )

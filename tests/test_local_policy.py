@@ -60,6 +60,47 @@ def test_a_server_that_exits_at_start_says_why(tmp_path):
 
 
 @pytest.mark.slow
+def test_the_server_ends_with_the_process_that_started_it_even_without_exit_handlers(tmp_path):
+    """A benchmark worker its pool terminates, or a run killed outright, runs no atexit handler:
+    the kernel ends the server then (Linux's parent-death signal), not a leaked child."""
+    import subprocess
+    import sys
+
+    fake = tmp_path / "python"  # listens where it is told, as lerobot's server does, and waits
+    fake.write_text(
+        "#!" + sys.executable + "\n"
+        "import socket, sys, time\n"
+        "port = int([a for a in sys.argv if a.startswith('--port=')][0].split('=')[1])\n"
+        "s = socket.socket(); s.bind(('127.0.0.1', port)); s.listen(); time.sleep(120)\n"
+    )
+    fake.chmod(0o755)
+    starter = (
+        "import os, sys\n"
+        "from edge_runtime.policy.local_server import LocalPolicyServer\n"
+        f"server = LocalPolicyServer({str(fake)!r}, start_timeout_s=60).start()\n"
+        "print(server.proc.pid, flush=True)\n"
+        "os._exit(0)\n"  # no atexit, no stop()
+    )
+    out = subprocess.run([sys.executable, "-c", starter], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    pid = int(out.stdout.split()[0])
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.05)
+        else:
+            pytest.fail(f"the server {pid} outlived the process that started it")
+    finally:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
 def test_a_local_act_checkpoint_drives_the_shielded_arm_and_its_server_goes_with_the_run(
     tmp_path, tiny_act, capsys
 ):

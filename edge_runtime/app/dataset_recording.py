@@ -4,10 +4,15 @@ A shielded run is the data a user wants back: what the policy proposed, what the
 instead, and why. Each control step is one frame:
 
 - `observation.images.camera`: the external camera's color image (every step);
-- `observation.state`: the measured joint positions (rad);
-- `action`: the joint target the shield sent (what the arm did; what a policy learns from);
+- `observation.state`: the measured joint positions, in degrees under lerobot's SO-101 keys
+  (`shoulder_pan.pos`, ...), the units lerobot's SO-101 follower reports and the runtime's
+  lerobot client sends, so a policy trained on the dataset runs under the shield as it is;
+- `observation.environment_state` (with `goal=True`): the episode's goal joints in degrees
+  (`goal_shoulder_pan.pos`, ...), what a goal-conditioned policy is trained on
+  (`scripts/train_sim_policy.py`);
+- `action`: the joint target the shield sent, in degrees (what the arm did; what a policy learns from);
 - `action.policy`: the target the policy proposed (NaN on steps with no policy target: a hold);
-- `shield.h`: h per barrier row (guard x hazard), named by row;
+- `shield.h`: h per barrier row (guard x hazard), named by row (absent where no shield runs);
 - `shield.intervened`, `shield.recovering`, `shield.held`: the shield changed the command, a
   stall recovery drove the arm, the step repeated the last safe command;
 - `task`: the run's task string.
@@ -40,8 +45,15 @@ class DatasetStats:
     errors: list[str] = field(default_factory=list)
 
 
+def goal_names(joint_names: tuple[str, ...]) -> list[str]:
+    return [f"goal_{name}" for name in joint_names]
+
+
 def dataset_features(
-    joint_names: tuple[str, ...], row_names: tuple[str, ...], image_shape: tuple[int, int, int] | None
+    joint_names: tuple[str, ...],
+    row_names: tuple[str, ...],
+    image_shape: tuple[int, int, int] | None,
+    goal: bool = False,
 ) -> dict:
     """lerobot's feature spec for a shielded run (shapes fixed for the whole dataset)."""
     n = len(joint_names)
@@ -49,11 +61,18 @@ def dataset_features(
         "observation.state": {"dtype": "float32", "shape": (n,), "names": list(joint_names)},
         "action": {"dtype": "float32", "shape": (n,), "names": list(joint_names)},
         "action.policy": {"dtype": "float32", "shape": (n,), "names": list(joint_names)},
-        "shield.h": {"dtype": "float32", "shape": (len(row_names),), "names": list(row_names)},
         "shield.intervened": {"dtype": "bool", "shape": (1,), "names": None},
         "shield.recovering": {"dtype": "bool", "shape": (1,), "names": None},
         "shield.held": {"dtype": "bool", "shape": (1,), "names": None},
     }
+    if goal:
+        features["observation.environment_state"] = {
+            "dtype": "float32",
+            "shape": (n,),
+            "names": goal_names(joint_names),
+        }
+    if row_names:  # none where no shield runs (an unshielded run): lerobot has no 0-wide feature
+        features["shield.h"] = {"dtype": "float32", "shape": (len(row_names),), "names": list(row_names)}
     if image_shape is not None:
         features["observation.images.camera"] = {
             "dtype": "image",
@@ -61,6 +80,11 @@ def dataset_features(
             "names": ["height", "width", "channels"],
         }
     return features
+
+
+def _degrees(values) -> np.ndarray:
+    """Joint values in radians as lerobot's SO-101 records them: float32 degrees (a fresh array)."""
+    return np.degrees(np.asarray(values, dtype=np.float64)).astype(np.float32)
 
 
 class DatasetRecorder:
@@ -79,7 +103,10 @@ class DatasetRecorder:
         robot_type: str = "so101_follower",
         queue_size: int = 512,
         with_images: bool = True,
+        goal: bool = False,
     ) -> None:
+        """`goal`: write each episode's goal joints as the environment state (from
+        `start_episode`'s `info["q_goal"]`, radians), as a goal-conditioned policy is trained on."""
         from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: F401  a missing one: extras
 
         self.root = Path(root)
@@ -89,6 +116,7 @@ class DatasetRecorder:
             raise ValueError("a dataset needs a task string (policy.options.task in the device map)")
         self.fps, self.joint_names, self.task = int(fps), tuple(joint_names), task
         self.repo_id, self.robot_type, self.with_images = repo_id, robot_type, with_images
+        self.goal = goal
         self.stats = DatasetStats()
         # Steps take a slot of `queue_size` (released once written); the episode's start and end
         # always go in, so that a full queue never blocks the loop and an end is never lost.
@@ -110,8 +138,16 @@ class DatasetRecorder:
         self._queue.put(item)
 
     def start_episode(self, index: int, info: dict, row_names: tuple[str, ...], frame=None) -> None:
+        goal = None
+        if self.goal:
+            if "q_goal" not in info or len(info["q_goal"]) != len(self.joint_names):
+                raise ValueError(
+                    f"a goal-conditioned dataset needs the episode's q_goal ({len(self.joint_names)} "
+                    f"joints) in its info; got {info.get('q_goal')!r}"
+                )
+            goal = np.degrees(np.asarray(info["q_goal"], dtype=float)).astype(np.float32)
         self._dropped_in_episode = False
-        self._queue.put(("episode", tuple(row_names)))
+        self._queue.put(("episode", tuple(row_names), goal))
 
     def step(
         self,
@@ -135,9 +171,9 @@ class DatasetRecorder:
         self._put_step(
             (
                 "step",
-                np.full(n, np.nan, np.float32) if state is None else np.asarray(state, np.float32).copy(),
-                np.asarray(command, np.float32).copy(),
-                np.full(n, np.nan, np.float32) if nominal is None else np.asarray(nominal, np.float32).copy(),
+                np.full(n, np.nan, np.float32) if state is None else _degrees(state),
+                _degrees(command),
+                np.full(n, np.nan, np.float32) if nominal is None else _degrees(nominal),
                 None if h is None else np.asarray(h, np.float32).copy(),
                 None if color is None or not self.with_images else color,
                 (bool(corrected), bool(recovering), bool(held)),
@@ -170,6 +206,7 @@ class DatasetRecorder:
 
     def _drain(self) -> None:
         rows: tuple[str, ...] = ()
+        goal: np.ndarray | None = None  # this episode's goal joints (degrees), with goal=True
         failed = False  # a step of this episode could not be written
         while True:
             item = self._queue.get()
@@ -183,10 +220,10 @@ class DatasetRecorder:
             kind = item[0]
             try:
                 if kind == "episode":
-                    rows, failed = item[1], False
+                    rows, goal, failed = item[1], item[2], False
                 elif kind == "step":
                     if not failed:
-                        self._write_step(rows, *item[1:])
+                        self._write_step(rows, goal, *item[1:])
                 elif kind == "end":
                     self._end_episode(lost=item[1] or failed)
             except Exception as exc:  # one bad step loses its episode, not the recording
@@ -206,13 +243,13 @@ class DatasetRecorder:
         self._dataset = LeRobotDataset.create(
             self.repo_id,
             self.fps,
-            dataset_features(self.joint_names, rows, shape),
+            dataset_features(self.joint_names, rows, shape, self.goal),
             root=self.root,
             robot_type=self.robot_type,
             use_videos=False,
         )
 
-    def _write_step(self, rows, state, command, nominal, h, color, flags) -> None:
+    def _write_step(self, rows, goal, state, command, nominal, h, color, flags) -> None:
         if self._dataset is None:
             self._open(rows, color)
         if (color is None) != (self._image_shape is None):  # every frame has every feature
@@ -221,12 +258,15 @@ class DatasetRecorder:
             "observation.state": state,
             "action": command,
             "action.policy": nominal,
-            "shield.h": np.full(len(rows), np.nan, np.float32) if h is None else h,
             "shield.intervened": np.array([flags[0]]),
             "shield.recovering": np.array([flags[1]]),
             "shield.held": np.array([flags[2]]),
             "task": self.task,
         }
+        if goal is not None:
+            frame["observation.environment_state"] = goal
+        if rows:
+            frame["shield.h"] = np.full(len(rows), np.nan, np.float32) if h is None else h
         if color is not None:
             frame["observation.images.camera"] = color
         self._dataset.add_frame(frame)

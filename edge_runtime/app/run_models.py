@@ -150,8 +150,15 @@ class RunModels:
                 "checkpoint directory (no config.json; `python scripts/lerobot_tiny_policy.py --out DIR` "
                 "saves a random-weight ACT to try)"
             )
-        from ..policy.lerobot_async import RemotePolicyUnavailable
+        from ..policy.lerobot_async import ObservationLayout, RemotePolicyUnavailable
         from ..policy.local_server import LocalPolicyServer
+
+        try:
+            layout, camera_key = ObservationLayout.of_checkpoint(checkpoint)
+        except ValueError as exc:
+            raise HardwareUnavailable(
+                f"{self.dmap.path}: workloads.policy.options.pretrained: {exc}"
+            ) from None
 
         log = Path(tempfile.gettempdir()) / f"edge-runtime-policy-server-{os.getpid()}.log"
         server = LocalPolicyServer(
@@ -167,7 +174,13 @@ class RunModels:
         except RemotePolicyUnavailable as exc:
             raise HardwareUnavailable(str(exc)) from None
         self.policy_server = server
-        options = replace(opts.remote_options(), server=server.address, pretrained=str(checkpoint.resolve()))
+        options = replace(
+            opts.remote_options(),
+            server=server.address,
+            pretrained=str(checkpoint.resolve()),
+            layout=layout,
+            camera_key=camera_key or opts.camera_key,
+        )
         try:
             return self._connect_remote_policy(options)
         except HardwareUnavailable:

@@ -141,7 +141,7 @@ class Session:
         """pi0.5 or the remote policy for the driver's episodes (when the device map asks for it)."""
         kin, models = self.shield.kin, self.models
         return episode_policy(
-            self.dmap.policy_options.task, (kin.lower, kin.upper), models.pi05, models.remote
+            self.dmap.policy_options.task, (kin.lower, kin.upper), models.pi05, models.remote, ep.q_goal
         )
 
     def plan_process(self, shield: Shield) -> PlanProcess:

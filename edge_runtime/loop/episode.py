@@ -269,6 +269,7 @@ class SimEpisodeDriver(EpisodeAssembly):
             if recorder is not None:
                 rows = shield.row_names if shield is not None else ()
                 info = {**ep.describe(), "condition": condition, "config": cfg.name}
+                info["q_goal"] = ep.q_goal.tolist()  # radians: a goal-conditioned dataset's input
                 recorder.start_episode(
                     index, info, rows, perception.frame if perception is not None else None
                 )

@@ -18,15 +18,18 @@ def episode_policy(
     joint_limits: tuple[np.ndarray, np.ndarray],
     pi05: Pi05Runtime | None = None,
     remote: LerobotAsyncClient | None = None,
+    goal: np.ndarray | None = None,
 ) -> Policy:
     """The policy server's client when the run has one (its policy elsewhere, the shield here),
-    else pi0.5 on this machine. A run that loaded neither has no learned policy to give."""
+    else pi0.5 on this machine. A run that loaded neither has no learned policy to give.
+    `goal`: the episode's goal joints where the rig knows them (a goal-conditioned checkpoint's
+    input; a simulated episode has one)."""
     if remote is not None:
         from .lerobot_async import LerobotAsyncPolicy
 
         if task is None:
             raise ValueError("a policy server's policy needs workloads.policy.options.task")
-        return LerobotAsyncPolicy(remote, task)
+        return LerobotAsyncPolicy(remote, task, goal=goal)
     if pi05 is not None:
         from .pi05.joint_policy import Pi05JointPolicy
 

@@ -24,12 +24,14 @@ An answer older than `staleness_ms`, or one that answers another observation, is
 from __future__ import annotations
 
 import io
+import json
 import math
 import pickle  # nosec: lerobot's wire format; answers are unpickled through an allowlist
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
@@ -40,6 +42,78 @@ from .observation import Observation
 
 # lerobot's SO-101 joints, in the order of its observation state and action features.
 SO101_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
+
+
+ARM_JOINTS = 5  # the joints the shield drives, first in the state
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """What a policy is sent: the arm's five joint positions (degrees, lerobot's SO-101 keys), then
+    the gripper and the goal's five joint positions where the checkpoint takes them, and the
+    external camera where it takes images. lerobot's server turns the named floats into
+    `observation.state` in this order, so a checkpoint's state width says which layout it has."""
+
+    gripper: bool = True
+    goal: bool = False
+    camera: bool = True
+
+    @property
+    def state_dim(self) -> int:
+        return ARM_JOINTS + int(self.gripper) + ARM_JOINTS * int(self.goal)
+
+    def state_names(self) -> list[str]:
+        names = [f"{j}.pos" for j in SO101_JOINTS[:ARM_JOINTS]]
+        names += ["gripper.pos"] if self.gripper else []
+        return names + ([f"goal_{j}.pos" for j in SO101_JOINTS[:ARM_JOINTS]] if self.goal else [])
+
+    @classmethod
+    def of_checkpoint(cls, checkpoint: str | Path) -> tuple[ObservationLayout, str | None]:
+        """The layout a saved lerobot checkpoint was trained on (its `config.json`), and its one
+        camera's key (None: it takes no image). ValueError names the file, the key and the value."""
+        path = Path(checkpoint) / "config.json"
+        try:
+            features = json.loads(path.read_text())["input_features"]
+            width = int(features["observation.state"]["shape"][0])
+            goal = features.get(GOAL_FEATURE)
+            goal_width = None if goal is None else int(goal["shape"][0])
+        except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
+            raise ValueError(f"{path}: input_features.observation.state.shape unreadable ({exc!r})") from None
+        if width not in (ARM_JOINTS, ARM_JOINTS + 1):
+            raise ValueError(
+                f"{path}: input_features.observation.state.shape is [{width}]; this arm sends "
+                f"{ARM_JOINTS} joints, or {ARM_JOINTS + 1} with the gripper"
+            )
+        if goal_width not in (None, ARM_JOINTS):
+            raise ValueError(
+                f"{path}: input_features.{GOAL_FEATURE}.shape is [{goal_width}]; a goal here is "
+                f"the {ARM_JOINTS} arm joints"
+            )
+        if goal is not None and not _has_goal_step(Path(checkpoint)):
+            raise ValueError(
+                f"{path}: input_features has {GOAL_FEATURE}, which lerobot's PolicyServer does not pass "
+                f"on; its preprocessor needs the step {GOAL_STEP} first (scripts/train_sim_policy.py "
+                "puts it there)"
+            )
+        images = sorted(k for k in features if k.startswith("observation.images."))
+        if len(images) > 1:
+            raise ValueError(
+                f"{path}: input_features has {len(images)} cameras ({images}); the rig sends one"
+            )
+        key = images[0].removeprefix("observation.images.") if images else None
+        return cls(width == ARM_JOINTS + 1, goal is not None, camera=key is not None), key
+
+
+GOAL_FEATURE = "observation.environment_state"
+GOAL_STEP = "edge_runtime.policy.lerobot_goal.GoalFromState"  # lerobot_goal.GOAL_STEP_CLASS
+
+
+def _has_goal_step(checkpoint: Path) -> bool:
+    try:
+        steps = json.loads((checkpoint / "policy_preprocessor.json").read_text())["steps"]
+    except (OSError, ValueError, KeyError):
+        return False
+    return bool(steps) and steps[0].get("class") == GOAL_STEP
 
 
 class RemotePolicyUnavailable(RuntimeError):
@@ -63,6 +137,7 @@ class RemotePolicyOptions:
     camera_key: str = "front"
     tls_ca: str | None = None
     backoff_s: tuple[float, float] = (0.25, 8.0)
+    layout: ObservationLayout = field(default_factory=ObservationLayout)
 
 
 MAX_ANSWER_BYTES = 4 << 20  # a chunk of 50 six-joint actions pickles to a few tens of KB
@@ -147,8 +222,10 @@ class LerobotAsyncClient:
 
         self._grpc, self._pb2, self._pb2_grpc = grpc, services_pb2, services_pb2_grpc
         self.options, self.clock = options, clock
-        # lerobot's features of an SO-101 follower with one camera, from its own mapping
-        hardware = {f"{j}.pos": float for j in SO101_JOINTS} | {options.camera_key: tuple(image_shape)}
+        # lerobot's features of an SO-101 follower (with the layout's extras), from its own mapping
+        hardware: dict[str, Any] = {name: float for name in options.layout.state_names()}
+        if options.layout.camera:
+            hardware[options.camera_key] = tuple(image_shape)
         self.features = map_robot_keys_to_lerobot_features(SimpleNamespace(observation_features=hardware))
         self.policy_config = RemotePolicyConfig(
             options.policy_type,
@@ -269,23 +346,36 @@ class LerobotAsyncClient:
 
 
 class LerobotAsyncPolicy:
-    """The loop's policy: arm joints (rad) in, arm joint targets (rad) for this step onward out."""
+    """The loop's policy: arm joints (rad) in, arm joint targets (rad) for this step onward out.
+    `goal`: the task's goal joints (rad), for a goal-conditioned checkpoint (a simulated
+    episode's; the real rig has none, and such a checkpoint is refused there)."""
 
     def __init__(
         self,
         client: LerobotAsyncClient,
         task: str,
-        n_joints: int = 5,
         gripper: float = 0.0,
+        goal: np.ndarray | None = None,
     ) -> None:
-        self.client, self.task, self.n, self.gripper = client, task, n_joints, gripper
+        self.client, self.task, self.n, self.gripper = client, task, ARM_JOINTS, gripper
+        layout = client.options.layout
+        if layout.goal and goal is None:
+            raise ValueError(
+                f"the policy {client.options.pretrained or client.options.server} takes the task's goal "
+                "joints in its state; this rig gives none (only a simulated episode has one)"
+            )
+        self.goal_deg = None if not layout.goal or goal is None else np.degrees(np.asarray(goal, float))
 
     def observation(self, observation: Observation) -> dict:
-        """lerobot's raw observation: `<joint>.pos` in degrees, the camera frame, the task."""
-        deg = np.degrees(np.asarray(observation.q, dtype=float))
-        obs: dict[str, Any] = {f"{j}.pos": float(v) for j, v in zip(SO101_JOINTS[: self.n], deg, strict=True)}
-        obs["gripper.pos"] = float(self.gripper)
-        obs[self.client.options.camera_key] = observation.feed().latest()
+        """lerobot's raw observation: `<joint>.pos` in degrees (the layout's extras after them),
+        the camera frame where the policy takes it, the task."""
+        layout = self.client.options.layout
+        values = list(np.degrees(np.asarray(observation.q, dtype=float)))
+        values += [float(self.gripper)] if layout.gripper else []
+        values += list(self.goal_deg) if self.goal_deg is not None else []
+        obs: dict[str, Any] = {name: float(v) for name, v in zip(layout.state_names(), values, strict=True)}
+        if layout.camera:
+            obs[self.client.options.camera_key] = observation.feed().latest()
         obs["task"] = self.task
         return obs
 

@@ -11,13 +11,17 @@ Supervision: a thread polls the child every half second. A server that exits mid
 again (at most `restarts` times, on the same port), and its exit code and the tail of its log
 are kept for the summary; the client's calls fail fast meanwhile and it reconnects with a fresh
 handshake, while the loop holds the arm on late chunks. `stop()` (the run's end, Ctrl-C) ends the
-child: SIGTERM, then SIGKILL after a grace period.
+child: SIGTERM, then SIGKILL after a grace period. On Linux the child is also sent SIGTERM by the
+kernel when the thread that started it ends (`PR_SET_PDEATHSIG`): a run killed outright, or a
+benchmark worker its pool terminates, runs no exit handler, and its server would outlive it.
 """
 
 from __future__ import annotations
 
 import atexit
+import ctypes
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -27,6 +31,16 @@ from pathlib import Path
 from typing import BinaryIO
 
 from .lerobot_async import RemotePolicyUnavailable
+
+_LIBC = ctypes.CDLL(None) if sys.platform.startswith("linux") else None  # loaded before any fork
+_PR_SET_PDEATHSIG = 1
+
+
+def _end_with_parent() -> None:
+    """In the child, before exec: SIGTERM when the starting thread ends (Linux; else nothing).
+    Nothing is imported or allocated here: the fork may have copied another thread's locks."""
+    if _LIBC is not None:
+        _LIBC.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -86,7 +100,12 @@ class LocalPolicyServer:
         if self.threads is not None:  # a server on every core preempts the 20 Hz loop beside it
             env.update({k: str(self.threads) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")})
         self.proc = subprocess.Popen(
-            cmd, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True
+            cmd,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+            preexec_fn=_end_with_parent,
         )
 
     def log_tail(self, lines: int = 5) -> str:

@@ -1,0 +1,67 @@
+"""The preprocessor step that lets a goal-conditioned lerobot checkpoint run behind lerobot's
+`PolicyServer`.
+
+The server builds a policy's input from the client's named floats (`observation.state`), the
+camera frames and the task, and nothing else: an `observation.environment_state` never reaches
+the policy. A checkpoint trained with the goal as its environment state
+(`scripts/train_sim_policy.py`) is therefore sent the goal joints after the arm's joints in the
+state (the client's `ObservationLayout` with `goal=True`), and this step, first in the
+checkpoint's saved preprocessor, splits them off again before normalization. lerobot loads it by
+its module path (`GOAL_STEP_CLASS`), so the server's interpreter needs this package installed.
+
+Imported only by lerobot's pipeline loader, in the server's process: it needs lerobot and torch.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
+from lerobot.processor.pipeline import ObservationProcessorStep
+
+GOAL_STEP_CLASS = "edge_runtime.policy.lerobot_goal.GoalFromState"
+STATE, ENV_STATE = "observation.state", "observation.environment_state"
+
+
+@dataclass
+class GoalFromState(ObservationProcessorStep):
+    """`observation.state` = [joints, goal] in; [joints] and `observation.environment_state` =
+    [goal] out (the last `width` values)."""
+
+    width: int = 5
+
+    def observation(self, observation: dict) -> dict:
+        state = observation[STATE]
+        if state.shape[-1] <= self.width:
+            raise ValueError(
+                f"observation.state has {state.shape[-1]} values; a goal-conditioned policy needs its "
+                f"joints and then the goal's {self.width}"
+            )
+        observation[STATE] = state[..., : -self.width]
+        observation[ENV_STATE] = state[..., -self.width :]
+        return observation
+
+    def get_config(self) -> dict:
+        return {"width": self.width}
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        obs = dict(features.get(PipelineFeatureType.OBSERVATION, {}))
+        if STATE in obs:
+            width = obs[STATE].shape[0] - self.width
+            obs[STATE] = PolicyFeature(type=FeatureType.STATE, shape=(width,))
+        obs[ENV_STATE] = PolicyFeature(type=FeatureType.ENV, shape=(self.width,))
+        return {**features, PipelineFeatureType.OBSERVATION: obs}
+
+
+def insert_goal_step(checkpoint: str | Path, width: int = 5) -> Path:
+    """Put the step first in a saved checkpoint's preprocessor (`policy_preprocessor.json`)."""
+    path = Path(checkpoint) / "policy_preprocessor.json"
+    doc = json.loads(path.read_text())
+    steps = [s for s in doc["steps"] if s.get("class") != GOAL_STEP_CLASS]
+    doc["steps"] = [{"class": GOAL_STEP_CLASS, "config": {"width": width}}, *steps]
+    path.write_text(json.dumps(doc, indent=2) + "\n")
+    return path
