@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from edge_runtime.app.console import HelpFormatter
+from edge_runtime.app.console import HelpFormatter, Refused
 from edge_runtime.app.progress import Progress
 
 from .profile_report import markdown, plot
@@ -252,10 +252,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="policy: a comma list of inference precision hints (f32, bf16, f16) for the precision table",
     )
     return parser
-
-
-class Refused(Exception):
-    """An argument `profile` cannot run with: one line on stderr, exit 2."""
 
 
 @dataclass

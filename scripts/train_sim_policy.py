@@ -8,10 +8,12 @@
    benchmark reports), with the hazard put away at the table's far corner. Half the episodes
    start from the scene's start pose and half from a point part way along the way to the goal;
    every start is jittered, so the data covers states off the straight path, where the shield
-   leaves the arm after it turned a command aside. Each control step is one frame, written with
-   lerobot's own `LeRobotDataset` by the runtime's `DatasetRecorder` (`run --dataset`'s writer):
-   the state is the five joints, the environment state the goal's five joints, both in degrees;
-   the action, the target sent. No image: the policy never sees the hazard (the shield does).
+   leaves the arm after it turned a command aside. Each goes on for `--linger` steps at its goal
+   after reaching it: a policy that never saw the arm stop at its goal drives on past it. Each
+   control step is one frame, written with lerobot's own `LeRobotDataset` by the runtime's
+   `DatasetRecorder` (`run --dataset`'s writer): the state is the five joints, the environment
+   state the goal's five joints, both in degrees; the action, the target sent. No image: the
+   policy never sees the hazard (the shield does).
 2. Training. lerobot's own training script (`lerobot.scripts.lerobot_train`) on that dataset: an
    ACT (transformer encoder-decoder with its VAE) 20 actions a chunk, small enough for a CPU.
 3. Saved. The last checkpoint's `pretrained_model` (config, weights, the pre/post-processors
@@ -59,7 +61,7 @@ def demo_episodes(seed: int, count: int, jitter: float):
         yield replace(ep, scene=scene, q_start=q0)
 
 
-def record(dataset: Path, episodes: int, seed: int, jitter: float) -> tuple[int, int]:
+def record(dataset: Path, episodes: int, seed: int, jitter: float, linger: int) -> tuple[int, int]:
     """Run the scripted demonstrations and write them; (episodes saved, frames)."""
     from edge_runtime.app.dataset_recording import DatasetRecorder
     from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
@@ -81,7 +83,7 @@ def record(dataset: Path, episodes: int, seed: int, jitter: float) -> tuple[int,
         goal=True,
     ) as rec:
         for i, ep in enumerate(demo_episodes(seed, episodes, jitter)):
-            outcome = drv.run(ep, "stationary", cfg, recorder=rec, index=i)
+            outcome = drv.run(ep, "stationary", cfg, recorder=rec, index=i, linger_steps=linger)
             reached += int(outcome.success)
             rec.flush()
         stats = rec.close()
@@ -113,6 +115,7 @@ def train_command(dataset: Path, work: Path, args) -> list[str]:
         "--policy.n_decoder_layers=1",
         f"--policy.n_vae_encoder_layers={args.layers}",
         f"--policy.optimizer_lr={args.lr}",
+        f"--policy.dropout={args.dropout}",
         f"--output_dir={work}",
         f"--steps={args.steps}",
         f"--batch_size={args.batch}",
@@ -127,9 +130,12 @@ def train_command(dataset: Path, work: Path, args) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, required=True, help="directory to save the checkpoint to (new)")
-    p.add_argument("--episodes", type=int, default=300, help="scripted demonstrations to record")
+    p.add_argument("--episodes", type=int, default=400, help="scripted demonstrations to record")
     p.add_argument("--scene-seed", type=int, default=TRAIN_SEED, help="the demonstrations' scene seed")
     p.add_argument("--jitter", type=float, default=0.12, help="start-pose jitter (rad, per joint)")
+    p.add_argument(
+        "--linger", type=int, default=10, help="steps a demonstration goes on at its goal after reaching it"
+    )
     p.add_argument("--steps", type=int, default=6000, help="training steps")
     p.add_argument("--batch", type=int, default=32, help="batch size")
     p.add_argument("--loaders", type=int, default=2, help="data-loading worker processes (0: in the trainer)")
@@ -137,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--width", type=int, default=128, help="the transformer's width (dim_model)")
     p.add_argument("--layers", type=int, default=2, help="encoder layers (and the VAE encoder's)")
     p.add_argument("--lr", type=float, default=3e-4, help="learning rate")
+    p.add_argument("--dropout", type=float, default=0.0, help="the transformer's dropout")
     p.add_argument("--seed", type=int, default=0, help="training seed")
     p.add_argument("--work", type=Path, help="where the dataset and the training run go (default: OUT.work)")
     args = p.parse_args(argv)
@@ -153,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     t0 = time.monotonic()
-    record(work / "dataset", args.episodes, args.scene_seed, args.jitter)
+    record(work / "dataset", args.episodes, args.scene_seed, args.jitter, args.linger)
     t1 = time.monotonic()
     run = subprocess.run(train_command(work / "dataset", work / "train", args), check=False)
     if run.returncode != 0:

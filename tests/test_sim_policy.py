@@ -102,3 +102,22 @@ def test_the_benchmark_runs_with_the_trained_policy(trained, tmp_path):
     outcomes = scene["episodes"]["0"]["conditions"]["stationary"]["outcomes"]
     assert set(outcomes) == {"unshielded", "deployed"}
     assert outcomes["unshielded"]["holds"] == 0  # off the clock every step had the server's chunk
+
+
+def test_run_drives_the_arm_with_the_committed_learned_policy(tmp_path, capsys, monkeypatch):
+    """`edge-runtime run --device-map device_maps/sim-learned.yaml`: the checkpoint committed in
+    checkpoints/sim-act, served on loopback, every action through the shield."""
+    require_lerobot_async()
+    from edge_runtime.app.cli import main
+
+    monkeypatch.chdir(ROOT)  # the map names the checkpoint relative to the repository's root
+    summary = tmp_path / "summary.json"
+    args = ["run", "--device-map", "device_maps/sim-learned.yaml", "--episodes", "1", "--no-realtime"]
+    code = main([*args, "--no-server", "--seed", "5", "--summary-json", str(summary)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "lerobot PolicyServer started here" in out
+    doc = json.loads(summary.read_text())
+    assert len(doc["episodes"]) == 1 and doc["counters"]["steps"] > 0, doc["counters"]
+    # off the clock every step had the server's chunk: the learned policy drove, not a hold
+    assert doc["counters"]["chunks_late"] == 0, doc["counters"]

@@ -1,4 +1,5 @@
-"""What `edge-runtime run` prints: the live status line, one line per episode, the summary."""
+"""What the commands print: `run`'s live status line, one line per episode and the summary; the
+help layout and the one-line refusal (`Refused`) every command shares."""
 
 from __future__ import annotations
 
@@ -11,6 +12,10 @@ from ..telemetry import Telemetry
 
 if TYPE_CHECKING:
     from .session import Session
+
+
+class Refused(Exception):
+    """What a command cannot start with (an argument, a missing part): one line on stderr, exit 2."""
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):

@@ -134,6 +134,10 @@ class RealRig:
     def bind_loop(self, loop: ControlLoop | None) -> None:
         self._loop = loop
 
+    def truth_sources(self, kind: str, radius: float, fits: list) -> None:
+        """A real rig has no ground truth: only perception's sources run on it."""
+        return None
+
     def image_feed(self) -> ImageFeed:
         def latest() -> np.ndarray:
             if self._latest is None:

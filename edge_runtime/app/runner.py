@@ -29,7 +29,7 @@ from hardware.sim.motion import MAX_SPEED, SPEED
 from .. import IMPORTED_AT
 from ..device_map import DEVICE_MAPS_DIR, DeviceMap, DeviceMapError, load_device_map
 from ..loop.scheduler import FATAL_FAULTS
-from .console import HelpFormatter, status_line, summary_doc, summary_text
+from .console import HelpFormatter, Refused, status_line, summary_doc, summary_text
 from .energy import PowerSampler, open_meter
 from .run_log import RunLog, write_atomic
 from .run_models import HardwareUnavailable
@@ -146,10 +146,6 @@ def launch_seconds(entered: float, program: str) -> float:
     if Path(program).name in ("edge-runtime", "cli.py"):
         since = min(since, IMPORTED_AT)
     return time.time() - since
-
-
-class Refused(Exception):
-    """What the run cannot start with: one line on stderr, exit 2."""
 
 
 def _device_map(args) -> DeviceMap:

@@ -150,13 +150,13 @@ class EpisodeAssembly:
                 raise ValueError("hazard 'flow' needs reset-time perception")
             sources = list(self._flow_sources(rig, perception, unc))
         else:
-            truth = getattr(rig, "truth_sources", None)
-            if truth is None:
-                raise ValueError(f"hazard source {cfg.hazard!r} needs the simulator's ground truth")
             if cfg.hazard == "fit" and perception is None:
                 raise ValueError("hazard 'fit' needs reset-time perception")
             fits = perception.fits if perception is not None else []
-            sources = truth(cfg.hazard, unc.fit_radius if unc.enabled else 0.0, fits)
+            truth = rig.truth_sources(cfg.hazard, unc.fit_radius if unc.enabled else 0.0, fits)
+            if truth is None:
+                raise ValueError(f"hazard source {cfg.hazard!r} needs the simulator's ground truth")
+            sources = truth
         if len(sources) == 1:
             return sources[0]
         return HazardSet(sources, perception.camera if perception is not None else None)

@@ -241,7 +241,10 @@ class SimEpisodeDriver(EpisodeAssembly):
         on_step: Callable[[int], None] | None = None,
         recorder: EpisodeRecorder | DatasetRecorder | None = None,
         index: int = 0,
+        linger_steps: int = 0,
     ) -> EpisodeOutcome:
+        """One episode; it ends at success, or `linger_steps` later (a demonstration that shows a
+        policy staying at its goal), or at the horizon."""
         world = SimWorld(ep.scene.spec, ep.motion(condition))
         world.reset(ep.q_start)
         rig = self.rig(world)
@@ -280,8 +283,7 @@ class SimEpisodeDriver(EpisodeAssembly):
             def step_hook(k: int, outcome: StepOutcome) -> None:
                 loop, camera = self.loop, rig.loop_camera
                 assert loop is not None
-                if camera is not None and hasattr(camera, "publish"):
-                    camera.publish()
+                rig.publish_frame()
                 metrics.step(k, outcome, loop.last_result is not None and loop.last_result.corrected)
                 truths = world.hazard_positions()  # the loop's hazards come in the bodies' order
                 self.tel.mark_truth(truths[min(loop.primary, len(truths) - 1)])
@@ -289,7 +291,8 @@ class SimEpisodeDriver(EpisodeAssembly):
                 log.step(k, outcome, loop, camera, phase)
                 if on_step is not None:
                     on_step(k)
-                if metrics.time_to_success is not None:
+                done = metrics.time_to_success
+                if done is not None and k + 1 >= round(done / self.dmap.period) + linger_steps:
                     loop.stop_requested = True  # the task is done: the episode ends here
 
             hooks = EpisodeHooks(on_loop, step_hook)

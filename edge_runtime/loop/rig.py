@@ -27,6 +27,7 @@ if TYPE_CHECKING:
     from ..shield import Ellipsoid
     from ..shield.guard_poser import GuardPoser
     from ..telemetry import Telemetry
+    from .hazard_sources import HazardSource
     from .scheduler import ControlLoop
 
 
@@ -62,6 +63,11 @@ class Rig(Protocol):
         ...
 
     def bind_loop(self, loop: ControlLoop | None) -> None: ...
+
+    def truth_sources(self, kind: str, radius: float, fits: list[Ellipsoid]) -> list[HazardSource] | None:
+        """The simulator's ground-truth hazard sources (`oracle`, `frozen`, `fit`: the benchmark's
+        ablations); None on a rig that has no ground truth (a real one)."""
+        ...
 
     def image_feed(self) -> ImageFeed:
         """The cameras a learned policy reads (from the worker's thread) once perception is done."""

@@ -108,6 +108,12 @@ class SimRig:
     def bind_loop(self, loop: ControlLoop | None) -> None:
         """Nothing to bind: the world answers where the arm is from any thread."""
 
+    def publish_frame(self) -> None:
+        """After each step: hand the streaming camera the world's new state (it renders at its own
+        rate, in its process); nothing where the loop reads no streaming camera."""
+        if self.stream is not None and self.loop_camera is self.stream:
+            self.stream.publish()
+
     def truth_sources(self, kind: str, radius: float, fits: list[Ellipsoid]) -> list[HazardSource]:
         """The simulator's own hazards: the true pose every step (`oracle`), the reset pose held
         (`frozen`), or each reset fit carried along the true motion of the body nearest it (`fit`)."""
@@ -147,7 +153,7 @@ class SimRig:
                 raise RuntimeError("no camera frame for the policy (reset perception failed)")
 
             return ImageFeed(missing, lambda: [missing()])
-        streaming = hasattr(cam, "publish")
+        streaming = cam is self.stream  # the render process's frames: read from any thread
         held = None if streaming else cam.read().color
 
         def latest() -> np.ndarray:

@@ -31,6 +31,8 @@ class HazardInput:
 def row_margin(shield_margin, extra):
     """How far a row keeps its plane from a hazard: the shield's margin plus the estimate's own
     (never less than the shield's). Floats or arrays; the compiled step inlines the same sum."""
+    if isinstance(extra, float | int):  # telemetry's per-step scalar: no numpy round trip
+        return shield_margin + max(0.0, extra)
     return shield_margin + np.maximum(0.0, extra)
 
 
