@@ -100,6 +100,9 @@ def learned_driver(dmap: DeviceMap, choice: PolicyChoice):
     def policy(ep):
         return episode_policy(task, limits, None, models.remote, ep.q_goal)
 
-    drv = SimEpisodeDriver(dmap, telemetry, realtime=False, policy_factory=policy)
+    takes_goal = models.remote is not None and models.remote.options.layout.goal
+    drv = SimEpisodeDriver(
+        dmap, telemetry, realtime=False, policy_factory=policy, policy_takes_goal=takes_goal
+    )
     drv.models = models  # type: ignore[attr-defined]  # the server lives as long as the driver
     return drv

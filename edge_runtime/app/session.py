@@ -167,6 +167,7 @@ class Session:
     @property
     def driver(self) -> SimEpisodeDriver:
         if self._driver is None:
+            remote = self.models.remote
             self._driver = SimEpisodeDriver(
                 self.dmap,
                 self.tel,
@@ -175,6 +176,7 @@ class Session:
                 namer=self.models.namer(),
                 detector=self.models.model_detector(),
                 policy_factory=self._episode_policy if self.models.learned else None,
+                policy_takes_goal=remote is not None and remote.options.layout.goal,
                 shield=self.shield,
                 halt=self.halt_switch,
                 end=self.end_switch,

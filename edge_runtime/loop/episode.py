@@ -214,7 +214,11 @@ class SimEpisodeDriver(EpisodeAssembly):
         view: SceneView | None = None,
         render_server: RenderServer | None = None,
         end: threading.Event | None = None,
+        policy_takes_goal: bool = False,
     ) -> None:
+        """`policy_takes_goal`: the learned policy is given each episode's goal (a goal-conditioned
+        checkpoint), so the stall recovery's planner may head for it too, as it does for the
+        scripted policy's; otherwise it plans to where the policy's chunk was heading."""
         super().__init__(
             dmap, telemetry or Telemetry(), realtime, worker, halt, end, view, plan_process, shield
         )
@@ -222,6 +226,7 @@ class SimEpisodeDriver(EpisodeAssembly):
         self.namer = namer
         self.detector = detector  # a model detector; None: the simulator's segmentation oracle
         self.policy_factory = policy_factory  # (episode) -> policy; None: scripted waypoints
+        self.policy_takes_goal = policy_factory is None or policy_takes_goal
         self.halted = False
 
     def rig(self, world: SimWorld) -> SimRig:
@@ -264,8 +269,8 @@ class SimEpisodeDriver(EpisodeAssembly):
                 else WaypointPolicy(ep.q_goal, dt=self.dmap.period, chunk=self.dmap.policy_options.chunk)
             )
             recovery = self.recovery_for(cfg, shield)
-            if recovery is not None and self.policy_factory is None:
-                recovery.goal = ep.q_goal  # the scripted policy's goal, known to the planner
+            if recovery is not None and self.policy_takes_goal:
+                recovery.goal = ep.q_goal  # the goal the policy is given, known to the planner
             metrics = EpisodeMetrics(world, ep.q_goal, self.dmap.period)
             infeasible0 = shield.stats.infeasible if shield is not None else 0
             log = EpisodeLog(world, shield, keep_commands, keep_log, recorder)
