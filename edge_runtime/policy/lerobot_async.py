@@ -105,7 +105,7 @@ class ObservationLayout:
 
 
 GOAL_FEATURE = "observation.environment_state"
-GOAL_STEP = "edge_runtime.policy.lerobot_goal.GoalFromState"  # lerobot_goal.GOAL_STEP_CLASS
+GOAL_STEP = "edge_runtime.policy.lerobot_goal.GoalFromState"  # the step lerobot loads by this path
 
 
 def _has_goal_step(checkpoint: Path) -> bool:

@@ -21,8 +21,10 @@ from pathlib import Path
 from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.processor.pipeline import ObservationProcessorStep
 
-GOAL_STEP_CLASS = "edge_runtime.policy.lerobot_goal.GoalFromState"
-STATE, ENV_STATE = "observation.state", "observation.environment_state"
+from .lerobot_async import GOAL_FEATURE as ENV_STATE
+from .lerobot_async import GOAL_STEP as GOAL_STEP_CLASS
+
+STATE = "observation.state"
 
 
 @dataclass
