@@ -74,6 +74,7 @@ def run_scene_condition(task: tuple) -> tuple[dict, list[EpisodeOutcome]]:
     seed, key, condition, speed, configs, log_dir, record_dir, device_map, *rest = task
     hazards = rest[0] if rest else 1
     policy = rest[1] if len(rest) > 1 else None
+    driver(device_map, policy)  # first: a policy server that cannot start fails the unit at once
     ep = make_episode(seed, key, speed, hazards)
     flags = find_path(ep, condition).to_dict()  # searched at this speed
     outcomes = []

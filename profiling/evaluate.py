@@ -13,14 +13,15 @@ import numpy as np
 
 from edge_runtime.app.console import HelpFormatter
 from edge_runtime.app.progress import bar
+from edge_runtime.app.run_models import HardwareUnavailable
 from edge_runtime.bench.scenes import INITS_PER_SCENE, SCENE_KINDS
 from edge_runtime.device_map import load_device_map
 from hardware.sim.motion import CONDITIONS, MAX_SPEED, SPEED
 
-from .episodes import CONFIGS, DEFAULT_MAP, EpisodeOutcome, run_scene_condition
+from .episodes import CONFIGS, EpisodeOutcome, run_scene_condition
 from .evaluate_report import plot_speeds, report, summarize
 from .executors import EXECUTORS, run_units
-from .learned_policy import PolicyChoice, learned_driver
+from .learned_policy import PolicyChoice
 from .pooled import pooled
 
 METRICS = ("collision", "contact", "success", "safe_success", "stalled")
@@ -402,20 +403,6 @@ def _write(args, argv, text: str, by_speed: dict, results: dict, speeds, configs
                 print(f"evaluate: plot not drawn ({exc}); pip install -e '.[profile]'", file=sys.stderr)
 
 
-def _check_policy(policy: PolicyChoice, device_map: str | None) -> str | None:
-    """Serve the checkpoint once here before the workers do (each its own server): a missing
-    lerobot or a checkpoint its server cannot load is one line, not a traceback per worker."""
-    from edge_runtime.app.run_models import HardwareUnavailable
-
-    try:
-        drv = learned_driver(load_device_map(device_map or DEFAULT_MAP), policy)
-    except HardwareUnavailable as exc:
-        return f"--policy {policy.describe()}: {exc}"
-    drv.models.remote.close()
-    drv.models.policy_server.stop()
-    return None
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.summarize is not None:
@@ -457,16 +444,17 @@ def main(argv: list[str] | None = None) -> int:
             print(f"edge-runtime evaluate: {exc}", file=sys.stderr)
             return 2
         device_map = str(args.device_map)
-    if policy.learned and (refused := _check_policy(policy, device_map)) is not None:
-        print(f"edge-runtime evaluate: {refused}", file=sys.stderr)
-        return 2
     tasks = [
         (args.seed, k, c, v, tuple(configs), log_dir, record_dir, device_map, args.hazards, policy)
         for v in speeds
         for k in range(args.episodes)
         for c in conditions
     ]
-    results, feasible = _run(args, tasks, speeds)
+    try:
+        results, feasible = _run(args, tasks, speeds)
+    except HardwareUnavailable as exc:  # raised in a worker (its policy server), re-raised here
+        print(f"edge-runtime evaluate: --policy {policy.describe()}: {exc}", file=sys.stderr)
+        return 2
     by_speed = _by_speed(args, results, feasible, speeds, conditions, configs)
     text = report(by_speed, conditions, configs, args.hazards)
     print(text)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, replace
+from functools import partial
 from pathlib import Path
 
 from edge_runtime.device_map import Cadence, DeviceMap, WorkloadSpec
@@ -29,6 +30,8 @@ class PolicyChoice:
 
     checkpoint: Path | None = None
     python: str | None = None
+    policy_type: str = "act"  # the checkpoint's `type` and chunk length (its config.json)
+    actions: int = 50
 
     @classmethod
     def parse(cls, text: str, python: str | None = None) -> PolicyChoice:
@@ -42,7 +45,9 @@ class PolicyChoice:
             raise ValueError(f"--policy {text!r}: use scripted or lerobot:DIR (a lerobot checkpoint)")
         path = Path(where).expanduser().resolve()
         ObservationLayout.of_checkpoint(path)  # its config.json readable, its layout one we send
-        return cls(path, python)
+        config = json.loads((path / "config.json").read_text())
+        actions = int(config.get("n_action_steps") or config.get("chunk_size") or 50)
+        return cls(path, python, str(config.get("type", "act")), actions)
 
     @property
     def learned(self) -> bool:
@@ -54,19 +59,17 @@ class PolicyChoice:
 
 def with_policy(dmap: DeviceMap, choice: PolicyChoice, task: str = "reach the goal") -> DeviceMap:
     """The device map with its policy workload made `kind: lerobot` for the checkpoint (its type
-    and chunk length read from the checkpoint's config.json)."""
+    and chunk length as `PolicyChoice.parse` read them)."""
     assert choice.checkpoint is not None
-    config = json.loads((choice.checkpoint / "config.json").read_text())
-    actions = int(config.get("n_action_steps") or config.get("chunk_size") or 50)
     old = dmap.workloads.get("policy")
     options = PolicyOptions.model_validate(
         (old.options.model_dump() if old is not None else {})
         | {
             "kind": "lerobot",
-            "policy_type": str(config.get("type", "act")),
+            "policy_type": choice.policy_type,
             "pretrained": str(choice.checkpoint),
             "task": dmap.policy_options.task or task,
-            "actions_per_chunk": actions,
+            "actions_per_chunk": choice.actions,
             "timeout_ms": OFF_CLOCK_MS,
             "staleness_ms": OFF_CLOCK_MS,
             "python": choice.python,
@@ -86,7 +89,6 @@ def learned_driver(dmap: DeviceMap, choice: PolicyChoice):
     from edge_runtime.app.run_models import RunModels
     from edge_runtime.bench.scenes import probe_shield
     from edge_runtime.loop.episode import SimEpisodeDriver
-    from edge_runtime.policy.factory import episode_policy
     from edge_runtime.telemetry import Telemetry
 
     dmap = with_policy(dmap, choice)
@@ -94,15 +96,11 @@ def learned_driver(dmap: DeviceMap, choice: PolicyChoice):
     models = RunModels(dmap, telemetry)
     models.load_policy()
     kin = probe_shield().kin
-    limits = (kin.lower, kin.upper)
-    task = dmap.policy_options.task
-
-    def policy(ep):
-        return episode_policy(task, limits, None, models.remote, ep.q_goal)
-
-    takes_goal = models.remote is not None and models.remote.options.layout.goal
-    drv = SimEpisodeDriver(
-        dmap, telemetry, realtime=False, policy_factory=policy, policy_takes_goal=takes_goal
+    # the factory holds the models, and with them the server, for as long as the driver lives
+    return SimEpisodeDriver(
+        dmap,
+        telemetry,
+        realtime=False,
+        policy_factory=partial(models.episode_policy, (kin.lower, kin.upper)),
+        policy_takes_goal=models.takes_goal,
     )
-    drv.models = models  # type: ignore[attr-defined]  # the server lives as long as the driver
-    return drv

@@ -12,15 +12,17 @@
    after reaching it: a policy that never saw the arm stop at its goal drives on past it. Each
    control step is one frame, written with lerobot's own `LeRobotDataset` by the runtime's
    `DatasetRecorder` (`run --dataset`'s writer): the state is the five joints, the environment
-   state the goal's five joints, both in degrees; the action, the target sent. No image: the
-   policy never sees the hazard (the shield does).
+   state the goal minus the joints (`--goal error`, the default: near the goal the policy sees
+   how far it still is, rather than two absolute vectors to compare) or the goal's joints
+   (`--goal joints`), all in degrees; the action, the target sent. No image: the policy never
+   sees the hazard (the shield does).
 2. Training. lerobot's own training script (`lerobot.scripts.lerobot_train`) on that dataset: an
    ACT (transformer encoder-decoder with its VAE) 20 actions a chunk, small enough for a CPU.
 3. Saved. The last checkpoint's `pretrained_model` (config, weights, the pre/post-processors
    with the dataset's normalization) is copied to `--out`, which lerobot's PolicyServer loads,
    with one step put first in its preprocessor (`edge_runtime.policy.lerobot_goal`): the server
    passes a policy only its state and images, so the client sends the goal after the joints in
-   the state, and the step splits it off into the environment state again.
+   the state, and the step makes the environment state from it again.
 
 Needs lerobot 0.6 with its dataset, training and async-inference parts (Python 3.12:
 `pip install -e '.[train]'`).
@@ -38,6 +40,8 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+
+from edge_runtime.policy.lerobot_async import GOAL_INPUTS
 
 TRAIN_SEED = 9001  # the scenes the demonstrations are drawn from; the benchmark reports others
 AWAY = (-0.45, 0.5)  # x, y on the table where the hazard is put: beyond the arm's reach
@@ -61,7 +65,9 @@ def demo_episodes(seed: int, count: int, jitter: float):
         yield replace(ep, scene=scene, q_start=q0)
 
 
-def record(dataset: Path, episodes: int, seed: int, jitter: float, linger: int) -> tuple[int, int]:
+def record(
+    dataset: Path, episodes: int, seed: int, jitter: float, linger: int, goal: str = "error"
+) -> tuple[int, int]:
     """Run the scripted demonstrations and write them; (episodes saved, frames)."""
     from edge_runtime.app.dataset_recording import DatasetRecorder
     from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
@@ -80,7 +86,7 @@ def record(dataset: Path, episodes: int, seed: int, jitter: float, linger: int) 
         "reach the goal",
         repo_id=REPO_ID,
         with_images=False,
-        goal=True,
+        goal=goal,
     ) as rec:
         for i, ep in enumerate(demo_episodes(seed, episodes, jitter)):
             outcome = drv.run(ep, "stationary", cfg, recorder=rec, index=i, linger_steps=linger)
@@ -136,7 +142,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--linger", type=int, default=10, help="steps a demonstration goes on at its goal after reaching it"
     )
-    p.add_argument("--steps", type=int, default=6000, help="training steps")
+    p.add_argument(
+        "--goal",
+        choices=GOAL_INPUTS,
+        default="error",
+        help="the policy's environment state: the goal's joints, or the goal minus the arm's joints",
+    )
+    p.add_argument("--steps", type=int, default=9000, help="training steps")
     p.add_argument("--batch", type=int, default=32, help="batch size")
     p.add_argument("--loaders", type=int, default=2, help="data-loading worker processes (0: in the trainer)")
     p.add_argument("--chunk", type=int, default=20, help="actions per chunk")
@@ -160,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     t0 = time.monotonic()
-    record(work / "dataset", args.episodes, args.scene_seed, args.jitter, args.linger)
+    record(work / "dataset", args.episodes, args.scene_seed, args.jitter, args.linger, args.goal)
     t1 = time.monotonic()
     run = subprocess.run(train_command(work / "dataset", work / "train", args), check=False)
     if run.returncode != 0:
@@ -170,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     shutil.copytree(model, args.out)
     from edge_runtime.policy.lerobot_goal import insert_goal_step
 
-    insert_goal_step(args.out)  # the goal travels in the state through lerobot's PolicyServer
+    insert_goal_step(args.out, goal=args.goal)  # the goal travels in the state through the server
     size = sum(f.stat().st_size for f in args.out.rglob("*") if f.is_file())
     print(
         f"train_sim_policy: saved {args.out} ({size / 1e6:.1f} MB); recording {t1 - t0:.0f} s, "

@@ -96,28 +96,34 @@ def test_a_step_the_writer_could_not_take_discards_its_episode_not_the_dataset(t
         DatasetRecorder(tmp_path / "ds", 20, ("a", "b"), "again")
 
 
-def test_a_goal_conditioned_dataset_carries_each_episodes_goal_as_its_environment_state(tmp_path):
-    """What `scripts/train_sim_policy.py` trains on: the joints, and the episode's goal joints as
-    the environment state, both in degrees; an episode without its goal is refused at its start."""
+@pytest.mark.parametrize("goal", ["joints", "error"])
+def test_a_goal_conditioned_dataset_carries_each_episodes_goal_as_its_environment_state(tmp_path, goal):
+    """What `scripts/train_sim_policy.py` trains on: the joints, and as the environment state the
+    episode's goal joints (or the goal minus the joints, step by step), all in degrees; an episode
+    without its goal is refused at its start."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    rec = DatasetRecorder(tmp_path / "ds", 20, ("a.pos", "b.pos"), "reach the goal", goal=True)
+    rec = DatasetRecorder(tmp_path / "ds", 20, ("a.pos", "b.pos"), "reach the goal", goal=goal)
     with pytest.raises(ValueError, match="q_goal"):
         rec.start_episode(0, {}, ("gripper",))
     goals = ([0.5, -0.25], [1.0, 0.0])
-    for index, goal in enumerate(goals):
-        rec.start_episode(index, {"q_goal": goal}, ("gripper",))
+    for index, q_goal in enumerate(goals):
+        rec.start_episode(index, {"q_goal": q_goal}, ("gripper",))
         for k in range(3):
             rec.step(k, None, np.full(2, 0.1 * k), np.ones(1), state=np.full(2, 0.1 * k))
         rec.end_episode({})
     stats = rec.close()
     assert stats.episodes == 2 and not stats.errors, stats
     ds = LeRobotDataset("local/edge-runtime", root=tmp_path / "ds")
-    assert ds.features["observation.environment_state"]["names"] == ["goal_a.pos", "goal_b.pos"]
+    prefix = "goal_" if goal == "joints" else "goal_error_"
+    assert ds.features["observation.environment_state"]["names"] == [f"{prefix}a.pos", f"{prefix}b.pos"]
     np.testing.assert_allclose(ds[2]["observation.state"].numpy(), np.degrees([0.2, 0.2]), rtol=1e-5)
-    np.testing.assert_allclose(
-        ds[2]["observation.environment_state"].numpy(), np.degrees(goals[0]), rtol=1e-5
-    )
-    np.testing.assert_allclose(
-        ds[4]["observation.environment_state"].numpy(), np.degrees(goals[1]), rtol=1e-5
-    )
+    for frame, q_goal, q in ((2, goals[0], 0.2), (4, goals[1], 0.1)):
+        want = np.degrees(q_goal) - (0.0 if goal == "joints" else np.degrees([q, q]))
+        got = ds[frame]["observation.environment_state"].numpy()
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
+
+
+def test_a_dataset_refuses_an_unknown_goal_input(tmp_path):
+    with pytest.raises(ValueError, match="goal 'relative' is not one of"):
+        DatasetRecorder(tmp_path / "ds", 20, ("a.pos",), "reach the goal", goal="relative")

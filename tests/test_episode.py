@@ -76,6 +76,21 @@ def test_scenes_cover_every_type_placement_and_approach_and_move_nothing_into_th
             assert d @ start > 0  # radially outward: never carried into the base
 
 
+def test_the_rendered_goal_marker_stands_where_the_episode_succeeds():
+    """The scene's `target` site is the episode's goal (the end effector at q_goal), not a fixed
+    point: a policy that reads the image sees where it must go."""
+    from edge_runtime.bench.scenes import end_effector_position
+    from hardware.sim.scene import build_model
+
+    goals = []
+    for key in (0, 4):
+        ep = make_episode(5, key)
+        site = build_model(ep.scene.spec).site("target").pos
+        np.testing.assert_allclose(site, end_effector_position(ep.q_goal), atol=1e-9)
+        goals.append(site.copy())
+    assert np.linalg.norm(goals[0] - goals[1]) > 0.01  # each episode its own goal
+
+
 def _drive_into_sphere(hazard_velocity: bool, speed_hazard: float, margin: float = 0.0):
     """Kinematic closed loop: the gripper driven at 0.2 m/s into a 30 mm sphere (q += dt u)."""
     shield = so101_shield(ShieldConfig(command_space="joint-velocity", hazard_velocity=hazard_velocity))

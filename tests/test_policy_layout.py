@@ -144,5 +144,8 @@ def test_evaluate_with_a_checkpoint_its_server_cannot_serve_is_one_line_and_exit
     path = _checkpoint(tmp_path, 5, 5)
     code = main(["--policy", f"lerobot:{path}", "--policy-python", str(fake), "--episodes", "1"])
     err = capsys.readouterr().err
-    assert code == 2 and len(err.strip().splitlines()) == 1, err
-    assert f"--policy lerobot:{path.resolve()}" in err and "exited with code 3 at start" in err
+    # the first worker's failure ends the run: after the progress bar, one line and no traceback
+    last = err.strip().splitlines()[-1]
+    assert code == 2 and "Traceback" not in err, err
+    assert last.startswith(f"edge-runtime evaluate: --policy lerobot:{path.resolve()}: policy server")
+    assert "exited with code 3 at start: No module named lerobot" in last

@@ -171,3 +171,26 @@ def test_one_render_server_serves_episode_after_episode():
             cam.disconnect()
             w.close()
     assert server.process is None
+
+
+def test_a_real_time_rig_re_detects_with_the_renderer_it_made_before_the_loop(monkeypatch):
+    """In real time the oracle's re-detections render on the episode's segmentation renderer, made
+    with the rig's cameras: a renderer made mid-episode holds the interpreter lock for a quarter
+    of a second and stops the loop meanwhile."""
+    from edge_runtime.loop.sim_rig import SimRig
+
+    w = SimWorld(SceneSpec(hazard_position=(0.25, 0.0)))
+    w.reset(Q0)
+    rig = SimRig(w, 0.05, realtime=True)
+    try:
+        frame = rig.reset_frame(track=True)
+        assert rig.segmenter is not None
+        rig.perception_done(tracking=True)
+        made = []
+        monkeypatch.setattr(SimRGBDCamera, "connect", lambda self: made.append(self))
+        with rig.redetector(0) as detector:
+            boxes = detector.detect(frame.color, "object")
+        assert made == [] and len(boxes) == 1  # no renderer made now; the hazard found
+    finally:
+        rig.close()
+    assert rig.segmenter is None

@@ -202,3 +202,30 @@ def test_rendering_rgb_depth_segmentation():
     dist = np.linalg.norm(cam - world.hazard_position())
     # Depth is metres along the optical axis: at most the Euclidean distance to the center, and close to it.
     assert 0.5 * dist < np.median(depth[mask]) < 1.05 * dist
+
+
+def test_the_segmentation_renderer_renders_on_its_own_thread_for_any_caller():
+    """Real time's re-detections read segmentation from a renderer made before the loop starts, on
+    a thread of its own: the same image as a camera in the caller's thread, asked from any thread,
+    and its thread ends with it."""
+    import threading
+
+    from hardware.sim.camera import SegmentationRenderer, SimRGBDCamera
+
+    world = SimWorld(SceneSpec(hazard_position=(0.25, 0.0)))
+    world.reset(np.zeros(5))
+    with SimRGBDCamera(world) as cam:
+        expected = cam.read_segmentation()
+    seg = SegmentationRenderer(world)
+    try:
+        names = {t.name for t in threading.enumerate()}
+        assert any(n.startswith("sim-segmentation") for n in names)
+        got: list = []
+        caller = threading.Thread(target=lambda: got.append(seg.read_segmentation()))
+        caller.start()
+        caller.join(60)
+        np.testing.assert_array_equal(got[0], expected)
+        np.testing.assert_array_equal(seg.read_segmentation(), expected)
+    finally:
+        seg.close()
+    assert not any(t.name.startswith("sim-segmentation") for t in threading.enumerate())

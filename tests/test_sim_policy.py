@@ -65,7 +65,9 @@ def test_the_demonstrations_load_in_lerobot_with_each_episodes_goal(trained):
     ds = LeRobotDataset(script.REPO_ID, root=trained.with_name("act.work") / "dataset")
     assert ds.num_episodes == 4 and ds.fps == 20
     assert "observation.images.camera" not in ds.features and "shield.h" not in ds.features  # unshielded
-    goal = ds[0]["observation.environment_state"].numpy()
+    frame = ds[0]  # the goal's error: the goal minus the joints (the script's default input)
+    error = frame["observation.environment_state"].numpy()
+    goal = error + frame["observation.state"].numpy()
     np.testing.assert_allclose(goal, np.degrees(make_episode(script.TRAIN_SEED, 0).q_goal), atol=1e-3)
 
 
@@ -79,14 +81,20 @@ def test_the_checkpoint_splits_the_goal_off_the_state_it_is_sent(trained):
     layout, camera = ObservationLayout.of_checkpoint(trained)
     assert layout == ObservationLayout(gripper=False, goal=True, camera=False) and camera is None
     pre = PolicyProcessorPipeline.from_pretrained(trained, config_filename="policy_preprocessor.json")
-    assert isinstance(pre.steps[0], GoalFromState)
+    assert isinstance(pre.steps[0], GoalFromState) and pre.steps[0].goal == "error"
     state = torch.tensor([[10.0, -20.0, 30.0, 0.0, 5.0, 40.0, 10.0, -10.0, 20.0, 0.0]])
     a = pre({"observation.state": state.clone(), "task": "reach the goal"})
-    state[0, 5] += 30.0  # move only the goal
-    b = pre({"observation.state": state, "task": "reach the goal"})
+    moved = state.clone()
+    moved[0, 5] += 30.0  # move only the goal
+    b = pre({"observation.state": moved, "task": "reach the goal"})
     assert a["observation.state"].shape == (1, 5) and a["observation.environment_state"].shape == (1, 5)
     torch.testing.assert_close(a["observation.state"], b["observation.state"])
     assert not torch.allclose(a["observation.environment_state"], b["observation.environment_state"])
+    both = state.clone()
+    both[0, [0, 5]] += 30.0  # the joint and its goal together: the same error
+    c = pre({"observation.state": both, "task": "reach the goal"})
+    torch.testing.assert_close(a["observation.environment_state"], c["observation.environment_state"])
+    assert not torch.allclose(a["observation.state"], c["observation.state"])
 
 
 def test_the_benchmark_runs_with_the_trained_policy(trained, tmp_path):

@@ -7,8 +7,9 @@ instead, and why. Each control step is one frame:
 - `observation.state`: the measured joint positions, in degrees under lerobot's SO-101 keys
   (`shoulder_pan.pos`, ...), the units lerobot's SO-101 follower reports and the runtime's
   lerobot client sends, so a policy trained on the dataset runs under the shield as it is;
-- `observation.environment_state` (with `goal=True`): the episode's goal joints in degrees
-  (`goal_shoulder_pan.pos`, ...), what a goal-conditioned policy is trained on
+- `observation.environment_state` (with `goal="joints"`): the episode's goal joints in degrees
+  (`goal_shoulder_pan.pos`, ...), or with `goal="error"` the goal minus the measured joints
+  (`goal_error_shoulder_pan.pos`, ...), what a goal-conditioned policy is trained on
   (`scripts/train_sim_policy.py`);
 - `action`: the joint target the shield sent, in degrees (what the arm did; what a policy learns from);
 - `action.policy`: the target the policy proposed (NaN on steps with no policy target: a hold);
@@ -33,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from edge_runtime.policy.lerobot_async import GOAL_INPUTS
+
 _DONE = object()
 
 
@@ -45,15 +48,16 @@ class DatasetStats:
     errors: list[str] = field(default_factory=list)
 
 
-def goal_names(joint_names: tuple[str, ...]) -> list[str]:
-    return [f"goal_{name}" for name in joint_names]
+def goal_names(joint_names: tuple[str, ...], goal: str = "joints") -> list[str]:
+    prefix = "goal_" if goal == "joints" else "goal_error_"
+    return [f"{prefix}{name}" for name in joint_names]
 
 
 def dataset_features(
     joint_names: tuple[str, ...],
     row_names: tuple[str, ...],
     image_shape: tuple[int, int, int] | None,
-    goal: bool = False,
+    goal: str | None = None,
 ) -> dict:
     """lerobot's feature spec for a shielded run (shapes fixed for the whole dataset)."""
     n = len(joint_names)
@@ -69,7 +73,7 @@ def dataset_features(
         features["observation.environment_state"] = {
             "dtype": "float32",
             "shape": (n,),
-            "names": goal_names(joint_names),
+            "names": goal_names(joint_names, goal),
         }
     if row_names:  # none where no shield runs (an unshielded run): lerobot has no 0-wide feature
         features["shield.h"] = {"dtype": "float32", "shape": (len(row_names),), "names": list(row_names)}
@@ -83,8 +87,9 @@ def dataset_features(
 
 
 def _degrees(values) -> np.ndarray:
-    """Joint values in radians as lerobot's SO-101 records them: float32 degrees (a fresh array)."""
-    return np.degrees(np.asarray(values, dtype=np.float64)).astype(np.float32)
+    """Joint values in radians as lerobot's SO-101 records them: float32 degrees (a fresh array,
+    the only one made: the loop's thread calls this for every vector it queues)."""
+    return np.degrees(values, dtype=np.float32)
 
 
 class DatasetRecorder:
@@ -103,10 +108,11 @@ class DatasetRecorder:
         robot_type: str = "so101_follower",
         queue_size: int = 512,
         with_images: bool = True,
-        goal: bool = False,
+        goal: str | None = None,
     ) -> None:
-        """`goal`: write each episode's goal joints as the environment state (from
-        `start_episode`'s `info["q_goal"]`, radians), as a goal-conditioned policy is trained on."""
+        """`goal`: write the environment state a goal-conditioned policy is trained on, from
+        `start_episode`'s `info["q_goal"]` (radians): the goal's joints ("joints"), or the goal
+        minus the measured joints at each step ("error")."""
         from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: F401  a missing one: extras
 
         self.root = Path(root)
@@ -116,6 +122,8 @@ class DatasetRecorder:
             raise ValueError("a dataset needs a task string (policy.options.task in the device map)")
         self.fps, self.joint_names, self.task = int(fps), tuple(joint_names), task
         self.repo_id, self.robot_type, self.with_images = repo_id, robot_type, with_images
+        if goal is not None and goal not in GOAL_INPUTS:
+            raise ValueError(f"DatasetRecorder: goal {goal!r} is not one of {GOAL_INPUTS} (or None)")
         self.goal = goal
         self.stats = DatasetStats()
         # Steps take a slot of `queue_size` (released once written); the episode's start and end
@@ -139,13 +147,13 @@ class DatasetRecorder:
 
     def start_episode(self, index: int, info: dict, row_names: tuple[str, ...], frame=None) -> None:
         goal = None
-        if self.goal:
+        if self.goal is not None:
             if "q_goal" not in info or len(info["q_goal"]) != len(self.joint_names):
                 raise ValueError(
                     f"a goal-conditioned dataset needs the episode's q_goal ({len(self.joint_names)} "
                     f"joints) in its info; got {info.get('q_goal')!r}"
                 )
-            goal = np.degrees(np.asarray(info["q_goal"], dtype=float)).astype(np.float32)
+            goal = _degrees(info["q_goal"])
         self._dropped_in_episode = False
         self._queue.put(("episode", tuple(row_names), goal))
 
@@ -206,7 +214,7 @@ class DatasetRecorder:
 
     def _drain(self) -> None:
         rows: tuple[str, ...] = ()
-        goal: np.ndarray | None = None  # this episode's goal joints (degrees), with goal=True
+        goal: np.ndarray | None = None  # this episode's goal joints (degrees), with a goal
         failed = False  # a step of this episode could not be written
         while True:
             item = self._queue.get()
@@ -264,7 +272,7 @@ class DatasetRecorder:
             "task": self.task,
         }
         if goal is not None:
-            frame["observation.environment_state"] = goal
+            frame["observation.environment_state"] = goal - state if self.goal == "error" else goal
         if rows:
             frame["shield.h"] = np.full(len(rows), np.nan, np.float32) if h is None else h
         if color is not None:

@@ -38,6 +38,19 @@ class RunModels:
         """Whether a learned policy is loaded (else the scripted one drives)."""
         return self.pi05 is not None or self.remote is not None
 
+    @property
+    def takes_goal(self) -> bool:
+        """Whether the loaded policy is given each episode's goal (a goal-conditioned checkpoint),
+        so that a stall recovery heads for that goal too."""
+        return self.remote is not None and self.remote.options.layout.goal
+
+    def episode_policy(self, joint_limits, ep):
+        """The learned policy for one episode (the server's client, else pi0.5), given its goal."""
+        from ..policy.factory import episode_policy
+
+        task = self.dmap.policy_options.task
+        return episode_policy(task, joint_limits, self.pi05, self.remote, ep.q_goal)
+
     def namer(self):
         """The hazard namer, built once per run (a VLM takes seconds to compile)."""
         from ..perception.namer import ConfiguredNamer, VlmNamer

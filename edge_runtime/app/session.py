@@ -7,6 +7,7 @@ real rig, the same `EpisodeAssembly` (`real_rig.run_real_episode`).
 from __future__ import annotations
 
 import threading
+from functools import partial
 from typing import TYPE_CHECKING
 
 from hardware.sim.motion import CONDITIONS, SPEED
@@ -18,7 +19,6 @@ from ..loop.assembly import EpisodeAssembly
 from ..loop.episode import SimEpisodeDriver, deployed_config
 from ..loop.plan_worker import PlanProcess
 from ..loop.scheduler import ControlLoop
-from ..policy.factory import episode_policy
 from ..policy.worker import PolicyWorker
 from ..robots import so101_shield
 from ..server.scene_view import SceneView
@@ -137,13 +137,6 @@ class Session:
             )
         return lines
 
-    def _episode_policy(self, ep):
-        """pi0.5 or the remote policy for the driver's episodes (when the device map asks for it)."""
-        kin, models = self.shield.kin, self.models
-        return episode_policy(
-            self.dmap.policy_options.task, (kin.lower, kin.upper), models.pi05, models.remote, ep.q_goal
-        )
-
     def plan_process(self, shield: Shield) -> PlanProcess:
         """The run's planner process for this shield's configuration (started once, in real time:
         its validity checks then never share the loop's interpreter)."""
@@ -167,7 +160,8 @@ class Session:
     @property
     def driver(self) -> SimEpisodeDriver:
         if self._driver is None:
-            remote = self.models.remote
+            kin = self.shield.kin
+            learned = partial(self.models.episode_policy, (kin.lower, kin.upper))
             self._driver = SimEpisodeDriver(
                 self.dmap,
                 self.tel,
@@ -175,8 +169,8 @@ class Session:
                 worker=self.worker,
                 namer=self.models.namer(),
                 detector=self.models.model_detector(),
-                policy_factory=self._episode_policy if self.models.learned else None,
-                policy_takes_goal=remote is not None and remote.options.layout.goal,
+                policy_factory=learned if self.models.learned else None,
+                policy_takes_goal=self.models.takes_goal,
                 shield=self.shield,
                 halt=self.halt_switch,
                 end=self.end_switch,

@@ -292,7 +292,9 @@ def _one_hazard_scene(seed: int, scene_id: int, variant: int = 0) -> Scene:
             xy = center[:2] + offset * radial[:2]
         if np.linalg.norm(xy) < 0.07 + width:  # keep clear of the base
             continue
-        spec = SceneSpec(shape, (width, width, half_h), (float(xy[0]), float(xy[1])))
+        gx, gy, gz = (float(v) for v in end_effector_position(q_goal))  # the rendered goal site
+        goal_mark = (gx, gy, gz)
+        spec = SceneSpec(shape, (width, width, half_h), (float(xy[0]), float(xy[1])), target=goal_mark)
         hz = Ellipsoid(
             np.array([xy[0], xy[1], half_h]), np.eye(3), np.array([width * 1.5, width * 1.5, half_h * 1.3])
         )

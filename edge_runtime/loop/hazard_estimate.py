@@ -39,6 +39,15 @@ class HazardEstimate:
     drift: np.ndarray | None = None  # m/s: mean motion over the recent track (None: the velocity)
     spread: float = 0.0  # m: how far the recent track strayed from that mean motion
 
+    @property
+    def margin(self) -> float:
+        """The shield's extra margin for this hazard (`shield.hazard_input.HazardLike`)."""
+        return self.radius
+
+    @property
+    def margin_rate(self) -> float:
+        return self.growth_mps
+
     def at(self, elapsed_s: float, extrapolate: bool) -> HazardEstimate:
         """The estimate `elapsed_s` after it was made: center moved along the velocity (if asked),
         radius grown; the growth rate is kept (the barrier row's margin rate)."""

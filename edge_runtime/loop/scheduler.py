@@ -25,7 +25,6 @@ from hardware.camera import CameraStopped
 from ..policy.observation import ImageFeed, Policy
 from ..policy.worker import ChunkResult, ChunkSchedule, PolicyWorker
 from ..shield import Ellipsoid, Shield, ShieldResult
-from ..shield.hazard_input import HazardInput
 from ..telemetry import Telemetry
 from .estimate_holder import EstimateHolder
 from .hazard_estimate import HazardEstimate
@@ -376,8 +375,7 @@ class ControlLoop:
         else:
             try:
                 bounds = self._arm_bounds()
-                hazards = [HazardInput(e.ellipsoid, e.velocity, e.radius, e.growth_mps) for e in ests]
-                target, result = self.shield.filter_joint_target(q, nominal, hazards, bounds)
+                target, result = self.shield.filter_joint_target(q, nominal, ests, bounds)
                 self.last_result = result
                 k = len(self.shield.guards)
                 if len(ests) > 1 and np.size(result.h) == len(ests) * k and np.all(np.isfinite(result.h)):

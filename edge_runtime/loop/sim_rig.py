@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from hardware.sim.arm import SimSO101Arm
-from hardware.sim.camera import SimRGBDCamera
+from hardware.sim.camera import SegmentationRenderer, SimRGBDCamera
 from hardware.sim.world import SimWorld
 
 from ..bench.scenes import hazard_local_ellipsoid
@@ -50,6 +50,7 @@ class SimRig:
         self.reset_cam: SimRGBDCamera | None = None
         self.stream: ProcessSimCamera | None = None
         self.loop_camera: SimRGBDCamera | ProcessSimCamera | None = None
+        self.segmenter: SegmentationRenderer | None = None  # the oracle's re-detections in real time
         m = world.model
         self.groups = [[g for g in range(m.ngeom) if m.geom_bodyid[g] == b] for b in world.hazard_bodies]
 
@@ -61,6 +62,8 @@ class SimRig:
             # fitted here.
             self.stream = ProcessSimCamera(self.world, fps=self.stream_fps, server=self.render_server)
             self.stream.connect()
+            if self.model_detector is None:
+                self.segmenter = SegmentationRenderer(self.world)
         self.reset_cam = SimRGBDCamera(self.world)
         self.reset_cam.connect()
         return self.reset_cam.read()
@@ -80,11 +83,15 @@ class SimRig:
     @contextmanager
     def redetector(self, hazard: int) -> Iterator[Detector]:
         """The oracle reads segmentation from a renderer: off the clock the loop's own (this runs
-        inline on the thread that owns it); in real time one of its own, on the detection thread."""
+        inline on the thread that owns it); in real time the episode's segmentation renderer, made
+        before the loop started (`SegmentationRenderer`)."""
         from ..perception.detector import SegmentationOracleDetector
 
         if self.model_detector is not None:
             yield self.model_detector
+            return
+        if self.segmenter is not None:
+            yield SegmentationOracleDetector(self.segmenter.read_segmentation, [self.groups[hazard]])
             return
         own = self.loop_camera is self.reset_cam and self.reset_cam is not None
         seg_cam = self.reset_cam if own and self.reset_cam is not None else SimRGBDCamera(self.world)
@@ -164,4 +171,7 @@ class SimRig:
     def close(self) -> None:
         if self.loop_camera is not None:
             self.loop_camera.disconnect()
+        if self.segmenter is not None:
+            self.segmenter.close()
+            self.segmenter = None
         self.world.close()

@@ -105,6 +105,11 @@ class ObservationLayout:
 
 
 GOAL_FEATURE = "observation.environment_state"
+# What a goal-conditioned checkpoint takes as its environment state (the client always sends the
+# goal's joints; the checkpoint's goal step makes the error from them): the goal's joints, or the
+# goal minus the arm's joints, which a policy resolves finely near the goal, where the two
+# absolute vectors differ by less than their spread over the data.
+GOAL_INPUTS = ("joints", "error")
 GOAL_STEP = "edge_runtime.policy.lerobot_goal.GoalFromState"  # the step lerobot loads by this path
 
 

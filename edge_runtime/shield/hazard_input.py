@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -28,6 +29,20 @@ class HazardInput:
     margin_rate: float = 0.0
 
 
+class HazardLike(Protocol):
+    """What the shield reads of a hazard: `HazardInput`, or the loop's own estimate as it is
+    (`loop.hazard_estimate.HazardEstimate`), so that no copy is made per step."""
+
+    @property
+    def ellipsoid(self) -> Ellipsoid: ...
+    @property
+    def velocity(self) -> np.ndarray | None: ...
+    @property
+    def margin(self) -> float: ...
+    @property
+    def margin_rate(self) -> float: ...
+
+
 def row_margin(shield_margin, extra):
     """How far a row keeps its plane from a hazard: the shield's margin plus the estimate's own
     (never less than the shield's). Floats or arrays; the compiled step inlines the same sum."""
@@ -37,15 +52,15 @@ def row_margin(shield_margin, extra):
 
 
 def split_inputs(
-    hazards: Sequence[HazardInput | Ellipsoid],
+    hazards: Sequence[HazardLike | Ellipsoid],
 ) -> tuple[list[Ellipsoid], list | None, list | None, list | None]:
     """The ellipsoids and, where any hazard has them, the velocities, margins and margin rates,
     one per hazard (a bare `Ellipsoid` is a still hazard with no margin of its own)."""
-    inputs = [h if isinstance(h, HazardInput) else HazardInput(h) for h in hazards]
+    inputs = [HazardInput(h) if isinstance(h, Ellipsoid) else h for h in hazards]
     ellipsoids = [h.ellipsoid for h in inputs]
     velocities = None
     if any(h.velocity is not None for h in inputs):
         velocities = [np.zeros(3) if h.velocity is None else h.velocity for h in inputs]
-    margins = [h.margin for h in inputs] if any(isinstance(h, HazardInput) for h in hazards) else None
+    margins = [h.margin for h in inputs] if any(not isinstance(h, Ellipsoid) for h in hazards) else None
     rates = [h.margin_rate for h in inputs] if any(h.margin_rate != 0.0 for h in inputs) else None
     return ellipsoids, velocities, margins, rates

@@ -15,7 +15,7 @@ from .compiled_step import CompiledStep
 from .config import MAX_COMMAND, MAX_HAZARD_MARGIN, MAX_HAZARD_SPEED, MAX_JOINT_RAD, ShieldConfig
 from .ellipsoid import Ellipsoid
 from .guards import GuardedEllipsoid
-from .hazard_input import HazardInput, row_margin, split_inputs
+from .hazard_input import HazardLike, row_margin, split_inputs
 from .inputs import as_floats, bounds_pair, finite_rows
 from .kinematics import ArmKinematics, FramePoint
 from .program import BarrierProgram, QPSolution, SolveStatus
@@ -147,7 +147,7 @@ class Shield:
     # -- the step -----------------------------------------------------------------
 
     def filter(
-        self, q: np.ndarray, u_nom: np.ndarray, hazards: Sequence[HazardInput | Ellipsoid]
+        self, q: np.ndarray, u_nom: np.ndarray, hazards: Sequence[HazardLike | Ellipsoid]
     ) -> ShieldResult:
         """Filter one command u_nom at joint state q against each hazard. Never raises on bad
         numbers: invalid inputs give a hold (zero command) with status "invalid_input".
@@ -321,7 +321,7 @@ class Shield:
         self,
         q: np.ndarray,
         q_target: np.ndarray,
-        hazards: Sequence[HazardInput | Ellipsoid],
+        hazards: Sequence[HazardLike | Ellipsoid],
         target_bounds: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, ShieldResult]:
         """Joint-position policies: u_nom = (q* - q)/dt, filtered, returned as q + dt u.

@@ -7,6 +7,7 @@ Depth is rendered in metres along the optical axis and is registered to color by
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Protocol
 
 import mujoco
@@ -90,3 +91,34 @@ class SimRGBDCamera(RGBDCamera):
     def read_segmentation(self) -> np.ndarray:
         """(H, W) geom id per pixel, -1 where nothing was hit."""
         return self._render(segmentation=True)[..., 0].copy()
+
+
+class SegmentationRenderer:
+    """The oracle's segmentation for a real-time episode: one renderer, made and used on one thread
+    of its own.
+
+    Making a MuJoCo renderer (its GL context) holds Python's interpreter lock throughout: about a
+    quarter of a second with a software renderer. Made on the re-detection thread mid-episode, it
+    stopped the 20 Hz loop that long at every re-detection (5 to 12 overruns in 480 steps of
+    `edge-runtime run --device-map device_maps/sim-lerobot.yaml`). This one is made when the
+    episode is set up, before the loop's clock starts, on the thread that then renders every
+    segmentation asked of it (a GL context stays current on the thread that made it)."""
+
+    def __init__(self, world: CameraWorld, camera: str = "external") -> None:
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="sim-segmentation")
+        self._camera = SimRGBDCamera(world, camera)
+        try:
+            self._pool.submit(self._camera.connect).result()
+        except BaseException:
+            self._pool.shutdown(wait=True)
+            raise
+
+    def read_segmentation(self) -> np.ndarray:
+        """(H, W) geom id per pixel, -1 where nothing was hit (rendered on this renderer's thread)."""
+        return self._pool.submit(self._camera.read_segmentation).result()
+
+    def close(self) -> None:
+        try:
+            self._pool.submit(self._camera.disconnect).result()
+        finally:
+            self._pool.shutdown(wait=True)

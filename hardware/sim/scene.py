@@ -53,7 +53,7 @@ class SceneSpec:
     hazard_shape: str = "box"
     hazard_size: tuple[float, float, float] = (0.025, 0.025, 0.04)  # half extents (m)
     hazard_position: tuple[float, float] = (0.2, 0.0)  # x, y on the table
-    target: tuple[float, float, float] = (0.2, 0.1, 0.1)
+    target: tuple[float, float, float] = (0.2, 0.1, 0.1)  # the goal marker (a site: seen, never touched)
     still: tuple[StillHazard, ...] = ()  # further hazards, bodies "hazard1", "hazard2", ...
 
     def __post_init__(self) -> None:
