@@ -99,7 +99,7 @@ class SegmentationRenderer:
 
     Making a MuJoCo renderer (its GL context) holds Python's interpreter lock throughout: about a
     quarter of a second with a software renderer. Made on the re-detection thread mid-episode, it
-    stopped the 20 Hz loop that long at every re-detection (5 to 12 overruns in 480 steps of
+    stopped the 20 Hz loop that long at every re-detection (5 to 13 overruns in 480 steps of
     `edge-runtime run --device-map device_maps/sim-lerobot.yaml`). This one is made when the
     episode is set up, before the loop's clock starts, on the thread that then renders every
     segmentation asked of it (a GL context stays current on the thread that made it)."""
