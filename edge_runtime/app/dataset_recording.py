@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from edge_runtime.policy.lerobot_async import GOAL_INPUTS
+from edge_runtime.policy.lerobot_async import GOAL_INPUTS, goal_names
 
 _DONE = object()
 
@@ -46,11 +46,6 @@ class DatasetStats:
     dropped_steps: int = 0  # steps the writer could not take (queue full)
     episodes_discarded: int = 0  # episodes not saved because a step of theirs was dropped
     errors: list[str] = field(default_factory=list)
-
-
-def goal_names(joint_names: tuple[str, ...], goal: str = "joints") -> list[str]:
-    prefix = "goal_" if goal == "joints" else "goal_error_"
-    return [f"{prefix}{name}" for name in joint_names]
 
 
 def dataset_features(

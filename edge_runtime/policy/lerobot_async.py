@@ -65,7 +65,7 @@ class ObservationLayout:
     def state_names(self) -> list[str]:
         names = [f"{j}.pos" for j in SO101_JOINTS[:ARM_JOINTS]]
         names += ["gripper.pos"] if self.gripper else []
-        return names + ([f"goal_{j}.pos" for j in SO101_JOINTS[:ARM_JOINTS]] if self.goal else [])
+        return names + (goal_names(names[:ARM_JOINTS]) if self.goal else [])
 
     @classmethod
     def of_checkpoint(cls, checkpoint: str | Path) -> tuple[ObservationLayout, str | None]:
@@ -110,6 +110,15 @@ GOAL_FEATURE = "observation.environment_state"
 # goal minus the arm's joints, which a policy resolves finely near the goal, where the two
 # absolute vectors differ by less than their spread over the data.
 GOAL_INPUTS = ("joints", "error")
+
+
+def goal_names(joint_names: list[str] | tuple[str, ...], goal: str = "joints") -> list[str]:
+    """The goal's feature names, as the client sends them in the state and a dataset records them
+    (`goal_shoulder_pan.pos`, ...; the goal's error: `goal_error_shoulder_pan.pos`, ...)."""
+    prefix = "goal_" if goal == "joints" else "goal_error_"
+    return [f"{prefix}{name}" for name in joint_names]
+
+
 GOAL_STEP = "edge_runtime.policy.lerobot_goal.GoalFromState"  # the step lerobot loads by this path
 
 
