@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -277,7 +278,12 @@ def test_a_stop_signal_ends_the_episode_at_the_next_step_and_logs_it_interrupted
 def test_a_run_under_a_1024_file_limit_survives_1100_half_sent_requests(tmp_path, spawn):
     """1100 clients each send half a request head and wait. The run holds at most its connection
     cap of them (it closes the longest idle to let a new one in), so the stop is answered, the next
-    episode still opens its files, and the run ends as usual."""
+    episode still opens its files, and the run ends as usual on Ctrl-C.
+
+    The flood takes as long as the kernel's SYN retries make it (a full accept queue drops a SYN
+    for a second), so the run is given more episodes than it can finish meanwhile and is ended by
+    a signal once an episode has ended after the flood; a run that ended on its own first would
+    leave nothing listening."""
     import resource
     import socket
 
@@ -289,12 +295,21 @@ def test_a_run_under_a_1024_file_limit_survives_1100_half_sent_requests(tmp_path
     def limit_1024() -> None:
         resource.setrlimit(resource.RLIMIT_NOFILE, (1024, 1024))
 
-    proc, url = _start_run(spawn, tmp_path, "--episodes", "2", "--serve-after", "0", preexec_fn=limit_1024)
+    proc, url = _start_run(spawn, tmp_path, "--episodes", "200", "--serve-after", "0", preexec_fn=limit_1024)
     port = int(url.rstrip("/").rsplit(":", 1)[1])
     idle = []
+
+    def status() -> dict:
+        return json.loads(urllib.request.urlopen(url + "status", timeout=30).read())
+
     try:
-        for _ in range(1100):
-            sock = socket.create_connection(("127.0.0.1", port), timeout=30)
+        for i in range(1100):
+            try:
+                sock = socket.create_connection(("127.0.0.1", port), timeout=30)
+            except ConnectionRefusedError:
+                raise AssertionError(
+                    f"connection {i} refused; the run's exit status: {proc.poll()}"
+                ) from None
             sock.sendall(b"GET /status HTTP/1.1\r\nHost: x\r\n")  # and nothing more
             idle.append(sock)
 
@@ -308,10 +323,15 @@ def test_a_run_under_a_1024_file_limit_survives_1100_half_sent_requests(tmp_path
 
         body, stop_s = control("stop")
         assert json.loads(body)["ok"] and stop_s < 5.0, f"the stop took {stop_s:.2f} s"
-        status = json.loads(urllib.request.urlopen(url + "status", timeout=30).read())
-        assert status["state"] == "halted"
+        assert status()["state"] == "halted"
         control("resume")
-        out, err = proc.communicate(timeout=300)
+        ended = status()["counters"]["episodes"]
+        deadline = time.monotonic() + 240  # the held episode runs to its horizon, then one more
+        while time.monotonic() < deadline and status()["counters"]["episodes"] < ended + 2:
+            assert proc.poll() is None, proc.communicate(timeout=30)[1][-2000:]
+            time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=120)
     finally:
         for sock in idle:
             sock.close()
@@ -322,8 +342,10 @@ def test_a_run_under_a_1024_file_limit_survives_1100_half_sent_requests(tmp_path
         -2000:
     ]
     starved = proc.returncode == 1 and "CameraStopped" in err and "no frame within" in err
-    assert proc.returncode == 0 or starved, err[-2000:]
-    assert starved or "episodes 2" in out
+    assert proc.returncode == 130 or starved, err[-2000:]
+    if not starved:
+        done = int(re.search(r"episodes (\d+) of 200 \(ended early: interrupted", out).group(1))
+        assert done >= ended + 2 and len(list(tmp_path.glob("*/episode_*.json"))) >= done
 
 
 @pytest.mark.parametrize("phase", ["mid-episode", "during a planned detour"])
