@@ -12,7 +12,6 @@ Needs lerobot 0.6 (Python 3.12).
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 
 import numpy as np
 
@@ -25,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=24, help="episode keys 0 .. N-1")
     args = p.parse_args(argv)
 
-    from train_sim_policy import AWAY  # where the demonstrations put the hazard
+    from train_sim_policy import hazard_away  # where the demonstrations put the hazard
 
     from edge_runtime.bench.scenes import end_effector_position, make_episode
     from edge_runtime.device_map import DEVICE_MAPS_DIR, load_device_map
@@ -36,8 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     drv = learned_driver(load_device_map(DEVICE_MAPS_DIR / "sim.yaml"), choice)
     reached = 0
     for key in range(args.episodes):
-        ep = make_episode(args.seed, key)
-        ep = replace(ep, scene=replace(ep.scene, spec=replace(ep.scene.spec, hazard_position=AWAY, still=())))
+        ep = hazard_away(make_episode(args.seed, key))
         out = drv.run(ep, "stationary", EpisodeConfig("unshielded", None), keep_log=True)
         q = np.array(out.log["q"])
         goal = end_effector_position(ep.q_goal)

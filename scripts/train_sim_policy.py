@@ -48,6 +48,11 @@ AWAY = (-0.45, 0.5)  # x, y on the table where the hazard is put: beyond the arm
 REPO_ID = "local/sim-demos"
 
 
+def hazard_away(ep):
+    """The episode with its hazard put away at `AWAY` and no still hazards: the policy's own reach."""
+    return replace(ep, scene=replace(ep.scene, spec=replace(ep.scene.spec, hazard_position=AWAY, still=())))
+
+
 def demo_episodes(seed: int, count: int, jitter: float):
     """`count` episodes of the generator's scenes with the hazard put away, their starts spread
     over the way to the goal (deterministic in seed)."""
@@ -56,13 +61,12 @@ def demo_episodes(seed: int, count: int, jitter: float):
     kin = probe_shield().kin
     rng = np.random.default_rng([seed, count])
     for key in range(count):
-        ep = make_episode(seed, key)
-        scene = replace(ep.scene, spec=replace(ep.scene.spec, hazard_position=AWAY, still=()))
+        ep = hazard_away(make_episode(seed, key))
         along = 0.0 if key % 2 == 0 else rng.uniform(0.1, 0.7)
         q0 = ep.q_start + along * (ep.q_goal - ep.q_start) + rng.normal(scale=jitter, size=5)
         q0[4] = ep.q_start[4]
         q0 = np.clip(q0, kin.lower + 0.05, kin.upper - 0.05)
-        yield replace(ep, scene=scene, q_start=q0)
+        yield replace(ep, q_start=q0)
 
 
 def record(

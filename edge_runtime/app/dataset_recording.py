@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from edge_runtime.policy.lerobot_async import GOAL_INPUTS, goal_names
+from edge_runtime.policy.lerobot_async import check_goal_input, goal_names
 
 _DONE = object()
 
@@ -117,8 +117,8 @@ class DatasetRecorder:
             raise ValueError("a dataset needs a task string (policy.options.task in the device map)")
         self.fps, self.joint_names, self.task = int(fps), tuple(joint_names), task
         self.repo_id, self.robot_type, self.with_images = repo_id, robot_type, with_images
-        if goal is not None and goal not in GOAL_INPUTS:
-            raise ValueError(f"DatasetRecorder: goal {goal!r} is not one of {GOAL_INPUTS} (or None)")
+        if goal is not None:
+            check_goal_input(goal, "DatasetRecorder")
         self.goal = goal
         self.stats = DatasetStats()
         # Steps take a slot of `queue_size` (released once written); the episode's start and end

@@ -93,14 +93,11 @@ class SimRig:
         if self.segmenter is not None:
             yield SegmentationOracleDetector(self.segmenter.read_segmentation, [self.groups[hazard]])
             return
-        own = self.loop_camera is self.reset_cam and self.reset_cam is not None
-        seg_cam = self.reset_cam if own and self.reset_cam is not None else SimRGBDCamera(self.world)
-        seg_cam.connect()
-        try:
-            yield SegmentationOracleDetector(seg_cam.read_segmentation, [self.groups[hazard]])
-        finally:
-            if seg_cam is not self.reset_cam:
-                seg_cam.disconnect()
+        if self.reset_cam is None or self.loop_camera is not self.reset_cam:
+            # real-time tracking always has its segmentation renderer; off the clock the loop
+            # reads the reset camera: anything else would make a renderer on the loop's time
+            raise RuntimeError("a re-detection with no renderer of its own (reset_frame(track=True) first)")
+        yield SegmentationOracleDetector(self.reset_cam.read_segmentation, [self.groups[hazard]])
 
     def perception_done(self, tracking: bool) -> SimRGBDCamera | ProcessSimCamera | None:
         keep_cam = tracking and not self.realtime

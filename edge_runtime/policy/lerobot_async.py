@@ -112,6 +112,12 @@ GOAL_FEATURE = "observation.environment_state"
 GOAL_INPUTS = ("joints", "error")
 
 
+def check_goal_input(goal: str, where: str) -> None:
+    """Refuse a goal input other than GOAL_INPUTS, naming where it was given."""
+    if goal not in GOAL_INPUTS:
+        raise ValueError(f"{where}: goal {goal!r} is not one of {GOAL_INPUTS}")
+
+
 def goal_names(joint_names: list[str] | tuple[str, ...], goal: str = "joints") -> list[str]:
     """The goal's feature names, as the client sends them in the state and a dataset records them
     (`goal_shoulder_pan.pos`, ...; the goal's error: `goal_error_shoulder_pan.pos`, ...)."""

@@ -24,8 +24,8 @@ from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeatur
 from lerobot.processor.pipeline import ObservationProcessorStep
 
 from .lerobot_async import GOAL_FEATURE as ENV_STATE
-from .lerobot_async import GOAL_INPUTS
 from .lerobot_async import GOAL_STEP as GOAL_STEP_CLASS
+from .lerobot_async import check_goal_input
 
 STATE = "observation.state"
 
@@ -40,8 +40,7 @@ class GoalFromState(ObservationProcessorStep):
     goal: str = "joints"
 
     def __post_init__(self) -> None:
-        if self.goal not in GOAL_INPUTS:
-            raise ValueError(f"GoalFromState: goal {self.goal!r} is not one of {GOAL_INPUTS}")
+        check_goal_input(self.goal, "GoalFromState")
 
     def observation(self, observation: dict) -> dict:
         state = observation[STATE]
