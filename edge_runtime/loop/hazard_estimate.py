@@ -18,13 +18,33 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, NamedTuple
 
 import numpy as np
 from pydantic import Strict
 
 from ..configuration import bounded, check_bounds, count, dataclass_from_dict
 from ..shield import Ellipsoid
+
+
+@dataclass(frozen=True)
+class Turn:
+    """A hazard turning about a vertical axis: the axis' table position (x, y) and the turn rate
+    (rad/s, counter-clockwise seen from above), fitted to the recent track (`TrackCourse`)."""
+
+    pivot: np.ndarray
+    rate: float
+
+    def positions(self, center: np.ndarray, times: np.ndarray) -> np.ndarray:
+        """Where a hazard at `center` now is `times` (s) later, carried on around the axis: (T, 3)."""
+        rel = center[:2] - self.pivot
+        ang = self.rate * np.asarray(times, dtype=float)
+        cos, sin = np.cos(ang), np.sin(ang)
+        out = np.empty((len(ang), 3))
+        out[:, 0] = self.pivot[0] + cos * rel[0] - sin * rel[1]
+        out[:, 1] = self.pivot[1] + sin * rel[0] + cos * rel[1]
+        out[:, 2] = center[2]
+        return out
 
 
 @dataclass(frozen=True)
@@ -37,7 +57,8 @@ class HazardEstimate:
     age_s: float = 0.0  # how old the underlying measurement was when this estimate was made
     stale: bool = False  # the last measurement was rejected: the radius grows at the worst case
     drift: np.ndarray | None = None  # m/s: mean motion over the recent track (None: the velocity)
-    spread: float = 0.0  # m: how far the recent track strayed from that mean motion
+    spread: float = 0.0  # m: how far the recent track strayed from that mean motion (or turn)
+    turn: Turn | None = None  # the recent track turns about this axis (None: a straight course)
 
     @property
     def margin(self) -> float:
@@ -64,18 +85,24 @@ class HazardEstimate:
             self.stale,
             self.drift,
             self.spread,
+            self.turn,
         )
 
     def course(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Where the hazard is expected at `times` (s from now) over a horizon longer than a step:
-        centres (T, 3) along the mean motion of the recent track, and how much wider than the
-        estimate's radius each must be (T,). The velocity is the hazard's motion now: followed for
-        a second, a circling hazard's tangent leaves its circle, and a shuttling one's passes the
-        end it will turn at. The mean motion over a window of about a turn stays near it (over
-        half a turn it is the chord, and leaves it too); the track's spread about it, reached at
-        the rate the velocity leaves it, covers the turns it averages out."""
+        centres (T, 3), and how much wider than the estimate's radius each must be (T,). The
+        velocity is the hazard's motion now: followed for a second, a circling hazard's tangent
+        leaves its circle, and a shuttling one's passes the end it will turn at. A track that
+        turns steadily about an axis (`turn`) is carried on around it, widened by how far the
+        track strayed from that circle. Otherwise the course is the mean motion over a window of
+        about a turn, which stays near a fast circling hazard (over half a turn it is the chord,
+        and leaves it too); the track's spread about it, reached at the rate the velocity leaves
+        it, covers the turns it averages out."""
         times = np.asarray(times, dtype=float)
         c = self.ellipsoid.center
+        if self.turn is not None:
+            speed = float(np.linalg.norm(self.velocity))
+            return self.turn.positions(c, times), np.minimum(self.spread, speed * np.abs(times))
         if self.drift is None:
             return c[None] + times[:, None] * self.velocity[None], np.zeros(len(times))
         leave = float(np.linalg.norm(np.asarray(self.velocity) - self.drift))
@@ -105,6 +132,9 @@ class UncertaintyConfig:
     # velocity): about one turn of a circling hazard (25 mm at 0.15 m/s is 1.05 s). Over half a
     # turn the mean is the chord's 0.1 m/s, which the planner's 1.5 s carries 150 mm off the circle.
     course_window_s: Annotated[float, bounded(0, 10)] = 1.0
+    # carry a track that lies on an arc on around its circle (off: its mean motion): at 0.05 m/s a
+    # 25 mm circle takes 3.1 s, and over the 1 s window its mean motion is 0.042 m/s, straight on
+    course_turns: Annotated[bool, Strict()] = True
     # move the center along the velocity estimate between updates
     extrapolate: Annotated[bool, Strict()] = True
 
@@ -183,16 +213,43 @@ class InnovationBound:
         return float(self.rates.max()) if self.window else 0.0
 
 
-class TrackCourse:
-    """The recent accepted centres of one hazard: their mean motion and spread (`HazardEstimate.course`)."""
+class Course(NamedTuple):
+    """The recent track's course: its mean motion (None: too little track), how far the track
+    strayed from it (or from the circle it turns on), and that turn (None: a straight course)."""
 
-    def __init__(self, window_s: float, capacity: int = 64, min_share: float = 0.3) -> None:
+    drift: np.ndarray | None
+    spread: float
+    turn: Turn | None = None
+
+
+NO_COURSE = Course(None, 0.0)
+
+# A turn is fitted only where the track strays at least this far from its straight mean motion
+# (a tracked straight hazard strays under 1 mm past its first second; a 25 mm circle at 0.05 m/s,
+# about 11 mm over a 1 s window), ...
+TURN_MIN_SPREAD_M = 0.004
+# ... the circle fits the track four times as closely as the line did, its arc covers at least
+# this much of a turn (a reversing shuttle's out-and-back fits no such arc) ...
+TURN_MIN_ARC_RAD = 0.8
+# ... and the circle is no wider than this (a gentle curve is the mean motion's to follow).
+TURN_MAX_RADIUS_M = 0.25
+
+
+class TrackCourse:
+    """The recent accepted centres of one hazard: their mean motion and spread, and the turn
+    they make if they lie on an arc (`HazardEstimate.course`)."""
+
+    def __init__(
+        self, window_s: float, capacity: int = 64, min_share: float = 0.3, turns: bool = True
+    ) -> None:
         """`min_share`: the share of the window the track must span before its mean is given. 0.3,
         not 0.5: a hazard circling at 0.3 m/s stalled the arm 0.55 s after the reset, before half
         a second of track, and the first plan took its tangent for its course (dev seed 3107, the
-        two circling-hazard episodes lost at 0.3 m/s: both reach the goal, in 4.2 and 4.6 s)."""
+        two circling-hazard episodes lost at 0.3 m/s: both reach the goal, in 4.2 and 4.6 s).
+        `turns`: fit the turn of a track that lies on an arc (off: the mean motion only)."""
         self.window_s = window_s
         self.min_share = min_share
+        self.turns = turns
         self.times = np.full(capacity, -math.inf)
         self.centers = np.zeros((capacity, 3))
         self._n = 0
@@ -201,11 +258,11 @@ class TrackCourse:
         self.times[:] = -math.inf
         self._n = 0
 
-    def add(self, t: float, center: np.ndarray) -> tuple[np.ndarray | None, float]:
-        """Add an accepted centre; (mean velocity, spread) over the window up to t, or (None, 0)
-        when the window holds too little track (under `min_share` of it) to average."""
+    def add(self, t: float, center: np.ndarray) -> Course:
+        """Add an accepted centre; the course over the window up to t, or `NO_COURSE` when the
+        window holds too little track (under `min_share` of it) to average."""
         if self.window_s <= 0:
-            return None, 0.0
+            return NO_COURSE
         i = self._n % len(self.times)
         self.times[i], self.centers[i] = t, center
         self._n += 1
@@ -213,8 +270,33 @@ class TrackCourse:
         first = int(np.argmin(np.where(inside, self.times, math.inf)))
         span = t - self.times[first]
         if span < self.min_share * self.window_s:
-            return None, 0.0
+            return NO_COURSE
         drift = (self.centers[i] - self.centers[first]) / span
         line = self.centers[i][None] + (self.times[inside] - t)[:, None] * drift[None]
         spread = float(np.sqrt(np.max(np.sum((self.centers[inside] - line) ** 2, axis=1))))
-        return drift, spread
+        if self.turns and spread >= TURN_MIN_SPREAD_M:
+            order = np.argsort(self.times[inside])
+            turn = _fit_turn(self.times[inside][order], self.centers[inside][order, :2], spread)
+            if turn is not None:
+                return Course(drift, turn[1], turn[0])
+        return Course(drift, spread)
+
+
+def _fit_turn(times: np.ndarray, xy: np.ndarray, line_spread: float) -> tuple[Turn, float] | None:
+    """The circle through a track (least squares on x^2 + y^2 = 2ax + 2by + c) as a turn, and the
+    track's largest distance from it; None unless the track lies on an arc (see the limits)."""
+    if len(times) < 5:
+        return None
+    a = np.column_stack([2.0 * xy, np.ones(len(xy))])
+    (px, py, c), *_ = np.linalg.lstsq(a, np.einsum("ij,ij->i", xy, xy), rcond=None)
+    r2 = c + px * px + py * py
+    if not r2 > 0.0 or r2 > TURN_MAX_RADIUS_M**2:
+        return None
+    rel = xy - (px, py)
+    off = float(np.max(np.abs(np.hypot(rel[:, 0], rel[:, 1]) - math.sqrt(r2))))
+    arc = float(
+        np.sum(np.remainder(np.diff(np.arctan2(rel[:, 1], rel[:, 0])) + math.pi, 2 * math.pi) - math.pi)
+    )
+    if off > 0.25 * line_spread or abs(arc) < TURN_MIN_ARC_RAD:
+        return None
+    return Turn(np.array([px, py]), arc / float(times[-1] - times[0])), off

@@ -28,7 +28,14 @@ import numpy as np
 
 from ..perception.geometry import project, project_ellipsoid
 from ..shield import Ellipsoid
-from .hazard_estimate import HazardEstimate, InnovationBound, TrackCourse, UncertaintyConfig
+from .hazard_estimate import (
+    NO_COURSE,
+    Course,
+    HazardEstimate,
+    InnovationBound,
+    TrackCourse,
+    UncertaintyConfig,
+)
 
 if TYPE_CHECKING:
     from hardware.camera import RGBDFrame
@@ -159,7 +166,7 @@ class FlowSource:
         self._since_detection: deque = deque(maxlen=CATCH_UP_FRAMES)
         self._frames_lock = threading.Lock()  # the detection thread copies what the loop appends
         self.caught_up = 0  # frames tracked through after a delayed fit
-        self._course: tuple = (None, 0.0)  # the course after this call's accepted measurement
+        self._course: Course = NO_COURSE  # the course after this call's accepted measurement
         self._last_reacquire_t = -math.inf
         self.reacquired = 0
         self.implausible_fits = 0  # fresh fits refused: farther than the hazard could have moved
@@ -168,7 +175,7 @@ class FlowSource:
         self.left_view = 0  # times the hazard was found gone out of the camera's view
         self._out_of_view: float | None = None  # the radius kept while the hazard is out of view
         self.innovation = InnovationBound(uncertainty.innovation_window)
-        self.course = TrackCourse(uncertainty.course_window_s)
+        self.course = TrackCourse(uncertainty.course_window_s, turns=uncertainty.course_turns)
 
     def _fault(self, frame) -> str | None:
         """Why this frame cannot be tracked on, or None."""
@@ -433,7 +440,7 @@ class FlowSource:
             return None
         self._last_t = frame.timestamp
         self.last_frame = frame
-        self._course = (None, 0.0)
+        self._course = NO_COURSE
         self._collect_reacquired(frame.timestamp)
         fault = self._fault(frame)
         if fault is None and self._out_of_view is not None:
@@ -473,7 +480,7 @@ class FlowSource:
         # velocity: extrapolating an old one would compound the error, so it moves nowhere and its
         # radius grows at the worst case (with the old speed in it).
         stale = not accepted or self.accepted < 3
-        drift, spread = self._course if accepted else (None, 0.0)
+        course = self._course if accepted else NO_COURSE
         growth = u.growth(velocity, stale, self.innovation.rate)
         return HazardEstimate(
             self.tracker.ellipsoid(),
@@ -483,8 +490,9 @@ class FlowSource:
             u.max_radius,
             age,
             stale,
-            None if stale else drift,  # the course is kept only when the loop extrapolates
-            0.0 if stale else spread,
+            None if stale else course.drift,  # the course is kept only when the loop extrapolates
+            0.0 if stale else course.spread,
+            None if stale else course.turn,
         )
 
 

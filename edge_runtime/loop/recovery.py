@@ -34,11 +34,17 @@ detour above, and the fallback is counted. A planned waypoint the arm gets no cl
 `replan_steps` (the hazard moved into the path, or turned where the plan extrapolated it straight)
 is planned again from where the arm is, against the hazard as it is now, up to `replans` times per
 recovery (0 by default); each replan holds the arm as the first plan did and restarts the
-`max_steps` count. A goal the predicted hazard covers even after the planner's search for a clear
-pose near it (a receding hazard come to rest there) is waited for: the arm holds
-`goal_wait_steps` and the path is planned again against the newest estimate, up to `goal_waits`
-times per recovery, before the tuck detour runs (a hazard that moves on leaves the goal free,
-and the tuck would only take the arm away from it).
+`max_steps` count. Whatever `replans` says, a stuck path is planned again, up to
+`course_replans` times per recovery, when the hazard is farther than `course_error_m` from where
+the course of the estimate the plan was made against puts it by now: the plan's premise failed
+(a circling hazard taken for a straight one before its track showed the turn). A goal the
+predicted hazard covers even after the planner's search for a clear pose near it (a receding
+hazard come to rest there) is waited for: the arm holds `goal_wait_steps` and the path is
+planned again against the newest estimate, up to `goal_waits` times per recovery, before the
+tuck detour runs (a hazard that moves on leaves the goal free, and the tuck would only take the
+arm away from it). A path that ends at such a clear pose near the goal is, on arrival
+(`reach_goal`), one of those waits too: the arm holds there and the goal itself is planned for
+again, instead of handing the policy a state beside the hazard that its data never showed.
 
 Planning ahead: a stall takes `stall_steps` (or a full `stall_window`) to confirm, and a plan
 takes a few steps more. Once the last `plan_ahead` steps alone look like a stall (too little
@@ -120,6 +126,10 @@ class StallRecovery:
         self.ahead_taken = 0  # this episode's recoveries that started from a plan asked ahead
         self.ahead_dropped = 0  # ... and plans asked ahead that were cancelled or went stale
         self._resubmit = False  # a plan is due once the planner has dropped an abandoned one
+        self._clock = 0  # control steps seen (observed or recovering)
+        self._asked: tuple = (None, 0)  # the hazard estimate the last plan was asked against, and when
+        self.course_replans = 0  # this recovery's replans for a hazard off its predicted course
+        self._short = False  # the path followed ends at a clear pose near a covered goal
 
     @property
     def _worker(self) -> PlanWorker:
@@ -145,9 +155,11 @@ class StallRecovery:
         self._ahead, self._ahead_plan, self._ahead_age = None, None, 0
         self.ahead_taken = self.ahead_dropped = 0
         self._resubmit = False
+        self._asked, self.course_replans, self._short = (None, 0), 0, False
 
     def observe(self, q: np.ndarray, nominal: np.ndarray, sent: np.ndarray, active_rows: bool) -> bool:
         """After a policy step: True when this step completes a stall (a detour should start)."""
+        self._clock += 1
         if not self.config.enabled or self.active:
             return False
         if self.planner is not None and self._worker.abandoned:
@@ -212,7 +224,7 @@ class StallRecovery:
         """Ask for the path a confirmed stall would ask for, from here, before it is confirmed."""
         self._ahead = (np.array(q, dtype=float), np.array(goal, dtype=float))
         self._ahead_plan, self._ahead_age = None, 0
-        self._worker.submit(q, goal, estimate)
+        self._ask(q, goal, estimate)
 
     def _age_ahead(self, q: np.ndarray) -> None:
         """Poll a plan asked ahead; cancel it once the suspicion lapses, the arm has left its start
@@ -268,8 +280,9 @@ class StallRecovery:
         self.steps_in = 0
         self.stalled_for = self._filled = 0
         self._best, self._since_best = math.inf, 0
-        self.replans = 0
+        self.replans = self.course_replans = 0
         self.taken = None
+        self._short = False
         self.waiting, self._goal_waits_left = 0, self.config.goal_waits
         if self.planner is not None and estimate is not None and goal is not None:
             self._fallback = (q.copy(), np.array(nominal), hazard_center, hazard_radius, hazard_velocity)
@@ -290,7 +303,7 @@ class StallRecovery:
             if self._worker.busy:  # an abandoned search is still ending: ask once it has
                 self._resubmit = True
             else:
-                self._worker.submit(q, goal, estimate)
+                self._ask(q, goal, estimate)
             return
         self._drop_ahead()
         self._tuck_detour(q, nominal, hazard_center, hazard_radius, hazard_velocity)
@@ -339,6 +352,7 @@ class StallRecovery:
         self.planning = False
         self.plans.append(plan)
         self._best, self._since_best = math.inf, 0
+        self._short = plan.found and plan.goal_moved_rad > 0.0
         if plan.found and plan.waypoints is not None:
             self.taken = "followed"
             self.waypoints = [np.asarray(w, dtype=float) for w in plan.waypoints]
@@ -348,14 +362,20 @@ class StallRecovery:
                 self.yields += 1
                 self.waiting = math.ceil(plan.wait_s / self.dt - 1e-9)
         elif plan.status == "invalid goal" and self._goal_waits_left > 0:
-            self.taken = "wait"
-            self._goal_waits_left -= 1
-            self.goal_waits += 1
-            self.waiting = self.config.goal_wait_steps
+            self._wait_for_goal()
         else:
             self.taken = "tuck"
             self.fallbacks += 1
             self._tuck_detour(*self._fallback)
+
+    def _wait_for_goal(self) -> None:
+        """Hold `goal_wait_steps`, then plan for this recovery's goal again (a covered goal)."""
+        self.taken = "wait"
+        self._short = False
+        self.waypoints = []
+        self._goal_waits_left -= 1
+        self.goal_waits += 1
+        self.waiting = self.config.goal_wait_steps
 
     def target(self, q: np.ndarray, estimate=None) -> np.ndarray:
         """The detour's next joint target (speed-capped, toward the current waypoint); the arm
@@ -363,6 +383,7 @@ class StallRecovery:
         estimate or a list), for a replan when a planned path gets stuck."""
         cfg = self.config
         self.steps_in += 1
+        self._clock += 1
         if self.planning:
             plan = self._worker.poll()
             if self._resubmit:  # an abandoned search was ending: ask now, from where the arm is
@@ -370,7 +391,7 @@ class StallRecovery:
                     return q.copy()
                 self._resubmit = False
                 if estimate is not None:
-                    self._worker.submit(q, self._plan_goal, estimate)
+                    self._ask(q, self._plan_goal, estimate)
                     return q.copy()
                 self.planning = False  # nothing to plan against: the tuck detour
                 self.fallbacks += 1
@@ -397,14 +418,19 @@ class StallRecovery:
                 self._best, self._since_best = gap, 0
             else:
                 self._since_best += 1
-            if self._since_best >= cfg.replan_steps and self._can_replan(estimate):
-                self._replan(q, estimate)
-                return q.copy()
+            if self._since_best >= cfg.replan_steps:
+                why = self._replan_reason(estimate)
+                if why is not None:
+                    self._replan(q, estimate, why)
+                    return q.copy()
             # reached, or no closer for a second (the barrier program holds it off): move on
             if gap >= cfg.waypoint_tol and self._since_best < 20:
                 break
             self.waypoints.pop(0)
             self._best, self._since_best = math.inf, 0
+        if not self.waypoints and self._short and cfg.reach_goal and self._goal_waits_left > 0:
+            self._wait_for_goal()  # at the clear pose near a covered goal: the goal itself next
+            return q.copy()
         if not self.waypoints or self.steps_in > cfg.max_steps:
             self.finish()
             return q.copy()
@@ -412,8 +438,16 @@ class StallRecovery:
         scale = float(np.max(np.abs(delta))) / (cfg.speed * self.dt)
         return q + (delta / scale if scale > 1.0 else delta)
 
-    def _can_replan(self, estimate) -> bool:
-        return self.taken == "followed" and estimate is not None and self.replans < self.config.replans
+    def _replan_reason(self, estimate) -> str | None:
+        """Why a stuck planned path is planned again: "stuck" within the `replans` budget, or
+        "course" (the hazard left the course the plan assumed) within `course_replans`; None."""
+        if self.taken != "followed" or estimate is None:
+            return None
+        if self.replans - self.course_replans < self.config.replans:
+            return "stuck"
+        if self.course_replans < self.config.course_replans and self._off_course(estimate):
+            return "course"
+        return None
 
     def _plan_again(self, q: np.ndarray, estimate) -> None:
         """After a wait for a covered goal: plan against the newest estimate (none: the tuck)."""
@@ -423,9 +457,10 @@ class StallRecovery:
             return
         self._submit(q, estimate)
 
-    def _replan(self, q: np.ndarray, estimate) -> None:
+    def _replan(self, q: np.ndarray, estimate, why: str = "stuck") -> None:
         """A new path from where the arm is held, against the hazard as it is now."""
         self.replans += 1
+        self.course_replans += why == "course"
         self._submit(q, estimate)
 
     def _submit(self, q: np.ndarray, estimate) -> None:
@@ -435,7 +470,28 @@ class StallRecovery:
         self.waypoints = []
         self._best, self._since_best = math.inf, 0
         self.planning = True
-        self._worker.submit(q, self._plan_goal, estimate)
+        self._ask(q, self._plan_goal, estimate)
+
+    def _ask(self, q: np.ndarray, goal: np.ndarray, estimate) -> None:
+        """Submit a plan, keeping what it was asked against (`_off_course`)."""
+        self._asked = (estimate, self._clock)
+        self._worker.submit(q, goal, estimate)
+
+    def _off_course(self, estimate) -> bool:
+        """Whether a hazard is now farther than `course_error_m` from where the course of the
+        estimate the plan was asked against put it by now (the plan's premise failed)."""
+        then, asked_at = self._asked
+        if then is None or estimate is None:
+            return False
+        was = then if isinstance(then, list | tuple) else [then]
+        now = estimate if isinstance(estimate, list | tuple) else [estimate]
+        if len(was) != len(now):
+            return True
+        elapsed = np.array([(self._clock - asked_at) * self.dt])
+        return any(
+            float(np.linalg.norm(a.course(elapsed)[0][0] - b.ellipsoid.center)) > self.config.course_error_m
+            for a, b in zip(was, now, strict=True)
+        )
 
     def close(self) -> None:
         """End a plan in progress (the episode is over)."""

@@ -43,6 +43,16 @@ class RecoveryConfig:
     replan_steps: Annotated[int, count(1, 10_000)] = 10
     # off: on fresh seed 2069 replanning cost more episodes than it saved
     replans: Annotated[int, count(0, 100)] = 0
+    # A stuck planned path is planned again, whatever `replans` says, up to `course_replans` times
+    # per recovery, when the hazard is farther than `course_error_m` from where the course the plan
+    # was made against puts it by now (a circling hazard taken for a straight one before its
+    # track showed the turn, a shuttling one that reversed): the plan's premise failed.
+    course_error_m: Annotated[float, bounded(0, 1, open_lo=True)] = 0.02
+    course_replans: Annotated[int, count(0, 100)] = 2
+    # A path that ends at a clear pose near a covered goal (the planner's `goal_search_rad`): on
+    # arrival, wait `goal_wait_steps` and plan for the goal itself (from the `goal_waits` budget)
+    # instead of handing the policy a state next to the hazard it was never shown.
+    reach_goal: Annotated[bool, Strict()] = True
     goal_wait_steps: Annotated[int, count(1, 10_000)] = 10  # a covered goal: hold this long, then plan again
     goal_waits: Annotated[int, count(0, 100)] = 6  # ... this many times per recovery, then the tuck detour
     # steps of a suspected stall before the path is asked for; 0: off
