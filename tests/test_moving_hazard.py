@@ -622,9 +622,9 @@ def test_a_slow_circling_hazard_is_carried_on_around_its_circle():
         )
 
 
-def test_a_straight_or_reversing_track_fits_no_turn():
-    """Noise on a straight track, a shuttle's reversal and a wide curve are no turn: their course
-    stays the mean motion."""
+def test_a_straight_reversing_or_aliased_track_fits_no_turn():
+    """Noise on a straight track, a shuttle's reversal, a wide curve and a turn too fast for the
+    measurements to resolve are no turn: their course stays the mean motion."""
     window = UncertaintyConfig().course_window_s
     rng = np.random.default_rng(3)
     line = TrackCourse(window)
@@ -640,6 +640,11 @@ def test_a_straight_or_reversing_track_fits_no_turn():
         assert got.turn is None, t
     wide, *_ = _circle_track(TrackCourse(window), 0.3, 0.5, 0.05, 2.0)  # 0.5 m circle: a gentle curve
     assert wide.turn is None
+    # 25 mm at 0.5 m/s measured every 0.2 s: 4 rad between measurements, which alias
+    fast, *_ = _circle_track(TrackCourse(window), 0.5, 0.025, 0.2, 3.0)
+    assert fast.turn is None
+    resolved, *_ = _circle_track(TrackCourse(window), 0.5, 0.025, 0.05, 3.0)  # 1 rad a measurement
+    assert resolved.turn is not None and resolved.turn.rate == pytest.approx(20.0, rel=0.05)
 
 
 def test_a_tracked_estimate_grows_in_the_chunk_only_until_it_is_measured_again():

@@ -231,8 +231,11 @@ TURN_MIN_SPREAD_M = 0.004
 # ... the circle fits the track four times as closely as the line did, its arc covers at least
 # this much of a turn (a reversing shuttle's out-and-back fits no such arc) ...
 TURN_MIN_ARC_RAD = 0.8
-# ... and the circle is no wider than this (a gentle curve is the mean motion's to follow).
+# ... the circle is no wider than this (a gentle curve is the mean motion's to follow) ...
 TURN_MAX_RADIUS_M = 0.25
+# ... and no two measurements lie farther apart on it than this: measured more sparsely, a fast
+# turn aliases (a 25 mm circle at 0.5 m/s turns 4 rad in 0.2 s, which reads as 2.3 rad backwards).
+TURN_MAX_STEP_RAD = 1.5
 
 
 class TrackCourse:
@@ -294,9 +297,8 @@ def _fit_turn(times: np.ndarray, xy: np.ndarray, line_spread: float) -> tuple[Tu
         return None
     rel = xy - (px, py)
     off = float(np.max(np.abs(np.hypot(rel[:, 0], rel[:, 1]) - math.sqrt(r2))))
-    arc = float(
-        np.sum(np.remainder(np.diff(np.arctan2(rel[:, 1], rel[:, 0])) + math.pi, 2 * math.pi) - math.pi)
-    )
-    if off > 0.25 * line_spread or abs(arc) < TURN_MIN_ARC_RAD:
+    steps = np.remainder(np.diff(np.arctan2(rel[:, 1], rel[:, 0])) + math.pi, 2 * math.pi) - math.pi
+    arc = float(np.sum(steps))
+    if off > 0.25 * line_spread or abs(arc) < TURN_MIN_ARC_RAD or np.max(np.abs(steps)) > TURN_MAX_STEP_RAD:
         return None
     return Turn(np.array([px, py]), arc / float(times[-1] - times[0])), off
